@@ -1,0 +1,339 @@
+"""The ``neuralmls`` command line: a thin layer over the Python API.
+
+Every verb exits 0 on success. User mistakes end in one line on stderr
+(``neuralmls: error: ...``) and the exit code of their error class (see
+:mod:`neuralmls.errors`); nothing is half-written. ``NEURALMLS_DEBUG=1`` shows
+tracebacks of unexpected errors.
+"""
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+from . import __version__
+from .errors import DependencyError, NeuralMLSError, UsageError
+
+INTERNAL_ERROR = 70
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):
+        self.print_usage(sys.stderr)
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
+def _positive_float(text):
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not (value > 0 and value != float("inf")):
+        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text}")
+    return value
+
+
+def _temperature_list(text):
+    return [_positive_float(t) for t in text.split(",") if t.strip()]
+
+
+class Console:
+    """Human output on stdout, warnings on stderr, or one JSON document with --json."""
+
+    def __init__(self, args):
+        self.json = getattr(args, "json", False)
+        self.quiet = getattr(args, "quiet", False) or self.json
+
+    def info(self, text):
+        if not self.quiet:
+            print(text, flush=True)
+
+    def warn(self, text):
+        print(f"neuralmls: warning: {text}", file=sys.stderr, flush=True)
+
+    def result(self, payload, text=None):
+        if self.json:
+            print(json.dumps(payload, indent=2, default=str))
+        elif text is not None and not self.quiet:
+            print(text)
+
+
+def _require_training():
+    try:
+        import torch  # noqa: F401
+        import onnx  # noqa: F401
+    except ImportError as exc:
+        raise DependencyError(
+            f"training needs the 'train' extra ({exc.name} is not installed): "
+            "pip install torch==2.13.0 && pip install 'neuralmls[train]'") from None
+    from neuralmls import exporters, training
+    return training, exporters
+
+
+def _load_rest_points(path):
+    from neuralmls.runtime.assets import asset_kind, load_asset
+    if asset_kind(path) == "usd":
+        from neuralmls.runtime.usd import load_stage_points
+        return load_stage_points(path).points
+    return load_asset(path).points
+
+
+# --------------------------------------------------------------------------- train
+def train_rig(asset, control_points, output, config=None, temperature=1.0, mode="rigid",
+              progress=False, force=False):
+    """Train on ``asset`` with ``control_points`` (a JSON path) and write a rig to ``output``.
+
+    Returns the exporter's ExportReport.
+    """
+    from .atomic_io import check_not_input
+    from .control_points import load_control_points
+
+    training, exporters = _require_training()
+    check_not_input(output, [asset, control_points], allow=force)
+    cpf = load_control_points(control_points)
+    rest = _load_rest_points(asset)
+    result = training.train_weightnet(cpf.positions, rest, config, progress=progress)
+    space = "world" if Path(asset).suffix.lower() in (".usd", ".usda", ".usdc", ".usdz") else "asset"
+    return exporters.export_rig(result, output, cpf.names, cpf.positions, rest,
+                                asset_path=os.path.basename(str(asset)),
+                                temperature=temperature, mode=mode, space=space)
+
+
+def cmd_train(args, console):
+    training, _ = _require_training()
+    config = training.TrainConfig(max_steps=args.steps, lr=args.lr, seed=args.seed,
+                                  target_confidence=args.confidence,
+                                  fourier_frequencies=args.fourier_frequencies,
+                                  fourier_sigma=args.fourier_sigma)
+    report = train_rig(args.asset, args.control_points, args.output, config,
+                       temperature=args.temperature, mode=args.mode,
+                       progress=not console.quiet, force=args.force)
+    tr = report.manifest["training"]
+    console.result(
+        {"rig": report.path, "steps": tr["steps"], "final_loss": tr["final_loss"],
+         "min_confidence": min(tr["confidence"]), "seconds": tr["seconds"],
+         "parity_max_abs": report.parity_max_abs, "model_sha256": report.manifest["model"]["sha256"]},
+        f"trained {len(tr['confidence'])} control points in {tr['steps']} steps "
+        f"({tr['seconds']:.1f} s): loss {tr['final_loss']:.3g}, min confidence "
+        f"{min(tr['confidence']):.3f}; ONNX parity {report.parity_max_abs:.1e}; wrote {report.path}")
+    return 0
+
+
+# --------------------------------------------------------------------------- deform
+def _targets_from_spec(rig, spec):
+    from .control_points import load_deformation
+    deformation, targets = load_deformation(spec, rig.names, rig.control_points)
+    return deformation, targets
+
+
+def cmd_deform(args, console):
+    from neuralmls.runtime import Rig
+    from neuralmls.runtime.assets import asset_kind
+    from neuralmls.runtime.deform import deform_file
+
+    rig = Rig.load(args.rig)
+    kind = asset_kind(args.asset)
+    if kind == "usd":
+        from neuralmls.runtime.usd import deform_usd_cli
+        return deform_usd_cli(rig, args, console)
+    deformation, targets = _targets_from_spec(rig, args.deformation)
+    report = deform_file(rig, args.asset, targets, args.output, temperature=args.temperature,
+                         mode=args.mode, force=args.force)
+    for w in report.warnings:
+        console.warn(w)
+    console.result({"deformation": deformation.name, **report.as_dict()}, report.summary())
+    return 0
+
+
+# --------------------------------------------------------------------------- inspect
+def cmd_inspect(args, console):
+    from .rig_format import manifest_summary, read_rig
+    manifest, model_bytes = read_rig(args.rig)
+    if args.json:
+        print(json.dumps(manifest, indent=2))
+        return 0
+    from neuralmls.runtime import Rig
+    Rig(manifest, model_bytes, path=args.rig)  # verifies the graph signature too
+    print(manifest_summary(manifest))
+    return 0
+
+
+# --------------------------------------------------------------------------- demo
+DEMO_TEMPERATURES = (0.25, 1.0, 4.0)
+
+
+def demo_paths():
+    from importlib import resources
+    root = resources.files("neuralmls.data") / "teapot"
+    return Path(str(root / "model.obj")), Path(str(root / "control_points.json"))
+
+
+def cmd_demo(args, console):
+    from neuralmls.runtime import Rig
+    from neuralmls.runtime.deform import deform_file
+
+    from .control_points import load_control_points
+
+    training, _ = _require_training()
+    asset, cp_path = demo_paths()
+    out = Path(args.output)
+    out.mkdir(parents=True, exist_ok=True)
+    start = time.perf_counter()
+    console.info(f"NeuralMLS demo: the Utah teapot (CC0), {asset.name} with {cp_path.name}")
+    rig_path = out / "teapot.rig"
+    report = train_rig(asset, cp_path, rig_path, training.TrainConfig(seed=args.seed),
+                       progress=not console.quiet)
+    tr = report.manifest["training"]
+    console.info(f"  trained {len(tr['confidence'])} control points in {tr['steps']} steps "
+                 f"({tr['seconds']:.1f} s), min confidence {min(tr['confidence']):.3f}, "
+                 f"ONNX parity {report.parity_max_abs:.1e} -> {rig_path}")
+    rig = Rig.load(rig_path)
+    cpf = load_control_points(cp_path)
+    results = []
+    for deformation in cpf.deformations:
+        targets = deformation.resolve(rig.names, rig.control_points, source=str(cp_path))
+        for t in args.temperatures:
+            target = out / f"teapot_{deformation.name}_T{t:g}.obj"
+            rep = deform_file(rig, asset, targets, target, temperature=t)
+            results.append({"deformation": deformation.name, **rep.as_dict()})
+            console.info(f"  {deformation.name:<11} T={t:<5g} -> {target}  (max displacement "
+                         f"{rep.max_displacement:.4f}, control points within "
+                         f"{rep.control_point_error:.2g} of targets)")
+    preview = _demo_preview(rig, asset, cpf, out, console)
+    console.info(f"done in {time.perf_counter() - start:.1f} s; results in {out}/")
+    console.result({"rig": str(rig_path), "outputs": results, "preview": preview,
+                    "seconds": time.perf_counter() - start})
+    return 0
+
+
+def _demo_preview(rig, asset, cpf, out, console):
+    """A before/after picture when the preview extra is available; None otherwise."""
+    try:
+        from neuralmls.runtime.preview import render_comparison
+    except ImportError:
+        return None
+    target = out / "teapot_preview.png"
+    deformation = cpf.deformations[0]
+    render_comparison(rig, asset, deformation.resolve(rig.names, rig.control_points), target)
+    console.info(f"  preview of '{deformation.name}' -> {target}")
+    return str(target)
+
+
+# --------------------------------------------------------------------------- parser
+def build_parser():
+    parser = _Parser(prog="neuralmls",
+                     description="NeuralMLS: train a learned weight field on a shape's control "
+                                 "points, export it to ONNX, deform OBJ/PLY/XYZ/USD assets with "
+                                 "rigid MLS.")
+    parser.add_argument("--version", action="version", version=f"neuralmls {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+
+    def common(p, json_flag=True):
+        p.add_argument("-q", "--quiet", action="store_true", help="no progress bars or info lines")
+        if json_flag:
+            p.add_argument("--json", action="store_true",
+                           help="print one JSON document on stdout (implies --quiet)")
+
+    p = sub.add_parser("train", help="train a rig on an asset and its control points",
+                       description="Train the weight network on the control points (the asset "
+                                   "gives the normalisation box and the fingerprint) and write a "
+                                   "rig package: ONNX model + metadata. Needs the 'train' extra.")
+    p.add_argument("asset", help="OBJ, PLY, XYZ or USD asset")
+    p.add_argument("--control-points", "-c", required=True, metavar="JSON",
+                   help="control-point JSON (see README: file formats)")
+    p.add_argument("--output", "-o", required=True, metavar="RIG", help="rig file to write")
+    p.add_argument("--steps", type=int, default=2000, help="maximum Adam steps (default 2000)")
+    p.add_argument("--lr", type=float, default=3e-4, help="Adam learning rate (default 3e-4)")
+    p.add_argument("--confidence", type=float, default=0.99,
+                   help="stop once every control point has this softmax confidence (default 0.99)")
+    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument("--fourier-frequencies", type=int, default=0, metavar="M",
+                   help="random Fourier feature encoding with M frequencies (default 0 = off)")
+    p.add_argument("--fourier-sigma", type=float, default=1.0, metavar="SIGMA",
+                   help="standard deviation of the Fourier frequencies (default 1)")
+    p.add_argument("--temperature", "-t", type=_positive_float, default=1.0,
+                   help="default temperature stored in the rig (default 1)")
+    p.add_argument("--mode", choices=("rigid", "similarity", "affine"), default="rigid",
+                   help="default MLS mode stored in the rig (default rigid)")
+    p.add_argument("--force", action="store_true", help="allow the output to replace an input")
+    common(p)
+    p.set_defaults(func=cmd_train)
+
+    p = sub.add_parser("deform", help="deform an asset with a rig",
+                       description="Deform an asset so the rig's control points move to the "
+                                   "targets of a deformation. The output has the input's format "
+                                   "and topology; only positions (and normals) change.")
+    p.add_argument("rig", help="rig file written by 'neuralmls train'")
+    p.add_argument("asset", help="OBJ, PLY, XYZ or USD asset (rest pose)")
+    p.add_argument("--deformation", "-d", required=True, metavar="JSON[:NAME]",
+                   help="deformation file; ':NAME' picks one of its deformations")
+    p.add_argument("--output", "-o", required=True, help="file to write (same format as input)")
+    p.add_argument("--temperature", "-t", type=_positive_float, default=None,
+                   help="softmax temperature (default: the rig's); low = interpolating, "
+                        "high = smooth")
+    p.add_argument("--mode", choices=("rigid", "similarity", "affine"), default=None,
+                   help="MLS mode (default: the rig's, normally rigid)")
+    p.add_argument("--force", action="store_true", help="allow the output to replace the input")
+    p.add_argument("--prim", action="append", default=None, metavar="PATTERN",
+                   help="USD only: deform only prims whose path matches (fnmatch; repeatable)")
+    p.add_argument("--purpose", action="append", default=None,
+                   choices=("default", "render", "proxy", "guide"),
+                   help="USD only: deform only prims of this purpose (repeatable)")
+    p.add_argument("--flatten", action="store_true",
+                   help="USD only: write one self-contained flattened layer")
+    p.add_argument("--animate", action="store_true",
+                   help="USD only: the deformation file holds frames keyed by time code; "
+                        "write time-sampled points")
+    common(p)
+    p.set_defaults(func=cmd_deform)
+
+    p = sub.add_parser("inspect", help="describe a rig",
+                       description="Verify a rig (format version, checksum, graph signature) "
+                                   "and print what it holds.")
+    p.add_argument("rig")
+    p.add_argument("--json", action="store_true", help="print the manifest as JSON")
+    p.set_defaults(func=cmd_inspect)
+
+    p = sub.add_parser("demo", help="train and deform the bundled teapot",
+                       description="Train a rig on the bundled Utah teapot, deform it with each "
+                                   "of its deformations at several temperatures, and write the "
+                                   "results to a folder.")
+    p.add_argument("--output", "-o", default="neuralmls_demo", help="folder (default neuralmls_demo)")
+    p.add_argument("--temperatures", type=_temperature_list, default=list(DEMO_TEMPERATURES),
+                   help="comma-separated temperatures (default 0.25,1,4)")
+    p.add_argument("--seed", type=int, default=0)
+    common(p)
+    p.set_defaults(func=cmd_demo)
+    return parser
+
+
+def main(argv=None):
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not args.command:
+        parser.print_help()
+        return 2
+    console = Console(args)
+    try:
+        return args.func(args, console)
+    except NeuralMLSError as exc:
+        print(f"neuralmls: error: {exc}", file=sys.stderr)
+        return exc.exit_code
+    except KeyboardInterrupt:
+        print("neuralmls: interrupted", file=sys.stderr)
+        return 130
+    except MemoryError:
+        print("neuralmls: error: out of memory", file=sys.stderr)
+        return INTERNAL_ERROR
+    except Exception as exc:  # a bug, not a user mistake: say so in one line
+        if os.environ.get("NEURALMLS_DEBUG"):
+            raise
+        print(f"neuralmls: internal error: {type(exc).__name__}: {exc} "
+              "(set NEURALMLS_DEBUG=1 for a traceback)", file=sys.stderr)
+        return INTERNAL_ERROR
+
+
+if __name__ == "__main__":
+    sys.exit(main())

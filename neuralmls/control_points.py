@@ -1,0 +1,273 @@
+"""The control-point JSON: named control points and the deformations that move them.
+
+Format (all coordinates in the asset's own space)::
+
+    {
+      "asset": "model.obj",
+      "control_points": [{"name": "front_right_leg", "position": [x, y, z]}, ...],
+      "deformations": [
+        {"name": "paper", "offsets": {"front_right_leg": [dx, dy, dz], ...}},
+        {"name": "pose",  "targets": {"front_right_leg": [x, y, z], ...}}
+      ]
+    }
+
+A deformation moves control points either by ``offsets`` (target = position +
+offset) or to absolute ``targets``; control points it does not name stay where they
+are. ``targets`` may also be a list of k positions in control-point order. A file
+holding only deformations (no ``control_points``), or a single deformation object
+(``{"offsets": {...}}``), is accepted as a deformation file.
+"""
+
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .errors import ControlPointError
+
+
+@dataclass(frozen=True)
+class Deformation:
+    """One named displacement set: ``offsets`` and/or ``targets`` keyed by name."""
+
+    name: str
+    offsets: dict = field(default_factory=dict)
+    targets: dict = field(default_factory=dict)
+    target_list: object = None  # (k, 3) float array in control-point order, or None
+
+    def resolve(self, names, positions, source="deformation"):
+        """Targets for every control point.
+
+        names : list of k str
+        positions : (k, 3) float, rest positions in the same order
+        returns : (k, 3) float64 target positions
+        """
+        positions = np.asarray(positions, dtype=np.float64)
+        targets = positions.copy()
+        index = {n: i for i, n in enumerate(names)}
+        if self.target_list is not None:
+            if len(self.target_list) != len(names):
+                raise ControlPointError(
+                    f"{source}: deformation '{self.name}' lists {len(self.target_list)} "
+                    f"targets but the rig has {len(names)} control points")
+            targets[:] = self.target_list
+        for kind, table in (("offsets", self.offsets), ("targets", self.targets)):
+            unknown = sorted(set(table) - set(index))
+            if unknown:
+                raise ControlPointError(
+                    f"{source}: deformation '{self.name}' names unknown control point(s) "
+                    f"{', '.join(repr(u) for u in unknown)} in {kind} "
+                    f"(known: {', '.join(names)})")
+        both = sorted(set(self.offsets) & set(self.targets))
+        if both:
+            raise ControlPointError(
+                f"{source}: deformation '{self.name}' gives both an offset and a target "
+                f"for {', '.join(repr(b) for b in both)}")
+        for n, v in self.targets.items():
+            targets[index[n]] = v
+        for n, v in self.offsets.items():
+            targets[index[n]] = positions[index[n]] + np.asarray(v)
+        return targets
+
+
+@dataclass(frozen=True)
+class ControlPointFile:
+    """A parsed control-point JSON file."""
+
+    path: str
+    names: list
+    positions: np.ndarray  # (k, 3) float64, or shape (0, 3) for deformation-only files
+    deformations: list  # of Deformation
+    asset: str = None
+
+    @property
+    def k(self):
+        return len(self.names)
+
+    def deformation(self, name=None):
+        """The deformation called ``name`` (or the only one when ``name`` is None)."""
+        if not self.deformations:
+            raise ControlPointError(f"{self.path}: holds no deformations")
+        if name is None:
+            if len(self.deformations) == 1:
+                return self.deformations[0]
+            raise ControlPointError(
+                f"{self.path}: holds {len(self.deformations)} deformations; pick one with "
+                f"{self.path}:NAME (one of: {', '.join(d.name for d in self.deformations)})")
+        for d in self.deformations:
+            if d.name == name:
+                return d
+        raise ControlPointError(
+            f"{self.path}: no deformation named '{name}' "
+            f"(available: {', '.join(d.name for d in self.deformations)})")
+
+
+def _vec3(value, where):
+    if (not isinstance(value, (list, tuple)) or len(value) != 3
+            or not all(isinstance(c, (int, float)) and not isinstance(c, bool) for c in value)):
+        raise ControlPointError(f"{where} must be a list of 3 numbers, got {_short(value)}")
+    if not all(math.isfinite(c) for c in value):
+        raise ControlPointError(f"{where} is not finite: {_short(value)}")
+    return [float(c) for c in value]
+
+
+def _short(value, limit=60):
+    text = json.dumps(value) if not isinstance(value, str) else repr(value)
+    return text if len(text) <= limit else text[:limit] + "..."
+
+
+def _reject_constant(token):
+    raise ValueError(f"non-finite number {token}")
+
+
+def read_json(path, what="control-point file"):
+    """Parse a JSON file strictly (no NaN/Infinity); one-line errors naming the file."""
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ControlPointError(f"{p}: {what} not found") from None
+    except IsADirectoryError:
+        raise ControlPointError(f"{p}: {what} is a directory") from None
+    except UnicodeDecodeError:
+        raise ControlPointError(f"{p}: {what} is not UTF-8 text") from None
+    except OSError as exc:
+        raise ControlPointError(f"{p}: cannot read {what}: {exc.strerror}") from None
+    try:
+        return json.loads(text, parse_constant=_reject_constant)
+    except json.JSONDecodeError as exc:
+        raise ControlPointError(
+            f"{p}: malformed JSON at line {exc.lineno} column {exc.colno}: {exc.msg}") from None
+    except ValueError as exc:
+        raise ControlPointError(f"{p}: malformed JSON: {exc}") from None
+    except RecursionError:
+        raise ControlPointError(f"{p}: malformed JSON: nested too deeply") from None
+
+
+def _parse_deformation(entry, where):
+    if not isinstance(entry, dict):
+        raise ControlPointError(f"{where} must be an object, got {_short(entry)}")
+    name = entry.get("name", "deformation")
+    if not isinstance(name, str) or not name:
+        raise ControlPointError(f"{where}.name must be a non-empty string")
+    if "offsets" not in entry and "targets" not in entry:
+        raise ControlPointError(f"{where} ('{name}') has neither 'offsets' nor 'targets'")
+    tables = {}
+    target_list = None
+    for kind in ("offsets", "targets"):
+        table = entry.get(kind, {})
+        if kind == "targets" and isinstance(table, list):
+            target_list = np.array([_vec3(v, f"{where}.targets[{i}]")
+                                    for i, v in enumerate(table)], dtype=np.float64)
+            table = {}
+        if not isinstance(table, dict):
+            raise ControlPointError(
+                f"{where}.{kind} must be an object mapping control-point names to [x, y, z]")
+        tables[kind] = {n: _vec3(v, f"{where}.{kind}['{n}']") for n, v in table.items()}
+    return Deformation(name=name, offsets=tables["offsets"], targets=tables["targets"],
+                       target_list=target_list)
+
+
+def parse_control_points(data, path="<control points>", require_points=True):
+    """Validate parsed JSON ``data`` and return a :class:`ControlPointFile`."""
+    if not isinstance(data, dict):
+        raise ControlPointError(f"{path}: top level must be a JSON object")
+    names, positions = [], []
+    raw = data.get("control_points")
+    if raw is None:
+        if require_points:
+            raise ControlPointError(f"{path}: missing 'control_points'")
+        raw = []
+    if not isinstance(raw, list):
+        raise ControlPointError(f"{path}: 'control_points' must be a list")
+    if require_points and not raw:
+        raise ControlPointError(f"{path}: 'control_points' is empty")
+    for i, cp in enumerate(raw):
+        where = f"{path}: control_points[{i}]"
+        if not isinstance(cp, dict):
+            raise ControlPointError(f"{where} must be an object with 'name' and 'position'")
+        name = cp.get("name")
+        if not isinstance(name, str) or not name:
+            raise ControlPointError(f"{where}.name must be a non-empty string")
+        if "position" not in cp:
+            raise ControlPointError(f"{where} ('{name}') has no 'position'")
+        names.append(name)
+        positions.append(_vec3(cp["position"], f"{where}.position"))
+    seen = {}
+    for i, n in enumerate(names):
+        if n in seen:
+            raise ControlPointError(f"{path}: duplicate control-point name '{n}'")
+        seen[n] = i
+    pos = np.array(positions, dtype=np.float64).reshape(-1, 3)
+    _check_distinct(names, pos, path)
+
+    if "offsets" in data or "targets" in data:  # a single deformation object
+        deformations = [_parse_deformation(data, f"{path}: deformation")]
+    else:
+        raw_defs = data.get("deformations", [])
+        if not isinstance(raw_defs, list):
+            raise ControlPointError(f"{path}: 'deformations' must be a list")
+        deformations = [_parse_deformation(d, f"{path}: deformations[{i}]")
+                        for i, d in enumerate(raw_defs)]
+        dnames = [d.name for d in deformations]
+        dup = sorted({n for n in dnames if dnames.count(n) > 1})
+        if dup:
+            raise ControlPointError(f"{path}: duplicate deformation name(s) {', '.join(dup)}")
+    asset = data.get("asset") if isinstance(data.get("asset"), str) else None
+    return ControlPointFile(path=str(path), names=names, positions=pos,
+                            deformations=deformations, asset=asset)
+
+
+def _check_distinct(names, pos, path):
+    if len(pos) < 2:
+        return
+    extent = float(np.ptp(pos, axis=0).max())
+    tol = max(extent, 1.0) * 1e-9
+    # Sort-based duplicate search: O(k log k), fine for any realistic k.
+    order = np.lexsort(pos.T[::-1])
+    sorted_pos = pos[order]
+    close = np.all(np.abs(np.diff(sorted_pos, axis=0)) <= tol, axis=1)
+    if close.any():
+        i = int(np.argmax(close))
+        a, b = names[order[i]], names[order[i + 1]]
+        raise ControlPointError(f"{path}: control points '{a}' and '{b}' are at the same "
+                                "position (each control point needs its own place)")
+
+
+def load_control_points(path, require_points=True):
+    """Read and validate a control-point JSON file."""
+    return parse_control_points(read_json(path), path=str(path), require_points=require_points)
+
+
+def split_deformation_spec(spec):
+    """Split ``path[:name]`` into (path, name or None).
+
+    A path that exists as given is taken whole (so paths containing ':' work).
+    """
+    if Path(spec).exists() or ":" not in spec:
+        return spec, None
+    path, name = spec.rsplit(":", 1)
+    return path, (name or None)
+
+
+def load_deformation(spec, names, positions):
+    """Targets (k, 3) for the deformation named by ``spec`` (``path[:name]``).
+
+    names, positions : the rig's control points, which the deformation must match.
+    Returns (Deformation, targets).
+    """
+    path, name = split_deformation_spec(spec)
+    cpf = load_control_points(path, require_points=False)
+    if cpf.k and cpf.k != len(names):
+        raise ControlPointError(
+            f"{path}: defines {cpf.k} control points but the rig has {len(names)}")
+    if cpf.k and set(cpf.names) != set(names):
+        missing = sorted(set(names) - set(cpf.names))
+        extra = sorted(set(cpf.names) - set(names))
+        raise ControlPointError(
+            f"{path}: control-point names differ from the rig's "
+            f"(not in the rig: {', '.join(extra) or '-'}; missing: {', '.join(missing) or '-'})")
+    deformation = cpf.deformation(name)
+    return deformation, deformation.resolve(names, positions, source=path)

@@ -1,0 +1,54 @@
+"""Error classes for user-facing failures.
+
+Every error a user can cause is a :class:`NeuralMLSError` subclass carrying the
+process exit code the CLI returns for it. Messages are one line and name the
+file and the problem.
+
+=====  =====================  ==========================================================
+code   class                  raised for
+=====  =====================  ==========================================================
+2      UsageError             bad command-line values (temperature <= 0, unknown mode...)
+3      AssetError             a missing, unreadable or malformed asset (OBJ/PLY/XYZ/USD)
+4      ControlPointError      malformed control-point or deformation JSON, unknown names
+5      RigError               a missing, tampered, truncated or incompatible rig package
+6      OutputError            an output that cannot be written, or would overwrite an input
+7      TrainingError          training or export failed (e.g. ONNX parity check)
+8      DependencyError        an optional dependency (torch, onnx) is not installed
+=====  =====================  ==========================================================
+"""
+
+
+class NeuralMLSError(Exception):
+    """Base class: a failure with a one-line message and an exit code."""
+
+    exit_code = 1
+
+
+class UsageError(NeuralMLSError, ValueError):
+    """Also a ValueError, so API callers can catch bad arguments the usual way."""
+
+    exit_code = 2
+
+
+class AssetError(NeuralMLSError):
+    exit_code = 3
+
+
+class ControlPointError(NeuralMLSError):
+    exit_code = 4
+
+
+class RigError(NeuralMLSError):
+    exit_code = 5
+
+
+class OutputError(NeuralMLSError):
+    exit_code = 6
+
+
+class TrainingError(NeuralMLSError):
+    exit_code = 7
+
+
+class DependencyError(NeuralMLSError):
+    exit_code = 8

@@ -1,0 +1,113 @@
+"""Asset adapters: read an asset's points, write the same asset with new points.
+
+One adapter per file format, all with the same small surface::
+
+    asset = load_asset("chair.obj")          # .obj, .xyz, .ply
+    asset.points                              # (n, 3) float64 rest positions
+    asset.write("out.obj", new_points, maps)  # maps: (n, 3, 3) per-point linear maps
+
+The deformation itself lives in one place (:mod:`neuralmls.runtime.deform`); these
+classes only translate between files and arrays. Writes are atomic.
+"""
+
+from pathlib import Path
+
+import numpy as np
+
+from neuralmls.atomic_io import atomic_write_bytes, atomic_write_text
+from neuralmls.errors import AssetError, UsageError
+
+from .mls import transform_normals
+from .obj import parse_obj
+from .point_cloud import export_ply, load_ply, parse_xyz
+
+MAX_COORDINATE = 1e15
+
+
+def check_asset_points(points, path):
+    """AssetError unless ``points`` is a non-empty finite array of sane magnitude."""
+    pts = np.asarray(points, dtype=np.float64)
+    if pts.size == 0:
+        raise AssetError(f"{path}: no points")
+    if not np.isfinite(pts).all():
+        raise AssetError(f"{path}: {int((~np.isfinite(pts).all(axis=1)).sum())} point(s) are "
+                         "NaN or infinite")
+    big = float(np.abs(pts).max())
+    if big > MAX_COORDINATE:
+        raise AssetError(f"{path}: coordinate magnitude {big:.3g} is out of range "
+                         f"(> {MAX_COORDINATE:g})")
+    return pts
+
+
+class ObjAsset:
+    kind = "obj"
+
+    def __init__(self, path):
+        self.path = str(path)
+        self.doc = parse_obj(path)
+        self.points = check_asset_points(self.doc.positions, path)
+
+    def write(self, output, points, linear_maps=None):
+        normals = None
+        if linear_maps is not None and len(self.doc.normals):
+            normals = self.doc.normals.copy()
+            used = self.doc.vn_vertex >= 0
+            normals[used] = transform_normals(normals[used], linear_maps[self.doc.vn_vertex[used]])
+        atomic_write_text(output, self.doc.render(points, normals))
+
+    def describe(self):
+        return (f"{len(self.points)} vertices, {self.doc.face_count} faces, "
+                f"{len(self.doc.normals)} normals")
+
+
+class XyzAsset:
+    kind = "xyz"
+
+    def __init__(self, path):
+        self.path = str(path)
+        self.doc = parse_xyz(path)
+        self.points = check_asset_points(self.doc.positions, path)
+
+    def write(self, output, points, linear_maps=None):
+        atomic_write_text(output, self.doc.render(points))
+
+    def describe(self):
+        return f"{len(self.points)} points"
+
+
+class PlyAsset:
+    kind = "ply"
+
+    def __init__(self, path):
+        self.path = str(path)
+        self.geom, points, self.encoding = load_ply(path)
+        self.points = check_asset_points(points, path)
+
+    def write(self, output, points, linear_maps=None):
+        atomic_write_bytes(output, export_ply(self.geom, points, self.encoding))
+
+    def describe(self):
+        faces = getattr(self.geom, "faces", None)
+        return f"{len(self.points)} vertices" + (f", {len(faces)} faces" if faces is not None else "")
+
+
+ADAPTERS = {".obj": ObjAsset, ".xyz": XyzAsset, ".ply": PlyAsset}
+USD_SUFFIXES = (".usd", ".usda", ".usdc", ".usdz")
+
+
+def asset_kind(path):
+    suffix = Path(path).suffix.lower()
+    if suffix in ADAPTERS:
+        return ADAPTERS[suffix].kind
+    if suffix in USD_SUFFIXES:
+        return "usd"
+    raise UsageError(f"{path}: unsupported asset type '{suffix or '(none)'}' "
+                     f"(supported: {', '.join(list(ADAPTERS) + list(USD_SUFFIXES))})")
+
+
+def load_asset(path):
+    """Open an OBJ/XYZ/PLY asset by extension."""
+    kind = asset_kind(path)
+    if kind == "usd":
+        raise UsageError(f"{path}: USD stages are handled by neuralmls.runtime.usd")
+    return ADAPTERS[Path(path).suffix.lower()](path)

@@ -1,0 +1,224 @@
+"""Rig: a loaded rig package - the ONNX weighting model plus its control points.
+
+Load once, evaluate many times::
+
+    rig = Rig.load("chair.rig")
+    w = rig.weights(points, temperature=0.5)        # (n, k) float32, rows sum to 1
+    out = rig.deform(points, {"front_right_leg": (0.2, -0.6, 0.2)}, mode="rigid")
+
+Weights are evaluated in fixed-size chunks (bounded memory for any n) and the
+network's logits are cached per (model, rest points), so re-deforming the same
+asset with new targets or a new temperature skips the network entirely.
+"""
+
+import math
+
+import numpy as np
+import onnxruntime as ort
+
+from neuralmls.errors import RigError, UsageError
+from neuralmls.rig_format import MLS_MODES, points_fingerprint, read_rig
+
+from . import mls
+from .weight_cache import DEFAULT_CACHE, WeightCache
+
+DEFAULT_CHUNK = 4096
+INPUTS = ("points", "temperature")
+
+
+def softmax(logits, temperature):
+    """softmax(logits / temperature) along the last axis, float32, numerically stable."""
+    z = np.asarray(logits, dtype=np.float32) * np.float32(1.0 / temperature)
+    z -= z.max(axis=1, keepdims=True)
+    np.exp(z, out=z)
+    z /= z.sum(axis=1, keepdims=True)
+    return z
+
+
+def check_temperature(temperature):
+    try:
+        t = float(temperature)
+    except (TypeError, ValueError):
+        raise UsageError(f"temperature must be a number, got {temperature!r}") from None
+    if not math.isfinite(t) or t <= 0:
+        raise UsageError(f"temperature must be a finite number > 0, got {temperature}")
+    return t
+
+
+def check_points(points, what="points"):
+    """(n, 3) finite float array or UsageError."""
+    try:
+        pts = np.asarray(points, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise UsageError(f"{what} must be an (n, 3) array of numbers") from None
+    if pts.ndim != 2 or pts.shape[1] != 3:
+        raise UsageError(f"{what} must have shape (n, 3), got {pts.shape}")
+    bad = ~np.isfinite(pts).all(axis=1)
+    if bad.any():
+        raise UsageError(f"{what}: {int(bad.sum())} point(s) are NaN or infinite "
+                         f"(first at index {int(np.argmax(bad))})")
+    return pts
+
+
+class Rig:
+    """A verified rig package with an onnxruntime session."""
+
+    def __init__(self, manifest, model_bytes, path=None, threads=0, chunk_size=DEFAULT_CHUNK,
+                 cache=DEFAULT_CACHE):
+        self.manifest = manifest
+        self.path = str(path) if path is not None else None
+        self.model_sha256 = manifest["model"]["sha256"]
+        cps = manifest["control_points"]
+        self.names = list(cps["names"])
+        self.control_points = np.asarray(cps["positions"], dtype=np.float64)
+        self.control_points.setflags(write=False)
+        self.default_temperature = float(manifest["defaults"]["temperature"])
+        self.default_mode = manifest["defaults"]["mode"]
+        self.space = manifest.get("space", "asset")
+        self.chunk_size = int(chunk_size)
+        self.cache = cache if cache is not False else None
+        self._session = self._make_session(model_bytes, threads)
+
+    @classmethod
+    def load(cls, path, threads=0, chunk_size=DEFAULT_CHUNK, cache=DEFAULT_CACHE):
+        """Read, verify (format version, model sha256, graph signature) and load a rig.
+
+        threads : onnxruntime intra-op threads (0 = one per core)
+        cache : a WeightCache, or None/False to disable caching
+        """
+        manifest, model_bytes = read_rig(path)
+        return cls(manifest, model_bytes, path=path, threads=threads, chunk_size=chunk_size,
+                   cache=cache)
+
+    def _make_session(self, model_bytes, threads):
+        where = self.path or "<rig>"
+        opts = ort.SessionOptions()
+        opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        opts.intra_op_num_threads = int(threads)
+        opts.log_severity_level = 3
+        try:
+            session = ort.InferenceSession(model_bytes, sess_options=opts,
+                                           providers=["CPUExecutionProvider"])
+        except Exception as exc:  # onnxruntime raises its own exception types
+            first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+            raise RigError(f"{where}: the model is not a valid ONNX graph ({first[:200]})") from None
+        inputs = {i.name: i for i in session.get_inputs()}
+        outputs = {o.name: o for o in session.get_outputs()}
+        if set(inputs) != set(INPUTS) or "weights" not in outputs:
+            raise RigError(f"{where}: model signature is ({', '.join(inputs)}) -> "
+                           f"({', '.join(outputs)}); expected (points, temperature) -> weights")
+        shape = inputs["points"].shape
+        if len(shape) != 2 or shape[1] != 3 or inputs["points"].type != "tensor(float)":
+            raise RigError(f"{where}: model input 'points' is {inputs['points'].type} {shape}, "
+                           "expected float32 [N, 3]")
+        for name in ("weights", "logits"):
+            if name in outputs:
+                oshape = outputs[name].shape
+                if len(oshape) != 2 or oshape[1] != self.k:
+                    raise RigError(f"{where}: model output '{name}' has shape {oshape} but the "
+                                   f"rig has {self.k} control points")
+        self._output = "logits" if "logits" in outputs else "weights"
+        return session
+
+    @property
+    def k(self):
+        return len(self.names)
+
+    # ------------------------------------------------------------------ weights
+    def _run(self, points, temperature):
+        """Network output for (n, 3) points, in chunks -> (n, k) float32."""
+        n = len(points)
+        out = np.empty((n, self.k), dtype=np.float32)
+        t = np.array(temperature, dtype=np.float32)
+        for lo in range(0, n, self.chunk_size):
+            chunk = np.ascontiguousarray(points[lo:lo + self.chunk_size], dtype=np.float32)
+            out[lo:lo + len(chunk)] = self._session.run(
+                [self._output], {"points": chunk, "temperature": t})[0]
+        return out
+
+    def logits(self, points, progress=None):
+        """Network logits (n, k) float32 for asset-space points (cached).
+
+        Raises RigError for a model without a ``logits`` output.
+        """
+        pts = check_points(points)
+        if self._output != "logits":
+            raise RigError(f"{self.path or '<rig>'}: model has no 'logits' output")
+        key = None
+        if self.cache is not None:
+            key = WeightCache.key(self.model_sha256, pts)
+            hit = self.cache.get(key, self.k)
+            if hit is not None:
+                return hit
+        result = self._run(pts, 1.0)
+        if key is not None:
+            result = self.cache.put(key, result)
+        return result
+
+    def weights(self, points, temperature=None):
+        """Weights softmax(logits / T) (n, k) float32, rows sum to 1.
+
+        points : (n, 3) asset-space positions
+        temperature : > 0; None = the rig's default. Low T -> nearly one-hot
+            (interpolating), high T -> smooth (approximating).
+        """
+        t = check_temperature(self.default_temperature if temperature is None else temperature)
+        if self._output == "logits":
+            return softmax(self.logits(points), t)
+        return self._run(check_points(points), t)
+
+    # ------------------------------------------------------------------ deformation
+    def targets(self, targets):
+        """Normalise targets to a (k, 3) array in control-point order.
+
+        targets : (k, 3) array, or {name: (x, y, z)} (unnamed control points stay put)
+        """
+        if isinstance(targets, dict):
+            out = self.control_points.copy()
+            index = {n: i for i, n in enumerate(self.names)}
+            unknown = sorted(set(targets) - set(index))
+            if unknown:
+                raise UsageError(f"unknown control point(s) {', '.join(map(repr, unknown))} "
+                                 f"(the rig has: {', '.join(self.names)})")
+            for name, value in targets.items():
+                out[index[name]] = value
+            return check_points(out, "targets")
+        arr = check_points(targets, "targets")
+        if arr.shape != (self.k, 3):
+            raise UsageError(f"targets must be ({self.k}, 3) for this rig, got {arr.shape}")
+        return arr
+
+    def deform(self, points, targets, temperature=None, mode=None, return_transforms=False):
+        """Deform asset-space points so the control points move to ``targets``.
+
+        points : (n, 3); targets : (k, 3) or {name: xyz}
+        mode : "rigid" (default from the rig), "similarity" or "affine"
+        return_transforms : also return the per-point linear maps (n, 3, 3)
+        returns : (n, 3) float64 [, (n, 3, 3)]
+        """
+        mode = self.default_mode if mode is None else mode
+        if mode not in MLS_MODES:
+            raise UsageError(f"unknown mode {mode!r} (one of {', '.join(MLS_MODES)})")
+        pts = check_points(points)
+        q = self.targets(targets)
+        w = self.weights(pts, temperature)
+        return mls.deform(pts, w, self.control_points, q, mode=mode,
+                          return_transforms=return_transforms)
+
+    def fingerprint_warnings(self, points, label="asset"):
+        """Warnings (list of str) when ``points`` do not look like the rig's source asset."""
+        src = self.manifest.get("asset") or {}
+        if not src.get("points_sha256"):
+            return []
+        fp = points_fingerprint(points)
+        if fp["points_sha256"] == src["points_sha256"]:
+            return []
+        if fp["vertex_count"] != src.get("vertex_count"):
+            why = f"{fp['vertex_count']} points, the rig was trained on {src.get('vertex_count')}"
+        else:
+            why = "same point count but different positions"
+        return [f"{label} does not match the rig's source asset ({why}); deforming anyway"]
+
+    def __repr__(self):
+        return (f"Rig({self.path!r}, k={self.k}, T={self.default_temperature:g}, "
+                f"mode={self.default_mode!r})")
