@@ -10,8 +10,14 @@ from neuralmls import __version__
 from neuralmls.errors import TrainingError
 from neuralmls.rig_format import MLS_MODES, points_fingerprint, write_rig
 
-from .onnx_graph import (INPUT_POINTS, INPUT_TEMPERATURE, OPSET, OUTPUT_LOGITS, OUTPUT_WEIGHTS,
-                         build_weight_graph)
+from .onnx_graph import (
+    INPUT_POINTS,
+    INPUT_TEMPERATURE,
+    OPSET,
+    OUTPUT_LOGITS,
+    OUTPUT_WEIGHTS,
+    build_weight_graph,
+)
 
 PARITY_TOLERANCE = 1e-5
 PARITY_MAX_POINTS = 50_000
@@ -96,7 +102,7 @@ def export_rig(result, path, names, control_points, rest_points, asset_path=None
             "inputs": {INPUT_POINTS: ["N", 3], INPUT_TEMPERATURE: []},
             "outputs": {OUTPUT_WEIGHTS: ["N", model.k], OUTPUT_LOGITS: ["N", model.k]},
             "parity_max_abs": worst,
-            "parity_points": int(len(pts)),
+            "parity_points": len(pts),
         },
         "training": result.record(),
         "asset": {"path": asset_path, **points_fingerprint(rest_points)},
@@ -105,4 +111,4 @@ def export_rig(result, path, names, control_points, rest_points, asset_path=None
         manifest.update(extra)
     written = write_rig(path, manifest, model_bytes)
     return ExportReport(path=str(path), manifest=written, parity_max_abs=worst,
-                        parity_points=int(len(pts)))
+                        parity_points=len(pts))

@@ -14,15 +14,14 @@ import time
 from pathlib import Path
 
 from . import __version__
-from .errors import DependencyError, NeuralMLSError, UsageError
+from .errors import DependencyError, NeuralMLSError
 
 INTERNAL_ERROR = 70
 
 
 class _Parser(argparse.ArgumentParser):
     def error(self, message):
-        self.print_usage(sys.stderr)
-        self.exit(2, f"{self.prog}: error: {message}\n")
+        self.exit(2, f"{self.prog}: error: {message} (see '{self.prog} --help')\n")
 
 
 def _positive_float(text):
@@ -62,8 +61,8 @@ class Console:
 
 def _require_training():
     try:
-        import torch  # noqa: F401
         import onnx  # noqa: F401
+        import torch  # noqa: F401
     except ImportError as exc:
         raise DependencyError(
             f"training needs the 'train' extra ({exc.name} is not installed): "
@@ -311,7 +310,10 @@ def build_parser():
 
 def main(argv=None):
     parser = build_parser()
-    args = parser.parse_args(argv)
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:  # --help, --version, or a usage error already printed
+        return exc.code if isinstance(exc.code, int) else 2
     if not args.command:
         parser.print_help()
         return 2

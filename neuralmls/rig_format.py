@@ -45,7 +45,7 @@ def points_fingerprint(points):
         bounds = [pts.min(axis=0).astype(float).tolist(), pts.max(axis=0).astype(float).tolist()]
     else:
         bounds = [[0.0] * 3, [0.0] * 3]
-    return {"vertex_count": int(len(pts)), "bounds": bounds,
+    return {"vertex_count": len(pts), "bounds": bounds,
             "points_sha256": sha256_bytes(pts.tobytes())}
 
 
@@ -180,7 +180,7 @@ def manifest_summary(manifest):
     lines.append(f"  control points ({len(cps['names'])}):")
     conf = (tr or {}).get("confidence")
     width = max(len(n) for n in cps["names"])
-    for i, (n, pos) in enumerate(zip(cps["names"], cps["positions"])):
+    for i, (n, pos) in enumerate(zip(cps["names"], cps["positions"], strict=True)):
         extra = f"  confidence {conf[i]:.3f}" if conf and i < len(conf) else ""
         lines.append(f"    {i:3d} {n:<{width}}  {_fmt(pos)}{extra}")
     return "\n".join(lines)

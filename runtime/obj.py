@@ -79,7 +79,8 @@ def _resolve(index_token, count, path, lineno, what):
 def parse_obj(path):
     """Read an OBJ file into an :class:`ObjDocument` (AssetError on malformed input)."""
     try:
-        raw = open(path, "rb").read()
+        with open(path, "rb") as fh:
+            raw = fh.read()
     except FileNotFoundError:
         raise AssetError(f"{path}: asset not found") from None
     except IsADirectoryError:

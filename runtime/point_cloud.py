@@ -16,7 +16,8 @@ from neuralmls.errors import AssetError
 
 def _read_bytes(path, what):
     try:
-        return open(path, "rb").read()
+        with open(path, "rb") as fh:
+            return fh.read()
     except FileNotFoundError:
         raise AssetError(f"{path}: asset not found") from None
     except IsADirectoryError:
@@ -77,7 +78,8 @@ def load_ply(path):
     try:
         geom = trimesh.load(path, file_type="ply", process=False, force=None)
     except Exception as exc:  # trimesh raises many types for malformed files
-        raise AssetError(f"{path}: malformed PLY ({str(exc).splitlines()[0][:120] if str(exc) else type(exc).__name__})") from None
+        detail = str(exc).strip().splitlines()[0][:120] if str(exc).strip() else type(exc).__name__
+        raise AssetError(f"{path}: malformed PLY ({detail})") from None
     vertices = getattr(geom, "vertices", None)
     if vertices is None or len(vertices) == 0:
         raise AssetError(f"{path}: PLY has no vertices")

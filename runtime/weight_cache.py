@@ -121,9 +121,8 @@ class WeightCache:
     def _save(self, key, arr):
         self.directory.mkdir(parents=True, exist_ok=True)
         data_path, meta_path = self._paths(key)
-        with atomic_path(data_path) as tmp:
-            with open(tmp, "wb") as fh:
-                np.save(fh, arr, allow_pickle=False)
+        with atomic_path(data_path) as tmp, open(tmp, "wb") as fh:
+            np.save(fh, arr, allow_pickle=False)
         digest = hashlib.sha256(data_path.read_bytes()).hexdigest()
         atomic_write_text(meta_path, json.dumps({"shape": list(arr.shape), "sha256": digest}))
 

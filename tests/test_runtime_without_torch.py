@@ -1,0 +1,59 @@
+"""The runtime works where torch cannot be imported at all."""
+
+import json
+import subprocess
+import sys
+import textwrap
+
+BLOCK = textwrap.dedent("""
+    import sys
+    class _NoTorch:
+        def find_spec(self, name, path=None, target=None):
+            if name == "torch" or name.startswith("torch.") or name == "onnx" or name.startswith("onnx."):
+                raise ImportError(f"No module named {name!r} (blocked by test)")
+            return None
+    sys.meta_path.insert(0, _NoTorch())
+""")
+
+
+def _run(code):
+    return subprocess.run([sys.executable, "-c", BLOCK + textwrap.dedent(code)],
+                          capture_output=True, text=True, timeout=300)
+
+
+def test_runtime_api_and_cli_without_torch(teapot_rig, teapot_paths, tmp_path):
+    out = tmp_path / "o.obj"
+    code = f"""
+        import json, sys
+        import numpy as np
+        from neuralmls.runtime import Rig, mls, deform_obj
+        from neuralmls.cli import main
+        rig = Rig.load({str(teapot_rig)!r})
+        pts = np.array([[0.0, 0.1, 0.0], [0.1, 0.1, 0.1]])
+        w = rig.weights(pts, temperature=1.0)
+        out = rig.deform(pts, {{"spout_tip": (0.0, 0.2, -0.3)}})
+        rc = main(["deform", {str(teapot_rig)!r}, {str(teapot_paths[0])!r}, "-d",
+                   {str(teapot_paths[1]) + ':tall_lid'!r}, "-o", {str(out)!r}, "-q"])
+        rc2 = main(["train", {str(teapot_paths[0])!r}, "-c", {str(teapot_paths[1])!r}, "-o", "x.rig"])
+        print(json.dumps({{"rc": rc, "rc_train": rc2, "sum": float(w.sum()),
+                          "torch": "torch" in sys.modules, "shape": list(out.shape)}}))
+    """
+    proc = _run(code)
+    assert proc.returncode == 0, proc.stderr
+    res = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert res["rc"] == 0 and out.exists()
+    assert abs(res["sum"] - 2.0) < 1e-5 and res["shape"] == [2, 3]
+    assert res["torch"] is False
+    assert res["rc_train"] == 8  # DependencyError: a clear message, not a crash
+    assert "needs the 'train' extra" in proc.stderr
+
+
+def test_runtime_modules_never_import_torch():
+    proc = _run("""
+        import sys
+        import neuralmls.runtime, neuralmls.runtime.assets, neuralmls.runtime.deform
+        import neuralmls.cli
+        print(sorted(m for m in sys.modules if m.split('.')[0] in ('torch', 'onnx')))
+    """)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.strip() == "[]"

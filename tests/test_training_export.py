@@ -1,0 +1,180 @@
+"""Training follows the paper; the ONNX export matches torch; rigs are verified on load."""
+
+import json
+import zipfile
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+onnx = pytest.importorskip("onnx")
+
+from conftest import shape_dir
+from neuralmls.exporters import OPSET, build_weight_graph, export_rig
+from neuralmls.exporters.rig_export import check_parity, parity_points
+from neuralmls.runtime import Rig
+from neuralmls.runtime.assets import load_asset
+from neuralmls.training import TrainConfig, train_weightnet
+
+from neuralmls.control_points import load_control_points
+from neuralmls.errors import RigError
+from neuralmls.rig_format import FORMAT_VERSION, MANIFEST_NAME, MODEL_NAME, read_rig
+
+
+@pytest.fixture(scope="module")
+def chair():
+    folder = shape_dir("chair_a")
+    cpf = load_control_points(folder / "control_points.json")
+    return folder, cpf, load_asset(folder / "model.obj").points
+
+
+def test_every_control_point_classified_as_itself(chair):
+    _, cpf, rest = chair
+    result = train_weightnet(cpf.positions, rest, TrainConfig())
+    with torch.no_grad():
+        w = result.model.weights(torch.as_tensor(cpf.positions, dtype=torch.float32)).numpy()
+    np.testing.assert_array_equal(w.argmax(axis=1), np.arange(cpf.k))
+    assert min(result.confidence) >= 0.99
+    assert result.stopped_early and result.steps < 2000
+    assert result.loss_curve[0][1] > result.loss_curve[-1][1]
+
+
+def test_architecture_is_the_papers(chair):
+    _, cpf, rest = chair
+    model = train_weightnet(cpf.positions, rest, TrainConfig(max_steps=1)).model
+    shapes = [tuple(layer.weight.shape) for layer in model.layers]
+    assert shapes == [(1024, 3), (1024, 1024), (cpf.k, 1024)]
+
+
+def test_training_is_deterministic(chair):
+    _, cpf, rest = chair
+    a = train_weightnet(cpf.positions, rest, TrainConfig(seed=3, max_steps=50))
+    b = train_weightnet(cpf.positions, rest, TrainConfig(seed=3, max_steps=50))
+    c = train_weightnet(cpf.positions, rest, TrainConfig(seed=4, max_steps=50))
+    x = torch.as_tensor(rest[:500], dtype=torch.float32)
+    with torch.no_grad():
+        wa, wb, wc = (r.model.weights(x).numpy() for r in (a, b, c))
+    np.testing.assert_array_equal(wa, wb)
+    assert np.abs(wa - wc).max() > 1e-3
+    assert build_weight_graph(a.model).SerializeToString() == \
+        build_weight_graph(b.model).SerializeToString()
+
+
+def test_normalisation_is_the_bounding_box(chair):
+    _, cpf, rest = chair
+    model = train_weightnet(cpf.positions, rest, TrainConfig(max_steps=0)).model
+    both = np.vstack([rest, cpf.positions])
+    u = model.encode(torch.as_tensor(both, dtype=torch.float32)).numpy()
+    assert np.isclose(np.abs(u).max(), 1.0, atol=1e-5)
+    np.testing.assert_allclose((u.max(0) + u.min(0)) / 2, 0, atol=1e-5)
+
+
+def test_graph_checks_and_parity_on_vertices_and_random_points(chair, tmp_path):
+    _, cpf, rest = chair
+    result = train_weightnet(cpf.positions, rest, TrainConfig(max_steps=300))
+    proto = build_weight_graph(result.model)
+    onnx.checker.check_model(proto, full_check=True)
+    assert [o.version for o in proto.opset_import] == [OPSET]
+    pts = parity_points(rest, cpf.positions)
+    assert len(pts) >= len(rest) + 4096
+    worst = check_parity(result.model, proto.SerializeToString(), pts, [0.3, 1.0, 5.0])
+    assert worst <= 1e-5
+    report = export_rig(result, tmp_path / "c.rig", cpf.names, cpf.positions, rest,
+                        temperature=0.5)
+    assert report.parity_max_abs <= 1e-5
+    # dynamic N through the runtime, and asset-space input (normalisation in the graph)
+    rig = Rig.load(tmp_path / "c.rig", cache=None)
+    for n in (1, 7, 5000):
+        x = pts[:n]
+        with torch.no_grad():
+            ref = result.model.weights(torch.as_tensor(x), 0.5).numpy()
+        np.testing.assert_allclose(rig.weights(x, temperature=0.5), ref, atol=1e-5)
+
+
+def test_fourier_features_option(chair, tmp_path):
+    _, cpf, rest = chair
+    cfg = TrainConfig(fourier_frequencies=16, fourier_sigma=2.0, max_steps=400)
+    result = train_weightnet(cpf.positions, rest, cfg)
+    assert result.model.layers[0].weight.shape == (1024, 32)
+    report = export_rig(result, tmp_path / "f.rig", cpf.names, cpf.positions, rest)
+    assert report.manifest["model"]["encoding"] == {"type": "fourier", "sigma": 2.0,
+                                                    "frequencies": 16}
+    rig = Rig.load(tmp_path / "f.rig", cache=None)
+    w = rig.weights(cpf.positions)
+    np.testing.assert_array_equal(w.argmax(axis=1), np.arange(cpf.k))
+
+
+def test_manifest_is_self_describing(trained_rig):
+    manifest, model_bytes = read_rig(trained_rig("chair_a"))
+    assert manifest["format_version"] == FORMAT_VERSION
+    assert len(manifest["control_points"]["names"]) == 10
+    assert manifest["defaults"] == {"temperature": 1.0, "mode": "rigid"}
+    tr = manifest["training"]
+    assert tr["lr"] == 3e-4 and len(tr["confidence"]) == 10 and tr["loss_curve"]
+    assert manifest["asset"]["vertex_count"] == 922 and len(manifest["asset"]["points_sha256"]) == 64
+    assert manifest["model"]["parity_max_abs"] <= 1e-5
+
+
+def _rewrite(src, dst, manifest=None, model=None):
+    with zipfile.ZipFile(src) as zf:
+        m = json.loads(zf.read(MANIFEST_NAME))
+        b = zf.read(MODEL_NAME)
+    with zipfile.ZipFile(dst, "w") as zf:
+        zf.writestr(MANIFEST_NAME, json.dumps(manifest(m) if manifest else m))
+        zf.writestr(MODEL_NAME, model(b) if model else b)
+    return dst
+
+
+def test_tampered_model_bytes_rejected(teapot_rig, tmp_path):
+    def flip(b):
+        b = bytearray(b)
+        b[len(b) // 2] ^= 0x01
+        return bytes(b)
+    bad = _rewrite(teapot_rig, tmp_path / "bad.rig", model=flip)
+    with pytest.raises(RigError, match="checksum mismatch"):
+        Rig.load(bad)
+
+
+def test_future_format_version_rejected(teapot_rig, tmp_path):
+    bad = _rewrite(teapot_rig, tmp_path / "future.rig",
+                   manifest=lambda m: {**m, "format_version": FORMAT_VERSION + 1})
+    with pytest.raises(RigError, match="newer than this runtime"):
+        Rig.load(bad)
+
+
+def test_truncated_rig_rejected(teapot_rig, tmp_path):
+    data = teapot_rig.read_bytes()
+    (tmp_path / "cut.rig").write_bytes(data[: len(data) // 3])
+    with pytest.raises(RigError):
+        Rig.load(tmp_path / "cut.rig")
+
+
+def test_wrong_signature_rejected(teapot_rig, tmp_path):
+    from onnx import TensorProto, helper
+    graph = helper.make_graph([helper.make_node("Identity", ["x"], ["y"])], "g",
+                              [helper.make_tensor_value_info("x", TensorProto.FLOAT, ["N", 3])],
+                              [helper.make_tensor_value_info("y", TensorProto.FLOAT, ["N", 3])])
+    other = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    other.ir_version = 8
+    import hashlib
+    raw = other.SerializeToString()
+    bad = _rewrite(teapot_rig, tmp_path / "sig.rig", model=lambda b: raw,
+                   manifest=lambda m: {**m, "model": {**m["model"],
+                                                      "sha256": hashlib.sha256(raw).hexdigest()}})
+    with pytest.raises(RigError, match="signature"):
+        Rig.load(bad)
+
+
+def test_temperature_limits_on_a_trained_rig(teapot_rig, rng):
+    rig = Rig.load(teapot_rig)
+    lo, hi = rig.control_points.min(0), rig.control_points.max(0)
+    x = rng.uniform(lo, hi, size=(3000, 3))
+    sharp = rig.weights(x, temperature=1e-3)
+    assert np.median(sharp.max(axis=1)) > 0.999
+    smooth = rig.weights(x, temperature=1e4)
+    np.testing.assert_allclose(smooth, 1.0 / rig.k, atol=2e-3)
+    mid = rig.weights(x, temperature=1.0)
+    np.testing.assert_allclose(mid.sum(axis=1), 1.0, atol=1e-5)
+    assert mid.dtype == np.float32 and mid.shape == (3000, rig.k)
+    # sharper at lower temperature, everywhere on average
+    assert sharp.max(1).mean() > mid.max(1).mean() > smooth.max(1).mean()
