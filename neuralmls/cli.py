@@ -210,7 +210,7 @@ def cmd_demo(args, console):
 def _demo_preview(rig, asset, cpf, out, console):
     """A before/after picture when the preview extra is available; None otherwise."""
     try:
-        from neuralmls.runtime.preview import render_comparison
+        from neuralmls.preview import render_comparison
     except ImportError:
         return None
     target = out / "teapot_preview.png"
@@ -218,6 +218,43 @@ def _demo_preview(rig, asset, cpf, out, console):
     render_comparison(rig, asset, deformation.resolve(rig.names, rig.control_points), target)
     console.info(f"  preview of '{deformation.name}' -> {target}")
     return str(target)
+
+
+# --------------------------------------------------------------------------- preview
+def cmd_preview(args, console):
+    from neuralmls import preview
+    from neuralmls.runtime import Rig
+
+    from .atomic_io import check_not_input
+    check_not_input(args.output, [args.asset, args.rig])
+    rig = Rig.load(args.rig)
+    if args.weights:
+        path = preview.render_weights(rig, args.asset, args.weights, args.output,
+                                      temperature=args.temperature, log_scale=args.log,
+                                      size=args.size)
+    else:
+        if not args.deformation:
+            raise UsageError("preview needs --deformation JSON[:NAME] or --weights NAME")
+        _, targets = _targets_from_spec(rig, args.deformation)
+        if args.temperatures:
+            path = preview.render_temperature_strip(rig, args.asset, targets, args.temperatures,
+                                                    args.output, mode=args.mode)
+        else:
+            path = preview.render_comparison(rig, args.asset, targets, args.output,
+                                             temperature=args.temperature, mode=args.mode,
+                                             size=args.size)
+    console.result({"preview": path}, f"wrote {path}")
+    return 0
+
+
+def _size(text):
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"size must be WIDTHxHEIGHT, got {text!r}") from None
+    if not (16 <= w <= 8192 and 16 <= h <= 8192):
+        raise argparse.ArgumentTypeError(f"size out of range: {text}")
+    return (w, h)
 
 
 # --------------------------------------------------------------------------- parser
@@ -294,6 +331,24 @@ def build_parser():
     p.add_argument("rig")
     p.add_argument("--json", action="store_true", help="print the manifest as JSON")
     p.set_defaults(func=cmd_inspect)
+
+    p = sub.add_parser("preview", help="render a PNG of a deformation or a weight field",
+                       description="Render headless PNG pictures: rest vs deformed side by side "
+                                   "(--deformation), one control point's weight heat map "
+                                   "(--weights NAME), or a temperature strip (--temperatures).")
+    p.add_argument("rig")
+    p.add_argument("asset", help="OBJ, PLY or XYZ asset")
+    p.add_argument("--deformation", "-d", metavar="JSON[:NAME]")
+    p.add_argument("--weights", metavar="NAME", help="heat map of this control point's weight")
+    p.add_argument("--log", action="store_true", help="log-scale heat map")
+    p.add_argument("--temperature", "-t", type=_positive_float, default=None)
+    p.add_argument("--temperatures", type=_temperature_list, default=None, metavar="T1,T2,...",
+                   help="temperature strip: one panel per temperature")
+    p.add_argument("--mode", choices=("rigid", "similarity", "affine"), default=None)
+    p.add_argument("--size", type=_size, default=(1200, 600), help="WIDTHxHEIGHT (default 1200x600)")
+    p.add_argument("--output", "-o", required=True, help="PNG file to write")
+    common(p)
+    p.set_defaults(func=cmd_preview)
 
     p = sub.add_parser("demo", help="train and deform the bundled teapot",
                        description="Train a rig on the bundled Utah teapot, deform it with each "

@@ -4,6 +4,7 @@ One adapter per file format, all with the same small surface::
 
     asset = load_asset("chair.obj")          # .obj, .xyz, .ply
     asset.points                              # (n, 3) float64 rest positions
+    asset.triangles()                         # (t, 3) int, empty for point clouds
     asset.write("out.obj", new_points, maps)  # maps: (n, 3, 3) per-point linear maps
 
 The deformation itself lives in one place (:mod:`neuralmls.runtime.deform`); these
@@ -55,6 +56,9 @@ class ObjAsset:
             normals[used] = transform_normals(normals[used], linear_maps[self.doc.vn_vertex[used]])
         atomic_write_text(output, self.doc.render(points, normals))
 
+    def triangles(self):
+        return self.doc.triangles()
+
     def describe(self):
         return (f"{len(self.points)} vertices, {self.doc.face_count} faces, "
                 f"{len(self.doc.normals)} normals")
@@ -71,6 +75,9 @@ class XyzAsset:
     def write(self, output, points, linear_maps=None):
         atomic_write_text(output, self.doc.render(points))
 
+    def triangles(self):
+        return np.zeros((0, 3), dtype=np.int64)
+
     def describe(self):
         return f"{len(self.points)} points"
 
@@ -85,6 +92,10 @@ class PlyAsset:
 
     def write(self, output, points, linear_maps=None):
         atomic_write_bytes(output, export_ply(self.geom, points, self.encoding))
+
+    def triangles(self):
+        faces = getattr(self.geom, "faces", None)
+        return np.zeros((0, 3), dtype=np.int64) if faces is None else np.asarray(faces, np.int64)
 
     def describe(self):
         faces = getattr(self.geom, "faces", None)

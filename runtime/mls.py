@@ -15,7 +15,11 @@ of the NeuralMLS supplement for the rigid case; true for all three here because 
 weights are normalised first), so softmax output can be passed as is.
 
 Everything is a few GEMMs over all points plus a vectorised 3×3 solve: there is no
-Python loop over points and no (N, k, 3, 3) temporary. The best rotation uses Horn's
+Python loop over points and no (N, k, 3, 3) temporary. The moments are taken relative
+to each point's dominant control point r (points are grouped by r, one GEMM per
+group): Σ ŵ (p - p_r)(q - q_r)ᵀ - (p* - p_r)(q* - q_r)ᵀ equals S exactly but has no
+cancellation, which matters at low temperature where the weights are nearly one-hot
+and S is tiny. The best rotation uses Horn's
 quaternion form: the rotation is the unit eigenvector of the largest eigenvalue of a
 4×4 symmetric matrix built from S. The eigenvalue comes from Newton's method on the
 characteristic quartic (the QCP method), the eigenvector from the adjugate of
@@ -136,6 +140,10 @@ def best_rotation(s, newton_iterations=50):
     """
     s = np.asarray(s, dtype=np.float64)
     n = len(s)
+    # The rotation does not depend on the scale of S: normalise it (S can be ~1e-30 at
+    # low temperatures, where the dominant control point's own term drops out).
+    norm = np.sqrt(np.einsum("nij,nij->n", s, s))
+    s = s / np.where(norm > 0, norm, 1.0)[:, None, None]
     k = _horn_matrix(s)
     fro2 = np.einsum("nij,nij->n", s, s)
     c2 = -2.0 * fro2
@@ -198,44 +206,66 @@ def _check(points, weights, sources, targets):
     return x, w, p, q
 
 
+def _moments(wg, p, q, r, mode):
+    """Weighted moments of a group of points sharing the dominant control point r.
+
+    Everything is taken relative to (p_r, q_r): the dominant term then vanishes, so
+    nothing cancels even when one weight is 1 - 1e-30 (low temperatures).
+    Returns (dp, dq, S, A or None, spread or None) with p* = p_r + dp, q* = q_r + dq.
+    """
+    k = len(p)
+    pr, qr = p - p[r], q - q[r]
+    dp, dq = wg @ pr, wg @ qr
+    s = (wg @ (pr[:, :, None] * qr[:, None, :]).reshape(k, 9)).reshape(-1, 3, 3)
+    s -= dp[:, :, None] * dq[:, None, :]
+    a = spread = None
+    if mode == "affine":
+        a = (wg @ (pr[:, :, None] * pr[:, None, :]).reshape(k, 9)).reshape(-1, 3, 3)
+        a -= dp[:, :, None] * dp[:, None, :]
+    elif mode == "similarity":
+        spread = wg @ np.einsum("ij,ij->i", pr, pr) - np.einsum("ij,ij->i", dp, dp)
+    return dp, dq, s, a, spread
+
+
+def _linear_part(s, a, spread, mode, rotation):
+    """Per-point linear map (m, 3, 3) from the moments."""
+    if mode == "affine":
+        ridge = 1e-12 * np.maximum(np.einsum("nii->n", a), 1e-300)
+        a = a + ridge[:, None, None] * np.eye(3)
+        return np.swapaxes(np.linalg.solve(a, s), 1, 2)  # Aᵀ, maps p̂ -> q̂
+    lin = rotation(s)
+    if mode == "similarity":
+        tr = np.einsum("nij,nji->n", lin, s)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            scale = np.where(spread > 1e-300, tr / spread, 1.0)
+        lin = lin * scale[:, None, None]
+    return lin
+
+
 def _solve(points, weights, sources, targets, mode, return_transforms, chunk_size, rotation):
     x, w, p, q = _check(points, weights, sources, targets)
-    k = len(p)
-    # Shift both point sets to their plain means: the result is translation invariant
-    # and the covariance below loses far less to cancellation.
-    cp, cq = p.mean(axis=0), q.mean(axis=0)
-    p, q = p - cp, q - cq
-    pq = (p[:, :, None] * q[:, None, :]).reshape(k, 9)
-    pp = (p[:, :, None] * p[:, None, :]).reshape(k, 9) if mode == "affine" else None
-    p2 = np.einsum("ij,ij->i", p, p) if mode == "similarity" else None
     out = np.empty_like(x)
     maps = np.empty((len(x), 3, 3)) if return_transforms else None
     for lo in range(0, len(x), chunk_size):
         hi = min(lo + chunk_size, len(x))
         wc = np.asarray(w[lo:hi], dtype=np.float64)
         total = wc.sum(axis=1, keepdims=True)
-        if not np.all(total > 0):
-            raise ValueError("every point needs a positive total weight")
+        if not np.all(total > 0) or not np.all(wc >= 0):
+            raise ValueError("weights must be >= 0 with a positive total at every point")
         wc = wc / total
-        ps, qs = wc @ p, wc @ q  # (m, 3) weighted centroids
-        s = (wc @ pq).reshape(-1, 3, 3) - ps[:, :, None] * qs[:, None, :]
-        if mode == "affine":
-            a = (wc @ pp).reshape(-1, 3, 3) - ps[:, :, None] * ps[:, None, :]
-            ridge = 1e-12 * np.maximum(np.einsum("nii->n", a), 1e-300)
-            a = a + ridge[:, None, None] * np.eye(3)
-            lin = np.swapaxes(np.linalg.solve(a, s), 1, 2)  # Aᵀ, maps p̂ -> q̂
-        else:
-            lin = rotation(s)
-            if mode == "similarity":
-                spread = wc @ p2 - np.einsum("ij,ij->i", ps, ps)
-                tr = np.einsum("nij,nji->n", lin, s)
-                with np.errstate(divide="ignore", invalid="ignore"):
-                    scale = np.where(spread > 1e-300, tr / spread, 1.0)
-                lin = lin * scale[:, None, None]
-        xc = x[lo:hi] - cp - ps
-        out[lo:hi] = np.einsum("nij,nj->ni", lin, xc) + qs + cq
-        if maps is not None:
-            maps[lo:hi] = lin
+        dominant = np.argmax(wc, axis=1)
+        order = np.argsort(dominant, kind="stable")
+        bounds = np.searchsorted(dominant[order], np.arange(len(p) + 1))
+        for r in range(len(p)):
+            idx = order[bounds[r]:bounds[r + 1]]
+            if not len(idx):
+                continue
+            dp, dq, s, a, spread = _moments(wc[idx], p, q, r, mode)
+            lin = _linear_part(s, a, spread, mode, rotation)
+            xc = x[lo + idx] - p[r] - dp
+            out[lo + idx] = np.einsum("nij,nj->ni", lin, xc) + q[r] + dq
+            if maps is not None:
+                maps[lo + idx] = lin
     return (out, maps) if return_transforms else out
 
 

@@ -27,7 +27,9 @@ class ObjDocument:
     normals : (m, 3) float64, the ``vn`` normals in file order
     vn_line : (m,) int, line index of each ``vn``
     vn_vertex : (m,) int, a vertex index using each normal (-1 when unused)
-    face_count : int, number of ``f`` elements
+    face_count : int, number of ``f``/``l``/``p`` elements
+    face_sizes : (f,) int, corner count of each ``f`` polygon
+    face_vertices : (sum(face_sizes),) int, 0-based vertex index of each corner
     """
 
     path: str
@@ -39,6 +41,12 @@ class ObjDocument:
     vn_line: np.ndarray
     vn_vertex: np.ndarray
     face_count: int
+    face_sizes: np.ndarray
+    face_vertices: np.ndarray
+
+    def triangles(self):
+        """Fan triangulation of the polygons, (t, 3) int (degenerate polygons dropped)."""
+        return fan_triangulate(self.face_sizes, self.face_vertices)
 
     def render(self, positions, normals=None):
         """The file's text with ``positions`` (n, 3) and optionally ``normals`` (m, 3)."""
@@ -51,6 +59,21 @@ class ObjDocument:
                 li = self.vn_line[j]
                 lines[li] = f"vn {x:.7g} {y:.7g} {z:.7g}{_ending(lines[li])}"
         return "".join(lines)
+
+
+def fan_triangulate(sizes, corners):
+    """Polygons given as sizes (f,) and flat corner indices -> triangles (t, 3) int."""
+    sizes = np.asarray(sizes, dtype=np.int64)
+    corners = np.asarray(corners, dtype=np.int64)
+    keep = sizes >= 3
+    starts = np.concatenate([[0], np.cumsum(sizes)[:-1]])[keep]
+    n_tri = sizes[keep] - 2
+    if not len(n_tri):
+        return np.zeros((0, 3), dtype=np.int64)
+    first = np.repeat(starts, n_tri)
+    offset = np.arange(n_tri.sum()) - np.repeat(np.cumsum(n_tri) - n_tri, n_tri)
+    return np.stack([corners[first], corners[first + offset + 1], corners[first + offset + 2]],
+                    axis=1)
 
 
 def _ending(line):
@@ -99,6 +122,7 @@ def parse_obj(path):
     vn_vertex_map = {}
     n_vt = 0
     faces = 0
+    face_sizes, face_vertices = [], []
     for lineno, line in enumerate(lines):
         head = line[:3]
         if head.startswith("v "):
@@ -126,9 +150,15 @@ def parse_obj(path):
         elif head.startswith(("f ", "l ", "p ")):
             faces += 1
             nv = len(positions)
-            for corner in line.split()[1:]:
+            corners = line.split()[1:]
+            is_face = head[0] == "f"
+            if is_face:
+                face_sizes.append(len(corners))
+            for corner in corners:
                 fields = corner.split("/")
                 vi = _resolve(fields[0], nv, path, lineno + 1, "vertex")
+                if is_face:
+                    face_vertices.append(vi)
                 if len(fields) > 1 and fields[1]:
                     _resolve(fields[1], n_vt, path, lineno + 1, "texture coordinate")
                 if len(fields) > 2 and fields[2]:
@@ -149,4 +179,5 @@ def parse_obj(path):
                        v_line=np.array(v_line, dtype=np.int64), v_tail=v_tail,
                        normals=np.array(normals, dtype=np.float64).reshape(-1, 3),
                        vn_line=np.array(vn_line, dtype=np.int64), vn_vertex=vn_vertex,
-                       face_count=faces)
+                       face_count=faces, face_sizes=np.array(face_sizes, dtype=np.int64),
+                       face_vertices=np.array(face_vertices, dtype=np.int64))

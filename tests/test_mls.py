@@ -149,3 +149,18 @@ def test_softmax_temperature_limits(rng):
     smooth = softmax(logits, 1e4)
     np.testing.assert_allclose(smooth, 1 / 8, atol=1e-3)
     np.testing.assert_allclose(softmax(logits, 1.0).sum(axis=1), 1.0, atol=1e-6)
+
+
+def test_nearly_one_hot_weights_keep_their_rotation(rng):
+    """At low temperature one weight is 1 - 1e-30: the rotation must come from the tiny
+    weights exactly as the limit says, not from round-off."""
+    p = rng.normal(size=(6, 3))
+    q = p @ random_rotation(rng).T + rng.normal(size=p.shape) * 0.2
+    u = rng.random(6)
+    u[2] = 0.0
+    for eps in (1e-8, 1e-20, 1e-35):
+        w = (u * eps)[None].copy()
+        w[0, 2] = 1.0
+        _, rot = mls.rigid(p[2:3], w, p, q, return_transforms=True)
+        limit = np.einsum("j,ja,jb->ab", u, p - p[2], q - q[2])
+        np.testing.assert_allclose(rot[0], mls.best_rotation_svd(limit[None])[0], atol=1e-7)

@@ -1,0 +1,166 @@
+"""Headless pictures of deformations and weight fields (VTK through pyvista, off screen).
+
+- :func:`render_comparison` - rest shape and deformed shape side by side, same camera,
+  control points as spheres and their displacements as arrows;
+- :func:`render_weights` - the weight of one control point as a heat map (linear or log);
+- :func:`render_temperature_strip` - the same deformation at several temperatures.
+
+Meshes are drawn as shaded surfaces; point clouds as points. No display or GPU is
+needed. Requires the ``preview`` extra (pyvista, which brings VTK).
+"""
+
+import os
+
+import numpy as np
+
+from .atomic_io import atomic_path
+from .errors import DependencyError, UsageError
+
+SOURCE_COLOR = "#b8c4d6"
+DEFORMED_COLOR = "#e8b48a"
+
+
+def _pyvista():
+    try:
+        import pyvista as pv
+        import vtk
+    except ImportError:
+        raise DependencyError("previews need the 'preview' extra: pip install 'neuralmls[preview]'"
+                              ) from None
+    vtk.vtkObject.GlobalWarningDisplayOff()
+    if hasattr(vtk, "vtkLogger"):
+        vtk.vtkLogger.SetStderrVerbosity(vtk.vtkLogger.VERBOSITY_OFF)
+    pv.OFF_SCREEN = True
+    return pv
+
+
+def _surface(pv, points, triangles):
+    if len(triangles):
+        faces = np.hstack([np.full((len(triangles), 1), 3), triangles]).ravel()
+        return pv.PolyData(np.asarray(points, dtype=np.float64), faces)
+    return pv.PolyData(np.asarray(points, dtype=np.float64))
+
+
+def _add_shape(plotter, mesh, is_mesh, **kw):
+    if is_mesh:
+        plotter.add_mesh(mesh, smooth_shading=False, **kw)
+    else:
+        plotter.add_mesh(mesh, render_points_as_spheres=True, point_size=4, **kw)
+
+
+def _camera(plotter, bounds_points):
+    lo, hi = bounds_points.min(axis=0), bounds_points.max(axis=0)
+    center = (lo + hi) / 2
+    radius = float(np.linalg.norm(hi - lo)) / 2 or 1.0
+    direction = np.array([1.0, 0.8, 1.6])
+    direction /= np.linalg.norm(direction)
+    plotter.camera_position = [tuple(center + direction * radius * 2.7), tuple(center), (0, 1, 0)]
+    plotter.camera.view_angle = 30
+
+
+def _write_png(plotter, output):
+    if not str(output).lower().endswith(".png"):
+        raise UsageError(f"{output}: previews are written as .png")
+    with atomic_path(output) as tmp:
+        plotter.screenshot(str(tmp))
+        plotter.close()
+    return str(output)
+
+
+def _load(rig, asset_path):
+    from neuralmls.runtime import load_asset
+    asset = load_asset(asset_path)
+    return asset, asset.triangles()
+
+
+def render_comparison(rig, asset_path, targets, output, temperature=None, mode=None,
+                      size=(1200, 600)):
+    """Rest (left) vs deformed (right), same camera, control points and arrows. Returns path."""
+    pv = _pyvista()
+    asset, tris = _load(rig, asset_path)
+    q = rig.targets(targets)
+    deformed = rig.deform(asset.points, q, temperature=temperature, mode=mode)
+    p = rig.control_points
+    radius = 0.012 * float(np.linalg.norm(np.ptp(np.vstack([asset.points, deformed]), axis=0)))
+    plotter = pv.Plotter(shape=(1, 2), off_screen=True, window_size=list(size), border=False)
+    for col, (pts, color, label) in enumerate([(asset.points, SOURCE_COLOR, "rest"),
+                                               (deformed, DEFORMED_COLOR, "deformed")]):
+        plotter.subplot(0, col)
+        plotter.set_background("white")
+        _add_shape(plotter, _surface(pv, pts, tris), len(tris) > 0, color=color)
+        plotter.add_mesh(pv.PolyData(p if col == 0 else q).glyph(
+            geom=pv.Sphere(radius=radius), scale=False, orient=False),
+            color="#3060c0" if col == 0 else "#d03030")
+        moving = np.linalg.norm(q - p, axis=1) > 1e-12
+        if col == 0 and moving.any():
+            arrows = pv.PolyData(p[moving])
+            arrows["vectors"] = q[moving] - p[moving]
+            plotter.add_mesh(arrows.glyph(orient="vectors", scale="vectors", factor=1.0,
+                                          geom=pv.Arrow(tip_length=0.25, tip_radius=0.08,
+                                                        shaft_radius=0.03)),
+                             color="#d03030")
+        plotter.add_text(label, font_size=12, color="black")
+        _camera(plotter, np.vstack([asset.points, deformed, q]))
+    return _write_png(plotter, output)
+
+
+def render_weights(rig, asset_path, control_point, output, temperature=None, log_scale=False,
+                   size=(800, 600)):
+    """Heat map of the weight of ``control_point`` (name) over the asset. Returns path."""
+    pv = _pyvista()
+    if control_point not in rig.names:
+        raise UsageError(f"unknown control point '{control_point}' (the rig has: "
+                         f"{', '.join(rig.names)})")
+    asset, tris = _load(rig, asset_path)
+    w = rig.weights(asset.points, temperature)[:, rig.names.index(control_point)].astype(float)
+    mesh = _surface(pv, asset.points, tris)
+    label = "weight"
+    if log_scale:
+        w = np.log10(np.maximum(w, 1e-12))
+        label = "log10 weight"
+    mesh[label] = w
+    plotter = pv.Plotter(off_screen=True, window_size=list(size))
+    plotter.set_background("white")
+    _add_shape(plotter, mesh, len(tris) > 0, scalars=label, cmap="inferno",
+               scalar_bar_args={"title": label, "color": "black"})
+    i = rig.names.index(control_point)
+    plotter.add_mesh(pv.PolyData(rig.control_points[i:i + 1]).glyph(
+        geom=pv.Sphere(radius=0.015 * float(np.linalg.norm(np.ptp(asset.points, axis=0)))),
+        scale=False, orient=False), color="#30c0ff")
+    t = rig.default_temperature if temperature is None else temperature
+    plotter.add_text(f"{control_point}  (T={t:g})", font_size=12, color="black")
+    _camera(plotter, asset.points)
+    return _write_png(plotter, output)
+
+
+def render_temperature_strip(rig, asset_path, targets, temperatures, output, mode=None,
+                             panel=(450, 450)):
+    """One deformed panel per temperature, same camera. Returns path."""
+    pv = _pyvista()
+    if not temperatures:
+        raise UsageError("give at least one temperature")
+    asset, tris = _load(rig, asset_path)
+    q = rig.targets(targets)
+    shapes = [rig.deform(asset.points, q, temperature=t, mode=mode) for t in temperatures]
+    plotter = pv.Plotter(shape=(1, len(temperatures)), off_screen=True, border=False,
+                         window_size=[panel[0] * len(temperatures), panel[1]])
+    everything = np.vstack([asset.points, q, *shapes])
+    radius = 0.012 * float(np.linalg.norm(np.ptp(everything, axis=0)))
+    for col, (t, pts) in enumerate(zip(temperatures, shapes, strict=True)):
+        plotter.subplot(0, col)
+        plotter.set_background("white")
+        _add_shape(plotter, _surface(pv, pts, tris), len(tris) > 0, color=DEFORMED_COLOR)
+        plotter.add_mesh(pv.PolyData(q).glyph(geom=pv.Sphere(radius=radius), scale=False,
+                                              orient=False), color="#d03030")
+        plotter.add_text(f"T = {t:g}", font_size=12, color="black")
+        _camera(plotter, everything)
+    return _write_png(plotter, output)
+
+
+def preview_available():
+    """True when pyvista/VTK can be imported (the ``preview`` extra is installed)."""
+    try:
+        _pyvista()
+    except DependencyError:
+        return False
+    return os.environ.get("NEURALMLS_NO_PREVIEW") is None
