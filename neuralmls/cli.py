@@ -14,7 +14,7 @@ import time
 from pathlib import Path
 
 from . import __version__
-from .errors import DependencyError, NeuralMLSError
+from .errors import DependencyError, NeuralMLSError, UsageError
 
 INTERNAL_ERROR = 70
 
@@ -71,17 +71,17 @@ def _require_training():
     return training, exporters
 
 
-def _load_rest_points(path):
+def _load_rest_points(path, prims=None, purposes=None):
     from neuralmls.runtime.assets import asset_kind, load_asset
     if asset_kind(path) == "usd":
         from neuralmls.runtime.usd import load_stage_points
-        return load_stage_points(path).points
+        return load_stage_points(path, prims=prims, purposes=purposes).points
     return load_asset(path).points
 
 
 # --------------------------------------------------------------------------- train
 def train_rig(asset, control_points, output, config=None, temperature=1.0, mode="rigid",
-              progress=False, force=False):
+              progress=False, force=False, prims=None, purposes=None):
     """Train on ``asset`` with ``control_points`` (a JSON path) and write a rig to ``output``.
 
     Returns the exporter's ExportReport.
@@ -92,7 +92,7 @@ def train_rig(asset, control_points, output, config=None, temperature=1.0, mode=
     training, exporters = _require_training()
     check_not_input(output, [asset, control_points], allow=force)
     cpf = load_control_points(control_points)
-    rest = _load_rest_points(asset)
+    rest = _load_rest_points(asset, prims=prims, purposes=purposes)
     result = training.train_weightnet(cpf.positions, rest, config, progress=progress)
     space = "world" if Path(asset).suffix.lower() in (".usd", ".usda", ".usdc", ".usdz") else "asset"
     return exporters.export_rig(result, output, cpf.names, cpf.positions, rest,
@@ -108,7 +108,8 @@ def cmd_train(args, console):
                                   fourier_sigma=args.fourier_sigma)
     report = train_rig(args.asset, args.control_points, args.output, config,
                        temperature=args.temperature, mode=args.mode,
-                       progress=not console.quiet, force=args.force)
+                       progress=not console.quiet, force=args.force, prims=args.prim,
+                       purposes=args.purpose)
     tr = report.manifest["training"]
     console.result(
         {"rig": report.path, "steps": tr["steps"], "final_loss": tr["final_loss"],
@@ -258,6 +259,15 @@ def _size(text):
 
 
 # --------------------------------------------------------------------------- parser
+def _usd_filters(p):
+    p.add_argument("--prim", action="append", default=None, metavar="PATTERN",
+                   help="USD only: use only prims whose path (or an ancestor's) matches this "
+                        "fnmatch pattern (repeatable)")
+    p.add_argument("--purpose", action="append", default=None,
+                   choices=("default", "render", "proxy", "guide"),
+                   help="USD only: use only prims of this purpose (repeatable)")
+
+
 def build_parser():
     parser = _Parser(prog="neuralmls",
                      description="NeuralMLS: train a learned weight field on a shape's control "
@@ -294,6 +304,7 @@ def build_parser():
     p.add_argument("--mode", choices=("rigid", "similarity", "affine"), default="rigid",
                    help="default MLS mode stored in the rig (default rigid)")
     p.add_argument("--force", action="store_true", help="allow the output to replace an input")
+    _usd_filters(p)
     common(p)
     p.set_defaults(func=cmd_train)
 
@@ -312,11 +323,10 @@ def build_parser():
     p.add_argument("--mode", choices=("rigid", "similarity", "affine"), default=None,
                    help="MLS mode (default: the rig's, normally rigid)")
     p.add_argument("--force", action="store_true", help="allow the output to replace the input")
-    p.add_argument("--prim", action="append", default=None, metavar="PATTERN",
-                   help="USD only: deform only prims whose path matches (fnmatch; repeatable)")
-    p.add_argument("--purpose", action="append", default=None,
-                   choices=("default", "render", "proxy", "guide"),
-                   help="USD only: deform only prims of this purpose (repeatable)")
+    _usd_filters(p)
+    p.add_argument("--instancing", choices=("transform", "deinstance"), default="transform",
+                   help="USD only: move native instances rigidly at their root (default) or "
+                        "de-instance them and deform their points")
     p.add_argument("--flatten", action="store_true",
                    help="USD only: write one self-contained flattened layer")
     p.add_argument("--animate", action="store_true",
