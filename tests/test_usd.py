@@ -417,8 +417,9 @@ def test_usd_errors(box_rig, box_cp, tmp_path, capsys):
 
 
 def test_missing_sublayer_warns_and_deforms_what_composed(box_rig, box_cp, tmp_path, capsys):
-    src = _make_stage(tmp_path / "partial.usda", lambda st: UsdGeom.Points.Define(st, "/P")
-                      .CreatePointsAttr(Vt.Vec3fArray.FromNumpy(_cube_points((5, 1, 5), 2).astype(np.float32))))
+    cube = Vt.Vec3fArray.FromNumpy(_cube_points((5, 1, 5), 2).astype(np.float32))
+    src = _make_stage(tmp_path / "partial.usda",
+                      lambda st: UsdGeom.Points.Define(st, "/P").CreatePointsAttr(cube))
     layer = Sdf.Layer.FindOrOpen(str(src))
     layer.subLayerPaths.append("./does_not_exist.usda")
     layer.Save()
@@ -439,3 +440,28 @@ def test_copy_of_input_is_byte_identical_after_run(sedan_rig, tmp_path):
     q = _targets(rig, HERE / "data" / "sedan_control_points.json", "lift_roof")
     deform_usd(rig, work / SEDAN.relative_to(kit), targets=q, output=tmp_path / "x.usda")
     assert tree_hashes(work) == before
+
+
+def test_purpose_filter_and_invisible_prims(box_rig, box_cp, tmp_path):
+    def build(stage):
+        for name, center, purpose in (("render_geo", (3, 1, 3), "render"),
+                                      ("guide_geo", (10, 1, 10), "guide"),
+                                      ("hidden", (20, 1, 20), None)):
+            pts = UsdGeom.Points.Define(stage, f"/World/{name}")
+            pts.CreatePointsAttr(Vt.Vec3fArray.FromNumpy(_cube_points(center).astype(np.float32)))
+            if purpose:
+                pts.CreatePurposeAttr(purpose)
+        UsdGeom.Imageable(stage.GetPrimAtPath("/World/hidden")).MakeInvisible()
+
+    src = _make_stage(tmp_path / "purposes.usda", build)
+    geo = load_stage_points(src, purposes=["render"])
+    assert [p.path for p in geo.prims] == ["/World/render_geo"]
+    rig = Rig.load(box_rig)
+    report = deform_usd(rig, src, targets=_targets(rig, box_cp, "twist"), output=tmp_path / "p.usda")
+    assert sorted(report.deformed) == ["/World/guide_geo", "/World/render_geo"]
+    assert ["/World/hidden", "invisible"] in report.skipped
+    report = deform_usd(rig, src, targets=_targets(rig, box_cp, "twist"), output=tmp_path / "p2.usda",
+                        prims=["/World/guide*"])
+    assert report.deformed == ["/World/guide_geo"]
+    # the prim left out has no opinion in the override layer
+    assert not Sdf.Layer.FindOrOpen(str(tmp_path / "p2.usda")).GetPrimAtPath("/World/render_geo")
