@@ -29,26 +29,38 @@ take the optimal rotation closest to the identity. A unit quaternion is always a
 proper rotation, so no reflection can come out.
 """
 
+import os
+from concurrent.futures import ThreadPoolExecutor
+
 import numpy as np
 
-CHUNK = 65536
+CHUNK = 32768  # points per block: keeps the per-component temporaries in cache
 MODES = ("rigid", "similarity", "affine")
 
 
 def quaternion_to_matrix(q):
     """Unit quaternions (n, 4) as (w, x, y, z) -> rotation matrices (n, 3, 3)."""
-    w, x, y, z = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
-    r = np.empty((len(q), 3, 3), dtype=q.dtype)
-    r[:, 0, 0] = 1 - 2 * (y * y + z * z)
-    r[:, 0, 1] = 2 * (x * y - w * z)
-    r[:, 0, 2] = 2 * (x * z + w * y)
-    r[:, 1, 0] = 2 * (x * y + w * z)
-    r[:, 1, 1] = 1 - 2 * (x * x + z * z)
-    r[:, 1, 2] = 2 * (y * z - w * x)
-    r[:, 2, 0] = 2 * (x * z - w * y)
-    r[:, 2, 1] = 2 * (y * z + w * x)
-    r[:, 2, 2] = 1 - 2 * (x * x + y * y)
-    return r
+    return _soa_to_matrices(_quaternion_to_soa(*np.asarray(q, dtype=np.float64).T))
+
+
+def _quaternion_to_soa(w, x, y, z):
+    """Unit quaternion components (n,) each -> rotation entries (9, n), row-major."""
+    xx, yy, zz = x * x, y * y, z * z
+    xy, xz, yz = x * y, x * z, y * z
+    wx, wy, wz = w * x, w * y, w * z
+    return np.stack([1 - 2 * (yy + zz), 2 * (xy - wz), 2 * (xz + wy),
+                     2 * (xy + wz), 1 - 2 * (xx + zz), 2 * (yz - wx),
+                     2 * (xz - wy), 2 * (yz + wx), 1 - 2 * (xx + yy)])
+
+
+def _soa_to_matrices(f):
+    """(9, n) row-major entries -> (n, 3, 3)."""
+    return np.ascontiguousarray(f.T).reshape(-1, 3, 3)
+
+
+def _matrices_to_soa(m):
+    """(n, 3, 3) -> (9, n) contiguous copy (never a view of the input)."""
+    return np.asarray(m, dtype=np.float64).reshape(-1, 9).T.copy()
 
 
 def _horn_matrix(s):
@@ -70,51 +82,6 @@ def _horn_matrix(s):
     return k
 
 
-def _adjugate_diag_and_det(a):
-    """For (n, 4, 4) matrices: the adjugate (n, 4, 4) and the determinant (n,)."""
-    a00, a01, a02, a03 = a[:, 0, 0], a[:, 0, 1], a[:, 0, 2], a[:, 0, 3]
-    a10, a11, a12, a13 = a[:, 1, 0], a[:, 1, 1], a[:, 1, 2], a[:, 1, 3]
-    a20, a21, a22, a23 = a[:, 2, 0], a[:, 2, 1], a[:, 2, 2], a[:, 2, 3]
-    a30, a31, a32, a33 = a[:, 3, 0], a[:, 3, 1], a[:, 3, 2], a[:, 3, 3]
-    s0 = a00 * a11 - a10 * a01
-    s1 = a00 * a12 - a10 * a02
-    s2 = a00 * a13 - a10 * a03
-    s3 = a01 * a12 - a11 * a02
-    s4 = a01 * a13 - a11 * a03
-    s5 = a02 * a13 - a12 * a03
-    c5 = a22 * a33 - a32 * a23
-    c4 = a21 * a33 - a31 * a23
-    c3 = a21 * a32 - a31 * a22
-    c2 = a20 * a33 - a30 * a23
-    c1 = a20 * a32 - a30 * a22
-    c0 = a20 * a31 - a30 * a21
-    det = s0 * c5 - s1 * c4 + s2 * c3 + s3 * c2 - s4 * c1 + s5 * c0
-    b = np.empty_like(a)
-    b[:, 0, 0] = a11 * c5 - a12 * c4 + a13 * c3
-    b[:, 0, 1] = -a01 * c5 + a02 * c4 - a03 * c3
-    b[:, 0, 2] = a31 * s5 - a32 * s4 + a33 * s3
-    b[:, 0, 3] = -a21 * s5 + a22 * s4 - a23 * s3
-    b[:, 1, 0] = -a10 * c5 + a12 * c2 - a13 * c1
-    b[:, 1, 1] = a00 * c5 - a02 * c2 + a03 * c1
-    b[:, 1, 2] = -a30 * s5 + a32 * s2 - a33 * s1
-    b[:, 1, 3] = a20 * s5 - a22 * s2 + a23 * s1
-    b[:, 2, 0] = a10 * c4 - a11 * c2 + a13 * c0
-    b[:, 2, 1] = -a00 * c4 + a01 * c2 - a03 * c0
-    b[:, 2, 2] = a30 * s4 - a31 * s2 + a33 * s0
-    b[:, 2, 3] = -a20 * s4 + a21 * s2 - a23 * s0
-    b[:, 3, 0] = -a10 * c3 + a11 * c1 - a12 * c0
-    b[:, 3, 1] = a00 * c3 - a01 * c1 + a02 * c0
-    b[:, 3, 2] = -a30 * s3 + a31 * s1 - a32 * s0
-    b[:, 3, 3] = a20 * s3 - a21 * s1 + a22 * s0
-    return b, det
-
-
-def _det3(s):
-    return (s[:, 0, 0] * (s[:, 1, 1] * s[:, 2, 2] - s[:, 1, 2] * s[:, 2, 1])
-            - s[:, 0, 1] * (s[:, 1, 0] * s[:, 2, 2] - s[:, 1, 2] * s[:, 2, 0])
-            + s[:, 0, 2] * (s[:, 1, 0] * s[:, 2, 1] - s[:, 1, 1] * s[:, 2, 0]))
-
-
 def _quaternion_eigh(k):
     """Fallback: top eigenvector of K (m, 4, 4) by eigh; on a (near) repeated top
     eigenvalue, the unit quaternion of the top eigenspace closest to the identity."""
@@ -131,55 +98,127 @@ def _quaternion_eigh(k):
     return q
 
 
+def _sym4_minors(a00, a01, a02, a03, a11, a12, a13, a22, a23, a33):
+    """2×2 minors of a symmetric 4×4 matrix given by its upper triangle (arrays (n,))."""
+    s0 = a00 * a11 - a01 * a01
+    s1 = a00 * a12 - a01 * a02
+    s2 = a00 * a13 - a01 * a03
+    s3 = a01 * a12 - a11 * a02
+    s4 = a01 * a13 - a11 * a03
+    s5 = a02 * a13 - a12 * a03
+    c5 = a22 * a33 - a23 * a23
+    c4 = a12 * a33 - a13 * a23
+    c3 = a12 * a23 - a13 * a22
+    c2 = a02 * a33 - a03 * a23
+    c1 = a02 * a23 - a03 * a22
+    c0 = a02 * a13 - a03 * a12
+    return s0, s1, s2, s3, s4, s5, c0, c1, c2, c3, c4, c5
+
+
+def _adjugate_columns(upper, minors, cols):
+    """Columns ``cols`` (n,) of the adjugate of a symmetric 4×4 (upper triangle + minors)."""
+    a00, a01, a02, a03, a11, a12, a13, a22, a23, a33 = upper
+    s0, s1, s2, s3, s4, s5, c0, c1, c2, c3, c4, c5 = minors
+    adj = np.stack([
+        np.stack([a11 * c5 - a12 * c4 + a13 * c3, -a01 * c5 + a02 * c4 - a03 * c3,
+                  a13 * s5 - a23 * s4 + a33 * s3, -a12 * s5 + a22 * s4 - a23 * s3]),
+        np.stack([-a01 * c5 + a12 * c2 - a13 * c1, a00 * c5 - a02 * c2 + a03 * c1,
+                  -a03 * s5 + a23 * s2 - a33 * s1, a02 * s5 - a22 * s2 + a23 * s1]),
+        np.stack([a01 * c4 - a11 * c2 + a13 * c0, -a00 * c4 + a01 * c2 - a03 * c0,
+                  a03 * s4 - a13 * s2 + a33 * s0, -a02 * s4 + a12 * s2 - a23 * s0]),
+        np.stack([-a01 * c3 + a11 * c1 - a12 * c0, a00 * c3 - a01 * c1 + a02 * c0,
+                  -a03 * s3 + a13 * s1 - a23 * s0, a02 * s3 - a12 * s1 + a22 * s0]),
+    ])  # adj[i, j] = entry (i, j)
+    return adj[:, cols, np.arange(len(cols))]
+
+
+def _rotation_soa(f, newton_iterations=50):
+    """Best rotations for covariances given as (9, n) row-major entries -> (9, n)."""
+    n = f.shape[1]
+    f = f.copy()
+    # The rotation does not depend on the scale of S: normalise it (S can be ~1e-30 at
+    # low temperatures, where the dominant control point's own term drops out).
+    fro2 = np.einsum("in,in->n", f, f)
+    nonzero = fro2 > 0
+    f *= np.where(nonzero, 1.0 / np.sqrt(np.where(nonzero, fro2, 1.0)), 1.0)
+    fro2 = nonzero.astype(np.float64)
+    sxx, sxy, sxz, syx, syy, syz, szx, szy, szz = f
+    k00 = sxx + syy + szz
+    k11 = sxx - syy - szz
+    k22 = syy - sxx - szz
+    k33 = szz - sxx - syy
+    k01, k02, k03 = syz - szy, szx - sxz, sxy - syx
+    k12, k13, k23 = sxy + syx, szx + sxz, syz + szy
+    det_s = (sxx * (syy * szz - syz * szy) - sxy * (syx * szz - syz * szx)
+             + sxz * (syx * szy - syy * szx))
+    s0, s1, s2, s3, s4, s5, c0, c1, c2, c3, c4, c5 = _sym4_minors(
+        k00, k01, k02, k03, k11, k12, k13, k22, k23, k33)
+    p0 = s0 * c5 - s1 * c4 + s2 * c3 + s3 * c2 - s4 * c1 + s5 * c0  # det K
+    p1 = -8.0 * det_s
+    p2 = -2.0 * fro2
+    # Newton from an upper bound (σ1 + σ2 + σ3 <= sqrt(3) ||S||_F) converges monotonically
+    # to the largest root: the characteristic polynomial has only real roots.
+    lam = np.sqrt(3.0 * fro2)
+    suspect = np.zeros(n, dtype=bool)  # dp <= 0 would mean we left the convex branch
+    active = np.arange(n)
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        for it in range(newton_iterations):
+            if it < 4:  # the first steps on everything, contiguous and cheap
+                x2 = lam * lam
+                dp = (4.0 * x2 + 2.0 * p2) * lam + p1
+                step = ((x2 + p2) * x2 + p1 * lam + p0) / dp
+                ok = dp > 0
+                suspect |= ~ok & nonzero
+                lam -= np.where(ok, step, 0.0)
+                if it == 3:
+                    active = np.flatnonzero(ok & (np.abs(step) > 1e-15))
+                continue
+            if not len(active):
+                break
+            x = lam[active]
+            x2 = x * x
+            dp = (4.0 * x2 + 2.0 * p2[active]) * x + p1[active]
+            step = ((x2 + p2[active]) * x2 + p1[active] * x + p0[active]) / dp
+            ok = dp > 0
+            suspect[active[~ok]] = True
+            lam[active] = x - np.where(ok, step, 0.0)
+            active = active[ok & (np.abs(step) > 1e-15)]
+    # The adjugate of K - λI is c·v vᵀ: its diagonal gives v_i², any column gives v.
+    a00, a11, a22, a33 = k00 - lam, k11 - lam, k22 - lam, k33 - lam
+    minors = _sym4_minors(a00, k01, k02, k03, a11, k12, k13, a22, k23, a33)
+    s0, s1, s2, s3, s4, s5, c0, c1, c2, c3, c4, c5 = minors
+    d0 = a11 * c5 - k12 * c4 + k13 * c3
+    d1 = a00 * c5 - k02 * c2 + k03 * c1
+    d2 = k03 * s4 - k13 * s2 + a33 * s0
+    d3 = k02 * s3 - k12 * s1 + a22 * s0
+    dmax = np.maximum(np.maximum(np.abs(d0), np.abs(d1)), np.maximum(np.abs(d2), np.abs(d3)))
+    # Column 0 (the w component) is the well-conditioned choice except near 180° turns.
+    q = np.stack([d0, -k01 * c5 + k12 * c2 - k13 * c1, k01 * c4 - a11 * c2 + k13 * c0,
+                  -k01 * c3 + a11 * c1 - k12 * c0])
+    other = np.flatnonzero(np.abs(d0) < 0.25 * dmax)
+    if len(other):
+        diag = np.abs(np.stack([d0[other], d1[other], d2[other], d3[other]]))
+        upper = (a00, k01, k02, k03, a11, k12, k13, a22, k23, a33)
+        q[:, other] = _adjugate_columns([u[other] for u in upper], [m[other] for m in minors],
+                                        np.argmax(diag, axis=0))
+    qn = np.sqrt(np.einsum("in,in->n", q, q))
+    bad = ~(dmax > 1e-6) | ~np.isfinite(qn) | suspect  # ||S|| = 1: 1e-6 is relative
+    bad[active] = True  # Newton did not converge there (never seen, but be safe)
+    q /= np.where(bad, 1.0, qn)
+    if bad.any():
+        q[:, bad] = _quaternion_eigh(_horn_matrix(_soa_to_matrices(f[:, bad]))).T
+    return _quaternion_to_soa(*q)
+
+
 def best_rotation(s, newton_iterations=50):
     """Rotation R (n, 3, 3), det +1, maximising tr(R S) for each S (n, 3, 3).
 
-    Equivalently R minimises Σ ŵ |R p̂ - q̂|² for S = Σ ŵ p̂ q̂ᵀ. Vectorised QCP:
-    Newton on the characteristic quartic of Horn's matrix for the top eigenvalue,
-    adjugate for the eigenvector, eigh fallback for (near-)degenerate points.
+    Equivalently R minimises Σ ŵ |R p̂ - q̂|² for S = Σ ŵ p̂ q̂ᵀ. Vectorised QCP on
+    contiguous per-component arrays: Newton on the characteristic quartic of Horn's
+    matrix for the top eigenvalue, an adjugate column for the eigenvector, eigh fallback
+    for (near-)degenerate points. The input is never modified.
     """
-    s = np.asarray(s, dtype=np.float64)
-    n = len(s)
-    # The rotation does not depend on the scale of S: normalise it (S can be ~1e-30 at
-    # low temperatures, where the dominant control point's own term drops out).
-    norm = np.sqrt(np.einsum("nij,nij->n", s, s))
-    s = s / np.where(norm > 0, norm, 1.0)[:, None, None]
-    k = _horn_matrix(s)
-    fro2 = np.einsum("nij,nij->n", s, s)
-    c2 = -2.0 * fro2
-    c1 = -8.0 * _det3(s)
-    _, c0 = _adjugate_diag_and_det(k)
-    # Upper bound for the top eigenvalue: σ1 + σ2 + σ3 <= sqrt(3) ||S||_F; Newton from
-    # above converges monotonically to the largest root of the quartic.
-    lam = np.sqrt(3.0 * fro2)
-    tol = 1e-14 * np.maximum(lam, 1e-300)
-    active = np.arange(n)
-    for _ in range(newton_iterations):
-        if not len(active):
-            break
-        x = lam[active]
-        x2 = x * x
-        p = (x2 + c2[active]) * x2 + c1[active] * x + c0[active]
-        dp = 4.0 * x2 * x + 2.0 * c2[active] * x + c1[active]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            step = np.where(dp > 0, p / dp, 0.0)
-        lam[active] = x - step
-        active = active[np.abs(step) > tol[active]]
-    m = k - lam[:, None, None] * np.eye(4)
-    adj, _ = _adjugate_diag_and_det(m)
-    diag = np.abs(np.einsum("nii->ni", adj))
-    j = np.argmax(diag, axis=1)
-    q = np.take_along_axis(adj, j[:, None, None], axis=2)[:, :, 0]
-    qn = np.linalg.norm(q, axis=1)
-    scale3 = np.maximum(fro2, 1e-300) ** 1.5
-    bad = ~(diag[np.arange(n), j] > 1e-6 * scale3) | ~np.isfinite(qn)
-    bad[active] = True  # Newton did not converge there (never seen, but be safe)
-    good = ~bad
-    q[good] /= qn[good, None]
-    if bad.any():
-        q[bad] = _quaternion_eigh(k[bad])
-    # Sign: both q and -q are the same rotation; nothing to fix.
-    return quaternion_to_matrix(q)
+    return _soa_to_matrices(_rotation_soa(_matrices_to_soa(s), newton_iterations))
 
 
 def best_rotation_svd(s):
@@ -206,71 +245,137 @@ def _check(points, weights, sources, targets):
     return x, w, p, q
 
 
-def _moments(wg, p, q, r, mode):
-    """Weighted moments of a group of points sharing the dominant control point r.
+def _outer_rows(a, b):
+    """Row-wise outer products of (k, 3) arrays, flattened to (k, 9)."""
+    return (a[:, :, None] * b[:, None, :]).reshape(len(a), 9)
 
-    Everything is taken relative to (p_r, q_r): the dominant term then vanishes, so
-    nothing cancels even when one weight is 1 - 1e-30 (low temperatures).
-    Returns (dp, dq, S, A or None, spread or None) with p* = p_r + dp, q* = q_r + dq.
-    """
-    k = len(p)
-    pr, qr = p - p[r], q - q[r]
-    dp, dq = wg @ pr, wg @ qr
-    s = (wg @ (pr[:, :, None] * qr[:, None, :]).reshape(k, 9)).reshape(-1, 3, 3)
-    s -= dp[:, :, None] * dq[:, None, :]
-    a = spread = None
+
+def _inverse_sym3(a):
+    """Inverses of symmetric positive semi-definite 3×3 matrices given as (9, n), with a
+    tiny ridge so rank-deficient ones (k < 4, coplanar control points) stay finite."""
+    ridge = 1e-12 * np.maximum(a[0] + a[4] + a[8], 1e-300)
+    m00, m11, m22 = a[0] + ridge, a[4] + ridge, a[8] + ridge
+    m01, m02, m12 = a[1], a[2], a[5]
+    i00 = m11 * m22 - m12 * m12
+    i01 = m02 * m12 - m01 * m22
+    i02 = m01 * m12 - m02 * m11
+    i11 = m00 * m22 - m02 * m02
+    i12 = m01 * m02 - m00 * m12
+    i22 = m00 * m11 - m01 * m01
+    det = m00 * i00 + m01 * i01 + m02 * i02
+    inv = np.stack([i00, i01, i02, i01, i11, i12, i02, i12, i22]) / det
+    return inv
+
+
+def _linear_part_soa(s, a, spread, mode, rotation):
+    """Per-point linear maps (9, n) row-major from the moments (9, n)."""
     if mode == "affine":
-        a = (wg @ (pr[:, :, None] * pr[:, None, :]).reshape(k, 9)).reshape(-1, 3, 3)
-        a -= dp[:, :, None] * dp[:, None, :]
-    elif mode == "similarity":
-        spread = wg @ np.einsum("ij,ij->i", pr, pr) - np.einsum("ij,ij->i", dp, dp)
-    return dp, dq, s, a, spread
-
-
-def _linear_part(s, a, spread, mode, rotation):
-    """Per-point linear map (m, 3, 3) from the moments."""
-    if mode == "affine":
-        ridge = 1e-12 * np.maximum(np.einsum("nii->n", a), 1e-300)
-        a = a + ridge[:, None, None] * np.eye(3)
-        return np.swapaxes(np.linalg.solve(a, s), 1, 2)  # Aᵀ, maps p̂ -> q̂
-    lin = rotation(s)
+        ai = _inverse_sym3(a)
+        # lin = (A⁻¹ S)ᵀ: lin_ij = Σ_l Ainv_jl S_li
+        return np.stack([sum(ai[3 * j + m] * s[3 * m + i] for m in range(3))
+                         for i in range(3) for j in range(3)])
+    if rotation is best_rotation:
+        lin = _rotation_soa(s)
+    else:
+        lin = _matrices_to_soa(rotation(_soa_to_matrices(s)))
     if mode == "similarity":
-        tr = np.einsum("nij,nji->n", lin, s)
+        tr = sum(lin[3 * i + j] * s[3 * j + i] for i in range(3) for j in range(3))
         with np.errstate(divide="ignore", invalid="ignore"):
             scale = np.where(spread > 1e-300, tr / spread, 1.0)
-        lin = lin * scale[:, None, None]
+        lin = lin * scale
     return lin
 
 
-def _solve(points, weights, sources, targets, mode, return_transforms, chunk_size, rotation):
+def _default_threads():
+    try:
+        return max(1, min(len(os.sched_getaffinity(0)), 8))
+    except AttributeError:  # not on Linux
+        return max(1, min(os.cpu_count() or 1, 8))
+
+
+def _moment_tables(p, q, mode):
+    """Per dominant control point r: the moments relative to (p_r, q_r) as a (rows, k)
+    table; one GEMM with a group's weights turns it into per-point moments."""
+    tables = []
+    for r in range(len(p)):
+        pr, qr = p - p[r], q - q[r]
+        rows = [pr.T, qr.T, _outer_rows(pr, qr).T]
+        if mode == "affine":
+            rows.append(_outer_rows(pr, pr).T)
+        elif mode == "similarity":
+            rows.append(np.einsum("ij,ij->i", pr, pr)[None])
+        tables.append(np.ascontiguousarray(np.vstack(rows)))
+    return tables
+
+
+def _solve_block(x, w, p, q, tables, mode, rotation):
+    """MLS for one block: x (m, 3), w (m, k) -> moved (m, 3), linear maps (9, m)."""
+    k = len(p)
+    wc = np.asarray(w, dtype=np.float64)
+    total = wc.sum(axis=1, keepdims=True)
+    if not np.all(total > 0) or not np.all(wc >= 0):
+        raise ValueError("weights must be >= 0 with a positive total at every point")
+    wc /= total
+    # Sort the block by dominant control point so each group is one contiguous slice.
+    dominant = np.argmax(wc, axis=1)
+    order = np.argsort(dominant, kind="stable")
+    dominant = dominant[order]
+    wc = wc[order]
+    bounds = np.searchsorted(dominant, np.arange(k + 1))
+    mom = np.empty((tables[0].shape[0], len(x)))
+    for r in range(k):
+        if bounds[r] < bounds[r + 1]:
+            g = slice(bounds[r], bounds[r + 1])
+            mom[:, g] = tables[r] @ wc[g].T
+    dp, dq, s = mom[0:3], mom[3:6], mom[6:15]
+    # Central moments: subtract the centroid terms (both small: nothing cancels).
+    s -= (dp[:, None, :] * dq[None, :, :]).reshape(9, -1)
+    a = spread = None
+    if mode == "affine":
+        a = mom[15:24] - (dp[:, None, :] * dp[None, :, :]).reshape(9, -1)
+    elif mode == "similarity":
+        spread = mom[15] - np.einsum("in,in->n", dp, dp)
+    lin = _linear_part_soa(s, a, spread, mode, rotation)
+    rel = x[order].T - p[dominant].T - dp  # (3, m)
+    moved = np.stack([lin[3 * i] * rel[0] + lin[3 * i + 1] * rel[1] + lin[3 * i + 2] * rel[2]
+                      for i in range(3)]) + q[dominant].T + dq
+    inverse = np.empty_like(order)
+    inverse[order] = np.arange(len(order))
+    return moved.T[inverse], lin[:, inverse]
+
+
+def _solve(points, weights, sources, targets, mode, return_transforms, chunk_size, rotation,
+           threads=None):
     x, w, p, q = _check(points, weights, sources, targets)
+    tables = _moment_tables(p, q, mode)
     out = np.empty_like(x)
     maps = np.empty((len(x), 3, 3)) if return_transforms else None
-    for lo in range(0, len(x), chunk_size):
+    starts = range(0, len(x), chunk_size)
+
+    def run(lo):
         hi = min(lo + chunk_size, len(x))
-        wc = np.asarray(w[lo:hi], dtype=np.float64)
-        total = wc.sum(axis=1, keepdims=True)
-        if not np.all(total > 0) or not np.all(wc >= 0):
-            raise ValueError("weights must be >= 0 with a positive total at every point")
-        wc = wc / total
-        dominant = np.argmax(wc, axis=1)
-        order = np.argsort(dominant, kind="stable")
-        bounds = np.searchsorted(dominant[order], np.arange(len(p) + 1))
-        for r in range(len(p)):
-            idx = order[bounds[r]:bounds[r + 1]]
-            if not len(idx):
-                continue
-            dp, dq, s, a, spread = _moments(wc[idx], p, q, r, mode)
-            lin = _linear_part(s, a, spread, mode, rotation)
-            xc = x[lo + idx] - p[r] - dp
-            out[lo + idx] = np.einsum("nij,nj->ni", lin, xc) + q[r] + dq
-            if maps is not None:
-                maps[lo + idx] = lin
+        moved, lin = _solve_block(x[lo:hi], w[lo:hi], p, q, tables, mode, rotation)
+        out[lo:hi] = moved
+        if maps is not None:
+            maps[lo:hi] = _soa_to_matrices(lin)
+
+    threads = _default_threads() if threads is None else max(1, int(threads))
+    if threads > 1:  # enough blocks to keep every core busy on mid-sized inputs too
+        chunk_size = max(1, min(chunk_size, max(4096, -(-len(x) // threads))))
+        starts = range(0, len(x), chunk_size)
+    if threads == 1 or len(starts) == 1:
+        for lo in starts:
+            run(lo)
+    else:
+        # numpy releases the GIL inside its loops: blocks run in parallel on the cores.
+        with ThreadPoolExecutor(max_workers=threads) as pool:
+            for future in [pool.submit(run, lo) for lo in starts]:
+                future.result()
     return (out, maps) if return_transforms else out
 
 
 def rigid(points, weights, sources, targets, return_transforms=False, chunk_size=CHUNK,
-          rotation=best_rotation):
+          rotation=best_rotation, threads=None):
     """Rigid MLS.
 
     points : (n, 3) float, positions to deform
@@ -278,23 +383,26 @@ def rigid(points, weights, sources, targets, return_transforms=False, chunk_size
     sources : (k, 3) float, control points at rest
     targets : (k, 3) float, where the control points go
     return_transforms : also return the per-point rotation (n, 3, 3)
+    chunk_size : points per block (bounded memory); threads : blocks solved in parallel
+        (default: one per core; results do not depend on it)
     returns : (n, 3) float64 deformed points [, (n, 3, 3) rotations]
     """
     return _solve(points, weights, sources, targets, "rigid", return_transforms, chunk_size,
-                  rotation)
+                  rotation, threads)
 
 
 def similarity(points, weights, sources, targets, return_transforms=False, chunk_size=CHUNK,
-               rotation=best_rotation):
+               rotation=best_rotation, threads=None):
     """Similarity MLS (rotation + uniform scale); same arguments as :func:`rigid`.
 
     The optional second result is the per-point linear map s·R (n, 3, 3).
     """
     return _solve(points, weights, sources, targets, "similarity", return_transforms,
-                  chunk_size, rotation)
+                  chunk_size, rotation, threads)
 
 
-def affine(points, weights, sources, targets, return_transforms=False, chunk_size=CHUNK):
+def affine(points, weights, sources, targets, return_transforms=False, chunk_size=CHUNK,
+           threads=None):
     """Affine MLS; same arguments as :func:`rigid`.
 
     Needs the weighted control points to span 3-D at each point; where they do not
@@ -302,17 +410,17 @@ def affine(points, weights, sources, targets, return_transforms=False, chunk_siz
     the missing directions. The optional second result is the linear map Aᵀ (n, 3, 3).
     """
     return _solve(points, weights, sources, targets, "affine", return_transforms, chunk_size,
-                  None)
+                  None, threads)
 
 
 def deform(points, weights, sources, targets, mode="rigid", return_transforms=False,
-           chunk_size=CHUNK):
+           chunk_size=CHUNK, threads=None):
     """Dispatch to :func:`rigid`, :func:`similarity` or :func:`affine` by ``mode``."""
     if mode not in MODES:
         raise ValueError(f"unknown MLS mode {mode!r} (one of {', '.join(MODES)})")
     fn = {"rigid": rigid, "similarity": similarity, "affine": affine}[mode]
     return fn(points, weights, sources, targets, return_transforms=return_transforms,
-              chunk_size=chunk_size)
+              chunk_size=chunk_size, threads=threads)
 
 
 def transform_normals(normals, linear_maps):

@@ -164,3 +164,19 @@ def test_nearly_one_hot_weights_keep_their_rotation(rng):
         _, rot = mls.rigid(p[2:3], w, p, q, return_transforms=True)
         limit = np.einsum("j,ja,jb->ab", u, p - p[2], q - q[2])
         np.testing.assert_allclose(rot[0], mls.best_rotation_svd(limit[None])[0], atol=1e-7)
+
+
+def test_threads_and_inputs_untouched(rng):
+    x, w, p = _setup(rng, n=20000)
+    q = p + rng.normal(size=p.shape)
+    w32 = w.astype(np.float32)
+    w_copy, x_copy = w32.copy(), x.copy()
+    one = mls.rigid(x, w32, p, q, threads=1)
+    many = mls.rigid(x, w32, p, q, threads=4, chunk_size=1000)
+    np.testing.assert_allclose(one, many, atol=1e-12)
+    np.testing.assert_array_equal(w32, w_copy)
+    np.testing.assert_array_equal(x, x_copy)
+    s = rng.normal(size=(1, 3, 3))  # a single matrix: reshapes of it are views
+    s_copy = s.copy()
+    mls.best_rotation(s)
+    np.testing.assert_array_equal(s, s_copy)
