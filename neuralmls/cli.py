@@ -360,6 +360,22 @@ def build_parser():
     common(p)
     p.set_defaults(func=cmd_preview)
 
+    p = sub.add_parser("bench", help="measure speed against the hardware limit and a reference",
+                       description="Benchmark in one process: weights vs numpy sgemm, MLS vs "
+                                   "numpy+SVD and the research code's torch MLS, end-to-end cold "
+                                   "and warm on a ~1.27M-point subdivided teapot, peak memory of "
+                                   "a 1M-point deform. Prints ratios (--json for all figures).")
+    p.add_argument("--rig", default=None, help="rig to use (default: train the bundled teapot)")
+    p.add_argument("--subdivisions", type=int, default=5,
+                   help="subdivisions of the teapot for the large asset (default 5: 1.27M points)")
+    p.add_argument("--repeat", type=int, default=2, help="best of N runs (default 2)")
+    p.add_argument("--memory-points", type=int, default=1_000_000,
+                   help="points in the peak-memory run (0 = skip; default 1,000,000)")
+    p.add_argument("--int8", action="store_true",
+                   help="also measure an int8 dynamically quantised weight network")
+    common(p)
+    p.set_defaults(func=lambda a, c: __import__("neuralmls.bench", fromlist=["cmd_bench"]).cmd_bench(a, c))
+
     p = sub.add_parser("demo", help="train and deform the bundled teapot",
                        description="Train a rig on the bundled Utah teapot, deform it with each "
                                    "of its deformations at several temperatures, and write the "

@@ -33,8 +33,9 @@ import os
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 
-CHUNK = 32768  # points per block: keeps the per-component temporaries in cache
+CHUNK = 16384  # points per block: keeps the per-component temporaries in cache (measured)
 MODES = ("rigid", "similarity", "affine")
 
 
@@ -132,7 +133,45 @@ def _adjugate_columns(upper, minors, cols):
     return adj[:, cols, np.arange(len(cols))]
 
 
-def _rotation_soa(f, newton_iterations=50):
+def _top_eigenvalue(f, det_s, nonzero):
+    """Largest eigenvalue of Horn's matrix for normalised S (rows of ``f``, ||S||_F = 1).
+
+    It is σ1 + σ2 + sign(det S)·σ3. σ1² is the largest eigenvalue of SᵀS (trigonometric
+    solution of its cubic: well conditioned). σ2 ± σ3 would lose half their digits that
+    way when S is nearly rank 1 (two dominant control points), exactly where the
+    eigenvector needs the eigenvalue most precisely, so they come from the invariants
+    instead: σ2²σ3² = det(S)²/σ1² and σ2² + σ3² = (e2 - σ2²σ3²)/σ1², where e2 (the sum of
+    the squared 2×2 minors of S, by Cauchy-Binet) has no cancellation.
+    """
+    sxx, sxy, sxz, syx, syy, syz, szx, szy, szz = f
+    b00 = sxx * sxx + syx * syx + szx * szx
+    b11 = sxy * sxy + syy * syy + szy * szy
+    b22 = sxz * sxz + syz * syz + szz * szz
+    b01 = sxx * sxy + syx * syy + szx * szy
+    b02 = sxx * sxz + syx * syz + szx * szz
+    b12 = sxy * sxz + syy * syz + szy * szz
+    mean = (b00 + b11 + b22) / 3.0
+    d00, d11, d22 = b00 - mean, b11 - mean, b22 - mean
+    spread = np.sqrt((d00 * d00 + d11 * d11 + d22 * d22
+                      + 2.0 * (b01 * b01 + b02 * b02 + b12 * b12)) / 6.0)
+    safe = np.where(spread > 1e-300, spread, 1.0)
+    det_b = (d00 * (d11 * d22 - b12 * b12) - b01 * (b01 * d22 - b12 * b02)
+             + b02 * (b01 * b12 - d11 * b02)) / (safe * safe * safe)
+    mu1 = mean + 2.0 * spread * np.cos(np.arccos(np.clip(det_b / 2.0, -1.0, 1.0)) / 3.0)
+    mu1 = np.where(nonzero, np.maximum(mu1, 1e-300), 1.0)
+    e2 = ((sxx * syy - sxy * syx) ** 2 + (sxx * syz - sxz * syx) ** 2
+          + (sxy * syz - sxz * syy) ** 2 + (sxx * szy - sxy * szx) ** 2
+          + (sxx * szz - sxz * szx) ** 2 + (sxy * szz - sxz * szy) ** 2
+          + (syx * szy - syy * szx) ** 2 + (syx * szz - syz * szx) ** 2
+          + (syy * szz - syz * szy) ** 2)
+    prod23 = det_s * det_s / mu1  # σ2² σ3²
+    sum_sq23 = np.maximum((e2 - prod23) / mu1, 0.0)  # σ2² + σ3²
+    cross = 2.0 * np.sqrt(prod23)
+    tail = np.sqrt(np.maximum(np.where(det_s < 0, sum_sq23 - cross, sum_sq23 + cross), 0.0))
+    return (np.sqrt(mu1) + tail) * nonzero
+
+
+def _rotation_soa(f):
     """Best rotations for covariances given as (9, n) row-major entries -> (9, n)."""
     n = f.shape[1]
     f = f.copy()
@@ -141,7 +180,6 @@ def _rotation_soa(f, newton_iterations=50):
     fro2 = np.einsum("in,in->n", f, f)
     nonzero = fro2 > 0
     f *= np.where(nonzero, 1.0 / np.sqrt(np.where(nonzero, fro2, 1.0)), 1.0)
-    fro2 = nonzero.astype(np.float64)
     sxx, sxy, sxz, syx, syy, syz, szx, szy, szz = f
     k00 = sxx + syy + szz
     k11 = sxx - syy - szz
@@ -151,66 +189,46 @@ def _rotation_soa(f, newton_iterations=50):
     k12, k13, k23 = sxy + syx, szx + sxz, syz + szy
     det_s = (sxx * (syy * szz - syz * szy) - sxy * (syx * szz - syz * szx)
              + sxz * (syx * szy - syy * szx))
-    s0, s1, s2, s3, s4, s5, c0, c1, c2, c3, c4, c5 = _sym4_minors(
-        k00, k01, k02, k03, k11, k12, k13, k22, k23, k33)
-    p0 = s0 * c5 - s1 * c4 + s2 * c3 + s3 * c2 - s4 * c1 + s5 * c0  # det K
-    p1 = -8.0 * det_s
-    p2 = -2.0 * fro2
-    # Newton from an upper bound (σ1 + σ2 + σ3 <= sqrt(3) ||S||_F) converges monotonically
-    # to the largest root: the characteristic polynomial has only real roots.
-    lam = np.sqrt(3.0 * fro2)
-    suspect = np.zeros(n, dtype=bool)  # dp <= 0 would mean we left the convex branch
-    active = np.arange(n)
-    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-        for it in range(newton_iterations):
-            if it < 4:  # the first steps on everything, contiguous and cheap
-                x2 = lam * lam
-                dp = (4.0 * x2 + 2.0 * p2) * lam + p1
-                step = ((x2 + p2) * x2 + p1 * lam + p0) / dp
-                ok = dp > 0
-                suspect |= ~ok & nonzero
-                lam -= np.where(ok, step, 0.0)
-                if it == 3:
-                    active = np.flatnonzero(ok & (np.abs(step) > 1e-15))
-                continue
-            if not len(active):
-                break
-            x = lam[active]
-            x2 = x * x
-            dp = (4.0 * x2 + 2.0 * p2[active]) * x + p1[active]
-            step = ((x2 + p2[active]) * x2 + p1[active] * x + p0[active]) / dp
-            ok = dp > 0
-            suspect[active[~ok]] = True
-            lam[active] = x - np.where(ok, step, 0.0)
-            active = active[ok & (np.abs(step) > 1e-15)]
-    # The adjugate of K - λI is c·v vᵀ: its diagonal gives v_i², any column gives v.
+    lam = _top_eigenvalue(f, det_s, nonzero)
+    # The adjugate of K - λI is c·v vᵀ: every column is parallel to the eigenvector v.
+    # Column 0 (c·v0·v) needs only the minors of the lower two rows and is well
+    # conditioned unless v0 = cos(θ/2) is small (turns near 180°) or the top eigenvalue
+    # is (nearly) repeated; those few points take the general path below.
     a00, a11, a22, a33 = k00 - lam, k11 - lam, k22 - lam, k33 - lam
-    minors = _sym4_minors(a00, k01, k02, k03, a11, k12, k13, a22, k23, a33)
-    s0, s1, s2, s3, s4, s5, c0, c1, c2, c3, c4, c5 = minors
+    c5 = a22 * a33 - k23 * k23
+    c4 = k12 * a33 - k13 * k23
+    c3 = k12 * k23 - k13 * a22
+    c2 = k02 * a33 - k03 * k23
+    c1 = k02 * k23 - k03 * a22
+    c0 = k02 * k13 - k03 * k12
     d0 = a11 * c5 - k12 * c4 + k13 * c3
-    d1 = a00 * c5 - k02 * c2 + k03 * c1
-    d2 = k03 * s4 - k13 * s2 + a33 * s0
-    d3 = k02 * s3 - k12 * s1 + a22 * s0
-    dmax = np.maximum(np.maximum(np.abs(d0), np.abs(d1)), np.maximum(np.abs(d2), np.abs(d3)))
-    # Column 0 (the w component) is the well-conditioned choice except near 180° turns.
     q = np.stack([d0, -k01 * c5 + k12 * c2 - k13 * c1, k01 * c4 - a11 * c2 + k13 * c0,
                   -k01 * c3 + a11 * c1 - k12 * c0])
-    other = np.flatnonzero(np.abs(d0) < 0.25 * dmax)
+    qn2 = np.einsum("in,in->n", q, q)
+    # d0² / |column|² = v0² / |v|²; |d0| = |c| v0² measures the eigenvalue gaps.
+    other = np.flatnonzero(~((16.0 * d0 * d0 >= qn2) & (np.abs(d0) > 1e-6)))
+    bad = np.zeros(n, dtype=bool)
     if len(other):
-        diag = np.abs(np.stack([d0[other], d1[other], d2[other], d3[other]]))
-        upper = (a00, k01, k02, k03, a11, k12, k13, a22, k23, a33)
-        q[:, other] = _adjugate_columns([u[other] for u in upper], [m[other] for m in minors],
-                                        np.argmax(diag, axis=0))
-    qn = np.sqrt(np.einsum("in,in->n", q, q))
-    bad = ~(dmax > 1e-6) | ~np.isfinite(qn) | suspect  # ||S|| = 1: 1e-6 is relative
-    bad[active] = True  # Newton did not converge there (never seen, but be safe)
+        upper = tuple(u[other] for u in (a00, k01, k02, k03, a11, k12, k13, a22, k23, a33))
+        minors = _sym4_minors(*upper)
+        s0, s1, s2, s3, s4, s5, o0, o1, o2, o3, o4, o5 = minors
+        a00o, k01o, k02o, k03o, a11o, k12o, k13o, a22o, k23o, a33o = upper
+        diag = np.abs(np.stack([a11o * o5 - k12o * o4 + k13o * o3,
+                                a00o * o5 - k02o * o2 + k03o * o1,
+                                k03o * s4 - k13o * s2 + a33o * s0,
+                                k02o * s3 - k12o * s1 + a22o * s0]))
+        q[:, other] = _adjugate_columns(upper, minors, np.argmax(diag, axis=0))
+        bad[other] = ~(diag.max(axis=0) > 1e-6)  # ||S|| = 1: 1e-6 is relative
+        qn2[other] = np.einsum("in,in->n", q[:, other], q[:, other])
+    qn = np.sqrt(qn2)
+    bad |= ~np.isfinite(qn)
     q /= np.where(bad, 1.0, qn)
     if bad.any():
         q[:, bad] = _quaternion_eigh(_horn_matrix(_soa_to_matrices(f[:, bad]))).T
     return _quaternion_to_soa(*q)
 
 
-def best_rotation(s, newton_iterations=50):
+def best_rotation(s):
     """Rotation R (n, 3, 3), det +1, maximising tr(R S) for each S (n, 3, 3).
 
     Equivalently R minimises Σ ŵ |R p̂ - q̂|² for S = Σ ŵ p̂ q̂ᵀ. Vectorised QCP on
@@ -218,7 +236,7 @@ def best_rotation(s, newton_iterations=50):
     matrix for the top eigenvalue, an adjugate column for the eigenvector, eigh fallback
     for (near-)degenerate points. The input is never modified.
     """
-    return _soa_to_matrices(_rotation_soa(_matrices_to_soa(s), newton_iterations))
+    return _soa_to_matrices(_rotation_soa(_matrices_to_soa(s)))
 
 
 def best_rotation_svd(s):
@@ -293,69 +311,77 @@ def _default_threads():
         return max(1, min(os.cpu_count() or 1, 8))
 
 
-def _moment_tables(p, q, mode):
-    """Per dominant control point r: the moments relative to (p_r, q_r) as a (rows, k)
-    table; one GEMM with a group's weights turns it into per-point moments."""
-    tables = []
-    for r in range(len(p)):
-        pr, qr = p - p[r], q - q[r]
-        rows = [pr.T, qr.T, _outer_rows(pr, qr).T]
-        if mode == "affine":
-            rows.append(_outer_rows(pr, pr).T)
-        elif mode == "similarity":
-            rows.append(np.einsum("ij,ij->i", pr, pr)[None])
-        tables.append(np.ascontiguousarray(np.vstack(rows)))
-    return tables
+def _moment_table(p, q, mode):
+    """Rows of per-control-point quantities whose weighted sums are the raw moments:
+    p (3), q (3), vec(p qᵀ) (9), then vec(p pᵀ) (9, affine) or |p|² (1, similarity)."""
+    rows = [p.T, q.T, _outer_rows(p, q).T]
+    if mode == "affine":
+        rows.append(_outer_rows(p, p).T)
+    elif mode == "similarity":
+        rows.append(np.einsum("ij,ij->i", p, p)[None])
+    return np.ascontiguousarray(np.vstack(rows))
 
 
-def _solve_block(x, w, p, q, tables, mode, rotation):
-    """MLS for one block: x (m, 3), w (m, k) -> moved (m, 3), linear maps (9, m)."""
-    k = len(p)
-    wc = np.asarray(w, dtype=np.float64)
-    total = wc.sum(axis=1, keepdims=True)
+def _outer_soa(a, b):
+    """Per-point outer products of (3, n) arrays -> (9, n) row-major."""
+    return (a[:, None, :] * b[None, :, :]).reshape(9, -1)
+
+
+def _solve_block(x, w, p, q, table, mode, rotation):
+    """MLS for one block: x (m, 3), w (m, k) -> moved (m, 3), linear maps (9, m).
+
+    Moments are taken relative to each point's dominant control point r: with W' the
+    weights without w_r and c = Σ W' = 1 - ŵ_r (summed, so exact even when ŵ_r is
+    1 - 1e-30), Σ ŵ (p - p_r)(q - q_r)ᵀ = W'·vec(pqᵀ) - p_r (W'q)ᵀ - (W'p) q_rᵀ + c p_r q_rᵀ.
+    Every term is O(c), so nothing cancels at low temperature; p, q are centred first
+    so the remaining cancellation is bounded by the shape's proportions.
+    """
+    m = len(x)
+    wc = np.array(w, dtype=np.float64)
+    total = wc.sum(axis=1)
     if not np.all(total > 0) or not np.all(wc >= 0):
         raise ValueError("weights must be >= 0 with a positive total at every point")
-    wc /= total
-    # Sort the block by dominant control point so each group is one contiguous slice.
     dominant = np.argmax(wc, axis=1)
-    order = np.argsort(dominant, kind="stable")
-    dominant = dominant[order]
-    wc = wc[order]
-    bounds = np.searchsorted(dominant, np.arange(k + 1))
-    mom = np.empty((tables[0].shape[0], len(x)))
-    for r in range(k):
-        if bounds[r] < bounds[r + 1]:
-            g = slice(bounds[r], bounds[r + 1])
-            mom[:, g] = tables[r] @ wc[g].T
-    dp, dq, s = mom[0:3], mom[3:6], mom[6:15]
-    # Central moments: subtract the centroid terms (both small: nothing cancels).
-    s -= (dp[:, None, :] * dq[None, :, :]).reshape(9, -1)
+    wc[np.arange(m), dominant] = 0.0
+    inv_total = 1.0 / total
+    mom = (table @ wc.T) * inv_total  # raw moments of the non-dominant weights
+    c = wc.sum(axis=1) * inv_total
+    pr, qr = p[dominant].T, q[dominant].T  # (3, m)
+    wp, wq = mom[0:3], mom[3:6]
+    dp, dq = wp - c * pr, wq - c * qr  # p* - p_r, q* - q_r
+    # Σ ŵ (p - p_r)(q - q_r)ᵀ - dp dqᵀ, expanded and regrouped (e = ŵ_r = 1 - c):
+    # = W'·vec(pqᵀ) - (W'p)(W'q)ᵀ - e (p_r dqᵀ + (W'p) q_rᵀ)
+    e = 1.0 - c
+    s = mom[6:15] - _outer_soa(wp, wq) - e * (_outer_soa(pr, dq) + _outer_soa(wp, qr))
     a = spread = None
     if mode == "affine":
-        a = mom[15:24] - (dp[:, None, :] * dp[None, :, :]).reshape(9, -1)
+        a = mom[15:24] - _outer_soa(wp, wp) - e * (_outer_soa(pr, dp) + _outer_soa(wp, pr))
     elif mode == "similarity":
-        spread = mom[15] - np.einsum("in,in->n", dp, dp)
+        spread = (mom[15] - 2.0 * np.einsum("in,in->n", pr, wp) + c * np.einsum("in,in->n", pr, pr)
+                  - np.einsum("in,in->n", dp, dp))
     lin = _linear_part_soa(s, a, spread, mode, rotation)
-    rel = x[order].T - p[dominant].T - dp  # (3, m)
+    rel = x.T - pr - dp  # x - p*
     moved = np.stack([lin[3 * i] * rel[0] + lin[3 * i + 1] * rel[1] + lin[3 * i + 2] * rel[2]
-                      for i in range(3)]) + q[dominant].T + dq
-    inverse = np.empty_like(order)
-    inverse[order] = np.arange(len(order))
-    return moved.T[inverse], lin[:, inverse]
+                      for i in range(3)]) + qr + dq
+    return moved.T, lin
 
 
 def _solve(points, weights, sources, targets, mode, return_transforms, chunk_size, rotation,
            threads=None):
     x, w, p, q = _check(points, weights, sources, targets)
-    tables = _moment_tables(p, q, mode)
+    # Centre both point sets (the solution is translation invariant): keeps the moment
+    # arithmetic well conditioned for assets far from the origin.
+    cp, cq = p.mean(axis=0), q.mean(axis=0)
+    p, q = p - cp, q - cq
+    table = _moment_table(p, q, mode)
     out = np.empty_like(x)
     maps = np.empty((len(x), 3, 3)) if return_transforms else None
     starts = range(0, len(x), chunk_size)
 
     def run(lo):
         hi = min(lo + chunk_size, len(x))
-        moved, lin = _solve_block(x[lo:hi], w[lo:hi], p, q, tables, mode, rotation)
-        out[lo:hi] = moved
+        moved, lin = _solve_block(x[lo:hi] - cp, w[lo:hi], p, q, table, mode, rotation)
+        out[lo:hi] = moved + cq
         if maps is not None:
             maps[lo:hi] = _soa_to_matrices(lin)
 
@@ -367,8 +393,10 @@ def _solve(points, weights, sources, targets, mode, return_transforms, chunk_siz
         for lo in starts:
             run(lo)
     else:
-        # numpy releases the GIL inside its loops: blocks run in parallel on the cores.
-        with ThreadPoolExecutor(max_workers=threads) as pool:
+        # numpy releases the GIL inside its loops, so blocks run in parallel on the cores;
+        # BLAS is held to one thread meanwhile (its own threads would oversubscribe them).
+        with threadpool_limits(limits=1, user_api="blas"), \
+                ThreadPoolExecutor(max_workers=threads) as pool:
             for future in [pool.submit(run, lo) for lo in starts]:
                 future.result()
     return (out, maps) if return_transforms else out

@@ -9,6 +9,7 @@ map of the first vertex that uses them) are rewritten. (trimesh re-serialises an
 splits vertices at UV seams, which is why it is not used to write OBJ here.)
 """
 
+import gc
 from dataclasses import dataclass
 
 import numpy as np
@@ -51,9 +52,11 @@ class ObjDocument:
     def render(self, positions, normals=None):
         """The file's text with ``positions`` (n, 3) and optionally ``normals`` (m, 3)."""
         lines = list(self.lines)
-        for i, (x, y, z) in enumerate(np.asarray(positions, dtype=np.float64).tolist()):
-            li = self.v_line[i]
-            lines[li] = f"v {x:.9g} {y:.9g} {z:.9g}{self.v_tail[i]}{_ending(lines[li])}"
+        src = self.lines
+        for li, (x, y, z), tail in zip(self.v_line.tolist(),
+                                       np.asarray(positions, dtype=np.float64).tolist(),
+                                       self.v_tail, strict=True):
+            lines[li] = f"v {x:.9g} {y:.9g} {z:.9g}{tail}{_ending(src[li])}"
         if normals is not None:
             for j, (x, y, z) in enumerate(np.asarray(normals, dtype=np.float64).tolist()):
                 li = self.vn_line[j]
@@ -99,8 +102,79 @@ def _resolve(index_token, count, path, lineno, what):
     return idx
 
 
-def parse_obj(path):
-    """Read an OBJ file into an :class:`ObjDocument` (AssetError on malformed input)."""
+def _corner_table(corner_tokens):
+    """(c, 3) int array of raw v/vt/vn indices (0 = absent), or None when the corners
+    mix formats (the slow path then parses them one by one)."""
+    if not corner_tokens:
+        return np.zeros((0, 3), dtype=np.int64)
+    joined = " ".join(corner_tokens).replace("//", "/0/")
+    slashes = joined.count("/")
+    n = len(corner_tokens)
+    if slashes not in (0, n, 2 * n) or (slashes and any(t.count("/") != slashes // n
+                                                         for t in corner_tokens[:: max(1, n // 64)])):
+        return None
+    try:
+        raw = np.array(joined.replace("/", " ").split(), dtype=np.int64)
+    except (ValueError, OverflowError):
+        return None
+    per = slashes // n + 1
+    if raw.size != n * per:
+        return None
+    table = np.zeros((n, 3), dtype=np.int64)
+    table[:, :per] = raw.reshape(n, per)
+    return table
+
+
+def _slow_corners(path, corner_tokens, elements):
+    """Corner-by-corner parsing with exact messages (mixed formats, malformed input)."""
+    table = np.zeros((len(corner_tokens), 3), dtype=np.int64)
+    i = 0
+    for size, lineno, nv, nvt, nvn, _ in elements.tolist():
+        for corner in corner_tokens[i:i + size]:
+            fields = corner.split("/")
+            table[i, 0] = _resolve(fields[0], nv, path, lineno + 1, "vertex") + 1
+            if len(fields) > 1 and fields[1]:
+                table[i, 1] = _resolve(fields[1], nvt, path, lineno + 1, "texture coordinate") + 1
+            if len(fields) > 2 and fields[2]:
+                table[i, 2] = _resolve(fields[2], nvn, path, lineno + 1, "normal") + 1
+            i += 1
+    return table
+
+
+def _resolve_corners(path, corner_tokens, elements):
+    """Vectorised index resolution and validation of every f/l/p corner.
+
+    Returns (sizes (e,), vertex index (c,), normal index (c,) or -1, is_face (e,)).
+    """
+    if not len(elements):
+        empty = np.zeros(0, dtype=np.int64)
+        return empty, empty, empty, np.zeros(0, dtype=bool)
+    meta = np.asarray(elements, dtype=np.int64)
+    sizes, line_of, is_face = meta[:, 0], meta[:, 1], meta[:, 5].astype(bool)
+    table = _corner_table(corner_tokens)
+    if table is None:
+        table = _slow_corners(path, corner_tokens, elements)
+    resolved = np.full(table.shape, -1, dtype=np.int64)
+    names = ("vertex", "texture coordinate", "normal")
+    for col in range(3):
+        raw = table[:, col]
+        count = np.repeat(meta[:, 2 + col], sizes)
+        present = raw != 0 if col else np.ones(len(raw), dtype=bool)
+        idx = np.where(raw > 0, raw - 1, raw + count)
+        bad = present & ((idx < 0) | (idx >= count) | (raw == 0))
+        if bad.any():
+            c = int(np.argmax(bad))
+            lineno = int(np.repeat(line_of, sizes)[c]) + 1
+            if raw[c] == 0:
+                raise AssetError(f"{path}:{lineno}: {names[col]} index 0 is not valid in OBJ "
+                                 "(indices start at 1)")
+            raise AssetError(f"{path}:{lineno}: face refers to {names[col]} {int(raw[c])} but "
+                             f"only {int(count[c])} are defined before it")
+        resolved[:, col] = np.where(present, idx, -1)
+    return sizes, resolved[:, 0], resolved[:, 2], is_face
+
+
+def _read_text(path):
     try:
         with open(path, "rb") as fh:
             raw = fh.read()
@@ -113,71 +187,87 @@ def parse_obj(path):
     if b"\x00" in raw[:65536]:
         raise AssetError(f"{path}: not a text OBJ file (binary data)")
     try:
-        text = raw.decode("utf-8")
+        return raw.decode("utf-8")
     except UnicodeDecodeError:
-        text = raw.decode("latin-1")
-    lines = text.splitlines(keepends=True)
-    positions, v_line, v_tail = [], [], []
-    normals, vn_line = [], []
-    vn_vertex_map = {}
-    n_vt = 0
-    faces = 0
-    face_sizes, face_vertices = [], []
-    for lineno, line in enumerate(lines):
-        head = line[:3]
-        if head.startswith("v "):
-            parts = line.split()
-            if len(parts) < 4:
-                raise AssetError(f"{path}:{lineno + 1}: vertex needs x y z: {line.strip()[:60]!r}")
-            try:
-                xyz = [float(parts[1]), float(parts[2]), float(parts[3])]
-            except ValueError:
-                raise AssetError(f"{path}:{lineno + 1}: malformed vertex "
-                                 f"{line.strip()[:60]!r}") from None
-            positions.append(xyz)
-            v_line.append(lineno)
-            v_tail.append("".join(" " + t for t in parts[4:]))
-        elif head.startswith("vn "):
-            parts = line.split()
-            try:
-                normals.append([float(parts[1]), float(parts[2]), float(parts[3])])
-            except (ValueError, IndexError):
-                raise AssetError(f"{path}:{lineno + 1}: malformed normal "
-                                 f"{line.strip()[:60]!r}") from None
-            vn_line.append(lineno)
-        elif head.startswith("vt "):
-            n_vt += 1
-        elif head.startswith(("f ", "l ", "p ")):
-            faces += 1
-            nv = len(positions)
-            corners = line.split()[1:]
-            is_face = head[0] == "f"
-            if is_face:
-                face_sizes.append(len(corners))
-            for corner in corners:
-                fields = corner.split("/")
-                vi = _resolve(fields[0], nv, path, lineno + 1, "vertex")
-                if is_face:
-                    face_vertices.append(vi)
-                if len(fields) > 1 and fields[1]:
-                    _resolve(fields[1], n_vt, path, lineno + 1, "texture coordinate")
-                if len(fields) > 2 and fields[2]:
-                    ni = _resolve(fields[2], len(normals), path, lineno + 1, "normal")
-                    vn_vertex_map.setdefault(ni, vi)
-    if not positions:
+        return raw.decode("latin-1")
+
+
+def _vectors(path, lines, index, what, keep_tail):
+    """Parse ``what`` lines (x y z [tail]) at ``index``: (n, 3) floats and tails."""
+    selected = [lines[i] for i in index]
+    tokens = " ".join(selected).split()
+    n = len(selected)
+    if len(tokens) == 4 * n:  # the common case: exactly three numbers on every line
+        try:
+            values = np.array([tokens[1::4], tokens[2::4], tokens[3::4]], dtype=np.float64).T
+            return values, [""] * n
+        except ValueError:
+            pass  # fall through to the line-by-line parse for an exact message
+    values, tails = np.empty((n, 3)), []
+    for row, (i, line) in enumerate(zip(index, selected, strict=True)):
+        parts = line.split()
+        try:
+            values[row] = float(parts[1]), float(parts[2]), float(parts[3])
+        except (ValueError, IndexError):
+            raise AssetError(f"{path}:{i + 1}: malformed {what} {line.strip()[:60]!r}") from None
+        tails.append("".join(" " + t for t in parts[4:]) if keep_tail else "")
+    return values, tails
+
+
+def parse_obj(path):
+    """Read an OBJ file into an :class:`ObjDocument` (AssetError on malformed input).
+
+    Lines are classified by their first characters in one pass; vertices, normals and
+    face corners are then parsed in bulk (numpy), so large files read in seconds.
+    """
+    # Millions of short-lived strings: the cyclic GC would rescan them over and over.
+    enabled = gc.isenabled()
+    gc.disable()
+    try:
+        return _parse_obj(path)
+    finally:
+        if enabled:
+            gc.enable()
+
+
+def _parse_obj(path):
+    text = _read_text(path)
+    body = text.split("\n")
+    lines = [ln + "\n" for ln in body[:-1]]
+    if body[-1]:
+        lines.append(body[-1])
+    heads = [ln[:3] for ln in lines]
+    v_idx = [i for i, h in enumerate(heads) if h[:2] in ("v ", "v\t")]
+    vn_idx = [i for i, h in enumerate(heads) if h in ("vn ", "vn\t")]
+    vt_idx = [i for i, h in enumerate(heads) if h in ("vt ", "vt\t")]
+    el_idx = [i for i, h in enumerate(heads) if h[:2] in ("f ", "l ", "p ", "f\t", "l\t", "p\t")]
+    if not v_idx:
         raise AssetError(f"{path}: no vertices (no 'v' lines)")
-    pos = np.array(positions, dtype=np.float64)
+    pos, v_tail = _vectors(path, lines, v_idx, "vertex", keep_tail=True)
+    normals, _ = _vectors(path, lines, vn_idx, "normal", keep_tail=False)
     bad = ~np.isfinite(pos).all(axis=1)
     if bad.any():
         first = int(np.argmax(bad))
-        raise AssetError(f"{path}:{v_line[first] + 1}: vertex {first + 1} is not finite "
+        raise AssetError(f"{path}:{v_idx[first] + 1}: vertex {first + 1} is not finite "
                          f"({int(bad.sum())} such vertices)")
+    # Elements: corner tokens, and how many v/vt/vn were defined before each line.
+    split = [lines[i].split() for i in el_idx]
+    corner_tokens = [t for parts in split for t in parts[1:]]
+    el = np.array(el_idx, dtype=np.int64)
+    counts = [np.searchsorted(np.array(idx, dtype=np.int64), el) for idx in (v_idx, vt_idx, vn_idx)]
+    elements = np.stack([np.array([len(parts) - 1 for parts in split], dtype=np.int64), el, *counts,
+                         np.array([lines[i][0] == "f" for i in el_idx], dtype=np.int64)], axis=1) \
+        if el_idx else np.zeros((0, 6), dtype=np.int64)
+    sizes, vi, ni, is_face = _resolve_corners(path, corner_tokens, elements)
     vn_vertex = np.full(len(normals), -1, dtype=np.int64)
-    for ni, vi in vn_vertex_map.items():
-        vn_vertex[ni] = vi
+    used = ni >= 0
+    if used.any():
+        first_use, where = np.unique(ni[used], return_index=True)
+        vn_vertex[first_use] = vi[used][where]
+    corner_face = np.repeat(is_face, sizes)
     return ObjDocument(path=str(path), lines=lines, positions=pos,
-                       v_line=np.array(v_line, dtype=np.int64), v_tail=v_tail,
-                       normals=np.array(normals, dtype=np.float64).reshape(-1, 3),
-                       vn_line=np.array(vn_line, dtype=np.int64), vn_vertex=vn_vertex,
-                       face_count=faces, face_sizes=np.array(face_sizes, dtype=np.int64),
-                       face_vertices=np.array(face_vertices, dtype=np.int64))
+                       v_line=np.array(v_idx, dtype=np.int64), v_tail=v_tail,
+                       normals=normals.reshape(-1, 3),
+                       vn_line=np.array(vn_idx, dtype=np.int64), vn_vertex=vn_vertex,
+                       face_count=len(el_idx), face_sizes=sizes[is_face],
+                       face_vertices=vi[corner_face])

@@ -22,7 +22,7 @@ from neuralmls.rig_format import MLS_MODES, points_fingerprint, read_rig
 from . import mls
 from .weight_cache import DEFAULT_CACHE, WeightCache
 
-DEFAULT_CHUNK = 4096
+DEFAULT_CHUNK = 2048  # measured: onnxruntime is fastest on blocks of 1-2k points here
 INPUTS = ("points", "temperature")
 
 

@@ -1,0 +1,363 @@
+"""``neuralmls bench``: speed measured as ratios within one process on this machine.
+
+1. weight evaluation (onnxruntime, chunked) against numpy's sgemm on the same layer
+   shapes, measured in the same run - the practical hardware limit here;
+2. rigid MLS throughput for k = 8, 16, 32, 64, and at k = 10 against a straightforward
+   numpy version (batched ``np.linalg.svd``) and the research code's dense torch MLS;
+3. end-to-end deformation of a large asset (the bundled teapot, midpoint-subdivided),
+   cold (weights computed) and warm (weights cached, new displacements), in memory and
+   through OBJ files;
+4. the same work through a reference-style implementation that lives only here: torch
+   MLP forward + dense MLS with broadcast (N, k, 3) tensors and ``torch.linalg.svd``;
+5. peak resident memory of a 1M-point deform, in a fresh process without torch;
+6. optionally (``--int8``) an onnxruntime dynamic int8 quantisation of the weight
+   network: speed ratio and error (weights, and deformation relative to the asset's
+   bounding-box diagonal).
+
+Timings are the best of ``--repeat`` runs. Nothing here is asserted: the numbers are
+printed (``--json`` for tools) and recorded in BENCHMARKS.md.
+"""
+
+import json
+import os
+import platform
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .errors import DependencyError
+
+
+def _best(fn, repeat):
+    best = float("inf")
+    result = None
+    for _ in range(max(1, repeat)):
+        t = time.perf_counter()
+        result = fn()
+        best = min(best, time.perf_counter() - t)
+    return best, result
+
+
+def _log(console, text):
+    if console is not None:
+        console.info(text)
+
+
+# --------------------------------------------------------------------------- baselines
+def numpy_mls_svd(x, w, p, q):
+    """Straightforward vectorised numpy rigid MLS with batched SVD (the baseline)."""
+    wn = w / w.sum(axis=1, keepdims=True)
+    ps, qs = wn @ p, wn @ q
+    pq = (p[:, :, None] * q[:, None, :]).reshape(len(p), 9)
+    s = (wn @ pq).reshape(-1, 3, 3) - ps[:, :, None] * qs[:, None, :]
+    u, _, vt = np.linalg.svd(s)
+    v = np.swapaxes(vt, 1, 2)
+    ut = np.swapaxes(u, 1, 2)
+    d = np.sign(np.linalg.det(v @ ut))
+    v[:, :, 2] *= d[:, None]
+    r = v @ ut
+    return np.einsum("nij,nj->ni", r, x - ps) + qs
+
+
+def torch_reference_mls(torch, x, w, p, q):
+    """The research code's dense MLS: (N, k, 3) broadcasts, torch.linalg.svd, R = V Uᵀ."""
+    x, w, p, q = (torch.as_tensor(a, dtype=torch.float32) for a in (x, w, p, q))
+    wsum = w.sum(dim=1, keepdim=True)
+    p_star = (w[:, :, None] * p[None]).sum(dim=1) / wsum
+    q_star = (w[:, :, None] * q[None]).sum(dim=1) / wsum
+    p_hat = p[None] - p_star[:, None]
+    q_hat = q[None] - q_star[:, None]
+    m = torch.einsum("nk,nki,nkj->nij", w, p_hat, q_hat)
+    u, _, vh = torch.linalg.svd(m)
+    r = vh.transpose(1, 2) @ u.transpose(1, 2)  # no det correction, as published
+    return (torch.einsum("nij,nj->ni", r, x - p_star) + q_star).numpy()
+
+
+def torch_reference_weights(torch, manifest, model_bytes, x, temperature, chunk=100_000):
+    """The same MLP in torch (weights read from the rig), forward in large batches."""
+    import onnx
+    from onnx import numpy_helper
+    graph = onnx.load_from_string(model_bytes).graph
+    t = {i.name: torch.as_tensor(numpy_helper.to_array(i)) for i in graph.initializer}
+    out = []
+    with torch.no_grad():
+        for lo in range(0, len(x), chunk):
+            h = (torch.as_tensor(x[lo:lo + chunk], dtype=torch.float32) - t["center"]) * t["inv_scale"]
+            h = torch.relu(h @ t["W0"].T + t["b0"])
+            h = torch.relu(h @ t["W1"].T + t["b1"])
+            logits = h @ t["W2"].T + t["b2"]
+            out.append(torch.softmax(logits / temperature, dim=1).numpy())
+    return np.vstack(out)
+
+
+# --------------------------------------------------------------------------- assets
+def large_teapot(subdivisions=5):
+    """The bundled teapot, midpoint-subdivided ``subdivisions`` times:
+    returns (vertices (n, 3), triangles (t, 3)); 5 gives ~1.27M vertices."""
+    import trimesh
+
+    from .cli import demo_paths
+    from .runtime.obj import parse_obj
+    doc = parse_obj(demo_paths()[0])
+    v, f = doc.positions, doc.triangles()
+    for _ in range(subdivisions):
+        v, f = trimesh.remesh.subdivide(v, f)
+    return np.asarray(v, dtype=np.float64), np.asarray(f)
+
+
+def _smooth_weights(points, controls, temperature=0.05):
+    d = np.linalg.norm(points[:, None, :] - controls[None], axis=2)
+    z = -d / temperature
+    z -= z.max(axis=1, keepdims=True)
+    w = np.exp(z)
+    return (w / w.sum(axis=1, keepdims=True)).astype(np.float32)
+
+
+# --------------------------------------------------------------------------- sections
+def bench_weights(rig, points, repeat, console):
+    """onnxruntime weights vs numpy sgemm on the same layer shapes."""
+    import onnxruntime as ort  # noqa: F401  (the rig already holds a session)
+    k = rig.k
+    flops_per_point = 2.0 * (3 * 1024 + 1024 * 1024 + 1024 * k)
+    rng = np.random.default_rng(0)
+    w0 = rng.standard_normal((1024, 3), dtype=np.float32)
+    w1 = rng.standard_normal((1024, 1024), dtype=np.float32) / 32
+    w2 = rng.standard_normal((k, 1024), dtype=np.float32) / 32
+    rows = 8192
+    x = points[:rows].astype(np.float32)
+
+    def numpy_chain():
+        h = np.maximum(x @ w0.T, 0)
+        h = np.maximum(h @ w1.T, 0)
+        return h @ w2.T
+
+    t_np, _ = _best(numpy_chain, repeat + 1)
+    sgemm = flops_per_point * rows / t_np
+    chunks = {}
+    sample = points[: min(len(points), 200_000)]
+    for chunk in (512, 1024, 2048, 4096, 8192):
+        rig.chunk_size = chunk
+        t, _ = _best(lambda: rig._run(sample, 1.0), repeat)
+        chunks[chunk] = flops_per_point * len(sample) / t
+    best_chunk = max(chunks, key=chunks.get)
+    rig.chunk_size = best_chunk
+    result = {
+        "points": len(sample), "k": k, "flops_per_point": flops_per_point,
+        "numpy_sgemm_gflops": sgemm / 1e9,
+        "onnxruntime_gflops_by_chunk": {str(c): g / 1e9 for c, g in chunks.items()},
+        "best_chunk": best_chunk,
+        "onnxruntime_points_per_s": chunks[best_chunk] / flops_per_point,
+        "ratio_to_sgemm": chunks[best_chunk] / sgemm,
+    }
+    _log(console, f"1. weights: onnxruntime {chunks[best_chunk] / 1e9:.0f} GFLOP/s "
+                  f"({result['onnxruntime_points_per_s']:,.0f} points/s, chunk {best_chunk}) vs "
+                  f"numpy sgemm {sgemm / 1e9:.0f} GFLOP/s -> {result['ratio_to_sgemm']:.2f}x")
+    return result
+
+
+def bench_mls(torch, repeat, console, n=200_000):
+    from .runtime import mls
+    rng = np.random.default_rng(1)
+    x = rng.uniform(-1, 1, size=(n, 3))
+    out = {"points": n, "points_per_s_by_k": {}}
+    for k in (8, 16, 32, 64):
+        p = rng.uniform(-1, 1, size=(k, 3))
+        q = p + rng.normal(scale=0.1, size=p.shape)
+        w = _smooth_weights(x, p)
+        t, _ = _best(lambda p=p, q=q, w=w: mls.rigid(x, w, p, q), repeat)
+        out["points_per_s_by_k"][str(k)] = n / t
+    k = 10
+    p = rng.uniform(-1, 1, size=(k, 3))
+    q = p + rng.normal(scale=0.1, size=p.shape)
+    w = _smooth_weights(x, p)
+    t_ours, ours = _best(lambda: mls.rigid(x, w, p, q), repeat)
+    t_np, ref = _best(lambda: numpy_mls_svd(x, w.astype(np.float64), p, q), repeat)
+    out.update({"k10_points_per_s": n / t_ours, "numpy_svd_points_per_s": n / t_np,
+                "ratio_to_numpy_svd": t_np / t_ours,
+                "max_abs_difference_to_numpy_svd": float(np.abs(ours - ref).max())})
+    line = (f"2. rigid MLS: k=8/16/32/64: " + ", ".join(
+        f"{v / 1e6:.2f}M" for v in out["points_per_s_by_k"].values()) + " points/s; "
+        f"k=10: {n / t_ours / 1e6:.2f}M/s = {t_np / t_ours:.1f}x numpy+svd")
+    if torch is not None:
+        t_torch, tref = _best(lambda: torch_reference_mls(torch, x, w, p, q), repeat)
+        out.update({"torch_reference_points_per_s": n / t_torch,
+                    "ratio_to_torch_reference": t_torch / t_ours})
+        line += f", {t_torch / t_ours:.1f}x torch reference"
+    _log(console, line)
+    return out
+
+
+def bench_end_to_end(rig, torch, points, faces, tmp, repeat, console, manifest, model_bytes):
+    from .runtime import WeightCache, deform_file
+    from .runtime.obj import parse_obj
+    rng = np.random.default_rng(2)
+    n = len(points)
+    t = rig.default_temperature
+    offsets = [rng.normal(scale=0.02, size=(rig.k, 3)) for _ in range(4)]
+    rig.cache = WeightCache(max_bytes=4 << 30)
+
+    def cold():
+        rig.cache.clear()
+        return rig.deform(points, rig.control_points + offsets[0], temperature=t)
+
+    t_cold, out_cold = _best(cold, 1)
+    i = iter(range(1, 1000))
+    t_warm, _ = _best(lambda: rig.deform(points, rig.control_points + offsets[next(i) % 4],
+                                         temperature=t), repeat + 1)
+    result = {"points": n, "cold_s": t_cold, "warm_s": t_warm, "warm_speedup": t_cold / t_warm}
+    line = (f"3. end-to-end ({n:,} points, in memory): cold {t_cold:.2f} s, warm {t_warm:.3f} s "
+            f"-> warm {t_cold / t_warm:.0f}x faster")
+    # through files: OBJ in, OBJ out (the mesh's own faces)
+    obj = Path(tmp) / "large.obj"
+    _write_obj(obj, points, faces)
+    rig.cache.clear()
+    t0 = time.perf_counter()
+    deform_file(rig, obj, rig.control_points + offsets[0], Path(tmp) / "cold.obj")
+    t_file_cold = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    deform_file(rig, obj, rig.control_points + offsets[1], Path(tmp) / "warm.obj")
+    t_file_warm = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    parse_obj(obj)
+    t_parse = time.perf_counter() - t0
+    result.update({"file_cold_s": t_file_cold, "file_warm_s": t_file_warm, "obj_parse_s": t_parse})
+    line += (f"; OBJ files: cold {t_file_cold:.2f} s, warm {t_file_warm:.2f} s "
+             f"(of which parsing {t_parse:.2f} s)")
+    _log(console, line)
+    if torch is not None:
+        def reference():
+            w = torch_reference_weights(torch, manifest, model_bytes, points, t)
+            return torch_reference_mls(torch, points, w, rig.control_points,
+                                       rig.control_points + offsets[0])
+        t_ref, out_ref = _best(reference, 1)
+        result.update({"reference_s": t_ref, "cold_speedup_vs_reference": t_ref / t_cold,
+                       "warm_speedup_vs_reference": t_ref / t_warm,
+                       "max_abs_difference_to_reference": float(np.abs(out_ref - out_cold).max())})
+        _log(console, f"4. reference (torch MLP + dense torch MLS): {t_ref:.2f} s -> ours cold "
+                      f"{t_ref / t_cold:.1f}x, warm {t_ref / t_warm:.0f}x faster")
+    return result
+
+
+def _write_obj(path, points, faces):
+    with open(path, "w") as fh:
+        np.savetxt(fh, points, fmt="v %.7g %.7g %.7g")
+        if faces is not None:
+            np.savetxt(fh, np.asarray(faces) + 1, fmt="f %d %d %d")
+
+
+def bench_memory(rig_path, n, console):
+    """Peak RSS of a fresh process that deforms n points (runtime only, no torch)."""
+    code = f"""
+import resource, sys, numpy as np
+from neuralmls.runtime import Rig
+rig = Rig.load({str(rig_path)!r})
+rng = np.random.default_rng(0)
+lo, hi = rig.control_points.min(0), rig.control_points.max(0)
+pts = rng.uniform(lo, hi, size=({n}, 3))
+out = rig.deform(pts, rig.control_points + 0.01)
+assert out.shape == ({n}, 3) and "torch" not in sys.modules
+print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
+"""
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=False)
+    if proc.returncode != 0:
+        return {"error": proc.stderr.strip().splitlines()[-1] if proc.stderr else "failed"}
+    peak_mb = int(proc.stdout.strip().splitlines()[-1]) / 1024
+    _log(console, f"5. memory: deforming {n:,} points peaks at {peak_mb:.0f} MB resident")
+    return {"points": n, "peak_rss_mb": peak_mb}
+
+
+def bench_int8(rig, manifest, model_bytes, points, repeat, console):
+    try:
+        from onnxruntime.quantization import QuantType, quantize_dynamic
+    except ImportError:
+        return {"skipped": "onnxruntime.quantization needs onnx"}
+    from .runtime import Rig
+    with tempfile.TemporaryDirectory() as tmp:
+        src, dst = Path(tmp) / "fp32.onnx", Path(tmp) / "int8.onnx"
+        src.write_bytes(model_bytes)
+        quantize_dynamic(str(src), str(dst), weight_type=QuantType.QInt8)
+        q_bytes = dst.read_bytes()
+    q_rig = Rig(manifest, q_bytes, cache=None, chunk_size=rig.chunk_size)
+    sample = points[: min(len(points), 100_000)]
+    t_fp, w_fp = _best(lambda: rig._run(sample, rig.default_temperature), repeat)
+    t_q, w_q = _best(lambda: q_rig._run(sample, rig.default_temperature), repeat)
+    from .runtime import mls
+    q = rig.control_points + np.random.default_rng(3).normal(scale=0.02, size=(rig.k, 3))
+    from .runtime.rig import softmax
+    w_fp = softmax(w_fp, rig.default_temperature) if rig._output == "logits" else w_fp
+    w_q = softmax(w_q, rig.default_temperature) if q_rig._output == "logits" else w_q
+    d_fp = mls.rigid(sample, w_fp, rig.control_points, q)
+    d_q = mls.rigid(sample, w_q, rig.control_points, q)
+    diag = float(np.linalg.norm(np.ptp(sample, axis=0)))
+    result = {"speedup": t_fp / t_q, "max_abs_weight_difference": float(np.abs(w_fp - w_q).max()),
+              "max_deformation_difference_over_bbox_diagonal":
+                  float(np.linalg.norm(d_fp - d_q, axis=1).max() / diag)}
+    _log(console, f"6. int8 dynamic quantisation: {result['speedup']:.2f}x faster weights, max "
+                  f"|Δw| {result['max_abs_weight_difference']:.3f}, max deformation difference "
+                  f"{100 * result['max_deformation_difference_over_bbox_diagonal']:.3f}% of the "
+                  "bounding-box diagonal")
+    return result
+
+
+def run_bench(rig_path=None, subdivisions=5, repeat=2, memory_points=1_000_000, int8=False,
+              console=None):
+    """Run every section; returns a JSON-ready dict."""
+    try:
+        import torch
+        torch.set_num_threads(len(os.sched_getaffinity(0)))
+    except ImportError:
+        torch = None
+    from .rig_format import read_rig
+    from .runtime import Rig
+    with tempfile.TemporaryDirectory() as tmp:
+        if rig_path is None:
+            if torch is None:
+                raise DependencyError("bench trains the teapot rig first: it needs the 'train' "
+                                      "extra, or pass --rig")
+            from .cli import demo_paths, train_rig
+            rig_path = Path(tmp) / "teapot.rig"
+            asset, cps = demo_paths()
+            train_rig(asset, cps, rig_path)
+        manifest, model_bytes = read_rig(rig_path)
+        rig = Rig(manifest, model_bytes, path=rig_path)
+        points, faces = large_teapot(subdivisions)
+        _log(console, f"NeuralMLS bench on {platform.processor() or platform.machine()}, "
+                      f"{len(os.sched_getaffinity(0))} cores; large asset: teapot subdivided "
+                      f"{subdivisions}x = {len(points):,} points, k = {rig.k}")
+        report = {
+            "machine": {"cpu": _cpu_name(), "cores": len(os.sched_getaffinity(0)),
+                        "python": platform.python_version(), "numpy": np.__version__,
+                        "onnxruntime": __import__("onnxruntime").__version__,
+                        "torch": getattr(torch, "__version__", None)},
+            "weights": bench_weights(rig, points, repeat, console),
+            "mls": bench_mls(torch, repeat, console),
+            "end_to_end": bench_end_to_end(rig, torch, points, faces, tmp, repeat, console,
+                                           manifest, model_bytes),
+            "memory": bench_memory(rig_path, memory_points, console) if memory_points else None,
+        }
+        if int8:
+            report["int8"] = bench_int8(rig, manifest, model_bytes, points, repeat, console)
+    return report
+
+
+def _cpu_name():
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def cmd_bench(args, console):
+    report = run_bench(rig_path=args.rig, subdivisions=args.subdivisions, repeat=args.repeat,
+                       memory_points=args.memory_points, int8=args.int8,
+                       console=None if console.quiet else console)
+    if args.json:
+        print(json.dumps(report, indent=2))
+    return 0
