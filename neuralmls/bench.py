@@ -82,7 +82,7 @@ def torch_reference_weights(torch, manifest, model_bytes, x, temperature, chunk=
     import onnx
     from onnx import numpy_helper
     graph = onnx.load_from_string(model_bytes).graph
-    t = {i.name: torch.as_tensor(numpy_helper.to_array(i)) for i in graph.initializer}
+    t = {i.name: torch.as_tensor(numpy_helper.to_array(i).copy()) for i in graph.initializer}
     out = []
     with torch.no_grad():
         for lo in range(0, len(x), chunk):
@@ -179,7 +179,7 @@ def bench_mls(torch, repeat, console, n=200_000):
     out.update({"k10_points_per_s": n / t_ours, "numpy_svd_points_per_s": n / t_np,
                 "ratio_to_numpy_svd": t_np / t_ours,
                 "max_abs_difference_to_numpy_svd": float(np.abs(ours - ref).max())})
-    line = (f"2. rigid MLS: k=8/16/32/64: " + ", ".join(
+    line = ("2. rigid MLS: k=8/16/32/64: " + ", ".join(
         f"{v / 1e6:.2f}M" for v in out["points_per_s_by_k"].values()) + " points/s; "
         f"k=10: {n / t_ours / 1e6:.2f}M/s = {t_np / t_ours:.1f}x numpy+svd")
     if torch is not None:
@@ -251,8 +251,9 @@ def _write_obj(path, points, faces):
 
 def bench_memory(rig_path, n, console):
     """Peak RSS of a fresh process that deforms n points (runtime only, no torch)."""
+    # VmHWM, not getrusage: ru_maxrss survives exec and would report the parent's peak.
     code = f"""
-import resource, sys, numpy as np
+import sys, numpy as np
 from neuralmls.runtime import Rig
 rig = Rig.load({str(rig_path)!r})
 rng = np.random.default_rng(0)
@@ -260,7 +261,7 @@ lo, hi = rig.control_points.min(0), rig.control_points.max(0)
 pts = rng.uniform(lo, hi, size=({n}, 3))
 out = rig.deform(pts, rig.control_points + 0.01)
 assert out.shape == ({n}, 3) and "torch" not in sys.modules
-print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
+print([ln.split()[1] for ln in open("/proc/self/status") if ln.startswith("VmHWM:")][0])
 """
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=False)
     if proc.returncode != 0:
@@ -270,36 +271,28 @@ print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
     return {"points": n, "peak_rss_mb": peak_mb}
 
 
-def bench_int8(rig, manifest, model_bytes, points, repeat, console):
+def bench_int8(rig_path, points, reference_s, tmp, console):
+    """Quantise the rig (recording its error, see exporters.quantize) and time a cold
+    end-to-end deform with it."""
     try:
-        from onnxruntime.quantization import QuantType, quantize_dynamic
+        from .exporters.quantize import quantize_rig
     except ImportError:
-        return {"skipped": "onnxruntime.quantization needs onnx"}
-    from .runtime import Rig
-    with tempfile.TemporaryDirectory() as tmp:
-        src, dst = Path(tmp) / "fp32.onnx", Path(tmp) / "int8.onnx"
-        src.write_bytes(model_bytes)
-        quantize_dynamic(str(src), str(dst), weight_type=QuantType.QInt8)
-        q_bytes = dst.read_bytes()
-    q_rig = Rig(manifest, q_bytes, cache=None, chunk_size=rig.chunk_size)
-    sample = points[: min(len(points), 100_000)]
-    t_fp, w_fp = _best(lambda: rig._run(sample, rig.default_temperature), repeat)
-    t_q, w_q = _best(lambda: q_rig._run(sample, rig.default_temperature), repeat)
-    from .runtime import mls
-    q = rig.control_points + np.random.default_rng(3).normal(scale=0.02, size=(rig.k, 3))
-    from .runtime.rig import softmax
-    w_fp = softmax(w_fp, rig.default_temperature) if rig._output == "logits" else w_fp
-    w_q = softmax(w_q, rig.default_temperature) if q_rig._output == "logits" else w_q
-    d_fp = mls.rigid(sample, w_fp, rig.control_points, q)
-    d_q = mls.rigid(sample, w_q, rig.control_points, q)
-    diag = float(np.linalg.norm(np.ptp(sample, axis=0)))
-    result = {"speedup": t_fp / t_q, "max_abs_weight_difference": float(np.abs(w_fp - w_q).max()),
-              "max_deformation_difference_over_bbox_diagonal":
-                  float(np.linalg.norm(d_fp - d_q, axis=1).max() / diag)}
-    _log(console, f"6. int8 dynamic quantisation: {result['speedup']:.2f}x faster weights, max "
-                  f"|Δw| {result['max_abs_weight_difference']:.3f}, max deformation difference "
-                  f"{100 * result['max_deformation_difference_over_bbox_diagonal']:.3f}% of the "
-                  "bounding-box diagonal")
+        return {"skipped": "quantisation needs onnx (the 'train' extra)"}
+    from .runtime import Rig, WeightCache
+    q_path = Path(tmp) / "int8.rig"
+    figures = quantize_rig(rig_path, q_path)
+    q_rig = Rig.load(q_path, cache=WeightCache(max_bytes=4 << 30))
+    offsets = np.random.default_rng(4).normal(scale=0.02, size=(q_rig.k, 3))
+    t_cold, _ = _best(lambda: q_rig.deform(points, q_rig.control_points + offsets), 1)
+    result = dict(figures, cold_s=t_cold)
+    line = (f"6. int8 rig: weights {figures['speedup']:.2f}x faster, max |Δw| "
+            f"{figures['max_abs_weight_difference']:.3f}, max deformation difference "
+            f"{100 * figures['max_deformation_difference_over_bbox_diagonal']:.3f}% of the "
+            f"bounding-box diagonal; end-to-end cold {t_cold:.2f} s")
+    if reference_s:
+        result["cold_speedup_vs_reference"] = reference_s / t_cold
+        line += f" = {reference_s / t_cold:.1f}x the reference"
+    _log(console, line)
     return result
 
 
@@ -340,7 +333,8 @@ def run_bench(rig_path=None, subdivisions=5, repeat=2, memory_points=1_000_000, 
             "memory": bench_memory(rig_path, memory_points, console) if memory_points else None,
         }
         if int8:
-            report["int8"] = bench_int8(rig, manifest, model_bytes, points, repeat, console)
+            report["int8"] = bench_int8(rig_path, points, report["end_to_end"].get("reference_s"),
+                                        tmp, console)
     return report
 
 
@@ -358,6 +352,9 @@ def cmd_bench(args, console):
     report = run_bench(rig_path=args.rig, subdivisions=args.subdivisions, repeat=args.repeat,
                        memory_points=args.memory_points, int8=args.int8,
                        console=None if console.quiet else console)
+    if args.output:
+        from .atomic_io import atomic_write_text
+        atomic_write_text(args.output, json.dumps(report, indent=2))
     if args.json:
         print(json.dumps(report, indent=2))
     return 0

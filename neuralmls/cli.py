@@ -128,12 +128,18 @@ def _targets_from_spec(rig, spec):
     return deformation, targets
 
 
+def _load_rig(args):
+    from neuralmls.runtime import DEFAULT_CACHE, Rig, WeightCache
+    cache_dir = getattr(args, "cache_dir", None)
+    cache = WeightCache(directory=cache_dir) if cache_dir else DEFAULT_CACHE
+    return Rig.load(args.rig, cache=cache)
+
+
 def cmd_deform(args, console):
-    from neuralmls.runtime import Rig
     from neuralmls.runtime.assets import asset_kind
     from neuralmls.runtime.deform import deform_file
 
-    rig = Rig.load(args.rig)
+    rig = _load_rig(args)
     kind = asset_kind(args.asset)
     if kind == "usd":
         from neuralmls.runtime.usd import deform_usd_cli
@@ -219,6 +225,24 @@ def _demo_preview(rig, asset, cpf, out, console):
     render_comparison(rig, asset, deformation.resolve(rig.names, rig.control_points), target)
     console.info(f"  preview of '{deformation.name}' -> {target}")
     return str(target)
+
+
+# --------------------------------------------------------------------------- quantize
+def cmd_quantize(args, console):
+    from .atomic_io import check_not_input
+    try:
+        import onnx  # noqa: F401
+    except ImportError:
+        raise DependencyError("quantize needs onnx (the 'train' extra)") from None
+    from neuralmls.exporters.quantize import quantize_rig
+    check_not_input(args.output, [args.rig])
+    figures = quantize_rig(args.rig, args.output)
+    console.result({"rig": args.output, **figures},
+                   f"wrote {args.output}: int8 weights {figures['speedup']:.2f}x faster; max "
+                   f"|Δweight| {figures['max_abs_weight_difference']:.3g}, max deformation "
+                   f"difference {100 * figures['max_deformation_difference_over_bbox_diagonal']:.3g}"
+                   "% of the bounding-box diagonal")
+    return 0
 
 
 # --------------------------------------------------------------------------- preview
@@ -323,6 +347,9 @@ def build_parser():
     p.add_argument("--mode", choices=("rigid", "similarity", "affine"), default=None,
                    help="MLS mode (default: the rig's, normally rigid)")
     p.add_argument("--force", action="store_true", help="allow the output to replace the input")
+    p.add_argument("--cache-dir", default=None, metavar="DIR",
+                   help="keep the network's logits for this asset in DIR (checksummed); later "
+                        "deformations of the same asset with the same rig skip the network")
     _usd_filters(p)
     p.add_argument("--instancing", choices=("transform", "deinstance"), default="transform",
                    help="USD only: move native instances rigidly at their root (default) or "
@@ -360,6 +387,16 @@ def build_parser():
     common(p)
     p.set_defaults(func=cmd_preview)
 
+    p = sub.add_parser("quantize", help="make an int8 variant of a rig, with its measured error",
+                       description="Dynamic int8 quantisation of the weight network "
+                                   "(onnxruntime). Measures and records the speed ratio and the "
+                                   "error (max |Δweight|, max deformation difference relative "
+                                   "to the bounding-box diagonal); 'inspect' shows them.")
+    p.add_argument("rig")
+    p.add_argument("--output", "-o", required=True, help="rig file to write")
+    common(p)
+    p.set_defaults(func=cmd_quantize)
+
     p = sub.add_parser("bench", help="measure speed against the hardware limit and a reference",
                        description="Benchmark in one process: weights vs numpy sgemm, MLS vs "
                                    "numpy+SVD and the research code's torch MLS, end-to-end cold "
@@ -373,6 +410,8 @@ def build_parser():
                    help="points in the peak-memory run (0 = skip; default 1,000,000)")
     p.add_argument("--int8", action="store_true",
                    help="also measure an int8 dynamically quantised weight network")
+    p.add_argument("--output", "-o", default=None, metavar="JSON",
+                   help="also write the full report to this JSON file")
     common(p)
     p.set_defaults(func=lambda a, c: __import__("neuralmls.bench", fromlist=["cmd_bench"]).cmd_bench(a, c))
 

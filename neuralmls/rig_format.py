@@ -166,6 +166,12 @@ def manifest_summary(manifest):
     lines.append(f"  model          {model.get('architecture', '?')}, encoding {enc_text}, "
                  f"opset {model.get('opset', '?')}, {model.get('bytes', 0) / 1e6:.1f} MB, "
                  f"sha256 {model['sha256'][:16]}...")
+    quant = model.get("quantization")
+    if quant:
+        lines.append(f"  quantised      {quant['type']}: {quant['speedup']:.2f}x faster weights, "
+                     f"max |Δweight| {quant['max_abs_weight_difference']:.3g}, max deformation "
+                     f"difference {100 * quant['max_deformation_difference_over_bbox_diagonal']:.3g}% "
+                     "of the bounding-box diagonal")
     tr = manifest.get("training")
     if tr:
         lines.append(f"  training       {tr.get('steps')} steps (max {tr.get('max_steps')}), "

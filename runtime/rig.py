@@ -24,6 +24,7 @@ from .weight_cache import DEFAULT_CACHE, WeightCache
 
 DEFAULT_CHUNK = 2048  # measured: onnxruntime is fastest on blocks of 1-2k points here
 INPUTS = ("points", "temperature")
+CACHE_MIN_POINTS = 256  # tiny queries (the control points themselves) are not worth a cache entry
 
 
 def softmax(logits, temperature):
@@ -145,7 +146,7 @@ class Rig:
         if self._output != "logits":
             raise RigError(f"{self.path or '<rig>'}: model has no 'logits' output")
         key = None
-        if self.cache is not None:
+        if self.cache is not None and len(pts) >= CACHE_MIN_POINTS:
             key = WeightCache.key(self.model_sha256, pts)
             hit = self.cache.get(key, self.k)
             if hit is not None:

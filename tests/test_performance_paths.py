@@ -1,0 +1,148 @@
+"""Fast paths equal the straightforward ones; the weight cache is correct and invalidates."""
+
+import json
+
+import numpy as np
+import pytest
+
+from neuralmls.bench import numpy_mls_svd
+from neuralmls.runtime import Rig, WeightCache, mls
+from neuralmls.runtime.rig import softmax
+
+
+@pytest.fixture
+def counted(teapot_rig):
+    """A rig with its own cache whose network runs are counted."""
+    rig = Rig.load(teapot_rig, cache=WeightCache())
+    calls = []
+    run = rig._run
+
+    def counting(points, temperature):
+        calls.append(len(points))
+        return run(points, temperature)
+
+    rig._run = counting
+    return rig, calls
+
+
+def _points(rig, n, seed=0):
+    lo, hi = rig.control_points.min(0), rig.control_points.max(0)
+    return np.random.default_rng(seed).uniform(lo, hi, size=(n, 3))
+
+
+def test_weights_cached_across_temperatures_and_targets(counted):
+    rig, calls = counted
+    x = _points(rig, 3000)
+    w1 = rig.weights(x, temperature=1.0)
+    w2 = rig.weights(x, temperature=0.3)
+    rig.deform(x, rig.control_points + 0.01)
+    rig.deform(x, rig.control_points - 0.02, temperature=2.0)
+    assert calls == [3000]  # one network pass for all of it
+    assert rig.cache.hits >= 3 and rig.cache.misses == 1
+    np.testing.assert_allclose(w2, softmax(rig.logits(x), 0.3), atol=1e-7)
+    assert not np.allclose(w1, w2)
+
+
+def test_cached_weights_equal_graph_weights(teapot_rig):
+    """The runtime's softmax over cached logits equals the ONNX graph's own weights output."""
+    import onnxruntime as ort
+    from neuralmls.rig_format import read_rig
+    rig = Rig.load(teapot_rig, cache=WeightCache())
+    _, model = read_rig(teapot_rig)
+    sess = ort.InferenceSession(model, providers=["CPUExecutionProvider"])
+    x = _points(rig, 500).astype(np.float32)
+    for t in (0.2, 1.0, 7.0):
+        graph = sess.run(["weights"], {"points": x, "temperature": np.array(t, np.float32)})[0]
+        np.testing.assert_allclose(rig.weights(x, temperature=t), graph, atol=2e-6)
+
+
+def test_changed_points_or_rig_never_hit_a_stale_entry(counted, tmp_path, teapot_paths):
+    pytest.importorskip("torch")
+    rig, calls = counted
+    x = _points(rig, 1000)
+    rig.weights(x)
+    y = x.copy()
+    y[17, 1] += 1e-6  # one point moved a little
+    rig.weights(y)
+    assert calls == [1000, 1000]
+    from neuralmls.cli import train_rig
+    from neuralmls.training import TrainConfig
+    other = tmp_path / "other.rig"
+    train_rig(teapot_paths[0], teapot_paths[1], other, TrainConfig(seed=7))
+    rig2 = Rig.load(other, cache=rig.cache)  # same cache object, different model hash
+    assert rig2.model_sha256 != rig.model_sha256
+    w_other = rig2.weights(x)
+    assert not np.allclose(w_other, rig.weights(x))
+    assert len(rig.cache) == 3
+
+
+def test_disk_cache_survives_processes_and_rejects_tampering(teapot_rig, tmp_path):
+    x = _points(Rig.load(teapot_rig, cache=None), 2000)
+    first = Rig.load(teapot_rig, cache=WeightCache(directory=tmp_path / "c"))
+    w = first.weights(x)
+    files = sorted((tmp_path / "c").glob("*.npy"))
+    assert len(files) == 1 and json.loads(files[0].with_suffix(".json").read_text())["sha256"]
+    fresh = Rig.load(teapot_rig, cache=WeightCache(directory=tmp_path / "c"))
+    calls = []
+    fresh._run = lambda *a: calls.append(1)  # the network must not run
+    np.testing.assert_array_equal(fresh.weights(x), w)
+    assert not calls and fresh.cache.hits == 1
+    data = bytearray(files[0].read_bytes())
+    data[-8:] = b"\x00" * 8  # corrupt the stored logits
+    files[0].write_bytes(bytes(data))
+    again = Rig.load(teapot_rig, cache=WeightCache(directory=tmp_path / "c"))
+    np.testing.assert_array_equal(again.weights(x), w)  # recomputed, not the corrupt bytes
+    assert again.cache.misses == 1
+
+
+def test_chunked_equals_unchunked(teapot_rig):
+    x = _points(Rig.load(teapot_rig, cache=None), 5000)
+    small = Rig.load(teapot_rig, cache=None, chunk_size=7)
+    big = Rig.load(teapot_rig, cache=None, chunk_size=100_000)
+    np.testing.assert_allclose(small.weights(x), big.weights(x), atol=1e-6)
+    q = small.control_points + 0.02
+    np.testing.assert_allclose(small.deform(x, q), big.deform(x, q), atol=1e-6)
+
+
+def test_fast_mls_equals_straightforward_versions(teapot_rig):
+    rig = Rig.load(teapot_rig, cache=None)
+    x = _points(rig, 20000)
+    rng = np.random.default_rng(5)
+    q = rig.control_points + rng.normal(scale=0.03, size=rig.control_points.shape)
+    for t in (0.5, 1.0, 3.0):
+        w = rig.weights(x, temperature=t)
+        fast = mls.rigid(x, w, rig.control_points, q)
+        svd = mls.rigid(x, w, rig.control_points, q, rotation=mls.best_rotation_svd)
+        plain = numpy_mls_svd(x, w.astype(np.float64), rig.control_points, q)
+        scale = np.ptp(x, axis=0).max()
+        np.testing.assert_allclose(fast, svd, atol=1e-7 * scale)
+        np.testing.assert_allclose(fast, plain, atol=1e-5 * scale)
+
+
+def test_cli_cache_dir(teapot_rig, teapot_paths, tmp_path, capsys):
+    from neuralmls.cli import main
+    args = ["deform", str(teapot_rig), str(teapot_paths[0]), "-d", f"{teapot_paths[1]}:tall_lid",
+            "--cache-dir", str(tmp_path / "cache"), "-q"]
+    assert main(args + ["-o", str(tmp_path / "a.obj")]) == 0
+    assert len(list((tmp_path / "cache").glob("*.npy"))) == 1
+    assert main(args + ["-o", str(tmp_path / "b.obj"), "-t", "0.4"]) == 0
+    assert len(list((tmp_path / "cache").glob("*.npy"))) == 1
+    assert (tmp_path / "a.obj").read_text() != (tmp_path / "b.obj").read_text()
+
+
+def test_int8_rig_records_its_measured_error(teapot_rig, tmp_path, capsys):
+    pytest.importorskip("onnx")
+    from neuralmls.cli import main
+    out = tmp_path / "int8.rig"
+    assert main(["quantize", str(teapot_rig), "-o", str(out), "--json"]) == 0
+    figures = json.loads(capsys.readouterr().out)
+    assert figures["speedup"] > 0 and 0 < figures["max_abs_weight_difference"] < 0.2
+    rig = Rig.load(out, cache=None)
+    quant = rig.manifest["model"]["quantization"]
+    assert quant["max_deformation_difference_over_bbox_diagonal"] < 0.02
+    ref = Rig.load(teapot_rig, cache=None)
+    x = _points(ref, 2000)
+    assert np.abs(rig.weights(x) - ref.weights(x)).max() < 0.2
+    assert main(["inspect", str(out)]) == 0
+    assert "quantised" in capsys.readouterr().out
+    assert main(["quantize", str(out), "-o", str(tmp_path / "twice.rig")]) == 5
