@@ -387,6 +387,26 @@ def build_parser():
     common(p)
     p.set_defaults(func=cmd_preview)
 
+    p = sub.add_parser("evaluate", help="compare NeuralMLS with plain MLS and ARAP (paper metrics)",
+                       description="Mean |Δ mean curvature|, mean |Δ Laplacian magnitude| and "
+                                   "control-point error of NeuralMLS vs plain MLS (inverse "
+                                   "distance weights) and ARAP (libigl; manifold meshes only). "
+                                   "ASSET may be a folder of shape folders (model.obj + "
+                                   "control_points.json), e.g. ../shared/data/shapes.")
+    p.add_argument("asset", help="OBJ mesh, or a folder of shape folders")
+    p.add_argument("--control-points", "-c", default=None, metavar="JSON")
+    p.add_argument("--deformation", "-d", action="append", default=None, metavar="NAME",
+                   help="evaluate only this deformation (repeatable; default: all)")
+    p.add_argument("--rig", default=None, help="use this rig (default: train one on the fly)")
+    p.add_argument("--temperature", "-t", type=_positive_float, default=None)
+    p.add_argument("--alpha", type=float, default=1.0,
+                   help="plain-MLS weights 1/(d^(2 alpha) + epsilon): alpha (default 1)")
+    p.add_argument("--epsilon", type=float, default=1e-8, help="plain-MLS epsilon (default 1e-8)")
+    p.add_argument("--output", "-o", default=None, help="write the markdown table here")
+    common(p)
+    p.set_defaults(func=lambda a, c: __import__("neuralmls.evaluation",
+                                                fromlist=["cmd_evaluate"]).cmd_evaluate(a, c))
+
     p = sub.add_parser("quantize", help="make an int8 variant of a rig, with its measured error",
                        description="Dynamic int8 quantisation of the weight network "
                                    "(onnxruntime). Measures and records the speed ratio and the "

@@ -1,0 +1,276 @@
+"""The paper's distortion measures and baselines (``neuralmls evaluate``).
+
+For each deformation of a shape this compares
+
+- **NeuralMLS**: the learned weights (a given rig, or one trained on the fly), rigid MLS;
+- **MLS**: the same rigid solver with Euclidean inverse-distance weights
+  w_i = 1 / (|x - p_i|^(2α) + ε) (Schaefer et al. 2006; α and ε configurable);
+- **ARAP** (libigl): the vertex nearest to each control point is a handle dragged to the
+  control point's target; only where the mesh is edge- and vertex-manifold (the
+  supplement notes that ARAP fails on polygon soups), otherwise "skipped: not manifold".
+
+and reports per method:
+
+- mean |ΔH|: mean absolute difference of the discrete mean curvature
+  H = |L x| / (2 A) (cotangent Laplacian L, Voronoi area A) between source and result;
+- mean |Δ|Lx||: mean absolute difference of the uniform (graph) Laplacian magnitude;
+- control-point error: mean distance between each control point's nearest source vertex,
+  as deformed, and the control point's target.
+
+Vertices where a measure is undefined (zero-area or degenerate elements give NaN/inf)
+are left out of the means and counted. Requires the ``evaluate`` extra (libigl, scipy).
+"""
+
+import tempfile
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .errors import DependencyError, UsageError
+
+DEFAULT_ALPHA = 1.0
+DEFAULT_EPSILON = 1e-8
+METHODS = ("NeuralMLS", "MLS", "ARAP")
+
+
+def _igl():
+    try:
+        import igl
+        import scipy.sparse  # noqa: F401
+    except ImportError:
+        raise DependencyError("evaluate needs the 'evaluate' extra: pip install "
+                              "'neuralmls[evaluate]' (libigl, scipy)") from None
+    return igl
+
+
+@dataclass
+class MethodResult:
+    method: str
+    mean_abs_delta_mean_curvature: float = None
+    mean_abs_delta_laplacian: float = None
+    control_point_error: float = None
+    undefined_vertices: int = 0
+    seconds: float = 0.0
+    note: str = ""
+
+
+@dataclass
+class DeformationResult:
+    shape: str
+    deformation: str
+    vertices: int
+    faces: int
+    methods: list = field(default_factory=list)
+
+
+# --------------------------------------------------------------------------- measures
+def curvature_and_laplacian(v, f):
+    """Per-vertex mean curvature magnitude and uniform-Laplacian magnitude.
+
+    v : (n, 3) float; f : (t, 3) int triangles
+    returns : (H (n,), |L_u x| (n,)) with NaN where undefined
+    """
+    igl = _igl()
+    v = np.ascontiguousarray(v, dtype=np.float64)
+    f = np.ascontiguousarray(f, dtype=np.int64)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        lap = igl.cotmatrix(v, f)
+        mass = igl.massmatrix(v, f, igl.MASSMATRIX_TYPE_VORONOI)
+        area = np.asarray(mass.diagonal()).ravel()
+        hn = lap @ v
+        h = np.linalg.norm(hn, axis=1) / (2.0 * area)
+        adj = igl.adjacency_matrix(f).astype(np.float64)
+        deg = np.asarray(adj.sum(axis=1)).ravel()
+        lu = v - (adj @ v) / deg[:, None]
+        lmag = np.linalg.norm(lu, axis=1)
+    h[~np.isfinite(h)] = np.nan
+    lmag[~np.isfinite(lmag)] = np.nan
+    return h, lmag
+
+
+def distortion(v0, v1, f, measures0=None):
+    """(mean |ΔH|, mean |Δ|Lx||, undefined vertex count) between two embeddings."""
+    h0, l0 = measures0 if measures0 is not None else curvature_and_laplacian(v0, f)
+    h1, l1 = curvature_and_laplacian(v1, f)
+    dh, dl = np.abs(h1 - h0), np.abs(l1 - l0)
+    undefined = ~np.isfinite(dh) | ~np.isfinite(dl)
+    ok = ~undefined
+    return (float(dh[ok].mean()) if ok.any() else float("nan"),
+            float(dl[ok].mean()) if ok.any() else float("nan"), int(undefined.sum()))
+
+
+def nearest_vertices(v, points):
+    """Index of the vertex of v (n, 3) nearest to each of points (k, 3)."""
+    from scipy.spatial import cKDTree
+    return cKDTree(v).query(points)[1]
+
+
+def control_point_error(v0, v1, control_points, targets):
+    idx = nearest_vertices(v0, control_points)
+    return float(np.linalg.norm(v1[idx] - targets, axis=1).mean())
+
+
+def euclidean_weights(points, control_points, alpha=DEFAULT_ALPHA, epsilon=DEFAULT_EPSILON):
+    """Classic MLS weights 1 / (|x - p_i|^(2α) + ε), (n, k)."""
+    d2 = ((points[:, None, :] - control_points[None]) ** 2).sum(axis=2)
+    return 1.0 / (d2 ** alpha + epsilon)
+
+
+def is_manifold(f):
+    igl = _igl()
+    f = np.ascontiguousarray(f, dtype=np.int64)
+    edge_ok = igl.is_edge_manifold(f)[0]
+    vertex = igl.is_vertex_manifold(f)
+    vertex_ok = bool(np.all(vertex[0] if isinstance(vertex, tuple) else vertex))
+    return bool(edge_ok) and vertex_ok
+
+
+def arap(v, f, handles, handle_targets, iterations=10):
+    """libigl ARAP with handle vertices moved to their targets."""
+    igl = _igl()
+    v = np.ascontiguousarray(v, dtype=np.float64)
+    f = np.ascontiguousarray(f, dtype=np.int64)
+    b = np.ascontiguousarray(handles, dtype=np.int32)
+    data = igl.ARAPData()
+    data.max_iter = iterations
+    igl.arap_precomputation(v, f, 3, b, data)
+    return igl.arap_solve(np.ascontiguousarray(handle_targets, dtype=np.float64), data, v.copy())
+
+
+# --------------------------------------------------------------------------- evaluation
+def evaluate_shape(asset_path, cp_path, deformations=None, rig=None, temperature=None,
+                   alpha=DEFAULT_ALPHA, epsilon=DEFAULT_EPSILON, train_config=None, name=None):
+    """Evaluate every (or the named) deformation of one shape -> list of DeformationResult."""
+    from .control_points import load_control_points
+    from .runtime import Rig, load_asset, mls
+    igl = _igl()  # noqa: F841  (fail early with a clear message)
+    asset = load_asset(asset_path)
+    tris = asset.triangles()
+    if not len(tris):
+        raise UsageError(f"{asset_path}: evaluation needs a mesh with faces")
+    cpf = load_control_points(cp_path)
+    wanted = cpf.deformations if not deformations else [cpf.deformation(d) for d in deformations]
+    if rig is None:
+        from .cli import train_rig
+        with tempfile.TemporaryDirectory() as tmp:
+            rig = Rig.load(train_rig(asset_path, cp_path, Path(tmp) / "r.rig",
+                                     train_config).path)
+    v0 = asset.points
+    used = np.unique(tris)
+    measures0 = curvature_and_laplacian(v0, tris)
+    manifold = is_manifold(tris)
+    # ARAP handles: the vertex nearest each control point (shared ones count once)
+    unique_handles, first = np.unique(nearest_vertices(v0, rig.control_points), return_index=True)
+    w_mls = euclidean_weights(v0, rig.control_points, alpha, epsilon)
+    results = []
+    for deformation in wanted:
+        targets = deformation.resolve(rig.names, rig.control_points, source=str(cp_path))
+        row = DeformationResult(shape=name or Path(asset_path).parent.name,
+                                deformation=deformation.name, vertices=int(len(used)),
+                                faces=int(len(tris)))
+        for method in METHODS:
+            start = time.perf_counter()
+            res = MethodResult(method)
+            if method == "NeuralMLS":
+                v1 = rig.deform(v0, targets, temperature=temperature)
+            elif method == "MLS":
+                v1 = mls.rigid(v0, w_mls, rig.control_points, targets)
+            else:
+                if not manifold:
+                    res.note = "skipped: not manifold"
+                    row.methods.append(res)
+                    continue
+                v1 = arap(v0, tris, unique_handles, targets[first])
+            res.mean_abs_delta_mean_curvature, res.mean_abs_delta_laplacian, \
+                res.undefined_vertices = distortion(v0, v1, tris, measures0)
+            res.control_point_error = control_point_error(v0, v1, rig.control_points, targets)
+            res.seconds = time.perf_counter() - start
+            if method == "ARAP":
+                res.note = "handles: nearest vertices, moved exactly to the targets"
+            row.methods.append(res)
+        results.append(row)
+    return results
+
+
+def results_markdown(results, title=None):
+    lines = []
+    if title:
+        lines += [f"## {title}", ""]
+    lines += ["| shape | deformation | method | mean abs dH | mean abs d abs(Lx) | control-point error "
+              "| undefined vertices | note |",
+              "|---|---|---|---:|---:|---:|---:|---|"]
+    for row in results:
+        for m in row.methods:
+            if m.mean_abs_delta_mean_curvature is None:
+                lines.append(f"| {row.shape} | {row.deformation} | {m.method} | – | – | – | – | "
+                             f"{m.note} |")
+                continue
+            lines.append(f"| {row.shape} | {row.deformation} | {m.method} | "
+                         f"{m.mean_abs_delta_mean_curvature:.4g} | {m.mean_abs_delta_laplacian:.4g} | "
+                         f"{m.control_point_error:.4g} | {m.undefined_vertices} | {m.note} |")
+    return "\n".join(lines)
+
+
+def summary_ratios(results):
+    """Per method: geometric mean over deformations of its ΔH / MLS's ΔH (and Δ|Lx|)."""
+    ratios = {}
+    for method in ("NeuralMLS", "ARAP"):
+        rh, rl = [], []
+        for row in results:
+            by = {m.method: m for m in row.methods}
+            base, mine = by["MLS"], by[method]
+            if mine.mean_abs_delta_mean_curvature is None or not base.mean_abs_delta_mean_curvature:
+                continue
+            rh.append(mine.mean_abs_delta_mean_curvature / base.mean_abs_delta_mean_curvature)
+            rl.append(mine.mean_abs_delta_laplacian / base.mean_abs_delta_laplacian)
+        if rh:
+            ratios[method] = {"dH_ratio_to_MLS": float(np.exp(np.mean(np.log(rh)))),
+                              "dL_ratio_to_MLS": float(np.exp(np.mean(np.log(rl)))),
+                              "deformations": len(rh)}
+    return ratios
+
+
+def results_json(results):
+    return {"results": [asdict(r) for r in results], "ratios": summary_ratios(results)}
+
+
+def shape_folders(root):
+    """Sub-folders of ``root`` holding model.obj + control_points.json."""
+    root = Path(root)
+    return sorted(p for p in root.iterdir()
+                  if (p / "model.obj").exists() and (p / "control_points.json").exists())
+
+
+def cmd_evaluate(args, console):
+    from .atomic_io import atomic_write_text
+    from .runtime import Rig
+    target = Path(args.asset)
+    rig = Rig.load(args.rig) if args.rig else None
+    if target.is_dir():
+        if args.control_points or args.rig:
+            raise UsageError("a folder of shapes takes neither --control-points nor --rig")
+        jobs = [(d / "model.obj", d / "control_points.json", d.name) for d in shape_folders(target)]
+        if not jobs:
+            raise UsageError(f"{target}: no shape folders (model.obj + control_points.json)")
+    else:
+        if not args.control_points:
+            raise UsageError("evaluate needs --control-points JSON for a single asset")
+        jobs = [(target, Path(args.control_points), target.parent.name or target.stem)]
+    results = []
+    for asset, cp, name in jobs:
+        console.info(f"evaluating {name} ...")
+        results += evaluate_shape(asset, cp, deformations=args.deformation, rig=rig,
+                                  temperature=args.temperature, alpha=args.alpha,
+                                  epsilon=args.epsilon, name=name)
+    table = results_markdown(results)
+    ratios = summary_ratios(results)
+    ratio_text = "\n".join(
+        f"- {m}: mean-curvature distortion {r['dH_ratio_to_MLS']:.3f}× plain MLS, Laplacian "
+        f"{r['dL_ratio_to_MLS']:.3f}× (geometric mean over {r['deformations']} deformations)"
+        for m, r in ratios.items())
+    if args.output:
+        atomic_write_text(args.output, table + "\n\n" + ratio_text + "\n")
+    console.result(results_json(results), table + "\n\n" + ratio_text)
+    return 0
