@@ -387,6 +387,27 @@ def build_parser():
     common(p)
     p.set_defaults(func=cmd_preview)
 
+    p = sub.add_parser("batch", help="run a manifest of train/deform jobs (Dask)",
+                       description="Run a YAML/JSON manifest of train and deform jobs on Dask: an "
+                                   "embedded local cluster of worker processes, or an existing "
+                                   "scheduler. Resumable (a JSON-lines report), failure-isolated; "
+                                   "exit 0 = all succeeded, 1 = some failed, 2 = invalid manifest.")
+    p.add_argument("manifest", help="jobs.yaml or jobs.json")
+    p.add_argument("--workers", type=int, default=None,
+                   help="local worker processes (default: one per core)")
+    p.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                   help="an existing Dask scheduler, e.g. tcp://host:8786")
+    p.add_argument("--report", default=None, metavar="JSONL",
+                   help="report file (default: <manifest>.report.jsonl); reruns skip jobs it "
+                        "records as done with unchanged inputs")
+    p.add_argument("--output-root", default=None,
+                   help="outputs must stay under this folder (default: the manifest's folder)")
+    p.add_argument("--allow-outside", action="store_true",
+                   help="allow paths outside the manifest's folder and the output root")
+    common(p)
+    p.set_defaults(func=lambda a, c: __import__("neuralmls.batch", fromlist=["cmd_batch"])
+                   .cmd_batch(a, c))
+
     p = sub.add_parser("evaluate", help="compare NeuralMLS with plain MLS and ARAP (paper metrics)",
                        description="Mean |Δ mean curvature|, mean |Δ Laplacian magnitude| and "
                                    "control-point error of NeuralMLS vs plain MLS (inverse "

@@ -1,0 +1,495 @@
+"""Batch jobs: a manifest of train/deform jobs run on Dask, resumable and failure-isolated.
+
+Manifest (YAML or JSON; relative paths are relative to the manifest's folder)::
+
+    defaults: {temperature: 1.0, mode: rigid}
+    jobs:
+      - train: {asset: chairs/a/model.obj, control_points: chairs/a/cp.json, output: rigs/a.rig}
+      - deform: {rig: rigs/a.rig, asset: chairs/a/model.obj,
+                 deformation: chairs/a/cp.json:paper, temperature: [0.5, 1.0, 2.0],
+                 output: "out/a_{deformation}_T{temperature}.obj"}
+
+- A list value expands into one job per value (several lists: every combination);
+  ``prim`` and ``purpose`` are lists by nature and do not expand.
+- ``output`` may use ``{deformation}``, ``{temperature}``, ``{mode}``, ``{asset}`` (file stem),
+  ``{rig}`` (file stem) and ``{index}``; expanded jobs must not share an output.
+- A deform job whose rig is the output of a train job waits for that job.
+- The whole manifest is validated before any work starts (exit 2 naming the job and
+  field): unknown job kinds or fields, missing files, cycles, duplicate outputs, paths
+  escaping the manifest's folder or the output root (unless ``allow_outside_paths``).
+
+Execution: deform jobs sharing a (rig, asset) pair run as one task, so a worker loads the
+rig once and evaluates that asset's weights once for all its deformations and
+temperatures. Tasks run on a Dask cluster: an embedded ``LocalCluster`` of worker
+processes by default, or an existing scheduler (``tcp://host:8786``). A task whose worker
+dies is retried on another worker (bounded); its jobs always end in the report, as
+succeeded or failed. A report line (JSON) is appended per job as it finishes; a rerun
+skips every job whose output exists and whose input and output hashes match its last
+successful report line. Exit code: 0 all succeeded, 1 some failed, 2 invalid manifest.
+"""
+
+import hashlib
+import itertools
+import json
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from .errors import NeuralMLSError, UsageError
+
+JOB_FIELDS = {
+    "train": {"asset", "control_points", "output", "steps", "seed", "lr", "confidence",
+              "temperature", "mode", "prim", "purpose", "fourier_frequencies", "fourier_sigma"},
+    "deform": {"rig", "asset", "deformation", "output", "temperature", "mode", "flatten",
+               "prim", "purpose", "animate", "instancing"},
+}
+REQUIRED = {"train": ("asset", "control_points", "output"),
+            "deform": ("rig", "asset", "deformation", "output")}
+PATH_FIELDS = {"train": ("asset", "control_points"), "deform": ("rig", "asset")}
+NO_EXPAND = {"prim", "purpose"}
+RETRIES = 2
+
+
+class ManifestError(UsageError):
+    """The manifest is invalid (exit code 2); nothing was run."""
+
+    exit_code = 2
+
+
+@dataclass
+class Job:
+    id: str
+    index: int
+    kind: str
+    spec: dict  # resolved: absolute paths, expanded values
+    output: str
+    needs: list = field(default_factory=list)  # job ids this job waits for
+
+    def inputs(self):
+        """Input files of this job (for hashing)."""
+        paths = [self.spec[f] for f in PATH_FIELDS[self.kind]]
+        if self.kind == "deform":
+            paths.append(self.spec["deformation_file"])
+        return paths
+
+
+def _load_manifest_file(path):
+    p = Path(path)
+    if not p.is_file():
+        raise ManifestError(f"{p}: manifest not found")
+    text = p.read_text(encoding="utf-8", errors="replace")
+    try:
+        if p.suffix.lower() in (".yaml", ".yml"):
+            import yaml
+            data = yaml.safe_load(text)
+        else:
+            data = json.loads(text)
+    except ImportError:
+        raise ManifestError(f"{p}: YAML manifests need PyYAML (the 'batch' extra)") from None
+    except Exception as exc:  # yaml and json raise their own error types
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise ManifestError(f"{p}: malformed manifest ({first})") from None
+    if not isinstance(data, dict) or not isinstance(data.get("jobs"), list) or not data["jobs"]:
+        raise ManifestError(f"{p}: manifest needs a non-empty 'jobs' list")
+    return data
+
+
+def _inside(path, roots):
+    path = os.path.realpath(path)
+    return any(path == r or path.startswith(r.rstrip(os.sep) + os.sep) for r in roots)
+
+
+def _stem(value):
+    return Path(str(value)).stem
+
+
+def _format_output(template, values, where):
+    names = {"deformation": str(values.get("deformation", "")).rsplit(":", 1)[-1]
+             if ":" in str(values.get("deformation", "")) else _stem(values.get("deformation", "")),
+             "temperature": values.get("temperature", ""), "mode": values.get("mode", ""),
+             "asset": _stem(values.get("asset", "")), "rig": _stem(values.get("rig", "")),
+             "index": values["_index"]}
+    try:
+        return str(template).format(**names)
+    except (KeyError, IndexError, ValueError) as exc:
+        raise ManifestError(f"{where}.output: bad placeholder in {template!r} ({exc}); "
+                            f"known: {', '.join('{' + n + '}' for n in names)}") from None
+
+
+def load_jobs(manifest_path, output_root=None, allow_outside=False):
+    """Validate and expand a manifest -> list of Job (raises ManifestError)."""
+    path = Path(manifest_path)
+    data = _load_manifest_file(path)
+    base = path.resolve().parent
+    out_root = Path(output_root).resolve() if output_root else base
+    defaults = data.get("defaults") or {}
+    if not isinstance(defaults, dict):
+        raise ManifestError(f"{path}: 'defaults' must be a mapping")
+    allow_outside = allow_outside or bool(data.get("allow_outside_paths"))
+    jobs, outputs = [], {}
+    for i, entry in enumerate(data["jobs"]):
+        where = f"{path}: jobs[{i}]"
+        if not isinstance(entry, dict) or len(entry) != 1:
+            raise ManifestError(f"{where} must be one mapping like {{train: {{...}}}} or "
+                                "{deform: {...}}")
+        (kind, spec), = entry.items()
+        if kind not in JOB_FIELDS:
+            raise ManifestError(f"{where}: unknown job kind {kind!r} (train or deform)")
+        if not isinstance(spec, dict):
+            raise ManifestError(f"{where}.{kind} must be a mapping of fields")
+        values = {k: v for k, v in defaults.items() if k in JOB_FIELDS[kind]}
+        values.update(spec)
+        unknown = sorted(set(spec) - JOB_FIELDS[kind])
+        if unknown:
+            raise ManifestError(f"{where}: unknown field(s) {', '.join(unknown)} for {kind} "
+                                f"(known: {', '.join(sorted(JOB_FIELDS[kind]))})")
+        for name in REQUIRED[kind]:
+            if name not in values or values[name] in (None, "", []):
+                raise ManifestError(f"{where}: missing field '{name}'")
+        expand = [k for k, v in values.items() if isinstance(v, list) and k not in NO_EXPAND]
+        combos = itertools.product(*[values[k] for k in expand]) if expand else [()]
+        for combo in combos:
+            v = dict(values, **dict(zip(expand, combo, strict=True)))
+            v["_index"] = len(jobs)
+            jobs.append(_resolve_job(kind, v, where, base, out_root, allow_outside, outputs))
+    _link_dependencies(jobs, path)
+    return jobs
+
+
+def _resolve_job(kind, v, where, base, out_root, allow_outside, outputs):
+    roots = [str(base), str(out_root)]
+    spec = {}
+    for k, value in v.items():
+        if k == "_index":
+            continue
+        if k in PATH_FIELDS[kind] or k == "output" or k == "deformation":
+            if not isinstance(value, str):
+                raise ManifestError(f"{where}.{k} must be a path string, got {value!r}")
+        spec[k] = value
+    spec["output"] = _format_output(v["output"], v, where)
+    for k in PATH_FIELDS[kind] + ("output",):
+        spec[k] = str((base / spec[k]) if not os.path.isabs(spec[k]) else Path(spec[k]))
+    if kind == "deform":
+        raw = spec["deformation"]
+        dpath, dname = raw, None
+        if not (base / raw).exists() and ":" in raw:
+            dpath, dname = raw.rsplit(":", 1)
+        dpath = str(base / dpath)
+        spec["deformation"] = dpath + (f":{dname}" if dname else "")
+        spec["deformation_file"] = dpath
+        if not allow_outside and not _inside(dpath, roots):
+            raise ManifestError(f"{where}.deformation: {dpath} is outside the manifest's folder "
+                                "(set allow_outside_paths: true to permit)")
+        if not Path(dpath).is_file():
+            raise ManifestError(f"{where}.deformation: {dpath} not found")
+    for k in PATH_FIELDS[kind]:
+        if not allow_outside and not _inside(spec[k], roots):
+            raise ManifestError(f"{where}.{k}: {spec[k]} is outside the manifest's folder "
+                                "(set allow_outside_paths: true to permit)")
+    if not allow_outside and not _inside(spec["output"], [str(out_root)]):
+        raise ManifestError(f"{where}.output: {spec['output']} escapes the output root {out_root}")
+    if spec["output"] in outputs:
+        raise ManifestError(f"{where}.output: {spec['output']} is also written by job "
+                            f"{outputs[spec['output']]}")
+    for k in ("temperature",):
+        if k in spec and not (isinstance(spec[k], (int, float)) and not isinstance(spec[k], bool)
+                              and spec[k] > 0 and spec[k] != float("inf")):
+            raise ManifestError(f"{where}.{k}: must be a number > 0, got {spec[k]!r}")
+    if "mode" in spec and spec["mode"] not in ("rigid", "similarity", "affine"):
+        raise ManifestError(f"{where}.mode: unknown mode {spec['mode']!r}")
+    outputs[spec["output"]] = v["_index"]
+    digest = hashlib.sha256(json.dumps([kind, spec], sort_keys=True, default=str).encode())
+    return Job(id=f"{kind}-{digest.hexdigest()[:12]}", index=v["_index"], kind=kind, spec=spec,
+               output=spec["output"])
+
+
+def _link_dependencies(jobs, path):
+    producer = {j.output: j for j in jobs}
+    for j in jobs:
+        for f in PATH_FIELDS[j.kind]:
+            src = producer.get(j.spec[f])
+            if src is not None:
+                j.needs.append(src.id)
+            elif not Path(j.spec[f]).exists():
+                raise ManifestError(f"{path}: jobs[{j.index}].{f}: {j.spec[f]} not found "
+                                    "(and no job in the manifest writes it)")
+    by_id = {j.id: j for j in jobs}
+    state = {}
+
+    def visit(j, chain):
+        if state.get(j.id) == "done":
+            return
+        if state.get(j.id) == "active":
+            cycle = " -> ".join(f"jobs[{by_id[c].index}]" for c in chain + [j.id])
+            raise ManifestError(f"{path}: dependency cycle {cycle}")
+        state[j.id] = "active"
+        for dep in j.needs:
+            visit(by_id[dep], chain + [j.id])
+        state[j.id] = "done"
+
+    for j in jobs:
+        visit(j, [])
+
+
+# --------------------------------------------------------------------------- running
+def file_hash(path):
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def input_hashes(job):
+    out = {}
+    for p in job.inputs():
+        out[p] = file_hash(p) if Path(p).is_file() else None
+    return out
+
+
+def run_task(jobs_payload):
+    """Run one task (a train job, or deform jobs sharing a rig and asset) on a worker.
+
+    Returns a list of per-job result dicts; a failing job does not stop the others.
+    """
+    results = []
+    rig = None
+    for payload in jobs_payload:
+        start = time.perf_counter()
+        res = {"job": payload["id"], "kind": payload["kind"], "output": payload["output"],
+               "index": payload["index"]}
+        try:
+            res["inputs"] = {p: file_hash(p) for p in payload["inputs"] if Path(p).is_file()}
+            if payload["kind"] == "train":
+                _run_train(payload["spec"])
+            else:
+                rig = _run_deform(payload["spec"], rig)
+            res["status"] = "succeeded"
+            res["output_sha256"] = file_hash(payload["output"])
+        except NeuralMLSError as exc:
+            res.update(status="failed", error=str(exc), exit_code=exc.exit_code)
+        except Exception as exc:  # a bug or an unexpected library error: isolate the job
+            res.update(status="failed", error=f"internal error: {type(exc).__name__}: {exc}")
+        res["seconds"] = round(time.perf_counter() - start, 3)
+        res["worker_pid"] = os.getpid()
+        results.append(res)
+    return results
+
+
+def _run_train(spec):
+    from .cli import train_rig
+    from .training import TrainConfig
+    cfg = TrainConfig(**{k: spec[k] for k in ("seed", "lr", "fourier_frequencies",
+                                              "fourier_sigma") if k in spec},
+                      **({"max_steps": spec["steps"]} if "steps" in spec else {}),
+                      **({"target_confidence": spec["confidence"]} if "confidence" in spec else {}))
+    train_rig(spec["asset"], spec["control_points"], spec["output"], cfg,
+              temperature=spec.get("temperature", 1.0), mode=spec.get("mode", "rigid"),
+              prims=spec.get("prim"), purposes=spec.get("purpose"))
+
+
+def _run_deform(spec, rig):
+    from .control_points import load_deformation
+    from .runtime import Rig
+    from .runtime.assets import asset_kind
+    from .runtime.deform import deform_file
+    if rig is None or rig.path != spec["rig"]:
+        rig = Rig.load(spec["rig"])
+    if asset_kind(spec["asset"]) == "usd":
+        from .runtime.usd import deform_usd, load_frames
+        frames = targets = None
+        if spec.get("animate"):
+            frames = load_frames(spec["deformation"], rig.names, rig.control_points)
+        else:
+            targets = load_deformation(spec["deformation"], rig.names, rig.control_points)[1]
+        deform_usd(rig, spec["asset"], targets=targets, frames=frames, output=spec["output"],
+                   temperature=spec.get("temperature"), mode=spec.get("mode"),
+                   flatten=bool(spec.get("flatten")), prims=spec.get("prim"),
+                   purposes=spec.get("purpose"), instancing=spec.get("instancing", "transform"))
+    else:
+        targets = load_deformation(spec["deformation"], rig.names, rig.control_points)[1]
+        deform_file(rig, spec["asset"], targets, spec["output"],
+                    temperature=spec.get("temperature"), mode=spec.get("mode"))
+    return rig
+
+
+def group_tasks(jobs):
+    """Tasks: each train job alone; deform jobs grouped by (rig, asset)."""
+    tasks, groups = [], {}
+    for j in jobs:
+        if j.kind == "train":
+            tasks.append([j])
+        else:
+            key = (j.spec["rig"], j.spec["asset"])
+            if key not in groups:
+                groups[key] = []
+                tasks.append(groups[key])
+            groups[key].append(j)
+    return tasks
+
+
+def read_report(path):
+    """Last line per job id of an existing JSON-lines report."""
+    last = {}
+    if path and Path(path).is_file():
+        for line in Path(path).read_text(encoding="utf-8", errors="replace").splitlines():
+            try:
+                rec = json.loads(line)
+            except json.JSONDecodeError:
+                continue
+            if isinstance(rec, dict) and "job" in rec:
+                last[rec["job"]] = rec
+    return last
+
+
+def is_up_to_date(job, record):
+    if not record or record.get("status") != "succeeded" or not Path(job.output).is_file():
+        return False
+    if record.get("output_sha256") != file_hash(job.output):
+        return False
+    current = input_hashes(job)
+    return all(record.get("inputs", {}).get(p) == h for p, h in current.items())
+
+
+@dataclass
+class BatchSummary:
+    succeeded: int = 0
+    failed: int = 0
+    skipped: int = 0
+    seconds: float = 0.0
+    report: str = None
+
+    @property
+    def exit_code(self):
+        return 1 if self.failed else 0
+
+
+def _client(scheduler, workers):
+    from distributed import Client, LocalCluster
+    if scheduler:
+        try:
+            return Client(scheduler, timeout="10s"), None
+        except (OSError, TimeoutError) as exc:
+            raise UsageError(f"cannot reach the Dask scheduler at {scheduler}: {exc}") from None
+    cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
+                           dashboard_address=None, silence_logs=50)
+    return Client(cluster), cluster
+
+
+def run_batch(manifest, report=None, workers=None, scheduler=None, output_root=None,
+              allow_outside=False, client=None, progress=False, on_result=None):
+    """Validate, then run a manifest. Returns BatchSummary (raises ManifestError when invalid)."""
+    jobs = load_jobs(manifest, output_root=output_root, allow_outside=allow_outside)
+    report = Path(report) if report else Path(manifest).with_suffix(".report.jsonl")
+    previous = read_report(report)
+    start = time.perf_counter()
+    summary = BatchSummary(report=str(report))
+    todo = [j for j in jobs if not is_up_to_date(j, previous.get(j.id))]
+    done_ids = {j.id for j in jobs} - {j.id for j in todo}
+    summary.skipped = len(done_ids)
+    for j in jobs:
+        Path(j.output).parent.mkdir(parents=True, exist_ok=True)
+    bar = None
+    if progress:
+        from tqdm import tqdm
+        bar = tqdm(total=len(jobs), initial=summary.skipped, desc="batch", unit="job")
+
+    def record(res):
+        with open(report, "a", encoding="utf-8") as fh:
+            fh.write(json.dumps(res, default=str) + "\n")
+        if res["status"] == "succeeded":
+            summary.succeeded += 1
+        else:
+            summary.failed += 1
+        if bar is not None:
+            bar.update(1)
+            bar.set_postfix(failed=summary.failed)
+        if on_result is not None:
+            on_result(res)
+
+    if todo:
+        own = client is None
+        cluster = None
+        if own:
+            client, cluster = _client(scheduler, workers or os.cpu_count() or 1)
+        try:
+            _execute(client, todo, done_ids, record)
+        finally:
+            if own:
+                client.close()
+                if cluster is not None:
+                    cluster.close()
+    if bar is not None:
+        bar.close()
+    summary.seconds = time.perf_counter() - start
+    return summary
+
+
+def _payload(job):
+    return {"id": job.id, "kind": job.kind, "spec": job.spec, "output": job.output,
+            "index": job.index, "inputs": job.inputs()}
+
+
+def _execute(client, todo, done_ids, record):
+    """Submit tasks in dependency order; record every job exactly once."""
+    from distributed import as_completed
+    tasks = group_tasks(todo)
+    failed_ids = set()
+    pending = set(range(len(tasks)))
+    futures = {}
+
+    def ready(t):
+        return all(d in done_ids or d in failed_ids for j in tasks[t] for d in j.needs)
+
+    def submit_ready(ac):
+        for t in sorted(pending):
+            if ready(t):
+                pending.discard(t)
+                blocked = [d for j in tasks[t] for d in j.needs if d in failed_ids]
+                if blocked:
+                    for j in tasks[t]:
+                        failed_ids.add(j.id)
+                        record({"job": j.id, "kind": j.kind, "output": j.output, "index": j.index,
+                                "status": "failed", "error": "a job it depends on failed",
+                                "seconds": 0})
+                    continue
+                fut = client.submit(run_task, [_payload(j) for j in tasks[t]], retries=RETRIES,
+                                    pure=False, key=f"neuralmls-task-{t}-{tasks[t][0].id}")
+                futures[fut.key] = t
+                ac.add(fut)
+
+    ac = as_completed([])
+    while pending or futures:
+        submit_ready(ac)
+        if not futures:
+            for t in sorted(pending):  # unreachable after validation; never lose a job
+                for j in tasks[t]:
+                    record({"job": j.id, "kind": j.kind, "output": j.output, "index": j.index,
+                            "status": "failed", "error": "dependencies never finished",
+                            "seconds": 0})
+            break
+        fut = next(ac)
+        t = futures.pop(fut.key)
+        try:
+            results = fut.result()
+        except Exception as exc:  # KilledWorker after the retries, or a lost scheduler
+            results = [{"job": j.id, "kind": j.kind, "output": j.output, "index": j.index,
+                        "status": "failed", "seconds": 0,
+                        "error": f"worker lost after {RETRIES} retries: {type(exc).__name__}"}
+                       for j in tasks[t]]
+        for res in results:
+            (done_ids if res["status"] == "succeeded" else failed_ids).add(res["job"])
+            record(res)
+
+
+def cmd_batch(args, console):
+    summary = run_batch(args.manifest, report=args.report, workers=args.workers,
+                        scheduler=args.scheduler, output_root=args.output_root,
+                        allow_outside=args.allow_outside, progress=not console.quiet)
+    console.result({"succeeded": summary.succeeded, "failed": summary.failed,
+                    "skipped": summary.skipped, "seconds": summary.seconds,
+                    "report": summary.report},
+                   f"{summary.succeeded} succeeded, {summary.failed} failed, {summary.skipped} "
+                   f"skipped (up to date) in {summary.seconds:.1f} s; report: {summary.report}")
+    return summary.exit_code

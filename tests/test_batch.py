@@ -1,0 +1,254 @@
+"""Batch manifests on a real Dask cluster: isolation, worker loss, reruns, validation."""
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("distributed")
+pytest.importorskip("yaml")
+pytest.importorskip("torch")
+
+from neuralmls.batch import ManifestError, load_jobs, run_batch  # noqa: E402
+from neuralmls.cli import main  # noqa: E402
+from neuralmls.runtime import Rig  # noqa: E402
+
+from conftest import SHAPES, USD, tree_hashes  # noqa: E402
+
+
+def _workspace(tmp_path, shapes=("chair_b", "teapot")):
+    for name in shapes:
+        src = SHAPES / name
+        if not src.exists():
+            pytest.skip(f"shared data not found: {src}")
+        shutil.copytree(src, tmp_path / name)
+    return tmp_path
+
+
+def _write(path, data):
+    import yaml
+    path.write_text(yaml.safe_dump(data))
+    return path
+
+
+def _report(path):
+    return [json.loads(line) for line in Path(path).read_text().splitlines()]
+
+
+@pytest.fixture(scope="module")
+def cluster():
+    from distributed import Client, LocalCluster
+    c = LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None,
+                     silence_logs=50)
+    client = Client(c)
+    yield client
+    client.close()
+    c.close()
+
+
+def _manifest(ws, extra_jobs=()):
+    jobs = [
+        {"train": {"asset": "chair_b/model.obj", "control_points": "chair_b/control_points.json",
+                   "output": "rigs/chair_b.rig"}},
+        {"train": {"asset": "teapot/model.obj", "control_points": "teapot/control_points.json",
+                   "output": "rigs/teapot.rig"}},
+        {"deform": {"rig": "rigs/chair_b.rig", "asset": "chair_b/model.obj",
+                    "deformation": "chair_b/control_points.json:paper",
+                    "temperature": [0.5, 2.0], "output": "out/chair_{deformation}_T{temperature}.obj"}},
+        {"deform": {"rig": "rigs/teapot.rig", "asset": "teapot/model.obj",
+                    "deformation": ["teapot/control_points.json:long_spout",
+                                    "teapot/control_points.json:wide_body"],
+                    "output": "out/teapot_{deformation}.obj"}},
+        *extra_jobs]
+    return _write(ws / "jobs.yaml", {"defaults": {"temperature": 1.0, "mode": "rigid"},
+                                     "jobs": jobs})
+
+
+def test_manifest_with_a_corrupt_asset_and_a_rerun(tmp_path, cluster):
+    ws = _workspace(tmp_path)
+    (ws / "broken.obj").write_bytes(b"\x00\x01garbage" * 100)
+    manifest = _manifest(ws, [{"deform": {"rig": "rigs/teapot.rig", "asset": "broken.obj",
+                                          "deformation": "teapot/control_points.json:tall_lid",
+                                          "output": "out/broken.obj"}}])
+    inputs_before = tree_hashes(ws / "teapot")
+    summary = run_batch(manifest, client=cluster)
+    assert (summary.succeeded, summary.failed, summary.exit_code) == (6, 1, 1)
+    lines = _report(summary.report)
+    assert len(lines) == 7 and len({r["job"] for r in lines}) == 7
+    bad = [r for r in lines if r["status"] == "failed"]
+    assert len(bad) == 1 and "not a text OBJ file" in bad[0]["error"]
+    assert not (ws / "out" / "broken.obj").exists()
+    assert {p.name for p in (ws / "out").iterdir()} == {
+        "chair_paper_T0.5.obj", "chair_paper_T2.0.obj", "teapot_long_spout.obj",
+        "teapot_wide_body.obj"}
+    assert tree_hashes(ws / "teapot") == inputs_before
+    # deform jobs sharing (rig, asset) ran as one task on one worker
+    pids = {r["worker_pid"] for r in lines if r["output"].endswith(("T0.5.obj", "T2.0.obj"))}
+    assert len(pids) == 1
+
+    mtimes = {p: p.stat().st_mtime_ns for p in (ws / "out").iterdir()}
+    again = run_batch(manifest, client=cluster)
+    assert (again.succeeded, again.skipped, again.failed) == (0, 6, 1)  # only the bad one reruns
+    assert {p: p.stat().st_mtime_ns for p in (ws / "out").iterdir()} == mtimes
+    # a changed input invalidates exactly the jobs that read it
+    cp = ws / "teapot" / "control_points.json"
+    data = json.loads(cp.read_text())
+    data["deformations"][0]["offsets"]["spout_tip"][1] += 0.01
+    cp.write_text(json.dumps(data))
+    third = run_batch(manifest, client=cluster)
+    assert third.succeeded == 3 and third.skipped == 3  # teapot train + its 2 deforms
+
+
+def test_killed_worker_jobs_are_retried_and_reported(tmp_path, cluster):
+    ws = _workspace(tmp_path, shapes=("chair_b", "teapot", "shapenet_plane_2"))
+    jobs = [{"train": {"asset": f"{s}/model.obj", "control_points": f"{s}/control_points.json",
+                       "output": f"rigs/{s}_{seed}.rig", "seed": seed, "steps": 3000,
+                       "confidence": 0.999}}
+            for s in ("chair_b", "teapot", "shapenet_plane_2") for seed in (0, 1)]
+    manifest = _write(ws / "jobs.yaml", {"jobs": jobs})
+    killed = []
+
+    def kill_busy_worker(_result):
+        if killed:
+            return
+        busy = [w for w, keys in cluster.processing().items() if keys]
+        if not busy:
+            return
+        pids = cluster.run(os.getpid, workers=[busy[0]])
+        pid = next(iter(pids.values()))
+        os.kill(pid, signal.SIGKILL)
+        killed.append(pid)
+
+    summary = run_batch(manifest, client=cluster, on_result=kill_busy_worker)
+    assert killed, "no worker was busy to kill"
+    lines = _report(summary.report)
+    assert sorted(r["index"] for r in lines) == list(range(6))  # every job, exactly once
+    assert all(r["status"] == "succeeded" for r in lines), lines
+    for r in lines:
+        Rig.load(r["output"], cache=None)  # valid, complete rigs
+    assert killed[0] not in {r["worker_pid"] for r in lines[1:]}
+
+
+@pytest.mark.parametrize("case,message", [
+    ({"jobs": [{"render": {"asset": "a.obj"}}]}, "unknown job kind 'render'"),
+    ({"jobs": [{"train": {"asset": "teapot/model.obj", "output": "r.rig"}}]},
+     "missing field 'control_points'"),
+    ({"jobs": [{"train": {"asset": "teapot/model.obj", "control_points": "teapot/control_points.json",
+                          "output": "r.rig", "colour": 3}}]}, "unknown field(s) colour"),
+    ({"jobs": [{"train": {"asset": "../outside.obj", "control_points": "teapot/control_points.json",
+                          "output": "r.rig"}}]}, "outside the manifest's folder"),
+    ({"jobs": [{"train": {"asset": "teapot/model.obj", "control_points": "teapot/control_points.json",
+                          "output": "../../escape.rig"}}]}, "escapes the output root"),
+    ({"jobs": [{"deform": {"rig": "nothing.rig", "asset": "teapot/model.obj",
+                           "deformation": "teapot/control_points.json:tall_lid",
+                           "output": "o.obj"}}]}, "nothing.rig not found"),
+    ({"jobs": [{"deform": {"rig": "b.rig", "asset": "teapot/model.obj",
+                           "deformation": "teapot/control_points.json:tall_lid", "output": "a.obj"}},
+               {"train": {"asset": "a.obj", "control_points": "teapot/control_points.json",
+                          "output": "b.rig"}}]}, "dependency cycle"),
+    ({"jobs": [{"deform": {"rig": "x.rig", "asset": "teapot/model.obj", "temperature": [1, 2],
+                           "deformation": "teapot/control_points.json:tall_lid", "output": "o.obj"}}]},
+     "is also written by job"),
+    ({"jobs": [{"deform": {"rig": "x.rig", "asset": "teapot/model.obj", "temperature": -1,
+                           "deformation": "teapot/control_points.json:tall_lid", "output": "o.obj"}}]},
+     "must be a number > 0"),
+    ({"jobs": []}, "non-empty 'jobs' list"),
+])
+def test_invalid_manifests_rejected_before_any_work(tmp_path, capsys, case, message):
+    ws = _workspace(tmp_path, shapes=("teapot",))
+    (ws / "x.rig").write_bytes(b"placeholder")  # exists, so only the tested problem remains
+    manifest = _write(ws / "jobs.yaml", case)
+    before = tree_hashes(ws)
+    rc = main(["batch", str(manifest), "--workers", "1"])
+    err = capsys.readouterr().err
+    assert rc == 2, err
+    assert message in err and len(err.strip().splitlines()) == 1 and "Traceback" not in err
+    assert tree_hashes(ws) == before  # no report, no outputs, nothing created
+    with pytest.raises(ManifestError):
+        load_jobs(manifest)
+
+
+def test_malformed_yaml(tmp_path, capsys):
+    (tmp_path / "jobs.yaml").write_text("jobs: [ {train: \n")
+    assert main(["batch", str(tmp_path / "jobs.yaml")]) == 2
+    assert "malformed manifest" in capsys.readouterr().err
+
+
+def test_usd_jobs_and_local_pool_cli(tmp_path, capsys):
+    sedan = USD / "mini_car_kit"
+    if not sedan.exists():
+        pytest.skip("shared USD data not found")
+    ws = tmp_path
+    shutil.copytree(sedan, ws / "kit")
+    shutil.copy(Path(__file__).parent / "data" / "sedan_control_points.json", ws / "cp.json")
+    stage = "kit/assets/vehicles/sedan/asset/sedanFullAsset.usda"
+    manifest = _write(ws / "jobs.yaml", {"jobs": [
+        {"train": {"asset": stage, "control_points": "cp.json", "output": "sedan.rig"}},
+        {"deform": {"rig": "sedan.rig", "asset": stage, "deformation": "cp.json:lift_roof",
+                    "output": "out/sedan_{deformation}_{index}.usda", "flatten": [False, True]}}]})
+    rc = main(["batch", str(manifest), "--workers", "1", "--json", "--report",
+               str(ws / "r.jsonl")])
+    out = json.loads(capsys.readouterr().out)
+    assert rc == 0 and out["succeeded"] == 3 and out["failed"] == 0
+    from pxr import Sdf, Usd
+    written = sorted((ws / "out").glob("*.usda"))
+    assert len(written) == 2
+    for p in written:
+        assert Usd.Stage.Open(str(p)) is not None
+    layers = [Sdf.Layer.FindOrOpen(str(p)) for p in written]  # keep the handles alive
+    assert sorted(len(layer.subLayerPaths) for layer in layers) == [0, 1]
+
+
+def test_existing_scheduler_with_separate_workers(tmp_path, capsys):
+    ws = _workspace(tmp_path, shapes=("teapot",))
+    manifest = _manifest(ws)
+    data = __import__("yaml").safe_load(manifest.read_text())
+    data["jobs"] = [j for j in data["jobs"] if "teapot" in json.dumps(j)]
+    _write(manifest, data)
+    bin_dir = Path(sys.executable).parent
+    dask = str(bin_dir / "dask")
+    if not Path(dask).exists():
+        pytest.skip("dask CLI not installed")
+    sched_file = tmp_path / "scheduler.json"
+    env = dict(os.environ, DASK_DISTRIBUTED__LOGGING__DISTRIBUTED="error")
+    procs = [subprocess.Popen([dask, "scheduler", "--host", "127.0.0.1", "--port", "0",
+                               "--no-dashboard", "--scheduler-file", str(sched_file)],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)]
+    try:
+        deadline = time.time() + 60
+        while not sched_file.exists() and time.time() < deadline:
+            time.sleep(0.2)
+        assert sched_file.exists(), "scheduler did not start"
+        address = json.loads(sched_file.read_text())["address"]
+        procs.append(subprocess.Popen([dask, "worker", "--scheduler-file", str(sched_file),
+                                       "--nworkers", "1", "--nthreads", "1", "--no-dashboard"],
+                                      stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                                      env=env))
+        rc = main(["batch", str(manifest), "--scheduler", address, "--json"])
+        out = json.loads(capsys.readouterr().out)
+        assert rc == 0 and out["succeeded"] == 3 and out["failed"] == 0
+    finally:
+        for p in reversed(procs):
+            p.terminate()
+        for p in procs:
+            try:
+                p.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                p.kill()
+
+
+def test_unreachable_scheduler_is_a_clear_error(tmp_path, capsys):
+    ws = _workspace(tmp_path, shapes=("teapot",))
+    manifest = _manifest(ws)
+    data = __import__("yaml").safe_load(manifest.read_text())
+    data["jobs"] = data["jobs"][1:2]
+    _write(manifest, data)
+    rc = main(["batch", str(manifest), "--scheduler", "tcp://127.0.0.1:9"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "cannot reach the Dask scheduler" in err
