@@ -36,7 +36,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from .errors import NeuralMLSError, UsageError
+from .errors import NeuralMLSError, OutputError, UsageError
 
 JOB_FIELDS = {
     "train": {"asset", "control_points", "output", "steps", "seed", "lr", "confidence",
@@ -189,6 +189,10 @@ def _resolve_job(kind, v, where, base, out_root, allow_outside, outputs):
                                 "(set allow_outside_paths: true to permit)")
     if not allow_outside and not _inside(spec["output"], [str(out_root)]):
         raise ManifestError(f"{where}.output: {spec['output']} escapes the output root {out_root}")
+    blocker = _blocking_parent(spec["output"])
+    if blocker:
+        raise ManifestError(f"{where}.output: cannot create {spec['output']}: {blocker} is not a "
+                            "folder")
     if spec["output"] in outputs:
         raise ManifestError(f"{where}.output: {spec['output']} is also written by job "
                             f"{outputs[spec['output']]}")
@@ -202,6 +206,14 @@ def _resolve_job(kind, v, where, base, out_root, allow_outside, outputs):
     digest = hashlib.sha256(json.dumps([kind, spec], sort_keys=True, default=str).encode())
     return Job(id=f"{kind}-{digest.hexdigest()[:12]}", index=v["_index"], kind=kind, spec=spec,
                output=spec["output"])
+
+
+def _blocking_parent(output):
+    """The first existing non-folder among the output's parents, or None."""
+    for parent in Path(output).parents:
+        if parent.exists():
+            return None if parent.is_dir() else str(parent)
+    return None
 
 
 def _link_dependencies(jobs, path):
@@ -388,8 +400,12 @@ def run_batch(manifest, report=None, workers=None, scheduler=None, output_root=N
     todo = [j for j in jobs if not is_up_to_date(j, previous.get(j.id))]
     done_ids = {j.id for j in jobs} - {j.id for j in todo}
     summary.skipped = len(done_ids)
-    for j in jobs:
-        Path(j.output).parent.mkdir(parents=True, exist_ok=True)
+    for j in todo:
+        try:
+            Path(j.output).parent.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise OutputError(f"{j.output}: cannot create its folder ({exc.strerror or exc})") \
+                from None
     bar = None
     if progress:
         from tqdm import tqdm

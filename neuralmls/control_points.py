@@ -27,6 +27,8 @@ import numpy as np
 
 from .errors import ControlPointError
 
+MAX_CONTROL_POINTS = 1024  # the network's output layer has one logit per control point
+
 
 @dataclass(frozen=True)
 class Deformation:
@@ -184,6 +186,9 @@ def parse_control_points(data, path="<control points>", require_points=True):
         raise ControlPointError(f"{path}: 'control_points' must be a list")
     if require_points and not raw:
         raise ControlPointError(f"{path}: 'control_points' is empty")
+    if len(raw) > MAX_CONTROL_POINTS:
+        raise ControlPointError(f"{path}: {len(raw)} control points; at most "
+                                f"{MAX_CONTROL_POINTS} are supported")
     for i, cp in enumerate(raw):
         where = f"{path}: control_points[{i}]"
         if not isinstance(cp, dict):

@@ -269,9 +269,11 @@ def _outer_rows(a, b):
 
 
 def _inverse_sym3(a):
-    """Inverses of symmetric positive semi-definite 3×3 matrices given as (9, n), with a
-    tiny ridge so rank-deficient ones (k < 4, coplanar control points) stay finite."""
-    ridge = 1e-12 * np.maximum(a[0] + a[4] + a[8], 1e-300)
+    """Inverses of (A + λI) for symmetric positive semi-definite 3×3 matrices A given as
+    (9, n), already scaled to unit trace (or zero); λ = 1e-10 (1 where A = 0), well above
+    round-off so rank-deficient A (coplanar or collinear control points) stay stable."""
+    trace = a[0] + a[4] + a[8]
+    ridge = np.where(trace > 0, 1e-10, 1.0)
     m00, m11, m22 = a[0] + ridge, a[4] + ridge, a[8] + ridge
     m01, m02, m12 = a[1], a[2], a[5]
     i00 = m11 * m22 - m12 * m12
@@ -281,25 +283,38 @@ def _inverse_sym3(a):
     i12 = m01 * m02 - m00 * m12
     i22 = m00 * m11 - m01 * m01
     det = m00 * i00 + m01 * i01 + m02 * i02
-    inv = np.stack([i00, i01, i02, i01, i11, i12, i02, i12, i22]) / det
-    return inv
+    return np.stack([i00, i01, i02, i01, i11, i12, i02, i12, i22]) / det
 
 
-def _linear_part_soa(s, a, spread, mode, rotation):
-    """Per-point linear maps (9, n) row-major from the moments (9, n)."""
+def _linear_part_soa(s, a, spread, mode, rotation, tiny):
+    """Per-point linear maps (9, n) row-major from the moments (9, n).
+
+    tiny : (n,) moments at or below this are round-off, not geometry (see _solve_block):
+    a zero covariance gives the identity rotation, a zero spread unit scale, a zero
+    second moment the identity affine map - the same answer whatever the point order.
+    """
     if mode == "affine":
-        ai = _inverse_sym3(a)
-        # lin = (A⁻¹ S)ᵀ: lin_ij = Σ_l Ainv_jl S_li
-        return np.stack([sum(ai[3 * j + m] * s[3 * m + i] for m in range(3))
+        # M = A⁻¹ S, written as I + (A + λI)⁻¹ (S - A): equal for full-rank A, and where the
+        # weighted control points do not span 3-D (k < 4, coplanar) the missing directions
+        # keep the identity instead of collapsing. lin = Mᵀ.
+        trace = a[0] + a[4] + a[8]
+        significant = trace > tiny
+        inv_trace = np.where(significant, 1.0 / np.where(significant, trace, 1.0), 0.0)
+        ai = _inverse_sym3(a * inv_trace)  # scale-free: the weights may be ~1e-100
+        d = (s - a) * inv_trace
+        eye = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0)
+        return np.stack([eye[3 * i + j] + sum(ai[3 * j + m] * d[3 * m + i] for m in range(3))
                          for i in range(3) for j in range(3)])
+    s_geo = s * (np.sqrt(np.einsum("in,in->n", s, s)) > tiny)
     if rotation is best_rotation:
-        lin = _rotation_soa(s)
+        lin = _rotation_soa(s_geo)
     else:
-        lin = _matrices_to_soa(rotation(_soa_to_matrices(s)))
+        lin = _matrices_to_soa(rotation(_soa_to_matrices(s_geo)))
     if mode == "similarity":
-        tr = sum(lin[3 * i + j] * s[3 * j + i] for i in range(3) for j in range(3))
+        tr = sum(lin[3 * i + j] * s_geo[3 * j + i] for i in range(3) for j in range(3))
+        significant = spread > tiny
         with np.errstate(divide="ignore", invalid="ignore"):
-            scale = np.where(spread > 1e-300, tr / spread, 1.0)
+            scale = np.where(significant, tr / np.where(significant, spread, 1.0), 1.0)
         lin = lin * scale
     return lin
 
@@ -327,7 +342,7 @@ def _outer_soa(a, b):
     return (a[:, None, :] * b[None, :, :]).reshape(9, -1)
 
 
-def _solve_block(x, w, p, q, table, mode, rotation):
+def _solve_block(x, w, p, q, table, mode, rotation, extent2):
     """MLS for one block: x (m, 3), w (m, k) -> moved (m, 3), linear maps (9, m).
 
     Moments are taken relative to each point's dominant control point r: with W' the
@@ -359,7 +374,10 @@ def _solve_block(x, w, p, q, table, mode, rotation):
     elif mode == "similarity":
         spread = (mom[15] - 2.0 * np.einsum("in,in->n", pr, wp) + c * np.einsum("in,in->n", pr, pr)
                   - np.einsum("in,in->n", dp, dp))
-    lin = _linear_part_soa(s, a, spread, mode, rotation)
+    # Round-off in these moments is ~1e-16 of c·extent² (every term is O(c)); anything
+    # below 1e-12 of it is treated as zero rather than as geometry.
+    tiny = 1e-12 * c * extent2
+    lin = _linear_part_soa(s, a, spread, mode, rotation, tiny)
     rel = x.T - pr - dp  # x - p*
     moved = np.stack([lin[3 * i] * rel[0] + lin[3 * i + 1] * rel[1] + lin[3 * i + 2] * rel[2]
                       for i in range(3)]) + qr + dq
@@ -374,13 +392,15 @@ def _solve(points, weights, sources, targets, mode, return_transforms, chunk_siz
     cp, cq = p.mean(axis=0), q.mean(axis=0)
     p, q = p - cp, q - cq
     table = _moment_table(p, q, mode)
+    extent2 = max(float(np.einsum("ij,ij->i", p, p).max()), float(np.einsum("ij,ij->i", q, q).max()),
+                  1e-300)
     out = np.empty_like(x)
     maps = np.empty((len(x), 3, 3)) if return_transforms else None
     starts = range(0, len(x), chunk_size)
 
     def run(lo):
         hi = min(lo + chunk_size, len(x))
-        moved, lin = _solve_block(x[lo:hi] - cp, w[lo:hi], p, q, table, mode, rotation)
+        moved, lin = _solve_block(x[lo:hi] - cp, w[lo:hi], p, q, table, mode, rotation, extent2)
         out[lo:hi] = moved + cq
         if maps is not None:
             maps[lo:hi] = _soa_to_matrices(lin)
@@ -434,8 +454,8 @@ def affine(points, weights, sources, targets, return_transforms=False, chunk_siz
     """Affine MLS; same arguments as :func:`rigid`.
 
     Needs the weighted control points to span 3-D at each point; where they do not
-    (k < 4, coplanar control points) a tiny ridge term gives the least-change map in
-    the missing directions. The optional second result is the linear map Aᵀ (n, 3, 3).
+    (k < 4, coplanar control points) the map is the identity in the missing directions
+    (a tiny ridge keeps it finite). The optional second result is the linear map (n, 3, 3).
     """
     return _solve(points, weights, sources, targets, "affine", return_transforms, chunk_size,
                   None, threads)
