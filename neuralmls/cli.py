@@ -283,6 +283,15 @@ def _size(text):
 
 
 # --------------------------------------------------------------------------- parser
+def _lazy(module, name):
+    """A verb implemented in ``module`` that is imported only when the verb runs (so that
+    ``--help`` and the runtime verbs never pay for Dask, libigl or torch)."""
+    def run(args, console):
+        import importlib
+        return getattr(importlib.import_module(module), name)(args, console)
+    return run
+
+
 def _usd_filters(p):
     p.add_argument("--prim", action="append", default=None, metavar="PATTERN",
                    help="USD only: use only prims whose path (or an ancestor's) matches this "
@@ -405,8 +414,7 @@ def build_parser():
     p.add_argument("--allow-outside", action="store_true",
                    help="allow paths outside the manifest's folder and the output root")
     common(p)
-    p.set_defaults(func=lambda a, c: __import__("neuralmls.batch", fromlist=["cmd_batch"])
-                   .cmd_batch(a, c))
+    p.set_defaults(func=_lazy("neuralmls.batch", "cmd_batch"))
 
     p = sub.add_parser("evaluate", help="compare NeuralMLS with plain MLS and ARAP (paper metrics)",
                        description="Mean |Δ mean curvature|, mean |Δ Laplacian magnitude| and "
@@ -425,8 +433,7 @@ def build_parser():
     p.add_argument("--epsilon", type=float, default=1e-8, help="plain-MLS epsilon (default 1e-8)")
     p.add_argument("--output", "-o", default=None, help="write the markdown table here")
     common(p)
-    p.set_defaults(func=lambda a, c: __import__("neuralmls.evaluation",
-                                                fromlist=["cmd_evaluate"]).cmd_evaluate(a, c))
+    p.set_defaults(func=_lazy("neuralmls.evaluation", "cmd_evaluate"))
 
     p = sub.add_parser("quantize", help="make an int8 variant of a rig, with its measured error",
                        description="Dynamic int8 quantisation of the weight network "
@@ -454,7 +461,7 @@ def build_parser():
     p.add_argument("--output", "-o", default=None, metavar="JSON",
                    help="also write the full report to this JSON file")
     common(p)
-    p.set_defaults(func=lambda a, c: __import__("neuralmls.bench", fromlist=["cmd_bench"]).cmd_bench(a, c))
+    p.set_defaults(func=_lazy("neuralmls.bench", "cmd_bench"))
 
     p = sub.add_parser("demo", help="train and deform the bundled teapot",
                        description="Train a rig on the bundled Utah teapot, deform it with each "
