@@ -54,7 +54,7 @@ def _camera(plotter, bounds_points):
     radius = float(np.linalg.norm(hi - lo)) / 2 or 1.0
     direction = np.array([1.0, 0.8, 1.6])
     direction /= np.linalg.norm(direction)
-    plotter.camera_position = [tuple(center + direction * radius * 2.7), tuple(center), (0, 1, 0)]
+    plotter.camera_position = [tuple(center + direction * radius * 3.9), tuple(center), (0, 1, 0)]
     plotter.camera.view_angle = 30
 
 
