@@ -22,8 +22,8 @@ Normals
     element count does not fit the authored interpolation it is inferred from the count
     (vertex, faceVarying, uniform, constant) and a note says so.
 Time
-    Time-sampled points are deformed at every sample (weights are cached, so only
-    changed rest poses re-run the network). With ``frames`` (``--animate``) each frame's
+    Time-sampled points, and points under animated transforms, are deformed at every
+    sample of either (weights are cached, so only changed rest poses re-run the network). With ``frames`` (``--animate``) each frame's
     targets are written as a time sample at its time code.
 Instancing
     ``UsdGeom.PointInstancer``: instance ``positions`` are moved and ``orientations``
@@ -187,6 +187,19 @@ def _time_codes(attr):
     return list(samples) if samples else [None]
 
 
+def _deform_times(prim, attr):
+    """Time codes at which a prim's world-space points can change: the samples of its
+    points and of every transform above it ([None] when nothing is animated)."""
+    _, _, _, _, UsdGeom, _ = _pxr()
+    times = set(attr.GetTimeSamples())
+    node = prim
+    while node and not node.IsPseudoRoot():
+        if node.IsA(UsdGeom.Xformable):
+            times.update(UsdGeom.Xformable(node).GetTimeSamples())
+        node = node.GetParent()
+    return sorted(times) if times else [None]
+
+
 def _usd_time(t):
     _, _, _, Usd, _, _ = _pxr()
     return Usd.TimeCode.Default() if t is None else Usd.TimeCode(t)
@@ -269,7 +282,7 @@ def collect_geometry(stage, path="<stage>", prims=None, purposes=None, instancin
             geo.warnings.append(f"{p}: projective local-to-world transform; normals use its "
                                 "affine part")
         geo.prims.append(PrimGeometry(p, "instancer" if is_instancer else "points",
-                                      _time_codes(attr), len(local)))
+                                      _deform_times(prim, attr), len(local)))
         chunks.append(to_world(local, m))
     geo.points = np.vstack(chunks) if chunks else np.zeros((0, 3))
     if not np.isfinite(geo.points).all():

@@ -465,3 +465,26 @@ def test_purpose_filter_and_invisible_prims(box_rig, box_cp, tmp_path):
     assert report.deformed == ["/World/guide_geo"]
     # the prim left out has no opinion in the override layer
     assert not Sdf.Layer.FindOrOpen(str(tmp_path / "p2.usda")).GetPrimAtPath("/World/render_geo")
+
+
+def test_animated_transform_with_static_points(box_rig, box_cp, tmp_path):
+    """World-space deformation changes when the prim moves: a sample per transform sample."""
+    rig = Rig.load(box_rig)
+
+    def build(stage):
+        xf = UsdGeom.Xform.Define(stage, "/World/mover")
+        op = xf.AddTranslateOp()
+        op.Set(Gf.Vec3d(2, 1, 3), 1)
+        op.Set(Gf.Vec3d(25, 4, 20), 10)
+        UsdGeom.Points.Define(stage, "/World/mover/pts").CreatePointsAttr(
+            Vt.Vec3fArray.FromNumpy(_cube_points((0, 0, 0), 1).astype(np.float32)))
+
+    src = _make_stage(tmp_path / "moving.usda", build)
+    q = _targets(rig, box_cp, "twist")
+    out = tmp_path / "moving_out.usda"
+    deform_usd(rig, src, targets=q, output=out)
+    dst = Usd.Stage.Open(str(out))
+    assert dst.GetPrimAtPath("/World/mover/pts").GetAttribute("points").GetTimeSamples() == [1.0, 10.0]
+    for t, c in ((1, (2, 1, 3)), (10, (25, 4, 20))):
+        np.testing.assert_allclose(world_points(dst, "/World/mover/pts", t),
+                                   rig.deform(_cube_points(c, 1), q), atol=1e-4)
