@@ -23,8 +23,9 @@ Normals
     (vertex, faceVarying, uniform, constant) and a note says so.
 Time
     Time-sampled points, and points under animated transforms, are deformed at every
-    sample of either (weights are cached, so only changed rest poses re-run the network). With ``frames`` (``--animate``) each frame's
-    targets are written as a time sample at its time code.
+    sample of either (weights are cached, so only changed rest poses re-run the
+    network). With ``frames`` (``--animate``) each frame's targets are written as a time
+    sample at its time code.
 Instancing
     ``UsdGeom.PointInstancer``: instance ``positions`` are moved and ``orientations``
     rotated by the MLS transform at each instance position; prototypes are untouched.
