@@ -183,7 +183,7 @@ def bench_mls(torch, repeat, console, n=200_000):
         f"{v / 1e6:.2f}M" for v in out["points_per_s_by_k"].values()) + " points/s; "
         f"k=10: {n / t_ours / 1e6:.2f}M/s = {t_np / t_ours:.1f}x numpy+svd")
     if torch is not None:
-        t_torch, tref = _best(lambda: torch_reference_mls(torch, x, w, p, q), repeat)
+        t_torch, _ = _best(lambda: torch_reference_mls(torch, x, w, p, q), repeat)
         out.update({"torch_reference_points_per_s": n / t_torch,
                     "ratio_to_torch_reference": t_torch / t_ours})
         line += f", {t_torch / t_ours:.1f}x torch reference"

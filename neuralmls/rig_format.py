@@ -13,7 +13,6 @@ Nothing in a rig is ever unpickled.
 """
 
 import hashlib
-import io
 import json
 import math
 import zipfile
@@ -194,8 +193,3 @@ def manifest_summary(manifest):
 
 def _fmt(v):
     return "(" + ", ".join(f"{float(c):.4g}" for c in v) + ")"
-
-
-def model_stream(model_bytes):
-    """A binary stream over the model bytes (for onnx.load)."""
-    return io.BytesIO(model_bytes)

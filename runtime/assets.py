@@ -59,10 +59,6 @@ class ObjAsset:
     def triangles(self):
         return self.doc.triangles()
 
-    def describe(self):
-        return (f"{len(self.points)} vertices, {self.doc.face_count} faces, "
-                f"{len(self.doc.normals)} normals")
-
 
 class XyzAsset:
     kind = "xyz"
@@ -77,9 +73,6 @@ class XyzAsset:
 
     def triangles(self):
         return np.zeros((0, 3), dtype=np.int64)
-
-    def describe(self):
-        return f"{len(self.points)} points"
 
 
 class PlyAsset:
@@ -96,10 +89,6 @@ class PlyAsset:
     def triangles(self):
         faces = getattr(self.geom, "faces", None)
         return np.zeros((0, 3), dtype=np.int64) if faces is None else np.asarray(faces, np.int64)
-
-    def describe(self):
-        faces = getattr(self.geom, "faces", None)
-        return f"{len(self.points)} vertices" + (f", {len(faces)} faces" if faces is not None else "")
 
 
 ADAPTERS = {".obj": ObjAsset, ".xyz": XyzAsset, ".ply": PlyAsset}

@@ -128,9 +128,6 @@ class StageGeometry:
     warnings: list = field(default_factory=list)
     points: np.ndarray = None  # (n, 3) world-space rest points of all prims, concatenated
 
-    def describe(self):
-        return f"{len(self.prims)} prims, {len(self.points)} points"
-
 
 def open_stage(path):
     """Open a composed stage; AssetError for a missing or malformed root layer."""
