@@ -438,8 +438,20 @@ def run_batch(manifest, report=None, workers=None, scheduler=None, output_root=N
                     cluster.close()
     if bar is not None:
         bar.close()
+    _remove_stale_temporaries(jobs)
     summary.seconds = time.perf_counter() - start
     return summary
+
+
+def _remove_stale_temporaries(jobs):
+    """Temporary files of atomic writes whose worker was killed before the rename."""
+    for j in jobs:
+        out = Path(j.output)
+        for tmp in out.parent.glob(f".{out.name}.*.tmp{out.suffix}"):
+            try:
+                tmp.unlink()
+            except OSError:
+                pass
 
 
 def _payload(job):

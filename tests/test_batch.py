@@ -132,6 +132,8 @@ def test_killed_worker_jobs_are_retried_and_reported(tmp_path, cluster):
     assert all(r["status"] == "succeeded" for r in lines), lines
     for r in lines:
         Rig.load(r["output"], cache=None)  # valid, complete rigs
+    assert sorted(p.name for p in (ws / "rigs").iterdir()) == sorted(
+        Path(r["output"]).name for r in lines)  # no temporary left by the killed worker
     assert killed[0] not in {r["worker_pid"] for r in lines[1:]}
 
 
