@@ -122,9 +122,12 @@ def cmd_train(args, console):
 
 
 # --------------------------------------------------------------------------- deform
-def _targets_from_spec(rig, spec):
+def _targets_from_spec(rig, spec, console=None):
     from .control_points import load_deformation
-    deformation, targets = load_deformation(spec, rig.names, rig.control_points)
+    notes = []
+    deformation, targets = load_deformation(spec, rig.names, rig.control_points, warnings=notes)
+    for note in notes if console is not None else []:
+        console.warn(note)
     return deformation, targets
 
 
@@ -144,7 +147,7 @@ def cmd_deform(args, console):
     if kind == "usd":
         from neuralmls.runtime.usd import deform_usd_cli
         return deform_usd_cli(rig, args, console)
-    deformation, targets = _targets_from_spec(rig, args.deformation)
+    deformation, targets = _targets_from_spec(rig, args.deformation, console)
     report = deform_file(rig, args.asset, targets, args.output, temperature=args.temperature,
                          mode=args.mode, force=args.force)
     for w in report.warnings:
@@ -260,7 +263,7 @@ def cmd_preview(args, console):
     else:
         if not args.deformation:
             raise UsageError("preview needs --deformation JSON[:NAME] or --weights NAME")
-        _, targets = _targets_from_spec(rig, args.deformation)
+        _, targets = _targets_from_spec(rig, args.deformation, console)
         if args.temperatures:
             path = preview.render_temperature_strip(rig, args.asset, targets, args.temperatures,
                                                     args.output, mode=args.mode)

@@ -257,10 +257,12 @@ def split_deformation_spec(spec):
     return path, (name or None)
 
 
-def load_deformation(spec, names, positions):
+def load_deformation(spec, names, positions, warnings=None):
     """Targets (k, 3) for the deformation named by ``spec`` (``path[:name]``).
 
     names, positions : the rig's control points, which the deformation must match.
+    warnings : optional list; gets a message when the file's control-point positions
+        differ from the rig's (offsets are always applied to the rig's positions).
     Returns (Deformation, targets).
     """
     path, name = split_deformation_spec(spec)
@@ -274,5 +276,16 @@ def load_deformation(spec, names, positions):
         raise ControlPointError(
             f"{path}: control-point names differ from the rig's "
             f"(not in the rig: {', '.join(extra) or '-'}; missing: {', '.join(missing) or '-'})")
+    if cpf.k and warnings is not None:
+        rig_pos = np.asarray(positions, dtype=np.float64)
+        index = {n: i for i, n in enumerate(cpf.names)}
+        file_pos = cpf.positions[[index[n] for n in names]]
+        gap = np.linalg.norm(file_pos - rig_pos, axis=1)
+        extent = float(np.ptp(rig_pos, axis=0).max()) if len(rig_pos) > 1 else 1.0
+        if gap.max() > 1e-6 * max(extent, 1e-12):
+            worst = names[int(np.argmax(gap))]
+            warnings.append(f"{path}: control-point positions differ from the rig's (up to "
+                            f"{gap.max():.3g}, at '{worst}'); offsets are applied to the rig's "
+                            "positions")
     deformation = cpf.deformation(name)
     return deformation, deformation.resolve(names, positions, source=path)

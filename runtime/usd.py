@@ -703,7 +703,11 @@ def deform_usd_cli(rig, args, console):
         frames = load_frames(args.deformation, rig.names, rig.control_points)
         targets = None
     else:
-        deformation, targets = load_deformation(args.deformation, rig.names, rig.control_points)
+        notes = []
+        deformation, targets = load_deformation(args.deformation, rig.names, rig.control_points,
+                                                warnings=notes)
+        for note in notes:
+            console.warn(note)
         frames, name = None, deformation.name
     report = deform_usd(rig, args.asset, targets=targets, output=args.output,
                         temperature=args.temperature, mode=args.mode, frames=frames,

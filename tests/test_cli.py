@@ -255,3 +255,15 @@ def test_demo_runs_and_names_its_folder(capsys, tmp_path):
     smooth = np.loadtxt([ln[2:] for ln in (tmp_path / "demo" / "teapot_long_spout_T2.obj")
                          .read_text().splitlines() if ln.startswith("v ")])
     assert not np.allclose(sharp, smooth)
+
+
+def test_deformation_file_with_moved_control_points_warns(capsys, rig_and_inputs):
+    w = rig_and_inputs
+    cp = json.loads((w / "cp.json").read_text())
+    cp["control_points"][0]["position"][1] += 0.05
+    write_json(w / "moved.json", cp)
+    code, _, err = run(capsys, *_deform(w, deformation=f"{w / 'moved.json'}:long_spout"))
+    assert code == 0
+    assert "control-point positions differ from the rig's" in err and "spout_tip" in err
+    code, _, err = run(capsys, *_deform(w, output=w / "o2.obj"))
+    assert code == 0 and "differ" not in err
