@@ -141,9 +141,10 @@ def _slow_corners(path, corner_tokens, elements):
     return table
 
 
-def _resolve_corners(path, corner_tokens, elements):
+def _resolve_corners(path, corner_tokens, elements, table=None):
     """Vectorised index resolution and validation of every f/l/p corner.
 
+    table : (c, 3) raw indices when already parsed in bulk, else parsed from corner_tokens.
     Returns (sizes (e,), vertex index (c,), normal index (c,) or -1, is_face (e,)).
     """
     if not len(elements):
@@ -151,7 +152,8 @@ def _resolve_corners(path, corner_tokens, elements):
         return empty, empty, empty, np.zeros(0, dtype=bool)
     meta = np.asarray(elements, dtype=np.int64)
     sizes, line_of, is_face = meta[:, 0], meta[:, 1], meta[:, 5].astype(bool)
-    table = _corner_table(corner_tokens)
+    if table is None:
+        table = _corner_table(corner_tokens)
     if table is None:
         table = _slow_corners(path, corner_tokens, elements)
     resolved = np.full(table.shape, -1, dtype=np.int64)
@@ -187,9 +189,9 @@ def _read_text(path):
     if b"\x00" in raw[:65536]:
         raise AssetError(f"{path}: not a text OBJ file (binary data)")
     try:
-        return raw.decode("utf-8")
+        return raw, raw.decode("utf-8")
     except UnicodeDecodeError:
-        return raw.decode("latin-1")
+        return raw, raw.decode("latin-1")
 
 
 def _vectors(path, lines, index, what, keep_tail):
@@ -230,35 +232,151 @@ def parse_obj(path):
             gc.enable()
 
 
+def _line_kinds(data):
+    """Classify every line by its first bytes, in numpy.
+
+    Returns (buf, starts, ends, kind) with kind per line: 1 v, 2 vn, 3 vt, 4 f, 5 l/p, 0 other.
+    """
+    buf = np.frombuffer(data, dtype=np.uint8)
+    nl = np.flatnonzero(buf == 10)
+    starts = np.concatenate([[0], nl + 1])
+    ends = np.concatenate([nl, [len(buf)]])
+    if starts[-1] == len(buf):  # the file ends with a newline: no last partial line
+        starts, ends = starts[:-1], ends[:-1]
+    pad = np.concatenate([buf, np.zeros(3, dtype=np.uint8)])
+    c0, c1, c2 = pad[starts], pad[starts + 1], pad[starts + 2]
+    ws1 = (c1 == 32) | (c1 == 9)
+    ws2 = (c2 == 32) | (c2 == 9)
+    kind = np.zeros(len(starts), dtype=np.int8)
+    is_v = c0 == ord("v")
+    kind[is_v & ws1] = 1
+    kind[is_v & (c1 == ord("n")) & ws2] = 2
+    kind[is_v & (c1 == ord("t")) & ws2] = 3
+    kind[(c0 == ord("f")) & ws1] = 4
+    kind[((c0 == ord("l")) | (c0 == ord("p"))) & ws1] = 5
+    return buf, starts, ends, kind
+
+
+def _select_bytes(buf, starts, line_mask, tag):
+    """Bytes of the selected lines (newline-separated) with their ``tag`` bytes blanked."""
+    owner = np.repeat(line_mask, np.diff(np.concatenate([starts, [len(buf)]])))
+    copy = buf.copy()
+    sel = np.flatnonzero(line_mask)
+    for off in range(tag):
+        copy[starts[sel] + off] = 32
+    return copy[owner].tobytes(), sel
+
+
+def _bulk_vectors(buf, starts, ends, line_mask, tag):
+    """(n, 3) floats of lines holding exactly three numbers, or None (use the slow path)."""
+    data, sel = _select_bytes(buf, starts, line_mask, tag)
+    try:
+        values = np.fromstring(data, dtype=np.float64, sep=" ")
+    except ValueError:
+        return None
+    if values.size != 3 * len(sel):
+        return None
+    return values.reshape(-1, 3)
+
+
+def _bulk_corners(buf, starts, ends, line_mask):
+    """(sizes (e,), table (c, 3)) for f/l/p lines of one uniform corner format, or None."""
+    data, sel = _select_bytes(buf, starts, line_mask, 1)
+    if not len(sel):
+        return np.zeros(0, dtype=np.int64), np.zeros((0, 3), dtype=np.int64)
+    b = np.frombuffer(data, dtype=np.uint8)
+    space = (b == 32) | (b == 9) | (b == 10) | (b == 13)
+    token_start = ~space & np.concatenate([[True], space[:-1]])
+    lengths = ends[sel] - starts[sel] + (ends[sel] < len(buf))
+    offsets = np.concatenate([[0], np.cumsum(lengths)[:-1]])
+    sizes = np.add.reduceat(token_start, offsets, dtype=np.int64)
+    slashes = np.add.reduceat(b == 47, offsets, dtype=np.int64)
+    corners = int(sizes.sum())
+    if not corners:
+        return None
+    per = int(slashes.sum()) // corners
+    if per not in (0, 1, 2) or not np.array_equal(slashes, sizes * per):
+        return None
+    if per:
+        data = data.replace(b"//", b"/0/").replace(b"/", b" ")
+    try:
+        raw = np.fromstring(data, dtype=np.int64, sep=" ")
+    except ValueError:
+        return None
+    if raw.size != corners * (per + 1):
+        return None
+    table = np.zeros((corners, 3), dtype=np.int64)
+    table[:, : per + 1] = raw.reshape(corners, per + 1)
+    return sizes, table
+
+
 def _parse_obj(path):
-    text = _read_text(path)
+    raw, text = _read_text(path)
     body = text.split("\n")
     lines = [ln + "\n" for ln in body[:-1]]
     if body[-1]:
         lines.append(body[-1])
+    buf, starts, ends, kind = _line_kinds(raw)  # '\n' is one byte in UTF-8 and Latin-1 alike
+    if len(starts) != len(lines):  # a decoding corner case: classify the slow way
+        return _parse_lines(path, lines)
+    v_idx, vn_idx, vt_idx = (np.flatnonzero(kind == k) for k in (1, 2, 3))
+    el_mask = (kind == 4) | (kind == 5)
+    el_idx = np.flatnonzero(el_mask)
+    if not len(v_idx):
+        raise AssetError(f"{path}: no vertices (no 'v' lines)")
+    pos = _bulk_vectors(buf, starts, ends, kind == 1, 1)
+    if pos is None:  # tails (w, colours) or a malformed line: parse line by line
+        pos, v_tail = _vectors(path, lines, v_idx, "vertex", keep_tail=True)
+    else:
+        v_tail = [""] * len(pos)
+    normals = _bulk_vectors(buf, starts, ends, kind == 2, 2) if len(vn_idx) else np.zeros((0, 3))
+    if normals is None:
+        normals, _ = _vectors(path, lines, vn_idx, "normal", keep_tail=False)
+    bulk = _bulk_corners(buf, starts, ends, el_mask)
+    if bulk is None:
+        split = [lines[i].split() for i in el_idx]
+        tokens = [t for parts in split for t in parts[1:]]
+        sizes = np.array([len(parts) - 1 for parts in split], dtype=np.int64)
+        table = None
+    else:
+        sizes, table = bulk
+        tokens = None
+    return _assemble(path, lines, pos, v_tail, normals, v_idx, vt_idx, vn_idx, el_idx, sizes,
+                     kind[el_idx] == 4, table, tokens)
+
+
+def _parse_lines(path, lines):
+    """Line-by-line classification (used only if byte and text line counts disagree)."""
     heads = [ln[:3] for ln in lines]
-    v_idx = [i for i, h in enumerate(heads) if h[:2] in ("v ", "v\t")]
-    vn_idx = [i for i, h in enumerate(heads) if h in ("vn ", "vn\t")]
-    vt_idx = [i for i, h in enumerate(heads) if h in ("vt ", "vt\t")]
-    el_idx = [i for i, h in enumerate(heads) if h[:2] in ("f ", "l ", "p ", "f\t", "l\t", "p\t")]
-    if not v_idx:
+    v_idx = np.array([i for i, h in enumerate(heads) if h[:2] in ("v ", "v\t")], dtype=np.int64)
+    vn_idx = np.array([i for i, h in enumerate(heads) if h in ("vn ", "vn\t")], dtype=np.int64)
+    vt_idx = np.array([i for i, h in enumerate(heads) if h in ("vt ", "vt\t")], dtype=np.int64)
+    el_idx = np.array([i for i, h in enumerate(heads)
+                       if h[:2] in ("f ", "l ", "p ", "f\t", "l\t", "p\t")], dtype=np.int64)
+    if not len(v_idx):
         raise AssetError(f"{path}: no vertices (no 'v' lines)")
     pos, v_tail = _vectors(path, lines, v_idx, "vertex", keep_tail=True)
     normals, _ = _vectors(path, lines, vn_idx, "normal", keep_tail=False)
+    split = [lines[i].split() for i in el_idx]
+    tokens = [t for parts in split for t in parts[1:]]
+    sizes = np.array([len(parts) - 1 for parts in split], dtype=np.int64)
+    is_face = np.array([lines[i][0] == "f" for i in el_idx], dtype=bool)
+    return _assemble(path, lines, pos, v_tail, normals, v_idx, vt_idx, vn_idx, el_idx, sizes,
+                     is_face, None, tokens)
+
+
+def _assemble(path, lines, pos, v_tail, normals, v_idx, vt_idx, vn_idx, el_idx, sizes, is_face,
+              table, tokens):
     bad = ~np.isfinite(pos).all(axis=1)
     if bad.any():
         first = int(np.argmax(bad))
-        raise AssetError(f"{path}:{v_idx[first] + 1}: vertex {first + 1} is not finite "
+        raise AssetError(f"{path}:{int(v_idx[first]) + 1}: vertex {first + 1} is not finite "
                          f"({int(bad.sum())} such vertices)")
-    # Elements: corner tokens, and how many v/vt/vn were defined before each line.
-    split = [lines[i].split() for i in el_idx]
-    corner_tokens = [t for parts in split for t in parts[1:]]
-    el = np.array(el_idx, dtype=np.int64)
-    counts = [np.searchsorted(np.array(idx, dtype=np.int64), el) for idx in (v_idx, vt_idx, vn_idx)]
-    elements = np.stack([np.array([len(parts) - 1 for parts in split], dtype=np.int64), el, *counts,
-                         np.array([lines[i][0] == "f" for i in el_idx], dtype=np.int64)], axis=1) \
-        if el_idx else np.zeros((0, 6), dtype=np.int64)
-    sizes, vi, ni, is_face = _resolve_corners(path, corner_tokens, elements)
+    # Elements: how many v/vt/vn were defined before each f/l/p line.
+    counts = [np.searchsorted(idx, el_idx) for idx in (v_idx, vt_idx, vn_idx)]
+    elements = (np.stack([sizes, el_idx, *counts, is_face.astype(np.int64)], axis=1)
+                if len(el_idx) else np.zeros((0, 6), dtype=np.int64))
+    sizes, vi, ni, is_face = _resolve_corners(path, tokens, elements, table)
     vn_vertex = np.full(len(normals), -1, dtype=np.int64)
     used = ni >= 0
     if used.any():
@@ -266,8 +384,8 @@ def _parse_obj(path):
         vn_vertex[first_use] = vi[used][where]
     corner_face = np.repeat(is_face, sizes)
     return ObjDocument(path=str(path), lines=lines, positions=pos,
-                       v_line=np.array(v_idx, dtype=np.int64), v_tail=v_tail,
-                       normals=normals.reshape(-1, 3),
-                       vn_line=np.array(vn_idx, dtype=np.int64), vn_vertex=vn_vertex,
+                       v_line=np.asarray(v_idx, dtype=np.int64), v_tail=v_tail,
+                       normals=np.asarray(normals, dtype=np.float64).reshape(-1, 3),
+                       vn_line=np.asarray(vn_idx, dtype=np.int64), vn_vertex=vn_vertex,
                        face_count=len(el_idx), face_sizes=sizes[is_face],
                        face_vertices=vi[corner_face])

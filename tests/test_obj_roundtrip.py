@@ -105,3 +105,16 @@ def test_shared_shapes_present_or_skipped():
     if not SHAPES.exists():
         pytest.skip("no shared data")
     assert len(list(SHAPES.glob("*/model.obj"))) >= 8
+
+
+@pytest.mark.parametrize("name", ["chair_a", "shapenet_chair_1", "teapot"])
+def test_bulk_parser_equals_line_by_line_parser(name):
+    from neuralmls.runtime.obj import _parse_lines
+    path = shape_dir(name) / "model.obj"
+    fast = parse_obj(path)
+    slow = _parse_lines(str(path), fast.lines)
+    np.testing.assert_array_equal(fast.positions, slow.positions)
+    np.testing.assert_array_equal(fast.face_sizes, slow.face_sizes)
+    np.testing.assert_array_equal(fast.face_vertices, slow.face_vertices)
+    np.testing.assert_array_equal(fast.v_line, slow.v_line)
+    assert fast.face_count == slow.face_count
