@@ -14,19 +14,19 @@ Scaling the weights of a point by any positive factor changes nothing (Propositi
 of the NeuralMLS supplement for the rigid case; true for all three here because the
 weights are normalised first), so softmax output can be passed as is.
 
-Everything is a few GEMMs over all points plus a vectorised 3×3 solve: there is no
-Python loop over points and no (N, k, 3, 3) temporary. The moments are taken relative
-to each point's dominant control point r (points are grouped by r, one GEMM per
-group): Σ ŵ (p - p_r)(q - q_r)ᵀ - (p* - p_r)(q* - q_r)ᵀ equals S exactly but has no
+Everything is one GEMM per block of points plus closed-form per-point 3×3 algebra on
+contiguous per-component arrays: no Python loop over points, no (N, k, 3, 3) temporary.
+The moments are taken relative to each point's dominant control point r:
+Σ ŵ (p - p_r)(q - q_r)ᵀ - (p* - p_r)(q* - q_r)ᵀ equals S exactly but has no
 cancellation, which matters at low temperature where the weights are nearly one-hot
-and S is tiny. The best rotation uses Horn's
-quaternion form: the rotation is the unit eigenvector of the largest eigenvalue of a
-4×4 symmetric matrix built from S. The eigenvalue comes from Newton's method on the
-characteristic quartic (the QCP method), the eigenvector from the adjugate of
-(K - λI); the rare points where the top eigenvalue is (nearly) repeated - e.g. a single
-dominant control point, collinear control points - go to ``numpy.linalg.eigh`` and
-take the optimal rotation closest to the identity. A unit quaternion is always a
-proper rotation, so no reflection can come out.
+and S is tiny. The best rotation uses Horn's quaternion form: the rotation is the unit
+eigenvector of the largest eigenvalue of a 4×4 symmetric matrix K built from S. That
+eigenvalue is σ1 + σ2 + sign(det S)·σ3, computed in closed form from the invariants of
+SᵀS (accurate even when S is nearly rank 1); the eigenvector is a column of the adjugate
+of (K - λI). The rare points where the top eigenvalue is (nearly) repeated - a single
+dominant control point, collinear control points - go to ``numpy.linalg.eigh`` and take
+the optimal rotation closest to the identity. A unit quaternion is always a proper
+rotation, so no reflection can come out. Blocks run in parallel threads.
 """
 
 import os
@@ -231,10 +231,10 @@ def _rotation_soa(f):
 def best_rotation(s):
     """Rotation R (n, 3, 3), det +1, maximising tr(R S) for each S (n, 3, 3).
 
-    Equivalently R minimises Σ ŵ |R p̂ - q̂|² for S = Σ ŵ p̂ q̂ᵀ. Vectorised QCP on
-    contiguous per-component arrays: Newton on the characteristic quartic of Horn's
-    matrix for the top eigenvalue, an adjugate column for the eigenvector, eigh fallback
-    for (near-)degenerate points. The input is never modified.
+    Equivalently R minimises Σ ŵ |R p̂ - q̂|² for S = Σ ŵ p̂ q̂ᵀ. Closed form on
+    contiguous per-component arrays: the top eigenvalue of Horn's matrix from the
+    singular-value invariants, an adjugate column for the eigenvector, eigh fallback for
+    (near-)degenerate points. The input is never modified.
     """
     return _soa_to_matrices(_rotation_soa(_matrices_to_soa(s)))
 
