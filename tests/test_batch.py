@@ -113,8 +113,10 @@ def test_killed_worker_jobs_are_retried_and_reported(tmp_path, cluster):
             for s in ("chair_b", "teapot", "shapenet_plane_2") for seed in (0, 1)]
     manifest = _write(ws / "jobs.yaml", {"jobs": jobs})
     killed = []
+    seen = []
 
     def kill_busy_worker(_result):
+        seen.append(_result)
         if killed:
             return
         busy = [w for w, keys in cluster.processing().items() if keys]
@@ -123,7 +125,7 @@ def test_killed_worker_jobs_are_retried_and_reported(tmp_path, cluster):
         pids = cluster.run(os.getpid, workers=[busy[0]])
         pid = next(iter(pids.values()))
         os.kill(pid, signal.SIGKILL)
-        killed.append(pid)
+        killed.append((pid, len(seen)))
 
     summary = run_batch(manifest, client=cluster, on_result=kill_busy_worker)
     assert killed, "no worker was busy to kill"
@@ -134,7 +136,8 @@ def test_killed_worker_jobs_are_retried_and_reported(tmp_path, cluster):
         Rig.load(r["output"], cache=None)  # valid, complete rigs
     assert sorted(p.name for p in (ws / "rigs").iterdir()) == sorted(
         Path(r["output"]).name for r in lines)  # no temporary left by the killed worker
-    assert killed[0] not in {r["worker_pid"] for r in lines[1:]}
+    pid, done_before = killed[0]
+    assert pid not in {r["worker_pid"] for r in lines[done_before:]}  # its job ran elsewhere
 
 
 @pytest.mark.parametrize("case,message", [

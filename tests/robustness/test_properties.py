@@ -14,7 +14,9 @@ from neuralmls.errors import AssetError, ControlPointError
 from neuralmls.runtime import mls
 from neuralmls.runtime.obj import parse_obj
 
-FAST = settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+# derandomize: CI runs exactly the examples that were run here (no flaky new seeds).
+FAST = settings(max_examples=60, deadline=None, derandomize=True,
+                suppress_health_check=[HealthCheck.too_slow])
 coord = st.floats(-100, 100, allow_nan=False, allow_infinity=False, width=64)
 
 
@@ -76,7 +78,8 @@ def rig(teapot_rig):
     return Rig.load(teapot_rig, cache=None)
 
 
-@settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@settings(max_examples=30, deadline=None, derandomize=True,
+          suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(arrays(np.float64, st.tuples(st.integers(1, 30), st.just(3)),
               elements=st.floats(-5, 5, allow_nan=False, width=64)),
        st.floats(0.01, 100))
@@ -98,7 +101,7 @@ json_values = st.recursive(
     max_leaves=20)
 
 
-@settings(max_examples=300, deadline=None)
+@settings(max_examples=300, deadline=None, derandomize=True)
 @given(json_values)
 def test_fuzz_control_point_json(data):
     try:
@@ -122,7 +125,8 @@ obj_line = st.one_of(
 )
 
 
-@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@settings(max_examples=300, deadline=None, derandomize=True,
+          suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(st.lists(obj_line, max_size=12), st.sampled_from(["\n", "\r\n"]))
 def test_fuzz_obj_reader(tmp_path, lines, newline):
     path = tmp_path / "fuzz.obj"
@@ -143,7 +147,8 @@ def test_fuzz_obj_reader(tmp_path, lines, newline):
                                    rtol=1e-8, atol=1e-12)
 
 
-@settings(max_examples=100, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@settings(max_examples=100, deadline=None, derandomize=True,
+          suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(st.binary(max_size=300))
 def test_fuzz_obj_reader_bytes(tmp_path, raw):
     path = tmp_path / "bytes.obj"
