@@ -44,7 +44,7 @@ def _report(path):
 @pytest.fixture(scope="module")
 def cluster():
     from distributed import Client, LocalCluster
-    c = LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None,
+    c = LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=":0",
                      silence_logs=50)
     client = Client(c)
     yield client
