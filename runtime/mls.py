@@ -46,12 +46,13 @@ def quaternion_to_matrix(q):
 
 def _quaternion_to_soa(w, x, y, z):
     """Unit quaternion components (n,) each -> rotation entries (9, n), row-major."""
-    xx, yy, zz = x * x, y * y, z * z
-    xy, xz, yz = x * y, x * z, y * z
-    wx, wy, wz = w * x, w * y, w * z
-    return np.stack([1 - 2 * (yy + zz), 2 * (xy - wz), 2 * (xz + wy),
-                     2 * (xy + wz), 1 - 2 * (xx + zz), 2 * (yz - wx),
-                     2 * (xz - wy), 2 * (yz + wx), 1 - 2 * (xx + yy)])
+    x2, y2, z2 = 2.0 * x, 2.0 * y, 2.0 * z  # products of these carry the factor 2
+    xx, yy, zz = x * x2, y * y2, z * z2
+    xy, xz, yz = x * y2, x * z2, y * z2
+    wx, wy, wz = w * x2, w * y2, w * z2
+    return np.stack([1 - (yy + zz), xy - wz, xz + wy,
+                     xy + wz, 1 - (xx + zz), yz - wx,
+                     xz - wy, yz + wx, 1 - (xx + yy)])
 
 
 def _soa_to_matrices(f):
@@ -171,15 +172,18 @@ def _top_eigenvalue(f, det_s, nonzero):
     return (np.sqrt(mu1) + tail) * nonzero
 
 
-def _rotation_soa(f):
-    """Best rotations for covariances given as (9, n) row-major entries -> (9, n)."""
+def _rotation_soa(f, tiny=0.0):
+    """Best rotations for covariances given as (9, n) row-major entries -> (9, n).
+
+    tiny : scalar or (n,); a covariance whose norm is at or below it counts as zero
+    (round-off, not geometry) and gives the identity. The input is not modified.
+    """
     n = f.shape[1]
-    f = f.copy()
     # The rotation does not depend on the scale of S: normalise it (S can be ~1e-30 at
     # low temperatures, where the dominant control point's own term drops out).
-    fro2 = np.einsum("in,in->n", f, f)
-    nonzero = fro2 > 0
-    f *= np.where(nonzero, 1.0 / np.sqrt(np.where(nonzero, fro2, 1.0)), 1.0)
+    norm = np.sqrt(np.einsum("in,in->n", f, f))
+    nonzero = norm > tiny
+    f = f * np.where(nonzero, 1.0 / np.where(nonzero, norm, 1.0), 0.0)
     sxx, sxy, sxz, syx, syy, syz, szx, szy, szz = f
     k00 = sxx + syy + szz
     k11 = sxx - syy - szz
@@ -305,12 +309,13 @@ def _linear_part_soa(s, a, spread, mode, rotation, tiny):
         eye = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0)
         return np.stack([eye[3 * i + j] + sum(ai[3 * j + m] * d[3 * m + i] for m in range(3))
                          for i in range(3) for j in range(3)])
-    s_geo = s * (np.sqrt(np.einsum("in,in->n", s, s)) > tiny)
     if rotation is best_rotation:
-        lin = _rotation_soa(s_geo)
+        lin = _rotation_soa(s, tiny)
     else:
-        lin = _matrices_to_soa(rotation(_soa_to_matrices(s_geo)))
+        lin = _matrices_to_soa(rotation(_soa_to_matrices(
+            s * (np.sqrt(np.einsum("in,in->n", s, s)) > tiny))))
     if mode == "similarity":
+        s_geo = s * (np.sqrt(np.einsum("in,in->n", s, s)) > tiny)
         tr = sum(lin[3 * i + j] * s_geo[3 * j + i] for i in range(3) for j in range(3))
         significant = spread > tiny
         with np.errstate(divide="ignore", invalid="ignore"):
@@ -328,12 +333,14 @@ def _default_threads():
 
 def _moment_table(p, q, mode):
     """Rows of per-control-point quantities whose weighted sums are the raw moments:
-    p (3), q (3), vec(p qᵀ) (9), then vec(p pᵀ) (9, affine) or |p|² (1, similarity)."""
+    p (3), q (3), vec(p qᵀ) (9), then vec(p pᵀ) (9, affine) or |p|² (1, similarity), and
+    last a row of ones (the weights' sum)."""
     rows = [p.T, q.T, _outer_rows(p, q).T]
     if mode == "affine":
         rows.append(_outer_rows(p, p).T)
     elif mode == "similarity":
         rows.append(np.einsum("ij,ij->i", p, p)[None])
+    rows.append(np.ones((1, len(p))))
     return np.ascontiguousarray(np.vstack(rows))
 
 
@@ -353,24 +360,29 @@ def _solve_block(x, w, p, q, table, mode, rotation, extent2):
     """
     m = len(x)
     wc = np.array(w, dtype=np.float64)
-    total = wc.sum(axis=1)
-    if not np.all(total > 0) or not np.all(wc >= 0):
+    if not wc.min() >= 0:
         raise ValueError("weights must be >= 0 with a positive total at every point")
     dominant = np.argmax(wc, axis=1)
-    wc[np.arange(m), dominant] = 0.0
-    inv_total = 1.0 / total
-    mom = (table @ wc.T) * inv_total  # raw moments of the non-dominant weights
-    c = wc.sum(axis=1) * inv_total
-    pr, qr = p[dominant].T, q[dominant].T  # (3, m)
+    rows = np.arange(m)
+    w_dom = wc[rows, dominant]
+    wc[rows, dominant] = 0.0
+    mom = table @ wc.T  # raw moments of the non-dominant weights; last row: their sum
+    total = mom[-1] + w_dom
+    if not np.all(total > 0):
+        raise ValueError("weights must be >= 0 with a positive total at every point")
+    mom *= 1.0 / total
+    c = mom[-1]
+    pr, qr = np.take(p.T, dominant, axis=1), np.take(q.T, dominant, axis=1)  # (3, m)
     wp, wq = mom[0:3], mom[3:6]
     dp, dq = wp - c * pr, wq - c * qr  # p* - p_r, q* - q_r
     # Σ ŵ (p - p_r)(q - q_r)ᵀ - dp dqᵀ, expanded and regrouped (e = ŵ_r = 1 - c):
-    # = W'·vec(pqᵀ) - (W'p)(W'q)ᵀ - e (p_r dqᵀ + (W'p) q_rᵀ)
+    # = W'·vec(pqᵀ) - (W'p)(W'q + e q_r)ᵀ - (e p_r) dqᵀ
     e = 1.0 - c
-    s = mom[6:15] - _outer_soa(wp, wq) - e * (_outer_soa(pr, dq) + _outer_soa(wp, qr))
+    epr = e * pr
+    s = mom[6:15] - _outer_soa(wp, wq + e * qr) - _outer_soa(epr, dq)
     a = spread = None
     if mode == "affine":
-        a = mom[15:24] - _outer_soa(wp, wp) - e * (_outer_soa(pr, dp) + _outer_soa(wp, pr))
+        a = mom[15:24] - _outer_soa(wp, wp + epr) - _outer_soa(epr, dp)
     elif mode == "similarity":
         spread = (mom[15] - 2.0 * np.einsum("in,in->n", pr, wp) + c * np.einsum("in,in->n", pr, pr)
                   - np.einsum("in,in->n", dp, dp))
