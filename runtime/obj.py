@@ -267,7 +267,7 @@ def _select_bytes(buf, starts, line_mask, tag):
     return copy[owner].tobytes(), sel
 
 
-def _bulk_vectors(buf, starts, ends, line_mask, tag):
+def _bulk_vectors(buf, starts, line_mask, tag):
     """(n, 3) floats of lines holding exactly three numbers, or None (use the slow path)."""
     data, sel = _select_bytes(buf, starts, line_mask, tag)
     try:
@@ -324,25 +324,30 @@ def _parse_obj(path):
     el_idx = np.flatnonzero(el_mask)
     if not len(v_idx):
         raise AssetError(f"{path}: no vertices (no 'v' lines)")
-    pos = _bulk_vectors(buf, starts, ends, kind == 1, 1)
+    pos = _bulk_vectors(buf, starts, kind == 1, 1)
     if pos is None:  # tails (w, colours) or a malformed line: parse line by line
         pos, v_tail = _vectors(path, lines, v_idx, "vertex", keep_tail=True)
     else:
         v_tail = [""] * len(pos)
-    normals = _bulk_vectors(buf, starts, ends, kind == 2, 2) if len(vn_idx) else np.zeros((0, 3))
+    normals = _bulk_vectors(buf, starts, kind == 2, 2) if len(vn_idx) else np.zeros((0, 3))
     if normals is None:
         normals, _ = _vectors(path, lines, vn_idx, "normal", keep_tail=False)
     bulk = _bulk_corners(buf, starts, ends, el_mask)
     if bulk is None:
-        split = [lines[i].split() for i in el_idx]
-        tokens = [t for parts in split for t in parts[1:]]
-        sizes = np.array([len(parts) - 1 for parts in split], dtype=np.int64)
+        tokens, sizes = _element_tokens(lines, el_idx)
         table = None
     else:
         sizes, table = bulk
         tokens = None
     return _assemble(path, lines, pos, v_tail, normals, v_idx, vt_idx, vn_idx, el_idx, sizes,
                      kind[el_idx] == 4, table, tokens)
+
+
+def _element_tokens(lines, el_idx):
+    """Corner tokens of the f/l/p lines at ``el_idx`` and the corner count of each."""
+    split = [lines[i].split() for i in el_idx]
+    tokens = [t for parts in split for t in parts[1:]]
+    return tokens, np.array([len(parts) - 1 for parts in split], dtype=np.int64)
 
 
 def _parse_lines(path, lines):
@@ -357,9 +362,7 @@ def _parse_lines(path, lines):
         raise AssetError(f"{path}: no vertices (no 'v' lines)")
     pos, v_tail = _vectors(path, lines, v_idx, "vertex", keep_tail=True)
     normals, _ = _vectors(path, lines, vn_idx, "normal", keep_tail=False)
-    split = [lines[i].split() for i in el_idx]
-    tokens = [t for parts in split for t in parts[1:]]
-    sizes = np.array([len(parts) - 1 for parts in split], dtype=np.int64)
+    tokens, sizes = _element_tokens(lines, el_idx)
     is_face = np.array([lines[i][0] == "f" for i in el_idx], dtype=bool)
     return _assemble(path, lines, pos, v_tail, normals, v_idx, vt_idx, vn_idx, el_idx, sizes,
                      is_face, None, tokens)
