@@ -265,6 +265,8 @@ def run_task(jobs_payload):
 
     Returns a list of per-job result dicts; a failing job does not stop the others.
     """
+    from neuralmls.runtime.cpu import tune_allocator
+    tune_allocator()  # workers are processes of ours: same allocator settings as the CLI
     results = []
     rig = None
     for payload in jobs_payload:

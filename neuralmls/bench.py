@@ -1,7 +1,8 @@
 """``neuralmls bench``: speed measured as ratios within one process on this machine.
 
 1. weight evaluation (onnxruntime, chunked) against numpy's sgemm on the same layer
-   shapes, measured in the same run - the practical hardware limit here;
+   shapes, measured in the same run - the practical hardware limit here - and the
+   piecewise engine (exact, skips provably linear work) against both;
 2. rigid MLS throughput for k = 8, 16, 32, 64, and at k = 10 against a straightforward
    numpy version (batched ``np.linalg.svd``) and the research code's dense torch MLS;
 3. end-to-end deformation of a large asset (the bundled teapot, midpoint-subdivided),
@@ -153,9 +154,30 @@ def bench_weights(rig, points, repeat, console):
         "onnxruntime_points_per_s": chunks[best_chunk] / flops_per_point,
         "ratio_to_sgemm": chunks[best_chunk] / sgemm,
     }
-    _log(console, f"1. weights: onnxruntime {chunks[best_chunk] / 1e9:.0f} GFLOP/s "
-                  f"({result['onnxruntime_points_per_s']:,.0f} points/s, chunk {best_chunk}) vs "
-                  f"numpy sgemm {sgemm / 1e9:.0f} GFLOP/s -> {result['ratio_to_sgemm']:.2f}x")
+    line = (f"1. weights: onnxruntime {chunks[best_chunk] / 1e9:.0f} GFLOP/s "
+            f"({result['onnxruntime_points_per_s']:,.0f} points/s, chunk {best_chunk}) vs "
+            f"numpy sgemm {sgemm / 1e9:.0f} GFLOP/s -> {result['ratio_to_sgemm']:.2f}x")
+    pw = rig._piecewise
+    if pw is not None:
+        ref = rig._run(sample, 1.0)
+        pw.stats = dict.fromkeys(pw.stats, 0)
+        t_pw, got = _best(lambda: pw.logits(sample), repeat)
+        boxes = max(1, pw.stats["boxes"])
+        result["piecewise"] = {
+            "points_per_s": len(sample) / t_pw,
+            "dense_equivalent_gflops": flops_per_point * len(sample) / t_pw / 1e9,
+            "ratio_to_sgemm": flops_per_point * len(sample) / t_pw / sgemm,
+            "ratio_to_onnxruntime": len(sample) / t_pw / result["onnxruntime_points_per_s"],
+            "crossing_units_per_box": pw.stats["crossing_units"] / boxes,
+            "dense_boxes": pw.stats["dense_boxes"] / max(1, repeat),
+            "max_abs_logit_difference": float(np.abs(got - ref).max()),
+        }
+        r = result["piecewise"]
+        line += (f"; piecewise engine {r['points_per_s']:,.0f} points/s = "
+                 f"{r['ratio_to_onnxruntime']:.1f}x onnxruntime ({r['ratio_to_sgemm']:.1f}x the "
+                 f"dense sgemm limit; {r['crossing_units_per_box']:.0f} of 1024 units per box; "
+                 f"max |Δlogit| {r['max_abs_logit_difference']:.1e})")
+    _log(console, line)
     return result
 
 
@@ -192,7 +214,7 @@ def bench_mls(torch, repeat, console, n=200_000):
 
 
 def bench_end_to_end(rig, torch, points, faces, tmp, repeat, console, manifest, model_bytes):
-    from .runtime import WeightCache, deform_file
+    from .runtime import Rig, WeightCache, deform_file
     from .runtime.obj import parse_obj
     rng = np.random.default_rng(2)
     n = len(points)
@@ -200,17 +222,24 @@ def bench_end_to_end(rig, torch, points, faces, tmp, repeat, console, manifest, 
     offsets = [rng.normal(scale=0.02, size=(rig.k, 3)) for _ in range(4)]
     rig.cache = WeightCache(max_bytes=4 << 30)
 
-    def cold():
+    def cold(r=rig):
         rig.cache.clear()
-        return rig.deform(points, rig.control_points + offsets[0], temperature=t)
+        return r.deform(points, rig.control_points + offsets[0], temperature=t)
 
     t_cold, out_cold = _best(cold, 1)
+    engine = rig.engine
+    t_cold_ort = None
+    if engine != "onnxruntime":
+        ort_rig = Rig(manifest, model_bytes, path=rig.path, cache=rig.cache, engine="onnxruntime")
+        t_cold_ort, _ = _best(lambda: cold(ort_rig), 1)
     i = iter(range(1, 1000))
     t_warm, _ = _best(lambda: rig.deform(points, rig.control_points + offsets[next(i) % 4],
                                          temperature=t), repeat + 1)
-    result = {"points": n, "cold_s": t_cold, "warm_s": t_warm, "warm_speedup": t_cold / t_warm}
-    line = (f"3. end-to-end ({n:,} points, in memory): cold {t_cold:.2f} s, warm {t_warm:.3f} s "
-            f"-> warm {t_cold / t_warm:.0f}x faster")
+    result = {"points": n, "engine": engine, "cold_s": t_cold, "cold_onnxruntime_s": t_cold_ort,
+              "warm_s": t_warm, "warm_speedup": t_cold / t_warm}
+    line = (f"3. end-to-end ({n:,} points, in memory): cold {t_cold:.2f} s ({engine} engine"
+            + (f"; {t_cold_ort:.2f} s with onnxruntime" if t_cold_ort else "")
+            + f"), warm {t_warm:.3f} s -> warm {t_cold / t_warm:.0f}x faster")
     # through files: OBJ in, OBJ out (the mesh's own faces)
     obj = Path(tmp) / "large.obj"
     _write_obj(obj, points, faces)
@@ -234,6 +263,8 @@ def bench_end_to_end(rig, torch, points, faces, tmp, repeat, console, manifest, 
             return torch_reference_mls(torch, points, w, rig.control_points,
                                        rig.control_points + offsets[0])
         t_ref, out_ref = _best(reference, 1)
+        if t_cold_ort:
+            result["cold_onnxruntime_speedup_vs_reference"] = t_ref / t_cold_ort
         result.update({"reference_s": t_ref, "cold_speedup_vs_reference": t_ref / t_cold,
                        "warm_speedup_vs_reference": t_ref / t_warm,
                        "max_abs_difference_to_reference": float(np.abs(out_ref - out_cold).max())})
@@ -254,7 +285,8 @@ def bench_memory(rig_path, n, console):
     # VmHWM, not getrusage: ru_maxrss survives exec and would report the parent's peak.
     code = f"""
 import sys, numpy as np
-from neuralmls.runtime import Rig
+from neuralmls.runtime import Rig, tune_allocator
+tune_allocator()  # as the CLI does
 rig = Rig.load({str(rig_path)!r})
 rng = np.random.default_rng(0)
 lo, hi = rig.control_points.min(0), rig.control_points.max(0)

@@ -135,7 +135,7 @@ def _load_rig(args):
     from neuralmls.runtime import DEFAULT_CACHE, Rig, WeightCache
     cache_dir = getattr(args, "cache_dir", None)
     cache = WeightCache(directory=cache_dir) if cache_dir else DEFAULT_CACHE
-    return Rig.load(args.rig, cache=cache)
+    return Rig.load(args.rig, cache=cache, engine=getattr(args, "engine", "auto"))
 
 
 def cmd_deform(args, console):
@@ -362,6 +362,11 @@ def build_parser():
     p.add_argument("--cache-dir", default=None, metavar="DIR",
                    help="keep the network's logits for this asset in DIR (checksummed); later "
                         "deformations of the same asset with the same rig skip the network")
+    p.add_argument("--engine", choices=("auto", "onnxruntime", "piecewise"), default="auto",
+                   help="how the weight network is evaluated: 'piecewise' skips its provably "
+                        "linear work (same results, ~5-8x faster on large assets), "
+                        "'onnxruntime' runs the ONNX graph; 'auto' (default) picks piecewise "
+                        "where it applies")
     _usd_filters(p)
     p.add_argument("--instancing", choices=("transform", "deinstance"), default="transform",
                    help="USD only: move native instances rigidly at their root (default) or "
@@ -489,6 +494,8 @@ def main(argv=None):
         parser.print_help()
         return 2
     console = Console(args)
+    from neuralmls.runtime.cpu import tune_allocator
+    tune_allocator()
     try:
         return args.func(args, console)
     except NeuralMLSError as exc:

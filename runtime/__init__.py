@@ -9,9 +9,11 @@
 
 from . import mls
 from .assets import load_asset
+from .cpu import tune_allocator
 from .deform import DeformReport, deform_file, deform_obj, deform_points
 from .rig import Rig, softmax
 from .weight_cache import DEFAULT_CACHE, WeightCache
 
 __all__ = ["DEFAULT_CACHE", "DeformReport", "Rig", "WeightCache", "deform_file", "deform_obj",
-           "deform_points", "load_asset", "mls", "softmax"]
+           "deform_points", "load_asset", "mls", "softmax",
+           "tune_allocator"]

@@ -29,11 +29,9 @@ the optimal rotation closest to the identity. A unit quaternion is always a prop
 rotation, so no reflection can come out. Blocks run in parallel threads.
 """
 
-import os
-from concurrent.futures import ThreadPoolExecutor
-
 import numpy as np
-from threadpoolctl import threadpool_limits
+
+from .cpu import default_threads, run_blocks
 
 CHUNK = 16384  # points per block: keeps the per-component temporaries in cache (measured)
 MODES = ("rigid", "similarity", "affine")
@@ -324,13 +322,6 @@ def _linear_part_soa(s, a, spread, mode, rotation, tiny):
     return lin
 
 
-def _default_threads():
-    try:
-        return max(1, min(len(os.sched_getaffinity(0)), 8))
-    except AttributeError:  # not on Linux
-        return max(1, min(os.cpu_count() or 1, 8))
-
-
 def _moment_table(p, q, mode):
     """Rows of per-control-point quantities whose weighted sums are the raw moments:
     p (3), q (3), vec(p qᵀ) (9), then vec(p pᵀ) (9, affine) or |p|² (1, similarity), and
@@ -417,20 +408,13 @@ def _solve(points, weights, sources, targets, mode, return_transforms, chunk_siz
         if maps is not None:
             maps[lo:hi] = _soa_to_matrices(lin)
 
-    threads = _default_threads() if threads is None else max(1, int(threads))
-    if threads > 1:  # enough blocks to keep every core busy on mid-sized inputs too
-        chunk_size = max(1, min(chunk_size, max(4096, -(-len(x) // threads))))
+    threads = default_threads() if threads is None else max(1, int(threads))
+    if threads > 1 and len(x) > 4096:
+        # Equal blocks, their count a multiple of the threads, so every core stays busy.
+        blocks = threads * -(-len(x) // (threads * chunk_size))
+        chunk_size = max(4096, -(-len(x) // blocks))
         starts = range(0, len(x), chunk_size)
-    if threads == 1 or len(starts) == 1:
-        for lo in starts:
-            run(lo)
-    else:
-        # numpy releases the GIL inside its loops, so blocks run in parallel on the cores;
-        # BLAS is held to one thread meanwhile (its own threads would oversubscribe them).
-        with threadpool_limits(limits=1, user_api="blas"), \
-                ThreadPoolExecutor(max_workers=threads) as pool:
-            for future in [pool.submit(run, lo) for lo in starts]:
-                future.result()
+    run_blocks(run, starts, threads)
     return (out, maps) if return_transforms else out
 
 

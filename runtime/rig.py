@@ -6,9 +6,17 @@ Load once, evaluate many times::
     w = rig.weights(points, temperature=0.5)        # (n, k) float32, rows sum to 1
     out = rig.deform(points, {"front_right_leg": (0.2, -0.6, 0.2)}, mode="rigid")
 
-Weights are evaluated in fixed-size chunks (bounded memory for any n) and the
-network's logits are cached per (model, rest points), so re-deforming the same
-asset with new targets or a new temperature skips the network entirely.
+Weights are evaluated in bounded memory for any n and the network's logits are
+cached per (model, rest points), so re-deforming the same asset with new targets or
+a new temperature skips the network entirely.
+
+Two engines evaluate the network, with the same results up to float32 rounding:
+``onnxruntime`` runs the ONNX graph in chunks; ``piecewise`` (see
+:mod:`neuralmls.runtime.piecewise`) reads the same graph's parameters and skips the
+first hidden layer's provably linear work, ~5-8x faster on large assets. The default
+``auto`` uses ``piecewise`` for queries of at least PIECEWISE_MIN_POINTS points when
+the graph qualifies (not for Fourier-feature or quantised rigs) and after a one-time
+self-check against onnxruntime passes; otherwise onnxruntime.
 """
 
 import math
@@ -20,11 +28,16 @@ from neuralmls.errors import RigError, UsageError
 from neuralmls.rig_format import MLS_MODES, points_fingerprint, read_rig
 
 from . import mls
+from .piecewise import NotPiecewise, PiecewiseMLP
 from .weight_cache import DEFAULT_CACHE, WeightCache
 
 DEFAULT_CHUNK = 2048  # measured: onnxruntime is fastest on blocks of 1-2k points here
 INPUTS = ("points", "temperature")
 CACHE_MIN_POINTS = 256  # tiny queries (the control points themselves) are not worth a cache entry
+ENGINES = ("auto", "onnxruntime", "piecewise")
+PIECEWISE_MIN_POINTS = 4096  # below this onnxruntime is as fast (measured)
+SELF_CHECK_POINTS = 2048
+SELF_CHECK_TOLERANCE = 1e-4  # max |logit difference| relative to max(1, max |logit|)
 
 
 def softmax(logits, temperature):
@@ -65,7 +78,7 @@ class Rig:
     """A verified rig package with an onnxruntime session."""
 
     def __init__(self, manifest, model_bytes, path=None, threads=0, chunk_size=DEFAULT_CHUNK,
-                 cache=DEFAULT_CACHE):
+                 cache=DEFAULT_CACHE, engine="auto"):
         self.manifest = manifest
         self.path = str(path) if path is not None else None
         self.model_sha256 = manifest["model"]["sha256"]
@@ -78,18 +91,72 @@ class Rig:
         self.space = manifest.get("space", "asset")
         self.chunk_size = int(chunk_size)
         self.cache = cache if cache is not False else None
+        self.threads = int(threads)
         self._session = self._make_session(model_bytes, threads)
+        self._piecewise, self.engine_note = self._make_piecewise(model_bytes, engine)
+        self.requested_engine = engine
+        self._checked = False
 
     @classmethod
-    def load(cls, path, threads=0, chunk_size=DEFAULT_CHUNK, cache=DEFAULT_CACHE):
+    def load(cls, path, threads=0, chunk_size=DEFAULT_CHUNK, cache=DEFAULT_CACHE, engine="auto"):
         """Read, verify (format version, model sha256, graph signature) and load a rig.
 
-        threads : onnxruntime intra-op threads (0 = one per core)
+        threads : threads for the network (0 = one per core)
         cache : a WeightCache, or None/False to disable caching
+        engine : "auto" (default), "onnxruntime" or "piecewise" (see the module docstring)
         """
         manifest, model_bytes = read_rig(path)
         return cls(manifest, model_bytes, path=path, threads=threads, chunk_size=chunk_size,
-                   cache=cache)
+                   cache=cache, engine=engine)
+
+    def _make_piecewise(self, model_bytes, engine):
+        if engine not in ENGINES:
+            raise UsageError(f"unknown engine {engine!r} (one of {', '.join(ENGINES)})")
+        if engine == "onnxruntime":
+            return None, "onnxruntime (requested)"
+        if self._output != "logits":
+            if engine == "piecewise":
+                raise RigError(f"{self.path or '<rig>'}: the piecewise engine needs a model "
+                               "with a 'logits' output")
+            return None, "onnxruntime (the model has no logits output)"
+        try:
+            engine_ = PiecewiseMLP.from_model(model_bytes)
+        except NotPiecewise as exc:
+            if engine == "piecewise":
+                raise RigError(f"{self.path or '<rig>'}: the piecewise engine cannot evaluate "
+                               f"this model: {exc}") from None
+            return None, f"onnxruntime (piecewise not applicable: {exc})"
+        if engine_.k != self.k:
+            raise RigError(f"{self.path or '<rig>'}: the model has {engine_.k} outputs but the "
+                           f"rig has {self.k} control points")
+        return engine_, "piecewise"
+
+    @property
+    def engine(self):
+        """The engine large queries use now: "piecewise" or "onnxruntime"."""
+        return "piecewise" if self._piecewise is not None else "onnxruntime"
+
+    def _self_check(self):
+        """Compare the piecewise engine with onnxruntime once, on probe points; disable on mismatch.
+
+        The probes are the control points plus points spread over (and a little beyond)
+        the normalised box, cut into small boxes so the sparse path is exercised.
+        """
+        self._checked = True
+        pw = self._piecewise
+        rng = np.random.default_rng(0)
+        probe = rng.uniform(-1.2, 1.2, (SELF_CHECK_POINTS, 3)) / float(pw.inv_scale) + pw.center
+        probe = np.concatenate([self.control_points, probe])
+        ref = self._run(probe, 1.0)
+        got = pw.logits(probe, threads=1, leaf=128)
+        err = float(np.abs(got - ref).max())
+        limit = SELF_CHECK_TOLERANCE * max(1.0, float(np.abs(ref).max()))
+        if not err <= limit:
+            self._piecewise = None
+            self.engine_note = (f"onnxruntime (piecewise self-check failed: max |logit "
+                                f"difference| {err:.3g} > {limit:.3g})")
+            if self.requested_engine == "piecewise":
+                raise RigError(f"{self.path or '<rig>'}: {self.engine_note}")
 
     def _make_session(self, model_bytes, threads):
         where = self.path or "<rig>"
@@ -151,7 +218,15 @@ class Rig:
             hit = self.cache.get(key, self.k)
             if hit is not None:
                 return hit
-        result = self._run(pts, 1.0)
+        result = None
+        if self._piecewise is not None and (len(pts) >= PIECEWISE_MIN_POINTS
+                                            or self.requested_engine == "piecewise"):
+            if not self._checked:
+                self._self_check()
+            if self._piecewise is not None:
+                result = self._piecewise.logits(pts, threads=self.threads or None)
+        if result is None:
+            result = self._run(pts, 1.0)
         if key is not None:
             result = self.cache.put(key, result)
         return result

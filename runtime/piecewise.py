@@ -1,0 +1,267 @@
+"""Exact evaluation of a rig's ReLU network that skips the work which is provably linear.
+
+The weighting MLP's first layer is ``h0 = relu(W0 u + b0)`` on the 3-D normalised point
+u, so each of its H units switches on or off across one plane in space. Inside a box
+that a unit's plane does not cross, the unit is either off at every point (it adds
+nothing) or on at every point (it is an affine function of u). For all the points of
+such a box the next layer's pre-activation is therefore
+
+    z = W1 h0 + b1 = M u + c + W1[:, J] relu(W0[J] u + b0[J])
+
+with ``[M | c] = W1[:, S] [W0[S] | b0[S]]`` (+ b1) summing the units S that are on
+throughout the box, and J the units whose plane crosses it. A k-d tree cuts the points
+into boxes of ~2k points; there |J| is a few dozen of the 1024 units, so the H×H
+product - 99 % of the network's work - shrinks about twentyfold. Nothing is
+approximated: every unit is either summed exactly or evaluated, and the result equals
+the dense network's up to float32 rounding (tests and the rig's load-time self-check
+compare it with onnxruntime). Boxes that too many planes cross are evaluated densely.
+
+It applies to the graphs this project exports (optionally with more hidden layers);
+Fourier-feature and quantised models are evaluated by onnxruntime instead.
+"""
+
+import numpy as np
+
+from .onnx_reader import OnnxReadError, read_graph
+from .cpu import default_threads, run_blocks
+
+LEAF = 2048          # points per k-d box (measured: 1024-4096 are within ~10 %)
+BLOCK = 1024         # rows per product inside a box (keeps the H-wide activations in cache)
+DENSE_FRACTION = 0.6  # a box crossed by more planes than this share of H is evaluated densely
+SPAN = 1 << 21       # points per k-d tree (bounded memory for any input size)
+
+
+class NotPiecewise(Exception):
+    """The model is not a plain ReLU MLP on the normalised point (reason in the message)."""
+
+
+def _gemm_layer(node, inits):
+    a = node.attributes
+    if a.get("transB") != 1 or a.get("transA", 0) != 0 or a.get("alpha", 1.0) != 1.0 \
+            or a.get("beta", 1.0) != 1.0 or len(node.inputs) != 3:
+        raise NotPiecewise("a Gemm node has attributes this engine does not read")
+    try:
+        w, b = inits[node.inputs[1]], inits[node.inputs[2]]
+    except KeyError:
+        raise NotPiecewise("a Gemm node's weights are not float32 initializers") from None
+    if w.ndim != 2 or b.shape != (w.shape[0],):
+        raise NotPiecewise("a Gemm node's weight and bias shapes do not match")
+    return w, b
+
+
+def parse_mlp(model_bytes, output="logits"):
+    """(center (3,), inv_scale, [(W, b), ...]) of a model ``output = MLP((points - c) * s)``.
+
+    Walks back from ``output``: Gemm (-> Relu -> Gemm)* -> Mul(inv_scale) -> Sub(center)
+    -> the ``points`` input. Raises NotPiecewise for anything else.
+    """
+    try:
+        nodes, inits = read_graph(model_bytes)
+    except OnnxReadError as exc:
+        raise NotPiecewise(f"model not readable ({exc})") from None
+    producer = {}
+    for node in nodes:
+        if node.domain not in ("", "ai.onnx"):
+            raise NotPiecewise(f"custom operator domain {node.domain!r}")
+        for name in node.outputs:
+            producer[name] = node
+
+    def node_of(name, op):
+        node = producer.get(name)
+        if node is None or node.op_type != op:
+            raise NotPiecewise(f"expected {op} producing {name!r}, found "
+                               f"{node.op_type if node else 'a graph input'}")
+        return node
+
+    layers = []
+    node = node_of(output, "Gemm")
+    while True:
+        layers.append(_gemm_layer(node, inits))
+        src = producer.get(node.inputs[0])
+        if src is not None and src.op_type == "Relu":
+            node = node_of(src.inputs[0], "Gemm")
+            continue
+        break
+    mul = node_of(node.inputs[0], "Mul")
+    sub = node_of(mul.inputs[0], "Sub")
+    if sub.inputs[0] != "points" or sub.inputs[1] not in inits or mul.inputs[1] not in inits:
+        raise NotPiecewise("the input normalisation is not (points - center) * inv_scale")
+    center, inv_scale = inits[sub.inputs[1]], inits[mul.inputs[1]]
+    if center.size != 3 or inv_scale.size != 1:
+        raise NotPiecewise("unexpected normalisation shapes")
+    layers.reverse()
+    if len(layers) < 3 or layers[0][0].shape[1] != 3:
+        raise NotPiecewise("not a ReLU MLP with a 3-D input and at least two hidden layers")
+    for (w_prev, _), (w, _) in zip(layers[:-1], layers[1:], strict=True):
+        if w.shape[1] != w_prev.shape[0]:
+            raise NotPiecewise("layer shapes do not chain")
+    return center.reshape(3), inv_scale.reshape(()), layers
+
+
+def kd_boxes(u, leaf):
+    """Order points into k-d tree leaves of <= ``leaf`` points (median splits on the widest side).
+
+    u : (n, 3) float32
+    returns : (order (n,) int64, columns (3, n) float32 = u[order].T, leaf starts (m,))
+    """
+    n = len(u)
+    order = np.arange(n)
+    cols = np.ascontiguousarray(u.T)
+    segments = [(0, n, u.min(axis=0).astype(np.float64), u.max(axis=0).astype(np.float64))]
+    starts = []
+    while segments:
+        split = []
+        for lo, hi, box_lo, box_hi in segments:
+            if hi - lo <= leaf:
+                starts.append(lo)
+                continue
+            axis = int(np.argmax(box_hi - box_lo))
+            half = (hi - lo) // 2
+            perm = np.argpartition(cols[axis, lo:hi], half)
+            cols[:, lo:hi] = cols[:, lo:hi][:, perm]
+            order[lo:hi] = order[lo:hi][perm]
+            mid = float(cols[axis, lo + half])
+            upper, lower = box_hi.copy(), box_lo.copy()
+            upper[axis] = lower[axis] = mid
+            split += [(lo, lo + half, box_lo, upper), (lo + half, hi, lower, box_hi)]
+        segments = split
+    return order, cols, np.array(sorted(starts), dtype=np.int64)
+
+
+class PiecewiseMLP:
+    """The rig network, evaluated box by box (see the module docstring).
+
+    logits(points) -> (n, k) float32, the same values as the ONNX graph's ``logits``.
+    """
+
+    def __init__(self, center, inv_scale, layers, leaf=LEAF, block=BLOCK,
+                 dense_fraction=DENSE_FRACTION):
+        self.center = np.asarray(center, dtype=np.float32)
+        self.inv_scale = np.float32(inv_scale)
+        (w0, b0), (w1, b1) = layers[0], layers[1]
+        self.hidden = w1.shape[0]
+        self.k = layers[-1][0].shape[0]
+        self.w0 = np.ascontiguousarray(w0, dtype=np.float32)           # (H0, 3)
+        self.b0 = np.ascontiguousarray(b0, dtype=np.float32)
+        self.w0_64, self.b0_64 = self.w0.astype(np.float64), self.b0.astype(np.float64)
+        self.w0b = np.ascontiguousarray(np.concatenate([w0, b0[:, None]], axis=1),
+                                        dtype=np.float32)              # (H0, 4)
+        self.w1 = np.ascontiguousarray(w1, dtype=np.float32)           # (H1, H0)
+        self.w1_t = np.ascontiguousarray(w1.T, dtype=np.float32)       # (H0, H1)
+        self.b1 = np.ascontiguousarray(b1, dtype=np.float32)
+        self.rest = [(np.ascontiguousarray(w.T, dtype=np.float32), np.asarray(b, np.float32))
+                     for w, b in layers[2:]]
+        self.leaf, self.block = int(leaf), int(block)
+        self.dense_limit = float(dense_fraction) * w0.shape[0]
+        self.stats = {"points": 0, "boxes": 0, "dense_boxes": 0, "crossing_units": 0}
+
+    @classmethod
+    def from_model(cls, model_bytes, **kwargs):
+        """Build from ONNX bytes; raises NotPiecewise when the graph does not qualify."""
+        center, inv_scale, layers = parse_mlp(model_bytes)
+        return cls(center, inv_scale, layers, **kwargs)
+
+    # -------------------------------------------------------------- evaluation
+    def normalise(self, points):
+        """Network input u = (points - center) * inv_scale, rounded as the graph rounds it."""
+        return (np.asarray(points, dtype=np.float32) - self.center) * self.inv_scale
+
+    def logits(self, points, threads=None, leaf=None):
+        """(n, 3) asset-space points -> (n, k) float32 logits.
+
+        threads : None = one per core; leaf : points per box (None = self.leaf)
+        """
+        u = self.normalise(points)
+        out = np.empty((len(u), self.k), dtype=np.float32)
+        threads = default_threads() if threads is None else max(1, int(threads))
+        for lo in range(0, len(u), SPAN):
+            self._span(u[lo:lo + SPAN], out[lo:lo + SPAN], threads, leaf or self.leaf)
+        return out
+
+    def _span(self, u, out, threads, leaf):
+        if len(u) == 0:
+            return
+        order, cols, starts = kd_boxes(u, leaf)
+        ends = np.append(starts[1:], len(u))
+        box_lo = np.minimum.reduceat(cols, starts, axis=1).T.astype(np.float64)  # (m, 3)
+        box_hi = np.maximum.reduceat(cols, starts, axis=1).T.astype(np.float64)
+        rows = np.ascontiguousarray(cols.T)
+        result = np.empty_like(out)
+        m = len(starts)
+        group = int(min(128, max(4, -(-m // (4 * threads)))))
+
+        def run(first):
+            last = min(first + group, m)
+            return self._boxes(rows, result, starts[first:last], ends[first:last],
+                               box_lo[first:last], box_hi[first:last])
+
+        counts = np.sum(run_blocks(run, range(0, m, group), threads), axis=0)
+        out[order] = result
+        self.stats["points"] += len(u)
+        self.stats["boxes"] += m
+        self.stats["dense_boxes"] += int(counts[0])
+        self.stats["crossing_units"] += int(counts[1])
+
+    def _boxes(self, rows, result, starts, ends, box_lo, box_hi):
+        """Evaluate a group of boxes: plane tests, the boxes' affine parts, then each box.
+
+        returns : (boxes evaluated densely, crossing units summed over the boxes)
+        """
+        w0 = self.w0_64
+        lo_part = box_lo[:, None, :] * w0[None]      # (g, H0, 3)
+        hi_part = box_hi[:, None, :] * w0[None]
+        a_min = self.b0_64 + np.minimum(lo_part, hi_part).sum(axis=2)
+        a_max = self.b0_64 + np.maximum(lo_part, hi_part).sum(axis=2)
+        on = a_min >= 0
+        crossing = (a_min < 0) & (a_max > 0)
+        g, h0 = on.shape
+        # [M | c] for every box of the group in one product: W1 @ (on * [W0 | b0]).
+        stacked = (on[:, :, None] * self.w0b[None]).astype(np.float32)        # (g, H0, 4)
+        affine = self.w1 @ stacked.transpose(1, 0, 2).reshape(h0, 4 * g)       # (H1, 4g)
+        affine = affine.reshape(-1, g, 4).transpose(1, 2, 0).copy()            # (g, 4, H1)
+        affine[:, 3] += self.b1
+        dense = 0
+        for i in range(g):
+            units = np.flatnonzero(crossing[i])
+            if 4 + len(units) > self.dense_limit:
+                dense += 1
+                self._dense(rows, result, starts[i], ends[i])
+            else:
+                self._sparse(rows, result, starts[i], ends[i], units, affine[i])
+        return dense, int(crossing.sum())
+
+    def _sparse(self, rows, result, start, end, units, affine):
+        n_units = len(units)
+        rhs = np.empty((4 + n_units, self.hidden), dtype=np.float32)
+        rhs[:4] = affine
+        rhs[4:] = self.w1_t[units]
+        w0_units = np.ascontiguousarray(self.w0[units].T)       # (3, |J|)
+        b0_units = self.b0[units]
+        for lo in range(start, end, self.block):
+            u = rows[lo:min(lo + self.block, end)]
+            lhs = np.empty((len(u), 4 + n_units), dtype=np.float32)
+            lhs[:, :3] = u
+            lhs[:, 3] = 1.0
+            act = lhs[:, 4:]
+            np.matmul(u, w0_units, out=act)
+            act += b0_units
+            np.maximum(act, 0.0, out=act)
+            result[lo:lo + len(u)] = self._tail(lhs @ rhs)
+
+    def _dense(self, rows, result, start, end):
+        for lo in range(start, end, self.block):
+            u = rows[lo:min(lo + self.block, end)]
+            h = u @ self.w0.T
+            h += self.b0
+            np.maximum(h, 0.0, out=h)
+            z = h @ self.w1_t
+            z += self.b1
+            result[lo:lo + len(u)] = self._tail(z)
+
+    def _tail(self, z):
+        """ReLU, then the remaining dense layers (ReLU between them) -> logits."""
+        for w_t, b in self.rest:
+            np.maximum(z, 0.0, out=z)
+            z = z @ w_t
+            z += b
+        return z
