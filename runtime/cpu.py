@@ -23,15 +23,16 @@ def default_threads():
 def run_blocks(fn, items, threads):
     """[fn(item) for item in items], computed on ``threads`` threads.
 
-    BLAS is held to one thread meanwhile: its own threads would oversubscribe the cores.
+    BLAS is held to one thread meanwhile (its own threads would oversubscribe the cores),
+    so results do not depend on the thread count.
     The first exception raised by a block is re-raised here.
     """
     items = list(items)
-    if threads <= 1 or len(items) <= 1:
-        return [fn(item) for item in items]
-    with threadpool_limits(limits=1, user_api="blas"), \
-            ThreadPoolExecutor(max_workers=min(threads, len(items))) as pool:
-        return [future.result() for future in [pool.submit(fn, item) for item in items]]
+    with threadpool_limits(limits=1, user_api="blas"):
+        if threads <= 1 or len(items) <= 1:
+            return [fn(item) for item in items]
+        with ThreadPoolExecutor(max_workers=min(threads, len(items))) as pool:
+            return [future.result() for future in [pool.submit(fn, item) for item in items]]
 
 
 # glibc's defaults hand every temporary of >= 128 KiB to mmap (fresh, zero-filled pages

@@ -29,6 +29,7 @@ LEAF = 2048          # points per k-d box (measured: 1024-4096 are within ~10 %)
 BLOCK = 1024         # rows per product inside a box (keeps the H-wide activations in cache)
 DENSE_FRACTION = 0.6  # a box crossed by more planes than this share of H is evaluated densely
 SPAN = 1 << 21       # points per k-d tree (bounded memory for any input size)
+GROUP = 32           # boxes whose plane tests and affine parts are computed together
 
 
 class NotPiecewise(Exception):
@@ -188,7 +189,7 @@ class PiecewiseMLP:
         rows = np.ascontiguousarray(cols.T)
         result = np.empty_like(out)
         m = len(starts)
-        group = int(min(128, max(4, -(-m // (4 * threads)))))
+        group = GROUP  # fixed, so the result does not depend on the thread count
 
         def run(first):
             last = min(first + group, m)

@@ -32,10 +32,16 @@ def test_runtime_api_and_cli_without_torch(teapot_rig, teapot_paths, tmp_path):
         pts = np.array([[0.0, 0.1, 0.0], [0.1, 0.1, 0.1]])
         w = rig.weights(pts, temperature=1.0)
         out = rig.deform(pts, {{"spout_tip": (0.0, 0.2, -0.3)}})
+        # the piecewise engine reads the ONNX parameters without the onnx package
+        pw = Rig.load({str(teapot_rig)!r}, engine="piecewise", cache=None)
+        big = np.random.default_rng(0).uniform(-0.5, 0.5, (5000, 3))
+        pw_err = float(np.abs(pw.logits(big) - rig.logits(big)).max())
+        engine = pw.engine
         rc = main(["deform", {str(teapot_rig)!r}, {str(teapot_paths[0])!r}, "-d",
                    {str(teapot_paths[1]) + ':tall_lid'!r}, "-o", {str(out)!r}, "-q"])
         rc2 = main(["train", {str(teapot_paths[0])!r}, "-c", {str(teapot_paths[1])!r}, "-o", "x.rig"])
-        print(json.dumps({{"rc": rc, "rc_train": rc2, "sum": float(w.sum()),
+        print(json.dumps({{"rc": rc, "rc_train": rc2, "sum": float(w.sum()), "pw_err": pw_err,
+                          "engine": engine,
                           "torch": "torch" in sys.modules, "shape": list(out.shape)}}))
     """
     proc = _run(code)
@@ -44,6 +50,7 @@ def test_runtime_api_and_cli_without_torch(teapot_rig, teapot_paths, tmp_path):
     assert res["rc"] == 0 and out.exists()
     assert abs(res["sum"] - 2.0) < 1e-5 and res["shape"] == [2, 3]
     assert res["torch"] is False
+    assert res["engine"] == "piecewise" and res["pw_err"] < 1e-3
     assert res["rc_train"] == 8  # DependencyError: a clear message, not a crash
     assert "needs the 'train' extra" in proc.stderr
 
