@@ -3,13 +3,14 @@
 numpy releases the GIL inside its loops, so independent blocks run in parallel threads.
 """
 
+import contextlib
 import ctypes
 import ctypes.util
 import os
 import sys
 from concurrent.futures import ThreadPoolExecutor
 
-from threadpoolctl import threadpool_limits
+from threadpoolctl import ThreadpoolController
 
 
 def default_threads():
@@ -20,15 +21,26 @@ def default_threads():
         return max(1, min(os.cpu_count() or 1, 8))
 
 
-def run_blocks(fn, items, threads):
+_controller = None
+
+
+def _one_blas_thread():
+    """Context holding BLAS to one thread (the library scan is done once per process)."""
+    global _controller
+    if _controller is None:
+        _controller = ThreadpoolController()
+    return _controller.limit(limits=1, user_api="blas")
+
+
+def run_blocks(fn, items, threads, limit_blas=True):
     """[fn(item) for item in items], computed on ``threads`` threads.
 
-    BLAS is held to one thread meanwhile (its own threads would oversubscribe the cores),
-    so results do not depend on the thread count.
+    limit_blas : hold BLAS to one thread meanwhile (its own threads would oversubscribe
+    the cores), so results do not depend on the thread count.
     The first exception raised by a block is re-raised here.
     """
     items = list(items)
-    with threadpool_limits(limits=1, user_api="blas"):
+    with _one_blas_thread() if limit_blas else contextlib.nullcontext():
         if threads <= 1 or len(items) <= 1:
             return [fn(item) for item in items]
         with ThreadPoolExecutor(max_workers=min(threads, len(items))) as pool:

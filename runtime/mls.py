@@ -31,10 +31,36 @@ rotation, so no reflection can come out. Blocks run in parallel threads.
 
 import numpy as np
 
+from . import mls_kernel
 from .cpu import default_threads, run_blocks
+
+# Rigid and similarity MLS of large inputs use the compiled kernel (mls_kernel, needs
+# numba: the 'fast' extra) when it is available. "auto": for calls of at least
+# KERNEL_MIN_POINTS points (loading numba costs ~0.5-1 s once per process, which small
+# inputs would not win back); True: always; False: never. backend() says what is used.
+use_kernel = "auto"
+KERNEL_MIN_POINTS = 100_000
 
 CHUNK = 16384  # points per block: keeps the per-component temporaries in cache (measured)
 MODES = ("rigid", "similarity", "affine")
+
+
+def backend(n=None):
+    """What solves rigid/similarity MLS of n points (None: a large input): the compiled
+    kernel ('compiled (numba X)') or 'numpy' with the reason. Loads the kernel if needed."""
+    if _kernel_for(KERNEL_MIN_POINTS if n is None else n):
+        return mls_kernel.status()
+    if not use_kernel:
+        return "numpy (use_kernel is False)"
+    if use_kernel == "auto" and (n is not None and n < KERNEL_MIN_POINTS):
+        return f"numpy (fewer than {KERNEL_MIN_POINTS} points)"
+    return f"numpy ({mls_kernel.status()})"
+
+
+def _kernel_for(n):
+    if use_kernel is False or (use_kernel == "auto" and n < KERNEL_MIN_POINTS):
+        return False
+    return mls_kernel.kernel() is not None
 
 
 def quaternion_to_matrix(q):
@@ -397,12 +423,25 @@ def _solve(points, weights, sources, targets, mode, return_transforms, chunk_siz
     table = _moment_table(p, q, mode)
     extent2 = max(float(np.einsum("ij,ij->i", p, p).max()), float(np.einsum("ij,ij->i", q, q).max()),
                   1e-300)
-    out = np.empty_like(x)
+    out = np.empty((len(x), 3))
     maps = np.empty((len(x), 3, 3)) if return_transforms else None
     starts = range(0, len(x), chunk_size)
 
+    compiled = mode in ("rigid", "similarity") and rotation is best_rotation and _kernel_for(len(x))
+
     def run(lo):
         hi = min(lo + chunk_size, len(x))
+        if compiled:
+            lin9 = None if maps is None else maps[lo:hi].reshape(-1, 9)
+            flagged = mls_kernel.solve_block(x[lo:hi], cp, cq, w[lo:hi], p, q,
+                                             mode == "similarity", extent2, out[lo:hi], lin9)
+            if len(flagged):  # ill-conditioned or degenerate points: the general numpy path
+                m2, l2 = _solve_block(x[lo:hi][flagged] - cp, w[lo:hi][flagged], p, q, table,
+                                      mode, rotation, extent2)
+                out[lo + flagged] = m2 + cq
+                if maps is not None:
+                    maps[lo + flagged] = _soa_to_matrices(l2)
+            return
         moved, lin = _solve_block(x[lo:hi] - cp, w[lo:hi], p, q, table, mode, rotation, extent2)
         out[lo:hi] = moved + cq
         if maps is not None:
@@ -414,7 +453,7 @@ def _solve(points, weights, sources, targets, mode, return_transforms, chunk_siz
         blocks = threads * -(-len(x) // (threads * chunk_size))
         chunk_size = max(4096, -(-len(x) // blocks))
         starts = range(0, len(x), chunk_size)
-    run_blocks(run, starts, threads)
+    run_blocks(run, starts, threads, limit_blas=not compiled)
     return (out, maps) if return_transforms else out
 
 

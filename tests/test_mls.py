@@ -7,6 +7,17 @@ from neuralmls.runtime import mls
 from neuralmls.runtime.rig import softmax
 
 
+@pytest.fixture(autouse=True, params=["numpy", "compiled"])
+def backend(request, monkeypatch):
+    """Every test here runs on the numpy path and on the compiled kernel (rigid/similarity)."""
+    if request.param == "compiled":
+        from neuralmls.runtime import mls_kernel
+        if mls_kernel.kernel() is None:
+            pytest.skip(mls_kernel.status())
+    monkeypatch.setattr(mls, "use_kernel", request.param == "compiled")
+    return request.param
+
+
 def _setup(rng, n=500, k=10):
     p = rng.normal(size=(k, 3))
     x = rng.normal(size=(n, 3)) * 1.5
