@@ -4,7 +4,8 @@
    shapes, measured in the same run - the practical hardware limit here - and the
    piecewise engine (exact, skips provably linear work) against both;
 2. rigid MLS throughput for k = 8, 16, 32, 64, and at k = 10 against a straightforward
-   numpy version (batched ``np.linalg.svd``) and the research code's dense torch MLS;
+   numpy version (batched ``np.linalg.svd``) and the research code's dense torch MLS,
+   for the numpy solver and the compiled kernel (the 'fast' extra) separately;
 3. end-to-end deformation of a large asset (the bundled teapot, midpoint-subdivided),
    cold (weights computed) and warm (weights cached, new displacements), in memory and
    through OBJ files;
@@ -182,33 +183,52 @@ def bench_weights(rig, points, repeat, console):
 
 
 def bench_mls(torch, repeat, console, n=200_000):
-    from .runtime import mls
+    """Rigid MLS throughput: the numpy solver and (if numba is there) the compiled kernel."""
+    from .runtime import mls, mls_kernel
     rng = np.random.default_rng(1)
     x = rng.uniform(-1, 1, size=(n, 3))
-    out = {"points": n, "points_per_s_by_k": {}}
-    for k in (8, 16, 32, 64):
-        p = rng.uniform(-1, 1, size=(k, 3))
-        q = p + rng.normal(scale=0.1, size=p.shape)
-        w = _smooth_weights(x, p)
-        t, _ = _best(lambda p=p, q=q, w=w: mls.rigid(x, w, p, q), repeat)
-        out["points_per_s_by_k"][str(k)] = n / t
+    saved = mls.use_kernel
+    t0 = time.perf_counter()
+    compiled = mls_kernel.kernel() is not None
+    if compiled:  # first use in this process: numba import + the cached (or new) machine code
+        mls.use_kernel = True
+        mls.rigid(x[:10], np.full((10, 4), 0.25), x[:4], x[:4])
+    load_s = time.perf_counter() - t0
+    backends = {"numpy": False, "compiled": True} if compiled else {"numpy": False}
+    out = {"points": n, "compiled_kernel": mls_kernel.status(),
+           "compiled_first_use_s": load_s if compiled else None, "by_backend": {}}
     k = 10
     p = rng.uniform(-1, 1, size=(k, 3))
     q = p + rng.normal(scale=0.1, size=p.shape)
     w = _smooth_weights(x, p)
-    t_ours, ours = _best(lambda: mls.rigid(x, w, p, q), repeat)
     t_np, ref = _best(lambda: numpy_mls_svd(x, w.astype(np.float64), p, q), repeat)
-    out.update({"k10_points_per_s": n / t_ours, "numpy_svd_points_per_s": n / t_np,
-                "ratio_to_numpy_svd": t_np / t_ours,
-                "max_abs_difference_to_numpy_svd": float(np.abs(ours - ref).max())})
-    line = ("2. rigid MLS: k=8/16/32/64: " + ", ".join(
-        f"{v / 1e6:.2f}M" for v in out["points_per_s_by_k"].values()) + " points/s; "
-        f"k=10: {n / t_ours / 1e6:.2f}M/s = {t_np / t_ours:.1f}x numpy+svd")
-    if torch is not None:
-        t_torch, _ = _best(lambda: torch_reference_mls(torch, x, w, p, q), repeat)
-        out.update({"torch_reference_points_per_s": n / t_torch,
-                    "ratio_to_torch_reference": t_torch / t_ours})
-        line += f", {t_torch / t_ours:.1f}x torch reference"
+    t_torch = _best(lambda: torch_reference_mls(torch, x, w, p, q), repeat)[0] if torch else None
+    out.update({"numpy_svd_points_per_s": n / t_np,
+                "torch_reference_points_per_s": n / t_torch if t_torch else None})
+    line = "2. rigid MLS"
+    try:
+        for name, use in backends.items():
+            mls.use_kernel = use
+            by_k = {}
+            for kk in (8, 16, 32, 64):
+                pk = rng.uniform(-1, 1, size=(kk, 3))
+                qk = pk + rng.normal(scale=0.1, size=pk.shape)
+                wk = _smooth_weights(x, pk)
+                by_k[str(kk)] = n / _best(lambda p=pk, q=qk, w=wk: mls.rigid(x, w, p, q), repeat)[0]
+            t_ours, ours = _best(lambda: mls.rigid(x, w, p, q), repeat)
+            r = {"points_per_s_by_k": by_k, "k10_points_per_s": n / t_ours,
+                 "ratio_to_numpy_svd": t_np / t_ours,
+                 "max_abs_difference_to_numpy_svd": float(np.abs(ours - ref).max())}
+            if t_torch:
+                r["ratio_to_torch_reference"] = t_torch / t_ours
+            out["by_backend"][name] = r
+            line += (f"\n   {name}: k=8/16/32/64: " + ", ".join(f"{v / 1e6:.2f}M" for v in by_k.values())
+                     + f" points/s; k=10: {n / t_ours / 1e6:.2f}M/s = {t_np / t_ours:.1f}x numpy+svd"
+                     + (f", {t_torch / t_ours:.1f}x torch reference" if t_torch else ""))
+    finally:
+        mls.use_kernel = saved
+    if compiled:
+        line += f"\n   compiled kernel's first use in a process: {load_s:.2f} s"
     _log(console, line)
     return out
 

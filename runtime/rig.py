@@ -96,12 +96,13 @@ class Rig:
         self._piecewise, self.engine_note = self._make_piecewise(model_bytes, engine)
         self.requested_engine = engine
         self._checked = False
+        self._memo = None  # (cache key, temperature, logits, weights) of the last query
 
     @classmethod
     def load(cls, path, threads=0, chunk_size=DEFAULT_CHUNK, cache=DEFAULT_CACHE, engine="auto"):
         """Read, verify (format version, model sha256, graph signature) and load a rig.
 
-        threads : threads for the network (0 = one per core)
+        threads : threads for the network and the MLS solver (0 = one per core)
         cache : a WeightCache, or None/False to disable caching
         engine : "auto" (default), "onnxruntime" or "piecewise" (see the module docstring)
         """
@@ -209,7 +210,10 @@ class Rig:
 
         Raises RigError for a model without a ``logits`` output.
         """
-        pts = check_points(points)
+        return self._logits(check_points(points))[1]
+
+    def _logits(self, pts):
+        """(cache key or None, logits) for checked points."""
         if self._output != "logits":
             raise RigError(f"{self.path or '<rig>'}: model has no 'logits' output")
         key = None
@@ -217,7 +221,7 @@ class Rig:
             key = WeightCache.key(self.model_sha256, pts)
             hit = self.cache.get(key, self.k)
             if hit is not None:
-                return hit
+                return key, hit
         result = None
         if self._piecewise is not None and (len(pts) >= PIECEWISE_MIN_POINTS
                                             or self.requested_engine == "piecewise"):
@@ -229,19 +233,37 @@ class Rig:
             result = self._run(pts, 1.0)
         if key is not None:
             result = self.cache.put(key, result)
-        return result
+        return key, result
+
+    def _weights(self, pts, t):
+        """Weights for checked points and temperature; may be a read-only shared array.
+
+        The last (points, temperature) result is kept while its logits stay in the cache,
+        so re-deforming an asset with new targets skips the softmax too.
+        """
+        if self._output != "logits":
+            return self._run(pts, t)
+        key, logits = self._logits(pts)
+        memo = self._memo
+        if key is not None and memo is not None and memo[0] == key and memo[1] == t \
+                and memo[2] is logits:
+            return memo[3]
+        w = softmax(logits, t)
+        if key is not None:
+            w.setflags(write=False)
+            self._memo = (key, t, logits, w)
+        return w
 
     def weights(self, points, temperature=None):
-        """Weights softmax(logits / T) (n, k) float32, rows sum to 1.
+        """Weights softmax(logits / T) (n, k) float32, rows sum to 1 (a new array).
 
         points : (n, 3) asset-space positions
         temperature : > 0; None = the rig's default. Low T -> nearly one-hot
             (interpolating), high T -> smooth (approximating).
         """
         t = check_temperature(self.default_temperature if temperature is None else temperature)
-        if self._output == "logits":
-            return softmax(self.logits(points), t)
-        return self._run(check_points(points), t)
+        w = self._weights(check_points(points), t)
+        return w if w.flags.writeable else w.copy()
 
     # ------------------------------------------------------------------ deformation
     def targets(self, targets):
@@ -277,9 +299,10 @@ class Rig:
             raise UsageError(f"unknown mode {mode!r} (one of {', '.join(MLS_MODES)})")
         pts = check_points(points)
         q = self.targets(targets)
-        w = self.weights(pts, temperature)
+        t = check_temperature(self.default_temperature if temperature is None else temperature)
+        w = self._weights(pts, t)
         return mls.deform(pts, w, self.control_points, q, mode=mode,
-                          return_transforms=return_transforms)
+                          return_transforms=return_transforms, threads=self.threads or None)
 
     def fingerprint_warnings(self, points, label="asset"):
         """Warnings (list of str) when ``points`` do not look like the rig's source asset."""

@@ -43,6 +43,29 @@ def test_weights_cached_across_temperatures_and_targets(counted):
     assert not np.allclose(w1, w2)
 
 
+def test_last_weights_are_reused_but_never_shared_or_stale(counted):
+    rig, calls = counted
+    x = _points(rig, 3000)
+    q = rig.control_points + 0.01
+    a = rig.deform(x, q, temperature=0.5)
+    memo = rig._memo
+    assert memo is not None and memo[1] == 0.5 and not memo[3].flags.writeable
+    w = rig.weights(x, temperature=0.5)  # a private, writable copy
+    assert w.flags.writeable and w is not memo[3]
+    w[:] = 0.0
+    np.testing.assert_array_equal(rig.deform(x, q, temperature=0.5), a)
+    assert rig._memo[3] is memo[3]  # same points and temperature: no new softmax
+    rig.deform(x, q, temperature=0.7)
+    assert rig._memo[1] == 0.7  # a new temperature replaces it
+    rig.cache.clear()  # logits gone: the weights are recomputed, not served from the memo
+    np.testing.assert_array_equal(rig.deform(x, q, temperature=0.7), rig.deform(x, q, 0.7))
+    assert calls == [3000, 3000]
+    y = x.copy()
+    y[0] += 0.1  # other points: other weights
+    np.testing.assert_allclose(rig.weights(y, 0.7), softmax(rig.logits(y), 0.7), atol=1e-7)
+    assert rig._memo[0] != memo[0]  # keyed by the points' hash
+
+
 def test_cached_weights_equal_graph_weights(teapot_rig):
     """The runtime's softmax over cached logits equals the ONNX graph's own weights output."""
     import onnxruntime as ort
