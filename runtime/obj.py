@@ -44,6 +44,7 @@ class ObjDocument:
     face_count: int
     face_sizes: np.ndarray
     face_vertices: np.ndarray
+    has_cr: bool = True  # the file holds a carriage return somewhere (False: "\n" endings only)
 
     def triangles(self):
         """Fan triangulation of the polygons, (t, 3) int (degenerate polygons dropped)."""
@@ -52,16 +53,37 @@ class ObjDocument:
     def render(self, positions, normals=None):
         """The file's text with ``positions`` (n, 3) and optionally ``normals`` (m, 3)."""
         lines = list(self.lines)
-        src = self.lines
-        for li, (x, y, z), tail in zip(self.v_line.tolist(),
-                                       np.asarray(positions, dtype=np.float64).tolist(),
-                                       self.v_tail, strict=True):
-            lines[li] = f"v {x:.9g} {y:.9g} {z:.9g}{tail}{_ending(src[li])}"
+        _replace_lines(lines, self.lines, self.v_line, positions, "v %.9g %.9g %.9g",
+                       self.v_tail, self.has_cr)
         if normals is not None:
-            for j, (x, y, z) in enumerate(np.asarray(normals, dtype=np.float64).tolist()):
-                li = self.vn_line[j]
-                lines[li] = f"vn {x:.7g} {y:.7g} {z:.7g}{_ending(lines[li])}"
+            _replace_lines(lines, self.lines, self.vn_line, normals, "vn %.7g %.7g %.7g",
+                           None, self.has_cr)
         return "".join(lines)
+
+
+def _replace_lines(lines, src, line_index, values, fmt, tails, has_cr):
+    """Write ``fmt % row`` (+ tail + the original line ending) into lines[line_index]."""
+    values = np.asarray(values, dtype=np.float64).reshape(-1, 3)
+    n = len(values)
+    if not n:
+        return
+    if not has_cr and (tails is None or not any(tails)):
+        # Every line ends in "\n" (but perhaps the file's last): format all rows in one
+        # C-level operation instead of one Python format per line.
+        # (The formatted numbers hold no line separators, so splitlines splits at "\n" only.)
+        parts = ((fmt + "\n") * n % tuple(values.ravel().tolist())).splitlines(keepends=True)
+        idx = line_index.tolist()
+        if idx[-1] - idx[0] == n - 1:  # one contiguous block (the usual layout)
+            lines[idx[0]:idx[-1] + 1] = parts
+        else:
+            for li, part in zip(idx, parts, strict=True):
+                lines[li] = part
+        if not src[idx[-1]].endswith("\n"):  # the file's last line, without a newline
+            lines[idx[-1]] = parts[-1][:-1]
+        return
+    tails = tails if tails is not None else [""] * n
+    for li, row, tail in zip(line_index.tolist(), values.tolist(), tails, strict=True):
+        lines[li] = fmt % tuple(row) + tail + _ending(src[li])
 
 
 def fan_triangulate(sizes, corners):
@@ -339,8 +361,10 @@ def _parse_obj(path):
     else:
         sizes, table = bulk
         tokens = None
-    return _assemble(path, lines, pos, v_tail, normals, v_idx, vt_idx, vn_idx, el_idx, sizes,
-                     kind[el_idx] == 4, table, tokens)
+    doc = _assemble(path, lines, pos, v_tail, normals, v_idx, vt_idx, vn_idx, el_idx, sizes,
+                    kind[el_idx] == 4, table, tokens)
+    doc.has_cr = b"\r" in raw
+    return doc
 
 
 def _element_tokens(lines, el_idx):

@@ -118,3 +118,38 @@ def test_bulk_parser_equals_line_by_line_parser(name):
     np.testing.assert_array_equal(fast.face_vertices, slow.face_vertices)
     np.testing.assert_array_equal(fast.v_line, slow.v_line)
     assert fast.face_count == slow.face_count
+
+
+@pytest.mark.parametrize("layout", ["shared", "interleaved", "no_final_newline", "crlf", "tails"])
+def test_bulk_writer_equals_line_by_line_writer(layout, tmp_path, rng):
+    """render() formats uniform files in bulk; the text equals the line-by-line writer's."""
+    if layout == "shared":
+        text = (shape_dir("chair_a") / "model.obj").read_text()
+    else:
+        rows = ["# test", "o thing"]
+        for i in range(40):
+            rows.append(f"v {i * 0.1:.3f} {i % 7:.1f} {-i * 0.5:.2f}"
+                        + (" 0.5 0.2 0.1" if layout == "tails" and i % 3 == 0 else ""))
+            if layout == "interleaved" and i % 5 == 0:
+                rows.append(f"vn 0 0 1\nvt 0.{i} 0.5\nf {i + 1} {max(1, i)} {max(1, i - 1)}")
+        rows.append("vn 0 1 0")
+        rows.append("f 1//1 2//1 3//1")
+        rows.append("v 9 9 9")
+        end = "\r\n" if layout == "crlf" else "\n"
+        text = end.join(rows) + ("" if layout == "no_final_newline" else end)
+    path = tmp_path / "m.obj"
+    path.write_bytes(text.encode())
+    doc = parse_obj(path)
+    assert doc.has_cr == (layout == "crlf")
+    pos = doc.positions + rng.normal(size=doc.positions.shape)
+    nrm = rng.normal(size=doc.normals.shape)
+    fast = doc.render(pos, nrm)
+    doc.has_cr = True  # forces the line-by-line writer
+    assert fast == doc.render(pos, nrm)
+    assert fast.count("\n") == text.count("\n") and fast.count("\r") == text.count("\r")
+    out = tmp_path / "out.obj"
+    out.write_bytes(fast.encode())
+    again = parse_obj(out)
+    np.testing.assert_array_equal(again.v_line, doc.v_line)
+    np.testing.assert_allclose(again.positions, pos, rtol=1e-8, atol=1e-12)
+    assert again.v_tail == doc.v_tail
