@@ -377,7 +377,8 @@ def run_bench(rig_path=None, subdivisions=5, repeat=2, memory_points=1_000_000, 
             "machine": {"cpu": _cpu_name(), "cores": len(os.sched_getaffinity(0)),
                         "python": platform.python_version(), "numpy": np.__version__,
                         "onnxruntime": __import__("onnxruntime").__version__,
-                        "torch": getattr(torch, "__version__", None)},
+                        "torch": getattr(torch, "__version__", None),
+                        "numba": _version("numba")},
             "weights": bench_weights(rig, points, repeat, console),
             "mls": bench_mls(torch, repeat, console),
             "end_to_end": bench_end_to_end(rig, torch, points, faces, tmp, repeat, console,
@@ -388,6 +389,14 @@ def run_bench(rig_path=None, subdivisions=5, repeat=2, memory_points=1_000_000, 
             report["int8"] = bench_int8(rig_path, points, report["end_to_end"].get("reference_s"),
                                         tmp, console)
     return report
+
+
+def _version(dist):
+    from importlib import metadata
+    try:
+        return metadata.version(dist)
+    except metadata.PackageNotFoundError:
+        return None
 
 
 def _cpu_name():

@@ -164,8 +164,9 @@ def cmd_inspect(args, console):
         print(json.dumps(manifest, indent=2))
         return 0
     from neuralmls.runtime import Rig
-    Rig(manifest, model_bytes, path=args.rig)  # verifies the graph signature too
+    rig = Rig(manifest, model_bytes, path=args.rig)  # verifies the graph signature too
     print(manifest_summary(manifest))
+    print(f"weight engine: {rig.engine_note}")
     return 0
 
 

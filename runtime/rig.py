@@ -31,7 +31,7 @@ from . import mls
 from .piecewise import NotPiecewise, PiecewiseMLP
 from .weight_cache import DEFAULT_CACHE, WeightCache
 
-DEFAULT_CHUNK = 2048  # measured: onnxruntime is fastest on blocks of 1-2k points here
+DEFAULT_CHUNK = 512  # measured: onnxruntime was fastest on blocks of 512 points in every bench run
 INPUTS = ("points", "temperature")
 CACHE_MIN_POINTS = 256  # tiny queries (the control points themselves) are not worth a cache entry
 ENGINES = ("auto", "onnxruntime", "piecewise")

@@ -37,6 +37,7 @@ def test_train_inspect_deform(capsys, work):
     assert info["min_confidence"] >= 0.99 and info["parity_max_abs"] <= 1e-5
     code, out, _ = run(capsys, "inspect", work / "t.rig")
     assert code == 0 and "spout_tip" in out and "format 1" in out
+    assert "weight engine: piecewise" in out
     code, out, _ = run(capsys, "inspect", work / "t.rig", "--json")
     assert json.loads(out)["control_points"]["names"][0] == "spout_tip"
     code, out, err = run(capsys, "deform", work / "t.rig", work / "teapot.obj",
