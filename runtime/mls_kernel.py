@@ -253,12 +253,34 @@ def kernel():
         except ImportError as exc:
             _compile_error = f"numba not installed ({exc}); the 'fast' extra provides it"
             return None
-        try:
-            _compiled = numba_module.njit(nogil=True, cache=True, error_model="numpy")(_kernel)
-            numba = numba_module
-        except Exception as exc:  # a numba/LLVM problem must never stop a deformation
-            _compile_error = f"numba could not compile the kernel ({exc})"
+        errors = []
+        for cache in (True, False):  # no writable cache folder: compile per process instead
+            try:
+                fn = numba_module.njit(nogil=True, cache=cache, error_model="numpy")(_kernel)
+                _warm_up(fn)
+            except Exception as exc:  # a numba/LLVM problem must never stop a deformation
+                errors.append(str(exc).splitlines()[0] if str(exc) else type(exc).__name__)
+                continue
+            _compiled, numba = fn, numba_module
+            break
+        else:
+            _compile_error = f"numba could not compile the kernel ({errors[-1][:200]})"
     return _compiled
+
+
+def _warm_up(fn):
+    """Compile (or load) both weight dtypes now, on a tiny input, and check one result."""
+    x = np.array([[0.2, 0.1, 0.3]])
+    p = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
+    turn = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])  # about z
+    q = p @ turn.T
+    zero = np.zeros(3)
+    for dtype in (np.float64, np.float32):
+        out, lin, flagged = np.empty((1, 3)), np.empty((1, 9)), np.zeros(1, dtype=np.bool_)
+        fn(x, zero, zero, np.array([[0.1, 0.2, 0.3, 0.4]], dtype=dtype), p, q, False, 1.0,
+           out, lin, flagged)
+        if flagged[0] or not np.allclose(out, x @ turn.T):
+            raise RuntimeError(f"kernel self-test failed: {out.tolist()}")
 
 
 def status():

@@ -106,3 +106,27 @@ def test_threads_and_chunks(rng, monkeypatch):
     a = mls.rigid(x, w, p, q, threads=1)
     b = mls.rigid(x, w, p, q, threads=2, chunk_size=1000)
     assert np.array_equal(a, b)
+
+
+def test_a_failing_compiler_falls_back_to_numpy(rng, monkeypatch):
+    monkeypatch.setattr(mls_kernel, "_compiled", None)
+    monkeypatch.setattr(mls_kernel, "_compile_error", None)
+
+    def broken(fn):
+        raise RuntimeError("LLVM exploded")
+
+    monkeypatch.setattr(mls_kernel, "_warm_up", broken)
+    monkeypatch.setattr(mls, "use_kernel", True)
+    assert mls_kernel.kernel() is None
+    assert "LLVM exploded" in mls.backend()
+    x, w, p, q = scene(rng, n=500)
+    out = mls.rigid(x, w, p, q)  # the numpy path answers
+    monkeypatch.setattr(mls, "use_kernel", False)
+    np.testing.assert_array_equal(out, mls.rigid(x, w, p, q))
+
+
+def test_disabled_by_environment(monkeypatch):
+    monkeypatch.setattr(mls_kernel, "_compiled", None)
+    monkeypatch.setattr(mls_kernel, "_compile_error", None)
+    monkeypatch.setenv("NEURALMLS_NO_NUMBA", "1")
+    assert mls_kernel.kernel() is None and "NEURALMLS_NO_NUMBA" in mls_kernel.status()
