@@ -246,8 +246,11 @@ def bench_end_to_end(rig, torch, points, faces, tmp, repeat, console, manifest, 
         rig.cache.clear()
         return r.deform(points, rig.control_points + offsets[0], temperature=t)
 
+    if rig._piecewise is not None:
+        rig._piecewise.stats = dict.fromkeys(rig._piecewise.stats, 0)
     t_cold, out_cold = _best(cold, 1)
     engine = rig.engine
+    pw_stats = dict(rig._piecewise.stats) if rig._piecewise is not None else None
     t_cold_ort = None
     if engine != "onnxruntime":
         ort_rig = Rig(manifest, model_bytes, path=rig.path, cache=rig.cache, engine="onnxruntime")
@@ -257,6 +260,9 @@ def bench_end_to_end(rig, torch, points, faces, tmp, repeat, console, manifest, 
                                          temperature=t), repeat + 1)
     result = {"points": n, "engine": engine, "cold_s": t_cold, "cold_onnxruntime_s": t_cold_ort,
               "warm_s": t_warm, "warm_speedup": t_cold / t_warm}
+    if pw_stats and pw_stats["boxes"]:
+        result["piecewise_crossing_units_per_box"] = pw_stats["crossing_units"] / pw_stats["boxes"]
+        result["piecewise_boxes"] = pw_stats["boxes"]
     line = (f"3. end-to-end ({n:,} points, in memory): cold {t_cold:.2f} s ({engine} engine"
             + (f"; {t_cold_ort:.2f} s with onnxruntime" if t_cold_ort else "")
             + f"), warm {t_warm:.3f} s -> warm {t_cold / t_warm:.0f}x faster")
