@@ -67,7 +67,8 @@ def numpy_mls_svd(x, w, p, q):
 
 def torch_reference_mls(torch, x, w, p, q):
     """The research code's dense MLS: (N, k, 3) broadcasts, torch.linalg.svd, R = V Uᵀ."""
-    x, w, p, q = (torch.as_tensor(a, dtype=torch.float32) for a in (x, w, p, q))
+    # (float32 copies: some inputs are read-only arrays, which torch does not wrap)
+    x, w, p, q = (torch.as_tensor(np.array(a, dtype=np.float32)) for a in (x, w, p, q))
     wsum = w.sum(dim=1, keepdim=True)
     p_star = (w[:, :, None] * p[None]).sum(dim=1) / wsum
     q_star = (w[:, :, None] * q[None]).sum(dim=1) / wsum

@@ -169,3 +169,20 @@ def test_int8_rig_records_its_measured_error(teapot_rig, tmp_path, capsys):
     assert main(["inspect", str(out)]) == 0
     assert "quantised" in capsys.readouterr().out
     assert main(["quantize", str(out), "-o", str(tmp_path / "twice.rig")]) == 5
+
+
+def test_bench_command_runs_end_to_end(teapot_rig, tmp_path, capsys):
+    """`neuralmls bench` on a small asset: every section reports, ratios are positive."""
+    pytest.importorskip("torch")
+    from neuralmls.cli import main
+    out = tmp_path / "bench.json"
+    assert main(["bench", "--rig", str(teapot_rig), "--subdivisions", "2", "--repeat", "1",
+                 "--memory-points", "20000", "-o", str(out), "-q"]) == 0
+    report = json.loads(out.read_text())
+    assert report["weights"]["ratio_to_sgemm"] > 0
+    assert report["weights"]["piecewise"]["max_abs_logit_difference"] < 1e-3
+    assert report["mls"]["by_backend"]["numpy"]["ratio_to_torch_reference"] > 0
+    e2e = report["end_to_end"]
+    assert e2e["engine"] == "piecewise" and e2e["warm_s"] < e2e["cold_s"]
+    assert e2e["max_abs_difference_to_reference"] < 1e-4
+    assert report["memory"]["peak_rss_mb"] > 0
