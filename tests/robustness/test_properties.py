@@ -16,7 +16,7 @@ from neuralmls.runtime.obj import parse_obj
 
 # derandomize: CI runs exactly the examples that were run here (no flaky new seeds).
 FAST = settings(max_examples=60, deadline=None, derandomize=True,
-                suppress_health_check=[HealthCheck.too_slow])
+                suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
 coord = st.floats(-100, 100, allow_nan=False, allow_infinity=False, width=64)
 
 
@@ -32,9 +32,20 @@ def mls_problem(draw):
     return x, w, p, q
 
 
+@pytest.fixture(params=["numpy", "compiled"])
+def solver(request, monkeypatch):
+    """Run on the numpy path and on the compiled kernel (rigid/similarity)."""
+    if request.param == "compiled":
+        from neuralmls.runtime import mls_kernel
+        if mls_kernel.kernel() is None:
+            pytest.skip(mls_kernel.status())
+    monkeypatch.setattr(mls, "use_kernel", request.param == "compiled")
+    return request.param
+
+
 @FAST
 @given(mls_problem(), st.sampled_from(mls.MODES))
-def test_solvers_finite_deterministic_and_order_invariant(problem, mode):
+def test_solvers_finite_deterministic_and_order_invariant(solver, problem, mode):
     x, w, p, q = problem
     out, maps = mls.deform(x, w, p, q, mode=mode, return_transforms=True)
     assert np.isfinite(out).all() and np.isfinite(maps).all()
@@ -167,3 +178,39 @@ def test_json_file_reader_rejects_constants(tmp_path):
         with pytest.raises(ControlPointError, match="non-finite"):
             load_control_points(tmp_path / "c.json")
     assert json.loads("[1]") == [1]
+
+
+@st.composite
+def relu_mlp(draw):
+    """A random ReLU MLP 3 -> h0 -> h1 -> k (float32), its normalisation, and points."""
+    rng = np.random.default_rng(draw(st.integers(0, 2 ** 32 - 1)))
+    h0, h1, k = draw(st.integers(1, 48)), draw(st.integers(1, 48)), draw(st.integers(1, 6))
+    layers = []
+    for d_in, d_out in ((3, h0), (h0, h1), (h1, k)):
+        layers.append(((rng.normal(size=(d_out, d_in)) / np.sqrt(d_in)).astype(np.float32),
+                       (rng.normal(size=d_out) * draw(st.sampled_from([0.0, 0.3, 2.0])))
+                       .astype(np.float32)))
+    n = draw(st.integers(1, 3000))
+    spread = draw(st.sampled_from([0.0, 1e-3, 1.0, 30.0]))
+    x = rng.normal(size=(n, 3)) * spread + rng.normal(size=3)
+    if draw(st.booleans()):
+        x[: n // 2] = x[0]  # repeated points
+    return rng.normal(size=3).astype(np.float32), np.float32(rng.uniform(0.2, 3)), layers, x
+
+
+@settings(max_examples=60, deadline=None, derandomize=True,
+          suppress_health_check=[HealthCheck.too_slow])
+@given(relu_mlp(), st.sampled_from([8, 64, 2048]))
+def test_piecewise_engine_equals_the_dense_network(mlp, leaf):
+    from neuralmls.runtime.piecewise import PiecewiseMLP
+    center, inv_scale, layers, x = mlp
+    pw = PiecewiseMLP(center, inv_scale, layers, leaf=leaf)
+    h = (x.astype(np.float32) - center) * inv_scale  # the graph's own float32 rounding
+    h = h.astype(np.float64)
+    for i, (w, b) in enumerate(layers):
+        h = h @ w.T.astype(np.float64) + b
+        if i < len(layers) - 1:
+            h = np.maximum(h, 0.0)
+    got = pw.logits(x)
+    scale = 1.0 + np.abs(h).max()
+    assert got.shape == h.shape and np.abs(got - h).max() <= 1e-4 * scale
