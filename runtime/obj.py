@@ -182,6 +182,8 @@ def _resolve_corners(path, corner_tokens, elements, table=None):
     names = ("vertex", "texture coordinate", "normal")
     for col in range(3):
         raw = table[:, col]
+        if col and not raw.any():  # no vt (or vn) indices anywhere: nothing to resolve
+            continue
         count = np.repeat(meta[:, 2 + col], sizes)
         present = raw != 0 if col else np.ones(len(raw), dtype=bool)
         idx = np.where(raw > 0, raw - 1, raw + count)
