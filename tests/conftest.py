@@ -85,3 +85,13 @@ def random_rotation(rng):
     q /= np.linalg.norm(q)
     from neuralmls.runtime.mls import quaternion_to_matrix
     return quaternion_to_matrix(q[None])[0]
+
+
+@pytest.fixture(params=["numpy", "compiled"])
+def solver(request, monkeypatch):
+    """Run a test on the numpy MLS path and on the compiled kernel (rigid/similarity)."""
+    from neuralmls.runtime import mls, mls_kernel
+    if request.param == "compiled" and mls_kernel.kernel() is None:
+        pytest.skip(mls_kernel.status())
+    monkeypatch.setattr(mls, "use_kernel", request.param == "compiled")
+    return request.param

@@ -7,15 +7,10 @@ from neuralmls.runtime import mls
 from neuralmls.runtime.rig import softmax
 
 
-@pytest.fixture(autouse=True, params=["numpy", "compiled"])
-def backend(request, monkeypatch):
-    """Every test here runs on the numpy path and on the compiled kernel (rigid/similarity)."""
-    if request.param == "compiled":
-        from neuralmls.runtime import mls_kernel
-        if mls_kernel.kernel() is None:
-            pytest.skip(mls_kernel.status())
-    monkeypatch.setattr(mls, "use_kernel", request.param == "compiled")
-    return request.param
+@pytest.fixture(autouse=True)
+def backend(solver):
+    """Every test here runs on both solvers (see conftest.solver)."""
+    return solver
 
 
 def _setup(rng, n=500, k=10):

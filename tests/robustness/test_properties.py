@@ -32,17 +32,6 @@ def mls_problem(draw):
     return x, w, p, q
 
 
-@pytest.fixture(params=["numpy", "compiled"])
-def solver(request, monkeypatch):
-    """Run on the numpy path and on the compiled kernel (rigid/similarity)."""
-    if request.param == "compiled":
-        from neuralmls.runtime import mls_kernel
-        if mls_kernel.kernel() is None:
-            pytest.skip(mls_kernel.status())
-    monkeypatch.setattr(mls, "use_kernel", request.param == "compiled")
-    return request.param
-
-
 @FAST
 @given(mls_problem(), st.sampled_from(mls.MODES))
 def test_solvers_finite_deterministic_and_order_invariant(solver, problem, mode):
