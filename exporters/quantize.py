@@ -44,7 +44,10 @@ def quantize_rig(src, dst, n_points=20_000, seed=0):
         level = root.level
         root.setLevel(logging.ERROR)  # quantize_dynamic logs a pre-processing hint
         try:
-            quantize_dynamic(str(fp32), str(int8), weight_type=QuantType.QInt8)
+            # reduce_range: 7-bit weights. With the full 8-bit range, onnxruntime's u8 x s8
+            # MatMulInteger kernels on AVX-512/VNNI CPUs saturate their pairwise 16-bit sums
+            # (measured with onnxruntime 1.32: max |dweight| 0.46 instead of 0.035).
+            quantize_dynamic(str(fp32), str(int8), weight_type=QuantType.QInt8, reduce_range=True)
         except Exception as exc:  # onnxruntime.quantization raises assorted types
             raise TrainingError(f"{src}: quantisation failed ({exc})") from None
         finally:
@@ -63,7 +66,7 @@ def quantize_rig(src, dst, n_points=20_000, seed=0):
     d_q = mls.rigid(x, w_q, ref.control_points, targets)
     diagonal = 2.0 * scale * np.sqrt(3.0)
     figures = {
-        "type": "int8-dynamic (onnxruntime.quantization.quantize_dynamic, QInt8 weights)",
+        "type": "int8-dynamic (onnxruntime.quantization.quantize_dynamic, QInt8 weights, reduced range)",
         "speedup": _best_time(lambda: ref._run(x, t)) / _best_time(lambda: quant._run(x, t)),
         "max_abs_weight_difference": float(np.abs(w_ref - w_q).max()),
         "max_deformation_difference_over_bbox_diagonal":
