@@ -34,6 +34,16 @@ def _positive_float(text):
     return value
 
 
+def _positive_int(text):
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {text}")
+    return value
+
+
 def _temperature_list(text):
     return [_positive_float(t) for t in text.split(",") if t.strip()]
 
@@ -93,7 +103,9 @@ def train_rig(asset, control_points, output, config=None, temperature=1.0, mode=
     check_not_input(output, [asset, control_points], allow=force)
     cpf = load_control_points(control_points)
     rest = _load_rest_points(asset, prims=prims, purposes=purposes)
-    result = training.train_weightnet(cpf.positions, rest, config, progress=progress)
+    config = config or training.TrainConfig()
+    with training.torch_threads(config.threads or training.TRAINING_THREADS):
+        result = training.train_weightnet(cpf.positions, rest, config, progress=progress)
     space = "world" if Path(asset).suffix.lower() in (".usd", ".usda", ".usdc", ".usdz") else "asset"
     return exporters.export_rig(result, output, cpf.names, cpf.positions, rest,
                                 asset_path=os.path.basename(str(asset)),
@@ -105,7 +117,7 @@ def cmd_train(args, console):
     config = training.TrainConfig(max_steps=args.steps, lr=args.lr, seed=args.seed,
                                   target_confidence=args.confidence,
                                   fourier_frequencies=args.fourier_frequencies,
-                                  fourier_sigma=args.fourier_sigma)
+                                  fourier_sigma=args.fourier_sigma, threads=args.threads)
     report = train_rig(args.asset, args.control_points, args.output, config,
                        temperature=args.temperature, mode=args.mode,
                        progress=not console.quiet, force=args.force, prims=args.prim,
@@ -114,10 +126,11 @@ def cmd_train(args, console):
     console.result(
         {"rig": report.path, "steps": tr["steps"], "final_loss": tr["final_loss"],
          "min_confidence": min(tr["confidence"]), "seconds": tr["seconds"],
-         "parity_max_abs": report.parity_max_abs, "model_sha256": report.manifest["model"]["sha256"]},
+         "parity_error": report.parity_error, "parity_max_abs": report.parity_max_abs,
+         "model_sha256": report.manifest["model"]["sha256"]},
         f"trained {len(tr['confidence'])} control points in {tr['steps']} steps "
         f"({tr['seconds']:.1f} s): loss {tr['final_loss']:.3g}, min confidence "
-        f"{min(tr['confidence']):.3f}; ONNX parity {report.parity_max_abs:.1e}; wrote {report.path}")
+        f"{min(tr['confidence']):.3f}; ONNX parity {report.parity_error:.1e}; wrote {report.path}")
     return 0
 
 
@@ -198,7 +211,7 @@ def cmd_demo(args, console):
     tr = report.manifest["training"]
     console.info(f"  trained {len(tr['confidence'])} control points in {tr['steps']} steps "
                  f"({tr['seconds']:.1f} s), min confidence {min(tr['confidence']):.3f}, "
-                 f"ONNX parity {report.parity_max_abs:.1e} -> {rig_path}")
+                 f"ONNX parity {report.parity_error:.1e} -> {rig_path}")
     rig = Rig.load(rig_path)
     cpf = load_control_points(cp_path)
     results = []
@@ -340,6 +353,9 @@ def build_parser():
                    help="default temperature stored in the rig (default 1)")
     p.add_argument("--mode", choices=("rigid", "similarity", "affine"), default="rigid",
                    help="default MLS mode stored in the rig (default rigid)")
+    p.add_argument("--threads", type=_positive_int, default=0, metavar="N",
+                   help="CPU threads for the optimisation (default 1: its products are small, "
+                        "and busy-waiting threads slow it down on a shared machine)")
     p.add_argument("--force", action="store_true", help="allow the output to replace an input")
     _usd_filters(p)
     common(p)

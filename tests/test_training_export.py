@@ -77,8 +77,8 @@ def test_graph_checks_and_parity_on_vertices_and_random_points(chair, tmp_path):
     assert [o.version for o in proto.opset_import] == [OPSET]
     pts = parity_points(rest, cpf.positions)
     assert len(pts) >= len(rest) + 4096
-    worst = check_parity(result.model, proto.SerializeToString(), pts, [0.3, 1.0, 5.0])
-    assert worst <= 1e-5
+    parity = check_parity(result.model, proto.SerializeToString(), pts, [0.3, 1.0, 5.0])
+    assert parity.error <= 1e-5 and parity.max_abs <= 1e-5 and parity.points == len(pts)
     report = export_rig(result, tmp_path / "c.rig", cpf.names, cpf.positions, rest,
                         temperature=0.5)
     assert report.parity_max_abs <= 1e-5
@@ -178,3 +178,90 @@ def test_temperature_limits_on_a_trained_rig(teapot_rig, rng):
     assert mid.dtype == np.float32 and mid.shape == (3000, rig.k)
     # sharper at lower temperature, everywhere on average
     assert sharp.max(1).mean() > mid.max(1).mean() > smooth.max(1).mean()
+
+
+def _large_logit_result(k=52, max_logit=157.0, seed=5):
+    """An untrained k-point WeightNet whose last layer is scaled so logits reach
+    ``max_logit`` (what a long training on many control points ends with)."""
+    rng = np.random.default_rng(seed)
+    cps = rng.uniform(-30, 30, (k, 3))
+    rest = rng.uniform(-30, 30, (20_000, 3))
+    result = train_weightnet(cps, rest, TrainConfig(max_steps=0))
+    with torch.no_grad():
+        logits = result.model(torch.as_tensor(parity_points(rest, cps))).numpy()
+        f = max_logit / np.abs(logits).max()
+        result.model.layers[2].weight.mul_(f)
+        result.model.layers[2].bias.mul_(f)
+    return result, cps, rest
+
+
+def test_large_logit_rig_with_52_control_points_exports(tmp_path):
+    result, cps, rest = _large_logit_result()
+    names = [f"c{i}" for i in range(len(cps))]
+    report = export_rig(result, tmp_path / "big.rig", names, cps, rest, temperature=0.5)
+    # float32 softmax of logits near 157 moves weights by more than 1e-5 against torch's:
+    # the old absolute check refused this rig; the scaled one does not
+    assert report.parity_max_abs > 1e-5
+    assert report.parity_error <= 1e-5
+    manifest = report.manifest["model"]
+    assert manifest["parity_error"] == report.parity_error
+    rig = Rig.load(tmp_path / "big.rig", cache=None)
+    with torch.no_grad():
+        ref = result.model.weights(torch.as_tensor(cps, dtype=torch.float32), 0.5).numpy()
+    np.testing.assert_allclose(rig.weights(cps, temperature=0.5), ref, atol=1e-4)
+
+
+def test_parity_check_evaluates_a_bounded_number_of_points():
+    from neuralmls.exporters.rig_export import PARITY_ASSET_POINTS, PARITY_RANDOM_POINTS
+    rng = np.random.default_rng(0)
+    rest = rng.normal(size=(400_000, 3))
+    cps = rest[:52]
+    pts = parity_points(rest, cps)
+    assert len(pts) == PARITY_ASSET_POINTS + 52 + PARITY_RANDOM_POINTS <= 20_000
+    # the probes still cover the whole asset's box, grown by 25 %
+    assert (pts.min(0) < rest.min(0)).all() and (pts.max(0) > rest.max(0)).all()
+    small = parity_points(rest[:500], cps)
+    assert len(small) == 500 + 52 + PARITY_RANDOM_POINTS
+
+
+def _perturbed(build, layer):
+    """build_weight_graph, then one weight of ``layer`` moved by 0.01 (the hidden unit
+    with the largest activation, so the change reaches the logits)."""
+    from onnx import numpy_helper
+
+    def wrong(model, **kw):
+        proto = build(model, **kw)
+        with torch.no_grad():
+            x = torch.as_tensor(np.asarray(model.center)[None] + np.zeros((1, 3)),
+                                dtype=torch.float32)
+            h = torch.relu(model.layers[0](model.encode(x)))
+            if layer == "W2":
+                h = torch.relu(model.layers[1](h))
+        unit = int(h.numpy()[0].argmax())
+        for init in proto.graph.initializer:
+            if init.name == layer:
+                a = numpy_helper.to_array(init).copy()
+                a[0, unit] += 0.01
+                init.CopyFrom(numpy_helper.from_array(a, layer))
+        return proto
+    return wrong
+
+
+@pytest.mark.parametrize("layer", ["W1", "W2"])
+def test_one_perturbed_weight_in_the_graph_is_rejected(layer, tmp_path, capsys, monkeypatch,
+                                                       teapot_paths):
+    from conftest import tree_hashes
+
+    from neuralmls.cli import main
+    from neuralmls.exporters import rig_export
+    monkeypatch.setattr(rig_export, "build_weight_graph",
+                        _perturbed(rig_export.build_weight_graph, layer))
+    before = tree_hashes(tmp_path)
+    code = main(["train", str(teapot_paths[0]), "-c", str(teapot_paths[1]),
+                 "-o", str(tmp_path / "t.rig"), "--steps", "20", "--quiet"])
+    out, err = capsys.readouterr()
+    assert code == 7, err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("neuralmls: error: ")
+    assert "disagrees with torch" in lines[0] and "rig not written" in lines[0]
+    assert tree_hashes(tmp_path) == before and not (tmp_path / "t.rig").exists()
