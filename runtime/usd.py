@@ -26,6 +26,11 @@ Time
     sample of either (weights are cached, so only changed rest poses re-run the
     network). With ``frames`` (``--animate``) each frame's targets are written as a time
     sample at its time code.
+Skinned prims (UsdSkel)
+    A prim bound to a Skeleton under a SkelRoot is read where UsdSkel displays it at
+    the skeleton's rest pose (linear blend skinning); its deformed points go back to its
+    bind space through each point's blended skinning matrix, and the skeleton's rest and
+    bind transforms follow the MLS transform at each joint (see ``usd_skel``).
 Instancing
     ``UsdGeom.PointInstancer``: instance ``positions`` are moved and ``orientations``
     rotated by the MLS transform at each instance position; prototypes are untouched.
@@ -52,6 +57,7 @@ from neuralmls.errors import AssetError, ControlPointError, UsageError
 
 from .mls import best_rotation, transform_normals
 from .rig import check_temperature
+from .usd_skel import joint_frames, moved_skeleton, resolve_rest, rigid_motion, skin_bindings
 
 USD_SUFFIXES = (".usd", ".usda", ".usdc", ".usdz")
 WRITABLE_SUFFIXES = (".usd", ".usda", ".usdc")
@@ -114,9 +120,10 @@ class PrimGeometry:
     """One deformable thing on the stage."""
 
     path: str
-    kind: str  # "points" | "instancer" | "instance"
+    kind: str  # "points" | "instancer" | "instance" | "skinned"
     times: list  # time codes to deform (floats) or [None] for the default value
     n: int
+    skin: object = None  # usd_skel.SkinBinding for kind "skinned"
 
 
 @dataclass
@@ -234,8 +241,10 @@ def collect_geometry(stage, path="<stage>", prims=None, purposes=None, instancin
     protos = _prototype_paths(stage)
     cache = UsdGeom.XformCache(Usd.TimeCode.EarliestTime())
     chunks = []
-    it = iter(Usd.PrimRange.Stage(stage, Usd.TraverseInstanceProxies(Usd.PrimDefaultPredicate))
-               if instancing == "deinstance" else stage.Traverse())
+    predicate = (Usd.TraverseInstanceProxies(Usd.PrimDefaultPredicate)
+                 if instancing == "deinstance" else Usd.PrimDefaultPredicate)
+    skins = skin_bindings(stage, predicate)
+    it = iter(Usd.PrimRange.Stage(stage, predicate))
     for prim in it:
         p = str(prim.GetPath())
         if any(p == pr or p.startswith(pr + "/") for pr in protos):
@@ -253,6 +262,11 @@ def collect_geometry(stage, path="<stage>", prims=None, purposes=None, instancin
             continue
         if img.ComputeVisibility(Usd.TimeCode.EarliestTime()) == UsdGeom.Tokens.invisible:
             geo.skipped.append((p, "invisible"))
+            continue
+        if p in skins and not is_instance:
+            world = _skinned_rest(prim, skins[p], cache, geo, path)
+            if world is not None:
+                chunks.append(world)
             continue
         m = _np_matrix(cache.GetLocalToWorldTransform(prim))
         if not invertible(m):
@@ -288,6 +302,33 @@ def collect_geometry(stage, path="<stage>", prims=None, purposes=None, instancin
     return geo
 
 
+def _skinned_rest(prim, skin, cache, geo, path):
+    """World rest points (n, 3) of a skinned prim as UsdSkel displays them, recording it
+    in ``geo`` (or why it is skipped); None when skipped."""
+    _, _, _, Usd, UsdGeom, _ = _pxr()
+    p = skin.path
+    if skin.skip:
+        geo.skipped.append((p, skin.skip))
+        return None
+    attr = UsdGeom.PointBased(prim).GetPointsAttr()
+    value = attr.Get(Usd.TimeCode.EarliestTime())
+    local = _vec3_array(value)
+    if local is None or len(local) == 0:
+        geo.skipped.append((p, "no points (empty)" if value is None or local is not None
+                            else f"points holds a {type(value).__name__}"))
+        return None
+    if not np.isfinite(local).all():
+        raise AssetError(f"{path}: prim {p} has NaN or infinite points")
+    skel_prim = prim.GetStage().GetPrimAtPath(skin.skeleton)
+    k = _np_matrix(cache.GetLocalToWorldTransform(skel_prim))
+    why = resolve_rest(skin, len(local), Usd.TimeCode.EarliestTime(), k)
+    if why:
+        geo.skipped.append((p, f"skinned by {skin.skeleton}: {why}"))
+        return None
+    geo.prims.append(PrimGeometry(p, "skinned", _time_codes(attr), len(local), skin=skin))
+    return skin.to_world(local)
+
+
 def _nothing_to_deform(path, geo, filtered):
     why = "; ".join(f"{p}: {r}" for p, r in geo.skipped[:3])
     more = f" and {len(geo.skipped) - 3} more" if len(geo.skipped) > 3 else ""
@@ -320,6 +361,8 @@ class UsdDeformReport:
     max_displacement: float
     seconds: float
     deformed: list = field(default_factory=list)  # prim paths
+    skinned: list = field(default_factory=list)  # skinned prim paths (read at the rest pose)
+    skeletons: list = field(default_factory=list)  # skeletons whose joints were moved
     skipped: list = field(default_factory=list)  # [path, reason]
     warnings: list = field(default_factory=list)
 
@@ -328,6 +371,8 @@ class UsdDeformReport:
 
     def summary(self):
         extra = f", {self.frames} frames" if self.frames > 1 else ""
+        if self.skinned:
+            extra += f", {len(self.skinned)} skinned"
         return (f"{self.input} -> {self.output}: {self.prims} prims, {self.points} points, "
                 f"{self.mode} MLS at T={self.temperature:g}{extra}; max displacement "
                 f"{self.max_displacement:.4g}; {len(self.skipped)} skipped; "
@@ -529,6 +574,11 @@ def deform_usd(rig, path, targets=None, output=None, temperature=None, mode=None
             for tc in times:
                 rest_t = _rest_time(tc)
                 key = tc
+                if pg.kind == "skinned":
+                    disp = _deform_skinned(rig, prim, dst, pg, q, t, mode, tc, rest_t,
+                                           written_maps, notes)
+                    max_disp = max(max_disp, disp)
+                    continue
                 if tc not in cache:
                     cache[tc] = UsdGeom.XformCache(rest_t)
                 m = _np_matrix(cache[tc].GetLocalToWorldTransform(prim))
@@ -538,12 +588,14 @@ def deform_usd(rig, path, targets=None, output=None, temperature=None, mode=None
                 disp = _deform_prim(rig, prim, dst, pg, m, q, t, mode, tc, rest_t,
                                     written_maps, key)
                 max_disp = max(max_disp, disp)
-        if pg.kind == "points" and written_maps:
+        if pg.kind in ("points", "skinned") and written_maps:
             _write_normals(prim, dst, written_maps, list(written_maps), UsdGeom, notes)
         elif pg.kind == "points" and _normals_target(prim, UsdGeom)[0] is not None:
             notes.append(f"{pg.path}: normals left unchanged (singular linear part of a "
                          "projective transform)")
         deformed.append(pg.path)
+    skinned = [pg for pg in geo.prims if pg.kind == "skinned"]
+    skeletons = _move_skeletons(rig, writer, skinned, frame_list, t, mode, notes)
     restored = _restore_leaks(writer.source, writer.stage, deformed, _time_codes)
     if restored:
         notes.append(f"kept {len(restored)} prim(s) that were not selected at their rest pose "
@@ -558,7 +610,7 @@ def deform_usd(rig, path, targets=None, output=None, temperature=None, mode=None
         mode=mode, temperature=t, frames=len(frame_list), flatten=bool(flatten),
         instancing=instancing, max_displacement=max_disp,
         seconds=time.perf_counter() - start, deformed=deformed,
-        skipped=[list(s) for s in geo.skipped], warnings=warnings + notes)
+        skinned=[pg.path for pg in skinned], skeletons=skeletons, skipped=[list(s) for s in geo.skipped], warnings=warnings + notes)
 
 
 def _deform_prim(rig, prim, dst, pg, m, q, t, mode, tc, rest_t, written_maps, key):
@@ -608,6 +660,65 @@ def _deform_prim(rig, prim, dst, pg, m, q, t, mode, tc, rest_t, written_maps, ke
         written_maps[key] = local_maps
     _set_extent(dst, ut, UsdGeom)
     return float(np.linalg.norm(moved - world, axis=1).max())
+
+
+def _deform_skinned(rig, prim, dst, pg, q, t, mode, tc, rest_t, written_maps, notes):
+    """Deform a skinned prim at its displayed rest pose; the result goes back to its bind
+    space through each point's inverse skinning matrix. Returns the largest displacement."""
+    _, _, _, _, UsdGeom, _ = _pxr()
+    value = UsdGeom.PointBased(prim).GetPointsAttr().Get(rest_t)
+    local = _vec3_array(value)
+    if local is None or len(local) != pg.n:
+        return 0.0
+    world = pg.skin.to_world(local)
+    moved, lin = rig.deform(world, q, temperature=t, mode=mode, return_transforms=True)
+    bind, ok = pg.skin.to_bind(moved)
+    if not ok.all():
+        bind[~ok] = local[~ok]
+        notes.append(f"{pg.path}: {int((~ok).sum())} point(s) with a singular skinning matrix "
+                     "kept at rest")
+    ut = _usd_time(tc)
+    UsdGeom.PointBased(dst).GetPointsAttr().Set(_as_vt(value, bind), ut)
+    written_maps[tc] = pg.skin.maps_to_bind(lin)
+    _set_extent(dst, ut, UsdGeom)
+    return float(np.linalg.norm(moved - world, axis=1)[ok].max(initial=0.0))
+
+
+def _move_skeletons(rig, writer, skinned, frame_list, t, mode, notes):
+    """Move each skeleton of the deformed skinned prims: every joint's rest and bind
+    transform by the rigid part of the MLS transform at the joint's rest position.
+    Returns the skeleton paths moved."""
+    Gf, _, _, Usd, UsdGeom, Vt = _pxr()
+    from pxr import UsdSkel
+    by_skeleton = {}
+    for pg in skinned:
+        by_skeleton.setdefault(pg.skin.skeleton, pg.skin.skel_query)
+    if not by_skeleton:
+        return []
+    if len(frame_list) > 1 or frame_list[0][0] is not None:
+        notes.append(f"skeleton(s) {', '.join(sorted(by_skeleton))} kept at their rest pose: "
+                     "rest and bind transforms are uniform (one value, no time samples); the "
+                     "skinned points carry each frame")
+        return []
+    q = frame_list[0][1]
+    rest_t = Usd.TimeCode.EarliestTime()
+    cache = UsdGeom.XformCache(rest_t)
+    moved_paths = []
+    for skel_path, skel_query in sorted(by_skeleton.items()):
+        k = _np_matrix(cache.GetLocalToWorldTransform(writer.source.GetPrimAtPath(skel_path)))
+        rest, bind = joint_frames(skel_query, rest_t)
+        if not len(rest) or not invertible(k):
+            continue
+        origins = to_world(rest[:, 3, :3], k)
+        moved, lin = rig.deform(origins, q, temperature=t, mode=mode, return_transforms=True)
+        motion = rigid_motion(origins, moved, _nearest_rotation(lin))
+        parents = np.array(skel_query.GetTopology().GetParentIndices(), dtype=np.int64)
+        local, new_bind = moved_skeleton(rest, bind, parents, motion, k)
+        dst = UsdSkel.Skeleton(writer.stage.GetPrimAtPath(skel_path))
+        dst.GetRestTransformsAttr().Set(Vt.Matrix4dArray.FromNumpy(local))
+        dst.GetBindTransformsAttr().Set(Vt.Matrix4dArray.FromNumpy(new_bind))
+        moved_paths.append(skel_path)
+    return moved_paths
 
 
 def _set_extent(prim, ut, UsdGeom):
