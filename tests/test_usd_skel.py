@@ -209,3 +209,21 @@ def test_dual_quaternion_skinning_is_refused_with_a_reason(tmp_path, character):
         load_stage_points(stage)
     report = deform_usd(Rig.load(character[2]), stage, targets={}, output=tmp_path / "o.usda")
     assert report.skinned == [] and any("dual-quaternion" in why for _, why in report.skipped)
+
+
+def test_animate_time_samples_skinned_points_and_keeps_the_skeleton(character, tmp_path):
+    stage, cps, rig_path = character
+    rig = Rig.load(rig_path)
+    shown = pxr_skinned_world(stage)
+    a = rig.control_points.copy()
+    b = a + np.array([0.0, 0.4, 0.2])
+    b[0] += [0.5, 0.0, 0.0]
+    out = tmp_path / "anim.usda"
+    report = deform_usd(rig, stage, frames=[(1.0, a), (5.0, b)], output=out)
+    assert report.skinned == [BODY] and report.skeletons == []
+    assert any("kept at their rest pose" in w for w in report.warnings)
+    diag = float(np.linalg.norm(shown.max(0) - shown.min(0)))
+    for time, targets in ((1.0, a), (5.0, b)):
+        got = pxr_skinned_world(out, time)
+        assert np.abs(got - rig.deform(shown, targets)).max() <= 1e-4 * diag
+    np.testing.assert_allclose(joint_world_positions(out), joint_world_positions(stage))
