@@ -313,9 +313,12 @@ def _skinned_rest(prim, skin, cache, geo, path):
     attr = UsdGeom.PointBased(prim).GetPointsAttr()
     value = attr.Get(Usd.TimeCode.EarliestTime())
     local = _vec3_array(value)
+    if value is not None and local is None:
+        geo.skipped.append((p, f"points holds a {type(value).__name__}, not an array of "
+                               "3-vectors"))
+        return None
     if local is None or len(local) == 0:
-        geo.skipped.append((p, "no points (empty)" if value is None or local is not None
-                            else f"points holds a {type(value).__name__}"))
+        geo.skipped.append((p, "no points (empty)"))
         return None
     if not np.isfinite(local).all():
         raise AssetError(f"{path}: prim {p} has NaN or infinite points")
@@ -610,7 +613,8 @@ def deform_usd(rig, path, targets=None, output=None, temperature=None, mode=None
         mode=mode, temperature=t, frames=len(frame_list), flatten=bool(flatten),
         instancing=instancing, max_displacement=max_disp,
         seconds=time.perf_counter() - start, deformed=deformed,
-        skinned=[pg.path for pg in skinned], skeletons=skeletons, skipped=[list(s) for s in geo.skipped], warnings=warnings + notes)
+        skinned=[pg.path for pg in skinned], skeletons=skeletons,
+        skipped=[list(s) for s in geo.skipped], warnings=warnings + notes)
 
 
 def _deform_prim(rig, prim, dst, pg, m, q, t, mode, tc, rest_t, written_maps, key):

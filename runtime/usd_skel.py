@@ -118,10 +118,16 @@ def _refusal(query, skel_query):
     return None
 
 
-def skinning_transforms(skel_query, time):
-    """Rest-pose skinning transforms S_j = B_j⁻¹ · R_j (J, 4, 4), skeleton joint order."""
+def joint_frames(skel_query, time):
+    """Rest transforms in skeleton space and bind transforms, (J, 4, 4) each."""
     rest = _matrices(skel_query.ComputeJointSkelTransforms(time, True))
     bind = _matrices(skel_query.GetJointWorldBindTransforms())
+    return rest, bind
+
+
+def skinning_transforms(skel_query, time):
+    """Rest-pose skinning transforms S_j = B_j⁻¹ · R_j (J, 4, 4), skeleton joint order."""
+    rest, bind = joint_frames(skel_query, time)
     return np.linalg.inv(bind) @ rest
 
 
@@ -170,13 +176,6 @@ def resolve_rest(skin, n, time, skel_to_world):
 
 
 # ----------------------------------------------------------------------------- skeleton
-def joint_frames(skel_query, time):
-    """Rest (skeleton space) and bind transforms, (J, 4, 4) each."""
-    rest = _matrices(skel_query.ComputeJointSkelTransforms(time, True))
-    bind = _matrices(skel_query.GetJointWorldBindTransforms())
-    return rest, bind
-
-
 def rigid_motion(origins, moved, rotations):
     """Row-vector 4×4 world motions (J, 4, 4): x ↦ (x − o)·Rᵀ + o' for each joint."""
     x = np.zeros((len(origins), 4, 4))

@@ -108,8 +108,9 @@ def joint_world_positions(stage_path):
     skel = UsdSkel.Skeleton(stage.GetPrimAtPath(SKEL))
     cache = UsdSkel.Cache()
     skel_query = cache.GetSkelQuery(skel)
-    rest = np.array(skel_query.ComputeJointSkelTransforms(Usd.TimeCode.EarliestTime(), True)).reshape(-1, 4, 4)
-    k = np.array(skel.ComputeLocalToWorldTransform(Usd.TimeCode.EarliestTime())).reshape(4, 4)
+    t = Usd.TimeCode.EarliestTime()
+    rest = np.array(skel_query.ComputeJointSkelTransforms(t, True)).reshape(-1, 4, 4)
+    k = np.array(skel.ComputeLocalToWorldTransform(t)).reshape(4, 4)
     return to_world(rest[:, 3, :3], k)
 
 
