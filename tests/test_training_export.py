@@ -265,3 +265,29 @@ def test_one_perturbed_weight_in_the_graph_is_rejected(layer, tmp_path, capsys, 
     assert len(lines) == 1 and lines[0].startswith("neuralmls: error: ")
     assert "disagrees with torch" in lines[0] and "rig not written" in lines[0]
     assert tree_hashes(tmp_path) == before and not (tmp_path / "t.rig").exists()
+
+
+@pytest.mark.parametrize("threads", [0, 3])
+def test_training_runs_on_one_thread_unless_asked_and_restores_torch(threads, monkeypatch,
+                                                                     tmp_path, teapot_paths):
+    """Busy-waiting OpenMP threads made a 52-point training 8-10x slower on a shared
+    2-core machine: the optimisation uses one thread by default, and torch's own setting
+    is left as it was."""
+    from neuralmls import training
+    from neuralmls.cli import train_rig
+    seen = []
+    real = training.train_weightnet
+
+    def recording(*args, **kw):
+        seen.append(torch.get_num_threads())
+        return real(*args, **kw)
+    monkeypatch.setattr(training, "train_weightnet", recording)
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        train_rig(teapot_paths[0], teapot_paths[1], tmp_path / "t.rig",
+                  TrainConfig(max_steps=5, threads=threads))
+        assert seen == [threads or 1]
+        assert torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(before)
