@@ -830,6 +830,8 @@ def deform_usd_cli(rig, args, console):
                         instancing=getattr(args, "instancing", "transform"), force=args.force)
     for w in report.warnings:
         console.warn(w)
+    for p in report.skinned:
+        console.info(f"  skinned {p}: deformed at its skeleton's rest pose")
     for p, why in report.skipped:
         console.info(f"  skipped {p}: {why}")
     console.result({"deformation": name, **report.as_dict()}, report.summary())

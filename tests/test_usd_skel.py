@@ -201,6 +201,11 @@ def test_skinned_prim_listed_by_the_cli(character, tmp_path, capsys):
     assert code == 0, err
     rep = json.loads(out)
     assert rep["skinned"] == [BODY] and rep["skeletons"] == [SKEL]
+    code = main(["deform", str(rig_path), str(stage), "--deformation", f"{cps}:bend",
+                 "-o", str(tmp_path / "o2.usda")])
+    out, err = capsys.readouterr()
+    assert code == 0, err
+    assert f"skinned {BODY}" in out and "1 skinned" in out
 
 
 def test_dual_quaternion_skinning_is_refused_with_a_reason(tmp_path, character):
