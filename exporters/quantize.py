@@ -28,15 +28,19 @@ def _best_time(fn, repeat=3):
     return best
 
 
-def quantize_rig(src, dst, n_points=20_000, seed=0):
-    """Write an int8 copy of rig ``src`` to ``dst``; returns the measured figures (dict)."""
+def quantize_rig(src, dst, n_points=20_000, seed=0, expect_sha256=None):
+    """Write an int8 copy of rig ``src`` to ``dst``; returns the measured figures (dict).
+
+    expect_sha256 : optional trusted digest of ``src`` (see :func:`read_rig`)
+    """
     from onnxruntime.quantization import QuantType, quantize_dynamic
 
     from neuralmls.runtime import Rig, mls
 
-    manifest, model_bytes = read_rig(src)
+    manifest, model_bytes = read_rig(src, expect_sha256=expect_sha256)
     if manifest["model"].get("quantization"):
         raise RigError(f"{src}: is already quantised")
+    ref = Rig(manifest, model_bytes, path=src, cache=None)  # the graph is checked first
     with tempfile.TemporaryDirectory() as tmp:
         fp32, int8 = Path(tmp) / "fp32.onnx", Path(tmp) / "int8.onnx"
         fp32.write_bytes(model_bytes)
@@ -53,8 +57,7 @@ def quantize_rig(src, dst, n_points=20_000, seed=0):
         finally:
             root.setLevel(level)
         q_bytes = int8.read_bytes()
-    ref = Rig(manifest, model_bytes, cache=None)
-    quant = Rig(manifest, q_bytes, cache=None)
+    quant = Rig(manifest, q_bytes, path=dst, cache=None)
     norm = manifest["normalization"]
     center, scale = np.asarray(norm["center"]), float(norm["scale"])
     rng = np.random.default_rng(seed)
@@ -74,6 +77,7 @@ def quantize_rig(src, dst, n_points=20_000, seed=0):
         "measured_on": f"{len(x)} points (control points + uniform in the normalisation box), "
                        f"T={t:g}, random 5% displacements",
         "source_model_sha256": manifest["model"]["sha256"],
+        "source_rig_sha256": ref.sha256,
     }
     manifest = dict(manifest, model=dict(manifest["model"], quantization=figures))
     write_rig(dst, manifest, q_bytes)

@@ -127,7 +127,8 @@ def cmd_train(args, console):
         {"rig": report.path, "steps": tr["steps"], "final_loss": tr["final_loss"],
          "min_confidence": min(tr["confidence"]), "seconds": tr["seconds"],
          "parity_error": report.parity_error, "parity_max_abs": report.parity_max_abs,
-         "model_sha256": report.manifest["model"]["sha256"]},
+         "model_sha256": report.manifest["model"]["sha256"],
+         "rig_sha256": report.manifest["package_sha256"]},
         f"trained {len(tr['confidence'])} control points in {tr['steps']} steps "
         f"({tr['seconds']:.1f} s): loss {tr['final_loss']:.3g}, min confidence "
         f"{min(tr['confidence']):.3f}; ONNX parity {report.parity_error:.1e}; wrote {report.path}")
@@ -144,41 +145,57 @@ def _targets_from_spec(rig, spec, console=None):
     return deformation, targets
 
 
-def _load_rig(args):
+def _load_rig(args, console=None, cache=None):
+    """Rig.load with the verb's --cache-dir, --engine and --expect-sha256; format notes
+    are printed as warnings."""
     from neuralmls.runtime import DEFAULT_CACHE, Rig, WeightCache
-    cache_dir = getattr(args, "cache_dir", None)
-    cache = WeightCache(directory=cache_dir) if cache_dir else DEFAULT_CACHE
-    return Rig.load(args.rig, cache=cache, engine=getattr(args, "engine", "auto"))
+
+    from .rig_format import rig_notes
+    if cache is None:
+        cache_dir = getattr(args, "cache_dir", None)
+        cache = WeightCache(directory=cache_dir) if cache_dir else DEFAULT_CACHE
+    rig = Rig.load(args.rig, cache=cache, engine=getattr(args, "engine", "auto"),
+                   expect_sha256=getattr(args, "expect_sha256", None))
+    for note in rig_notes(rig.manifest) if console is not None else []:
+        console.warn(f"{args.rig}: {note}")
+    return rig
 
 
 def cmd_deform(args, console):
     from neuralmls.runtime.assets import asset_kind
     from neuralmls.runtime.deform import deform_file
 
-    rig = _load_rig(args)
+    rig = _load_rig(args, console)
     kind = asset_kind(args.asset)
     if kind == "usd":
         from neuralmls.runtime.usd import deform_usd_cli
-        return deform_usd_cli(rig, args, console)
+        code = deform_usd_cli(rig, args, console)
+        _cache_warnings(rig, console)
+        return code
     deformation, targets = _targets_from_spec(rig, args.deformation, console)
     report = deform_file(rig, args.asset, targets, args.output, temperature=args.temperature,
                          mode=args.mode, force=args.force)
     for w in report.warnings:
         console.warn(w)
+    _cache_warnings(rig, console)
     console.result({"deformation": deformation.name, **report.as_dict()}, report.summary())
     return 0
 
 
+def _cache_warnings(rig, console):
+    if rig.cache is not None and hasattr(rig.cache, "take_warnings"):
+        for w in rig.cache.take_warnings():
+            console.warn(w)
+
+
 # --------------------------------------------------------------------------- inspect
 def cmd_inspect(args, console):
-    from .rig_format import manifest_summary, read_rig
-    manifest, model_bytes = read_rig(args.rig)
+    from .rig_format import manifest_summary
+    rig = _load_rig(args, console, cache=False)  # verifies the package and the graph too
     if args.json:
-        print(json.dumps(manifest, indent=2))
+        print(json.dumps(dict(rig.manifest, package_sha256=rig.sha256), indent=2))
         return 0
-    from neuralmls.runtime import Rig
-    rig = Rig(manifest, model_bytes, path=args.rig)  # verifies the graph signature too
-    print(manifest_summary(manifest))
+    print(manifest_summary(rig.manifest, digest=rig.sha256))
     print(f"weight engine: {rig.engine_note}")
     return 0
 
@@ -253,7 +270,7 @@ def cmd_quantize(args, console):
         raise DependencyError("quantize needs onnx (the 'train' extra)") from None
     from neuralmls.exporters.quantize import quantize_rig
     check_not_input(args.output, [args.rig])
-    figures = quantize_rig(args.rig, args.output)
+    figures = quantize_rig(args.rig, args.output, expect_sha256=args.expect_sha256)
     console.result({"rig": args.output, **figures},
                    f"wrote {args.output}: int8 weights {figures['speedup']:.2f}x faster; max "
                    f"|Δweight| {figures['max_abs_weight_difference']:.3g}, max deformation "
@@ -265,11 +282,10 @@ def cmd_quantize(args, console):
 # --------------------------------------------------------------------------- preview
 def cmd_preview(args, console):
     from neuralmls import preview
-    from neuralmls.runtime import Rig
 
     from .atomic_io import check_not_input
     check_not_input(args.output, [args.asset, args.rig])
-    rig = Rig.load(args.rig)
+    rig = _load_rig(args, console)
     if args.weights:
         path = preview.render_weights(rig, args.asset, args.weights, args.output,
                                       temperature=args.temperature, log_scale=args.log,
@@ -316,6 +332,13 @@ def _usd_filters(p):
     p.add_argument("--purpose", action="append", default=None,
                    choices=("default", "render", "proxy", "guide"),
                    help="USD only: use only prims of this purpose (repeatable)")
+
+
+def _expect_sha256(p):
+    p.add_argument("--expect-sha256", default=None, metavar="HEX",
+                   help="refuse the rig unless its digest (shown by 'inspect') or the sha256 "
+                        "of the .rig file equals HEX, a value you trust (see README: threat "
+                        "model)")
 
 
 def build_parser():
@@ -384,6 +407,7 @@ def build_parser():
                         "linear work (same results, ~5-8x faster on large assets), "
                         "'onnxruntime' runs the ONNX graph; 'auto' (default) picks piecewise "
                         "where it applies")
+    _expect_sha256(p)
     _usd_filters(p)
     p.add_argument("--instancing", choices=("transform", "deinstance"), default="transform",
                    help="USD only: move native instances rigidly at their root (default) or "
@@ -397,10 +421,11 @@ def build_parser():
     p.set_defaults(func=cmd_deform)
 
     p = sub.add_parser("inspect", help="describe a rig",
-                       description="Verify a rig (format version, checksum, graph signature) "
-                                   "and print what it holds.")
+                       description="Verify a rig (archive layout, format version, package "
+                                   "checksum, graph) and print what it holds and its digest.")
     p.add_argument("rig")
     p.add_argument("--json", action="store_true", help="print the manifest as JSON")
+    _expect_sha256(p)
     p.set_defaults(func=cmd_inspect)
 
     p = sub.add_parser("preview", help="render a PNG of a deformation or a weight field",
@@ -418,6 +443,7 @@ def build_parser():
     p.add_argument("--mode", choices=("rigid", "similarity", "affine"), default=None)
     p.add_argument("--size", type=_size, default=(1200, 600), help="WIDTHxHEIGHT (default 1200x600)")
     p.add_argument("--output", "-o", required=True, help="PNG file to write")
+    _expect_sha256(p)
     common(p)
     p.set_defaults(func=cmd_preview)
 
@@ -467,6 +493,7 @@ def build_parser():
                                    "to the bounding-box diagonal); 'inspect' shows them.")
     p.add_argument("rig")
     p.add_argument("--output", "-o", required=True, help="rig file to write")
+    _expect_sha256(p)
     common(p)
     p.set_defaults(func=cmd_quantize)
 

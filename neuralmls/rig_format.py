@@ -1,33 +1,55 @@
 """The rig package: one self-describing, versioned, checksummed file.
 
-A ``.rig`` file is an uncompressed zip archive holding
+A ``.rig`` file is an uncompressed (stored) zip archive holding exactly two members,
+each once, in this order, with no comments, extra fields or encryption:
 
 - ``rig.json``   – the manifest (format version, control points, normalisation,
-  defaults, model signature and sha256, training record, source-asset fingerprint);
+  defaults, model signature and sha256, training record, source-asset fingerprint,
+  and - from format version 2 - ``package_sha256``, the digest of the whole package);
 - ``model.onnx`` – the weighting graph ``points[N,3], temperature[] -> weights[N,k]``
   (plus ``logits[N,k]``), which takes asset-space points.
 
+The package digest (:func:`package_digest`) is the sha256 of a fixed prefix, the
+manifest in canonical JSON (sorted keys, no whitespace, without ``package_sha256``
+itself) and the model bytes, so any change to either is detected. It guards against
+accidental corruption only: whoever can edit a rig can recompute it. Against a hostile
+author, compare the digest with one you trust (``expect_sha256``; ``neuralmls inspect``
+prints it). Version-1 rigs (checksum of the model only) still load, with a warning.
+
 Exporters write it (:func:`write_rig`); the runtime reads it (:func:`read_rig`), which
-verifies the format version and the model's sha256 before anything is evaluated.
+checks the archive's layout and sizes before reading a member, then the format version,
+the manifest, the model's sha256 and the package digest, before anything is evaluated.
 Nothing in a rig is ever unpickled.
 """
 
 import hashlib
+import io
 import json
 import math
+import os
+import stat
+import struct
 import zipfile
 from pathlib import Path
 
 import numpy as np
 
 from .atomic_io import atomic_path
-from .errors import RigError
+from .errors import RigError, UsageError
 
 FORMAT_NAME = "neuralmls-rig"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
 MANIFEST_NAME = "rig.json"
 MODEL_NAME = "model.onnx"
+MEMBERS = (MANIFEST_NAME, MODEL_NAME)
+DIGEST_FIELD = "package_sha256"
+DIGEST_PREFIX = b"neuralmls-rig-package\n"
+MAX_MANIFEST_BYTES = 16 << 20   # ~100x the manifest of a 1024-control-point rig
+MAX_MODEL_BYTES = 256 << 20     # ~60x the default model (a 16384-wide layer does not fit)
+MAX_RIG_BYTES = MAX_MANIFEST_BYTES + MAX_MODEL_BYTES + (1 << 16)
+MAX_CONTROL_POINTS = 1024
 MLS_MODES = ("rigid", "similarity", "affine")
+_LOCAL_HEADER = struct.Struct("<4s2B4HL2L2H")  # zip local file header (30 bytes)
 
 
 def sha256_bytes(data):
@@ -48,17 +70,57 @@ def points_fingerprint(points):
             "points_sha256": sha256_bytes(pts.tobytes())}
 
 
+def canonical_manifest(manifest):
+    """The manifest without its package digest, as canonical JSON bytes (sorted keys,
+    no whitespace, ASCII): what :func:`package_digest` covers."""
+    body = {key: value for key, value in manifest.items() if key != DIGEST_FIELD}
+    return json.dumps(body, sort_keys=True, separators=(",", ":"), ensure_ascii=True,
+                      allow_nan=False).encode("ascii")
+
+
+def package_digest(manifest, model_bytes):
+    """sha256 (hex) of the whole package: prefix, canonical manifest, newline, model bytes.
+
+    The canonical JSON holds no raw newline, so the framing is unambiguous.
+    """
+    h = hashlib.sha256(DIGEST_PREFIX)
+    h.update(canonical_manifest(manifest))
+    h.update(b"\n")
+    h.update(model_bytes)
+    return h.hexdigest()
+
+
+def rig_notes(manifest):
+    """Warnings (list of str) a reader of this verified manifest should see."""
+    if manifest.get("format_version") == 1:
+        return ["rig format version 1: its checksum covers model.onnx only, so edits to "
+                "rig.json go unnoticed; re-export the rig, or check it with --expect-sha256"]
+    return []
+
+
+def check_expected_digest(expected):
+    """A user-given sha256 as 64 lower-case hex digits, or UsageError."""
+    text = str(expected).strip().lower()
+    if len(text) != 64 or any(c not in "0123456789abcdef" for c in text):
+        raise UsageError(f"expected sha256 must be 64 hexadecimal digits, got {expected!r}")
+    return text
+
+
 def write_rig(path, manifest, model_bytes):
     """Atomically write a rig package to ``path``.
 
-    manifest : dict (the ``model.sha256`` entry is filled in here)
+    manifest : dict (``format``, ``format_version``, ``model.sha256`` and the package
+        digest are filled in here)
     model_bytes : bytes of the ONNX model
     """
     manifest = dict(manifest)
+    manifest.pop(DIGEST_FIELD, None)
     manifest["format"] = FORMAT_NAME
     manifest["format_version"] = FORMAT_VERSION
     manifest["model"] = dict(manifest.get("model", {}), file=MODEL_NAME,
                              sha256=sha256_bytes(model_bytes), bytes=len(model_bytes))
+    manifest = json.loads(json.dumps(manifest, allow_nan=False))  # exactly what a reader parses
+    manifest[DIGEST_FIELD] = package_digest(manifest, model_bytes)
     text = json.dumps(manifest, indent=2, allow_nan=False)
     with atomic_path(path) as tmp:
         with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_STORED) as zf:
@@ -88,6 +150,8 @@ def validate_manifest(manifest, path):
     names, positions = cps.get("names"), cps.get("positions")
     _require(isinstance(names, list) and all(isinstance(n, str) for n in names) and names,
              path, "control_points.names must be a non-empty list of strings")
+    _require(len(names) <= MAX_CONTROL_POINTS, path,
+             f"rig has {len(names)} control points (at most {MAX_CONTROL_POINTS})")
     _require(len(set(names)) == len(names), path, "control_points.names has duplicates")
     try:
         pos = np.asarray(positions, dtype=np.float64)
@@ -108,46 +172,153 @@ def validate_manifest(manifest, path):
     model = manifest.get("model", {})
     _require(isinstance(model, dict) and isinstance(model.get("sha256"), str), path,
              "rig.json has no model sha256")
+    if version >= 2:
+        digest = manifest.get(DIGEST_FIELD)
+        _require(isinstance(digest, str) and len(digest) == 64, path,
+                 f"rig.json has no {DIGEST_FIELD} (format version {version} records one)")
 
 
-def read_rig(path):
-    """Read and verify a rig package.
+def _no_constants(token):
+    raise ValueError(f"non-finite number {token}")
 
-    Returns (manifest dict, model bytes). Raises :class:`RigError` for a missing,
-    truncated, tampered or incompatible package.
-    """
-    p = Path(path)
-    if not p.exists():
-        raise RigError(f"{p}: rig not found")
-    if p.is_dir():
-        raise RigError(f"{p}: is a directory, expected a .rig file")
+
+def _unique_keys(pairs):
+    out = {}
+    for key, value in pairs:
+        if key in out:
+            raise ValueError(f"duplicate key {key!r}")
+        out[key] = value
+    return out
+
+
+def _read_file(p):
+    """The bytes of a regular file of at most MAX_RIG_BYTES, or RigError."""
     try:
-        with zipfile.ZipFile(p, "r") as zf:
-            names = set(zf.namelist())
-            _require(MANIFEST_NAME in names and MODEL_NAME in names, p,
-                     f"not a complete rig (needs {MANIFEST_NAME} and {MODEL_NAME})")
-            manifest_bytes = zf.read(MANIFEST_NAME)
-            model_bytes = zf.read(MODEL_NAME)
-    except zipfile.BadZipFile:
-        raise RigError(f"{p}: not a rig package (corrupt or truncated archive)") from None
-    except (zipfile.LargeZipFile, EOFError, ValueError, NotImplementedError) as exc:
-        raise RigError(f"{p}: unreadable rig package ({exc})") from None
+        st = os.stat(p)
+    except FileNotFoundError:
+        raise RigError(f"{p}: rig not found") from None
     except OSError as exc:
         raise RigError(f"{p}: cannot read rig: {exc.strerror or exc}") from None
+    if stat.S_ISDIR(st.st_mode):
+        raise RigError(f"{p}: is a directory, expected a .rig file")
+    if not stat.S_ISREG(st.st_mode):
+        raise RigError(f"{p}: is not a regular file (a rig is a .rig file)")
+    if st.st_size > MAX_RIG_BYTES:
+        raise RigError(f"{p}: is {st.st_size} bytes; a rig is at most {MAX_RIG_BYTES} bytes")
     try:
-        manifest = json.loads(manifest_bytes.decode("utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise RigError(f"{p}: rig.json is malformed ({exc})") from None
+        with open(p, "rb") as fh:
+            data = fh.read(MAX_RIG_BYTES + 1)
+    except OSError as exc:
+        raise RigError(f"{p}: cannot read rig: {exc.strerror or exc}") from None
+    if len(data) > MAX_RIG_BYTES:
+        raise RigError(f"{p}: grew past {MAX_RIG_BYTES} bytes while being read")
+    return data
+
+
+def _check_members(p, data, zf):
+    """Enforce the layout: exactly MEMBERS, each once, in order, stored, unencrypted,
+    no comments or extra fields, sizes within limits, nothing before, between or after."""
+    _require(not zf.comment, p, "the archive has a comment (a rig has none)")
+    infos = zf.infolist()
+    names = [i.orig_filename for i in infos]
+    for name in names:
+        _require(name in MEMBERS, p, f"unexpected member {name[:80]!r} (a rig holds exactly "
+                 f"{MANIFEST_NAME} and {MODEL_NAME})")
+    for name in MEMBERS:
+        _require(names.count(name) <= 1, p, f"member {name} appears {names.count(name)} times")
+    _require(len(infos) == len(MEMBERS), p,
+             f"not a complete rig (needs {MANIFEST_NAME} and {MODEL_NAME})")
+    _require(names == list(MEMBERS), p, f"members are out of order ({', '.join(names)})")
+    pos = 0
+    for info, limit in zip(infos, (MAX_MANIFEST_BYTES, MAX_MODEL_BYTES), strict=True):
+        name = info.orig_filename
+        _require(not info.flag_bits & 0x1, p, f"member {name} is encrypted")
+        _require(info.compress_type == zipfile.ZIP_STORED, p,
+                 f"member {name} is compressed (method {info.compress_type}); rig members "
+                 "are stored uncompressed")
+        _require(not info.extra and not info.comment, p,
+                 f"member {name} has an extra field or a comment (a rig's members have none)")
+        _require(info.file_size <= limit, p,
+                 f"member {name} declares {info.file_size} bytes (at most {limit})")
+        _require(info.compress_size == info.file_size, p,
+                 f"member {name} declares {info.compress_size} stored bytes for "
+                 f"{info.file_size} bytes of content")
+        _require(info.header_offset == pos, p,
+                 f"unexpected bytes before member {name} (offset {info.header_offset}, "
+                 f"expected {pos})")
+        head = data[pos:pos + _LOCAL_HEADER.size]
+        _require(len(head) == _LOCAL_HEADER.size, p, "not a rig package (corrupt or truncated archive)")
+        (sig, _, _, flags, method, _, _, _, csize, size, nlen, elen) = _LOCAL_HEADER.unpack(head)
+        raw_name = data[pos + _LOCAL_HEADER.size:pos + _LOCAL_HEADER.size + nlen]
+        _require(sig == b"PK\x03\x04" and raw_name == name.encode("ascii") and not flags & 0x9
+                 and method == zipfile.ZIP_STORED and elen == 0
+                 and (csize, size) == (info.compress_size, info.file_size), p,
+                 f"member {name}: its local header disagrees with the archive directory")
+        pos += _LOCAL_HEADER.size + nlen + info.compress_size
+    _require(zf.start_dir == pos, p, "unexpected bytes between the members and the archive "
+             "directory")
+
+
+def _read_members(p, data):
+    try:
+        with zipfile.ZipFile(io.BytesIO(data), "r") as zf:
+            _check_members(p, data, zf)
+            parts = []
+            for info in zf.infolist():
+                with zf.open(info) as fh:
+                    raw = fh.read(info.file_size + 1)
+                _require(len(raw) == info.file_size, p,
+                         f"member {info.orig_filename} holds {len(raw)} bytes, declared "
+                         f"{info.file_size}")
+                parts.append(raw)
+    except zipfile.BadZipFile as exc:
+        reason = "corrupt or truncated archive" if "CRC" not in str(exc) else "a member's CRC is wrong"
+        raise RigError(f"{p}: not a rig package ({reason})") from None
+    except (zipfile.LargeZipFile, EOFError, ValueError, NotImplementedError, OverflowError) as exc:
+        raise RigError(f"{p}: unreadable rig package ({exc})") from None
+    return parts
+
+
+def read_rig(path, expect_sha256=None):
+    """Read and verify a rig package.
+
+    expect_sha256 : optional digest the caller trusts; it must equal the rig's package
+        digest (what ``inspect`` prints) or the sha256 of the .rig file itself.
+    Returns (manifest dict, model bytes). Raises :class:`RigError` for a missing,
+    truncated, tampered, malformed or incompatible package, or a digest mismatch.
+    """
+    p = Path(path)
+    expected = check_expected_digest(expect_sha256) if expect_sha256 is not None else None
+    data = _read_file(p)
+    manifest_bytes, model_bytes = _read_members(p, data)
+    try:
+        manifest = json.loads(manifest_bytes.decode("utf-8"), object_pairs_hook=_unique_keys,
+                              parse_constant=_no_constants)
+    except (UnicodeDecodeError, ValueError, RecursionError) as exc:
+        raise RigError(f"{p}: rig.json is malformed ({str(exc)[:200]})") from None
     validate_manifest(manifest, p)
     digest = sha256_bytes(model_bytes)
     if digest != manifest["model"]["sha256"]:
         raise RigError(f"{p}: model checksum mismatch (sha256 {digest[:12]}... != recorded "
                        f"{manifest['model']['sha256'][:12]}...): the rig was modified or corrupted")
+    try:
+        package = package_digest(manifest, model_bytes)
+    except (ValueError, TypeError) as exc:  # e.g. an integer too large for canonical JSON
+        raise RigError(f"{p}: rig.json is malformed ({str(exc)[:200]})") from None
+    if manifest["format_version"] >= 2 and package != manifest[DIGEST_FIELD]:
+        raise RigError(f"{p}: package checksum mismatch (sha256 {package[:12]}... != recorded "
+                       f"{manifest[DIGEST_FIELD][:12]}...): rig.json or model.onnx was modified "
+                       "or corrupted")
+    if expected is not None and expected not in (package, hashlib.sha256(data).hexdigest()):
+        raise RigError(f"{p}: rig digest {package} does not match the expected {expected}")
     return manifest, model_bytes
 
 
-def manifest_summary(manifest):
-    """Human-readable multi-line description of a manifest (``neuralmls inspect``)."""
+def manifest_summary(manifest, digest=None):
+    """Human-readable multi-line description of a manifest (``neuralmls inspect``).
+
+    digest : the rig's package digest, printed in full when given
+    """
     cps = manifest["control_points"]
     lines = [
         f"NeuralMLS rig (format {manifest['format_version']}, "
@@ -165,6 +336,10 @@ def manifest_summary(manifest):
     lines.append(f"  model          {model.get('architecture', '?')}, encoding {enc_text}, "
                  f"opset {model.get('opset', '?')}, {model.get('bytes', 0) / 1e6:.1f} MB, "
                  f"sha256 {model['sha256'][:16]}...")
+    if digest:
+        lines.append(f"  rig sha256     {digest}"
+                     + (" (computed: format 1 records only the model's)"
+                        if manifest["format_version"] < 2 else ""))
     quant = model.get("quantization")
     if quant:
         lines.append(f"  quantised      {quant['type']}: {quant['speedup']:.2f}x faster weights, "

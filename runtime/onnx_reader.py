@@ -163,3 +163,206 @@ def read_graph(model_bytes):
             if arr is not None:
                 inits[name] = arr
     return nodes, inits
+
+
+# --------------------------------------------------------------------------- strict model view
+# The fields a model this project writes may hold; anything else (functions, training
+# info, sparse or external tensors, subgraph or tensor attributes, a repeated singular
+# field that protobuf would silently merge) is refused by read_model.
+ITEMSIZE = {1: 4, 2: 1, 3: 1, 6: 4}  # FLOAT, UINT8, INT8, INT32
+MODEL_FIELDS = {1: "ir_version", 2: "producer_name", 3: "producer_version", 4: "domain",
+                5: "model_version", 6: "doc_string", 7: "graph", 8: "opset_import",
+                14: "metadata_props"}
+GRAPH_FIELDS = {1: "node", 2: "name", 5: "initializer", 10: "doc_string", 11: "input",
+                12: "output", 13: "value_info"}
+NODE_FIELDS = {1: "input", 2: "output", 3: "name", 4: "op_type", 5: "attribute",
+               6: "doc_string", 7: "domain"}
+ATTRIBUTE_FIELDS = {1: "name", 2: "f", 3: "i", 13: "doc_string", 20: "type"}
+TENSOR_FIELDS = {1: "dims", 2: "data_type", 4: "float_data", 5: "int32_data", 8: "name",
+                 9: "raw_data", 12: "doc_string", 14: "data_location"}
+REPEATED = {"node", "initializer", "input", "output", "value_info", "opset_import",
+            "metadata_props", "attribute", "dims", "float_data", "int32_data"}
+
+
+@dataclass
+class TensorInfo:
+    name: str
+    data_type: int
+    dims: tuple
+
+
+@dataclass
+class ValueInfo:
+    name: str
+    elem_type: int
+    dims: tuple  # ints, dimension names (str) or None (unknown)
+    rank_known: bool = True
+
+
+@dataclass
+class Model:
+    ir_version: int
+    opsets: list            # [(domain, version)]
+    nodes: list             # [Node]; attributes are {name: int | float}
+    initializers: dict      # {name: TensorInfo}
+    inputs: list            # [ValueInfo]
+    outputs: list           # [ValueInfo]
+
+
+def _strict_fields(buf, allowed, what):
+    """(field name, wire, value) for a message whose field numbers must be in ``allowed``."""
+    seen = set()
+    for number, wire, value in _fields(buf):
+        name = allowed.get(number)
+        if name is None:
+            raise OnnxReadError(f"{what} has field {number}, which this project never writes")
+        if name not in REPEATED:
+            if name in seen:
+                raise OnnxReadError(f"{what} repeats its field '{name}'")
+            seen.add(name)
+        yield name, wire, value
+
+
+def _text(value):
+    try:
+        return bytes(value).decode("utf-8")
+    except (TypeError, UnicodeDecodeError):
+        raise OnnxReadError("a name is not UTF-8 text") from None
+
+
+def _strict_attribute(buf):
+    name, val, kind = "", None, None
+    for field_name, wire, value in _strict_fields(buf, ATTRIBUTE_FIELDS, "an attribute"):
+        if field_name == "name":
+            name = _text(value)
+        elif field_name == "f" and wire == 5:
+            val = struct.unpack("<f", value)[0]
+        elif field_name == "i" and wire == 0:
+            val = value - (1 << 64) if value >= 1 << 63 else value
+        elif field_name == "type" and wire == 0:
+            kind = value
+    if kind not in (1, 2) or val is None:  # FLOAT or INT, with its value
+        raise OnnxReadError(f"attribute {name!r} is not a plain number")
+    return name, val
+
+
+def _strict_node(buf):
+    node = Node("", [], [])
+    for field_name, _, value in _strict_fields(buf, NODE_FIELDS, "a node"):
+        if field_name == "input":
+            node.inputs.append(_text(value))
+        elif field_name == "output":
+            node.outputs.append(_text(value))
+        elif field_name == "op_type":
+            node.op_type = _text(value)
+        elif field_name == "domain":
+            node.domain = _text(value)
+        elif field_name == "attribute":
+            key, val = _strict_attribute(value)
+            if key in node.attributes:
+                raise OnnxReadError(f"a {node.op_type or 'node'} node repeats attribute {key!r}")
+            node.attributes[key] = val
+    return node
+
+
+def _strict_tensor(buf):
+    dims, dtype, name, size, values = [], None, "", None, 0
+    for field_name, wire, value in _strict_fields(buf, TENSOR_FIELDS, "an initializer"):
+        if field_name == "dims":
+            dims += _packed_varints(value, wire)
+        elif field_name == "data_type":
+            dtype = value
+        elif field_name == "name":
+            name = _text(value)
+        elif field_name == "raw_data":
+            size = len(value)
+        elif field_name == "float_data":
+            values += len(value) // 4 if wire == 2 else 1
+        elif field_name == "int32_data":
+            values += len(_packed_varints(value, wire))
+        elif field_name == "data_location" and value != 0:
+            raise OnnxReadError(f"initializer {name!r} is stored outside the model")
+    if dtype not in ITEMSIZE:
+        raise OnnxReadError(f"initializer {name!r} has data type {dtype}, which this project "
+                            "never writes")
+    if len(dims) > 2 or any(d >= 1 << 40 for d in dims):
+        raise OnnxReadError(f"initializer {name!r} has shape {dims}")
+    count = int(np.prod(dims, dtype=np.int64)) if dims else 1
+    held = size // ITEMSIZE[dtype] if size is not None else values
+    if (size is not None and (values or size % ITEMSIZE[dtype])) or held != count:
+        raise OnnxReadError(f"initializer {name!r} holds {held} values for shape {dims}")
+    return TensorInfo(name, dtype, tuple(dims))
+
+
+def _value_info(buf):
+    """ValueInfoProto -> ValueInfo (a tensor type; anything else is refused)."""
+    name, elem, dims, rank_known = "", None, [], False
+    for number, wire, value in _fields(buf):
+        if number == 1 and wire == 2:
+            name = _text(value)
+        elif number == 2 and wire == 2:  # TypeProto
+            for tn, tw, tv in _fields(value):
+                if tn != 1 or tw != 2:  # only tensor_type
+                    raise OnnxReadError("a graph input or output is not a tensor")
+                for fn, fw, fv in _fields(tv):
+                    if fn == 1 and fw == 0:
+                        elem = fv
+                    elif fn == 2 and fw == 2:
+                        rank_known = True
+                        for dn, dw, dv in _fields(fv):
+                            if dn == 1 and dw == 2:
+                                dims.append(_dimension(dv))
+    return ValueInfo(name, elem, tuple(dims), rank_known)
+
+
+def _dimension(buf):
+    dim = None
+    for number, wire, value in _fields(buf):
+        if number == 1 and wire == 0:
+            dim = value
+        elif number == 2 and wire == 2:
+            dim = _text(value)
+    return dim
+
+
+def _opset(buf):
+    domain, version = "", None
+    for number, wire, value in _fields(buf):
+        if number == 1 and wire == 2:
+            domain = _text(value)
+        elif number == 2 and wire == 0:
+            version = value
+    return domain, version
+
+
+def read_model(model_bytes):
+    """Decode an ONNX model strictly -> :class:`Model` (nothing is evaluated or allocated
+    beyond the structure itself). Raises OnnxReadError for anything outside the fields
+    this project writes."""
+    buf = memoryview(model_bytes)
+    ir_version, opsets, graph = None, [], None
+    for field_name, wire, value in _strict_fields(buf, MODEL_FIELDS, "the model"):
+        if field_name == "ir_version" and wire == 0:
+            ir_version = value
+        elif field_name == "opset_import" and wire == 2:
+            opsets.append(_opset(value))
+        elif field_name == "graph" and wire == 2:
+            graph = value
+    if graph is None:
+        raise OnnxReadError("no graph in the model")
+    model = Model(ir_version, opsets, [], {}, [], [])
+    for field_name, wire, value in _strict_fields(graph, GRAPH_FIELDS, "the graph"):
+        if wire != 2:
+            continue
+        if field_name == "node":
+            model.nodes.append(_strict_node(value))
+        elif field_name == "initializer":
+            tensor = _strict_tensor(value)
+            if tensor.name in model.initializers:
+                raise OnnxReadError(f"initializer {tensor.name!r} is defined twice")
+            model.initializers[tensor.name] = tensor
+        elif field_name == "input":
+            model.inputs.append(_value_info(value))
+        elif field_name == "output":
+            model.outputs.append(_value_info(value))
+    return model

@@ -25,11 +25,15 @@ import numpy as np
 import onnxruntime as ort
 
 from neuralmls.errors import RigError, UsageError
-from neuralmls.rig_format import MLS_MODES, points_fingerprint, read_rig
+from neuralmls.rig_format import MLS_MODES, package_digest, points_fingerprint, read_rig
 
 from . import mls
+from .graph_check import GraphRejected, check_graph
 from .piecewise import NotPiecewise, PiecewiseMLP
-from .weight_cache import DEFAULT_CACHE, WeightCache
+from .weight_cache import DEFAULT_CACHE, entry_binding
+
+ORT_SILENT = 4  # onnxruntime's own log lines (coloured, multi-line) never reach stderr
+ort.set_default_logger_severity(ORT_SILENT)
 
 DEFAULT_CHUNK = 512  # measured: onnxruntime was fastest on blocks of 512 points in every bench run
 INPUTS = ("points", "temperature")
@@ -38,6 +42,9 @@ ENGINES = ("auto", "onnxruntime", "piecewise")
 PIECEWISE_MIN_POINTS = 4096  # below this onnxruntime is as fast (measured)
 SELF_CHECK_POINTS = 2048
 SELF_CHECK_TOLERANCE = 1e-4  # max |logit difference| relative to max(1, max |logit|)
+SPOT_CHECK_ROWS = 64  # rows of a cache entry read from disk recomputed before it is used
+SPOT_CHECK_TOLERANCE = 1e-3  # relative, like SELF_CHECK_TOLERANCE (engines differ by ~1e-6)
+SPOT_CHECK_QUANTISED = 0.1   # int8 graphs quantise per chunk: measured up to 0.034 relative
 
 
 def softmax(logits, temperature):
@@ -82,6 +89,7 @@ class Rig:
         self.manifest = manifest
         self.path = str(path) if path is not None else None
         self.model_sha256 = manifest["model"]["sha256"]
+        self.sha256 = package_digest(manifest, model_bytes)  # the whole package: manifest + model
         cps = manifest["control_points"]
         self.names = list(cps["names"])
         self.control_points = np.asarray(cps["positions"], dtype=np.float64)
@@ -92,6 +100,11 @@ class Rig:
         self.chunk_size = int(chunk_size)
         self.cache = cache if cache is not False else None
         self.threads = int(threads)
+        try:  # before onnxruntime sees the graph: only what the exporters write
+            self.graph = check_graph(model_bytes, self.k)
+        except GraphRejected as exc:
+            raise RigError(f"{self.path or '<rig>'}: the model is not a graph this project "
+                           f"exports ({exc})") from None
         self._session = self._make_session(model_bytes, threads)
         self._piecewise, self.engine_note = self._make_piecewise(model_bytes, engine)
         self.requested_engine = engine
@@ -99,14 +112,17 @@ class Rig:
         self._memo = None  # (cache key, temperature, logits, weights) of the last query
 
     @classmethod
-    def load(cls, path, threads=0, chunk_size=DEFAULT_CHUNK, cache=DEFAULT_CACHE, engine="auto"):
-        """Read, verify (format version, model sha256, graph signature) and load a rig.
+    def load(cls, path, threads=0, chunk_size=DEFAULT_CHUNK, cache=DEFAULT_CACHE, engine="auto",
+             expect_sha256=None):
+        """Read, verify (package layout and digest, format version, graph) and load a rig.
 
         threads : threads for the network and the MLS solver (0 = one per core)
         cache : a WeightCache, or None/False to disable caching
         engine : "auto" (default), "onnxruntime" or "piecewise" (see the module docstring)
+        expect_sha256 : a digest the caller trusts (the rig's digest shown by ``inspect``,
+            or the sha256 of the .rig file); RigError unless the rig matches it
         """
-        manifest, model_bytes = read_rig(path)
+        manifest, model_bytes = read_rig(path, expect_sha256=expect_sha256)
         return cls(manifest, model_bytes, path=path, threads=threads, chunk_size=chunk_size,
                    cache=cache, engine=engine)
 
@@ -164,7 +180,7 @@ class Rig:
         opts = ort.SessionOptions()
         opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         opts.intra_op_num_threads = int(threads)
-        opts.log_severity_level = 3
+        opts.log_severity_level = ORT_SILENT
         try:
             session = ort.InferenceSession(model_bytes, sess_options=opts,
                                            providers=["CPUExecutionProvider"])
@@ -201,9 +217,27 @@ class Rig:
         t = np.array(temperature, dtype=np.float32)
         for lo in range(0, n, self.chunk_size):
             chunk = np.ascontiguousarray(points[lo:lo + self.chunk_size], dtype=np.float32)
-            out[lo:lo + len(chunk)] = self._session.run(
-                [self._output], {"points": chunk, "temperature": t})[0]
+            try:
+                res = self._session.run([self._output], {"points": chunk, "temperature": t})[0]
+            except Exception as exc:  # onnxruntime raises its own exception types
+                first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
+                raise RigError(f"{self.path or '<rig>'}: the model failed to evaluate "
+                               f"({first[:200]})") from None
+            out[lo:lo + len(chunk)] = self._checked_output(res, len(chunk))
         return out
+
+    def _checked_output(self, res, n):
+        """The network's (n, k) output, or RigError naming what is wrong with it."""
+        where = self.path or "<rig>"
+        if not isinstance(res, np.ndarray) or res.shape != (n, self.k):
+            shape = getattr(res, "shape", type(res).__name__)
+            raise RigError(f"{where}: the model returned shape {shape} for {n} points, "
+                           f"expected ({n}, {self.k})")
+        bad = ~np.isfinite(res).all(axis=1)
+        if bad.any():
+            raise RigError(f"{where}: the model returned NaN or infinite {self._output} for "
+                           f"{int(bad.sum())} of {n} points (first at index {int(np.argmax(bad))})")
+        return res
 
     def logits(self, points, progress=None):
         """Network logits (n, k) float32 for asset-space points (cached).
@@ -216,10 +250,10 @@ class Rig:
         """(cache key or None, logits) for checked points."""
         if self._output != "logits":
             raise RigError(f"{self.path or '<rig>'}: model has no 'logits' output")
-        key = None
+        key = binding = None
         if self.cache is not None and len(pts) >= CACHE_MIN_POINTS:
-            key = WeightCache.key(self.model_sha256, pts)
-            hit = self.cache.get(key, self.k)
+            key, binding = entry_binding(self.sha256, pts, self.k)
+            hit = self.cache.get(key, binding, check=lambda cached: self._spot_check(pts, cached))
             if hit is not None:
                 return key, hit
         result = None
@@ -228,12 +262,32 @@ class Rig:
             if not self._checked:
                 self._self_check()
             if self._piecewise is not None:
-                result = self._piecewise.logits(pts, threads=self.threads or None)
+                result = self._checked_output(
+                    self._piecewise.logits(pts, threads=self.threads or None), len(pts))
         if result is None:
             result = self._run(pts, 1.0)
         if key is not None:
-            result = self.cache.put(key, result)
+            result = self.cache.put(key, result, binding)
         return key, result
+
+    def _spot_check(self, pts, cached):
+        """None if SPOT_CHECK_ROWS random rows of ``cached`` (n, k) logits read from disk
+        equal the network's on those points; otherwise the reason (str).
+
+        The rows are drawn afresh on every use, so an entry that is wrong anywhere in a
+        share f of its rows fails with probability 1 - (1 - f)^SPOT_CHECK_ROWS.
+        """
+        rows = np.sort(np.random.default_rng().choice(len(pts), min(SPOT_CHECK_ROWS, len(pts)),
+                                                      replace=False))
+        ref = self._run(pts[rows], 1.0)
+        err = float(np.abs(cached[rows] - ref).max())
+        quantised = "DynamicQuantizeLinear" in self.graph.ops
+        limit = (SPOT_CHECK_QUANTISED if quantised else SPOT_CHECK_TOLERANCE) * max(
+            1.0, float(np.abs(ref).max()))
+        if not err <= limit:
+            return (f"{len(rows)} recomputed rows differ from it by up to {err:.3g} "
+                    f"(> {limit:.3g})")
+        return None
 
     def _weights(self, pts, t):
         """Weights for checked points and temperature; may be a read-only shared array.
