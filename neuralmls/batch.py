@@ -14,6 +14,8 @@ Manifest (YAML or JSON; relative paths are relative to the manifest's folder)::
 - ``output`` may use ``{deformation}``, ``{temperature}``, ``{mode}``, ``{asset}`` (file stem),
   ``{rig}`` (file stem) and ``{index}``; expanded jobs must not share an output.
 - A deform job whose rig is the output of a train job waits for that job.
+- ``rig_sha256`` (deform) pins the rig to a digest you trust (``neuralmls inspect`` prints
+  it; the sha256 of the .rig file works too): a rig that differs fails that job.
 - The whole manifest is validated before any work starts (exit 2 naming the job and
   field): unknown job kinds or fields, missing files, cycles, duplicate outputs, paths
   escaping the manifest's folder or the output root (unless ``allow_outside_paths``).
@@ -42,7 +44,7 @@ JOB_FIELDS = {
     "train": {"asset", "control_points", "output", "steps", "seed", "lr", "confidence",
               "temperature", "mode", "prim", "purpose", "fourier_frequencies", "fourier_sigma"},
     "deform": {"rig", "asset", "deformation", "output", "temperature", "mode", "flatten",
-               "prim", "purpose", "animate", "instancing"},
+               "prim", "purpose", "animate", "instancing", "rig_sha256"},
 }
 REQUIRED = {"train": ("asset", "control_points", "output"),
             "deform": ("rig", "asset", "deformation", "output")}
@@ -202,6 +204,12 @@ def _resolve_job(kind, v, where, base, out_root, allow_outside, outputs):
             raise ManifestError(f"{where}.{k}: must be a number > 0, got {spec[k]!r}")
     if "mode" in spec and spec["mode"] not in ("rigid", "similarity", "affine"):
         raise ManifestError(f"{where}.mode: unknown mode {spec['mode']!r}")
+    if "rig_sha256" in spec:
+        from .rig_format import check_expected_digest
+        try:
+            spec["rig_sha256"] = check_expected_digest(spec["rig_sha256"])
+        except UsageError as exc:
+            raise ManifestError(f"{where}.rig_sha256: {exc}") from None
     outputs[spec["output"]] = v["_index"]
     digest = hashlib.sha256(json.dumps([kind, spec], sort_keys=True, default=str).encode())
     return Job(id=f"{kind}-{digest.hexdigest()[:12]}", index=v["_index"], kind=kind, spec=spec,
@@ -308,8 +316,8 @@ def _run_deform(spec, rig):
     from .runtime import Rig
     from .runtime.assets import asset_kind
     from .runtime.deform import deform_file
-    if rig is None or rig.path != spec["rig"]:
-        rig = Rig.load(spec["rig"])
+    if rig is None or rig.path != spec["rig"] or spec.get("rig_sha256") not in (None, rig.sha256):
+        rig = Rig.load(spec["rig"], expect_sha256=spec.get("rig_sha256"))
     if asset_kind(spec["asset"]) == "usd":
         from .runtime.usd import deform_usd, load_frames
         frames = targets = None

@@ -50,6 +50,7 @@ MAX_RIG_BYTES = MAX_MANIFEST_BYTES + MAX_MODEL_BYTES + (1 << 16)
 MAX_CONTROL_POINTS = 1024
 MLS_MODES = ("rigid", "similarity", "affine")
 _LOCAL_HEADER = struct.Struct("<4s2B4HL2L2H")  # zip local file header (30 bytes)
+_END_RECORD = struct.Struct("<4s4H2LH")  # zip end of central directory record (22 bytes)
 
 
 def sha256_bytes(data):
@@ -218,6 +219,16 @@ def _read_file(p):
 def _check_members(p, data, zf):
     """Enforce the layout: exactly MEMBERS, each once, in order, stored, unencrypted,
     no comments or extra fields, sizes within limits, nothing before, between or after."""
+    end = len(data) - _END_RECORD.size - len(zf.comment)
+    record = data[end:end + _END_RECORD.size]
+    _require(len(record) == _END_RECORD.size, p, "not a rig package (corrupt or truncated archive)")
+    sig, disk, cd_disk, n_disk, n_total, cd_size, cd_offset, clen = _END_RECORD.unpack(record)
+    _require(sig == b"PK\x05\x06" and disk == cd_disk == 0 and clen == len(zf.comment)
+             and n_disk == n_total == len(zf.infolist()) and cd_offset + cd_size <= end, p,
+             "the archive's end record disagrees with its directory (a second directory "
+             "hidden in it?)")
+    _require(cd_offset == zf.start_dir, p, "unexpected bytes before the first member")
+    _require(cd_offset + cd_size == end, p, "unexpected bytes after the archive directory")
     _require(not zf.comment, p, "the archive has a comment (a rig has none)")
     infos = zf.infolist()
     names = [i.orig_filename for i in infos]

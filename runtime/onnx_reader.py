@@ -179,7 +179,10 @@ NODE_FIELDS = {1: "input", 2: "output", 3: "name", 4: "op_type", 5: "attribute",
                6: "doc_string", 7: "domain"}
 ATTRIBUTE_FIELDS = {1: "name", 2: "f", 3: "i", 13: "doc_string", 20: "type"}
 TENSOR_FIELDS = {1: "dims", 2: "data_type", 4: "float_data", 5: "int32_data", 8: "name",
-                 9: "raw_data", 12: "doc_string", 14: "data_location"}
+                 9: "raw_data", 12: "doc_string", 13: "external_data", 14: "data_location"}
+ATTRIBUTE_KINDS = {4: "a string", 5: "a tensor", 6: "a subgraph", 7: "a list", 8: "a list",
+                   9: "a list", 10: "tensors", 11: "subgraphs", 14: "a type", 15: "types",
+                   21: "a sparse tensor", 22: "sparse tensors", 23: "a type"}
 REPEATED = {"node", "initializer", "input", "output", "value_info", "opset_import",
             "metadata_props", "attribute", "dims", "float_data", "int32_data"}
 
@@ -232,6 +235,12 @@ def _text(value):
 
 def _strict_attribute(buf):
     name, val, kind = "", None, None
+    for number, _, _ in _fields(buf):  # name (field 1) comes first in a serialised attribute
+        if number in ATTRIBUTE_KINDS:
+            for n, _, v in _fields(buf):
+                name = _text(v) if n == 1 else name
+            raise OnnxReadError(f"attribute {name!r} holds {ATTRIBUTE_KINDS[number]} "
+                                "(only plain numbers are exported)")
     for field_name, wire, value in _strict_fields(buf, ATTRIBUTE_FIELDS, "an attribute"):
         if field_name == "name":
             name = _text(value)
@@ -266,7 +275,7 @@ def _strict_node(buf):
 
 
 def _strict_tensor(buf):
-    dims, dtype, name, size, values = [], None, "", None, 0
+    dims, dtype, name, size, values, floats = [], None, "", None, 0, []
     for field_name, wire, value in _strict_fields(buf, TENSOR_FIELDS, "an initializer"):
         if field_name == "dims":
             dims += _packed_varints(value, wire)
@@ -276,11 +285,13 @@ def _strict_tensor(buf):
             name = _text(value)
         elif field_name == "raw_data":
             size = len(value)
+            floats.append(value)
         elif field_name == "float_data":
             values += len(value) // 4 if wire == 2 else 1
+            floats.append(value)
         elif field_name == "int32_data":
             values += len(_packed_varints(value, wire))
-        elif field_name == "data_location" and value != 0:
+        elif field_name == "external_data" or (field_name == "data_location" and value != 0):
             raise OnnxReadError(f"initializer {name!r} is stored outside the model")
     if dtype not in ITEMSIZE:
         raise OnnxReadError(f"initializer {name!r} has data type {dtype}, which this project "
@@ -291,6 +302,9 @@ def _strict_tensor(buf):
     held = size // ITEMSIZE[dtype] if size is not None else values
     if (size is not None and (values or size % ITEMSIZE[dtype])) or held != count:
         raise OnnxReadError(f"initializer {name!r} holds {held} values for shape {dims}")
+    if dtype == FLOAT and not all(np.isfinite(np.frombuffer(v, dtype="<f4")).all()
+                                  for v in floats if len(v) % 4 == 0):
+        raise OnnxReadError(f"initializer {name!r} holds NaN or infinite values")
     return TensorInfo(name, dtype, tuple(dims))
 
 

@@ -7,8 +7,13 @@ Load once, evaluate many times::
     out = rig.deform(points, {"front_right_leg": (0.2, -0.6, 0.2)}, mode="rigid")
 
 Weights are evaluated in bounded memory for any n and the network's logits are
-cached per (model, rest points), so re-deforming the same asset with new targets or
-a new temperature skips the network entirely.
+cached per (rig digest, rest points), so re-deforming the same asset with new targets or
+a new temperature skips the network entirely; an entry read from disk is spot-checked
+against the network first (:mod:`neuralmls.runtime.weight_cache`).
+
+Before onnxruntime sees the model, :mod:`neuralmls.runtime.graph_check` accepts only the
+graphs the exporters write; every network output is checked for shape (n, k) and
+finiteness. Failures are :class:`RigError`.
 
 Two engines evaluate the network, with the same results up to float32 rounding:
 ``onnxruntime`` runs the ONNX graph in chunks; ``piecewise`` (see

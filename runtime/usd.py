@@ -603,7 +603,7 @@ def deform_usd(rig, path, targets=None, output=None, temperature=None, mode=None
     if restored:
         notes.append(f"kept {len(restored)} prim(s) that were not selected at their rest pose "
                      f"although they reference deformed ones (e.g. {restored[0]})")
-    info = {"rig_sha256": rig.model_sha256, "rig": os.path.basename(rig.path or ""),
+    info = {"rig_sha256": rig.sha256, "rig": os.path.basename(rig.path or ""),
             "temperature": t, "mode": mode, "frames": len(frame_list),
             "instancing": instancing}
     writer.author_metadata(info, [f for f, _ in frame_list if f is not None])

@@ -18,7 +18,7 @@ from neuralmls.training import TrainConfig, train_weightnet
 
 from neuralmls.control_points import load_control_points
 from neuralmls.errors import RigError
-from neuralmls.rig_format import FORMAT_VERSION, MANIFEST_NAME, MODEL_NAME, read_rig
+from neuralmls.rig_format import FORMAT_VERSION, MANIFEST_NAME, MODEL_NAME, package_digest, read_rig
 
 
 @pytest.fixture(scope="module")
@@ -119,9 +119,11 @@ def _rewrite(src, dst, manifest=None, model=None):
     with zipfile.ZipFile(src) as zf:
         m = json.loads(zf.read(MANIFEST_NAME))
         b = zf.read(MODEL_NAME)
+    m, b = (manifest(m) if manifest else m), (model(b) if model else b)
+    m = dict(m, package_sha256=package_digest(m, b))  # an author who recomputes the checksum
     with zipfile.ZipFile(dst, "w") as zf:
-        zf.writestr(MANIFEST_NAME, json.dumps(manifest(m) if manifest else m))
-        zf.writestr(MODEL_NAME, model(b) if model else b)
+        zf.writestr(MANIFEST_NAME, json.dumps(m))
+        zf.writestr(MODEL_NAME, b)
     return dst
 
 
@@ -161,7 +163,7 @@ def test_wrong_signature_rejected(teapot_rig, tmp_path):
     bad = _rewrite(teapot_rig, tmp_path / "sig.rig", model=lambda b: raw,
                    manifest=lambda m: {**m, "model": {**m["model"],
                                                       "sha256": hashlib.sha256(raw).hexdigest()}})
-    with pytest.raises(RigError, match="signature"):
+    with pytest.raises(RigError, match="not a graph this project exports"):
         Rig.load(bad)
 
 

@@ -35,6 +35,10 @@ def _rig_parts(ws):
 
 
 def _write_rig(path, manifest, model):
+    """A rig whose checksums an author recomputed (the package digest of a dict manifest)."""
+    from neuralmls.rig_format import package_digest
+    if isinstance(manifest, dict):
+        manifest = dict(manifest, package_sha256=package_digest(manifest, model))
     with zipfile.ZipFile(path, "w") as zf:
         zf.writestr("rig.json", manifest if isinstance(manifest, (str, bytes)) else json.dumps(manifest))
         zf.writestr("model.onnx", model)
@@ -195,7 +199,7 @@ def _rig_cases(ws):
                                                        if k != "control_points"}, model)},
                                         "has no control_points"),
         "rig-garbage-model-valid-hash": ({"bad.rig": (dict(manifest, model=dict(
-            manifest["model"], sha256=_sha(garbage))), garbage)}, "not a valid ONNX graph"),
+            manifest["model"], sha256=_sha(garbage))), garbage)}, "not a graph this project exports"),
         "rig-not-neuralmls": ({"bad.rig": (dict(manifest, format="something-else"), model)},
                               "not a NeuralMLS rig"),
     }
@@ -261,7 +265,8 @@ def test_wrong_onnx_signature(ws, capsys, monkeypatch):
     raw = model.SerializeToString()
     manifest, _ = _rig_parts(ws)
     _write_rig(ws / "bad.rig", dict(manifest, model=dict(manifest["model"], sha256=_sha(raw))), raw)
-    _check(ws, capsys, ["inspect", "bad.rig"], 5, "model signature is", monkeypatch.chdir)
+    _check(ws, capsys, ["inspect", "bad.rig"], 5, "operator 'Identity' is not one this project "
+           "exports", monkeypatch.chdir)
 
 
 def test_output_not_writable(ws, capsys, monkeypatch):
