@@ -36,7 +36,7 @@ def test_train_inspect_deform(capsys, work):
     info = json.loads(out)
     assert info["min_confidence"] >= 0.99 and info["parity_max_abs"] <= 1e-5
     code, out, _ = run(capsys, "inspect", work / "t.rig")
-    assert code == 0 and "spout_tip" in out and "format 1" in out
+    assert code == 0 and "spout_tip" in out and "format 2" in out
     assert "weight engine: piecewise" in out
     code, out, _ = run(capsys, "inspect", work / "t.rig", "--json")
     assert json.loads(out)["control_points"]["names"][0] == "spout_tip"

@@ -7,6 +7,7 @@ import pytest
 
 from neuralmls.bench import numpy_mls_svd
 from neuralmls.runtime import Rig, WeightCache, mls
+from neuralmls.runtime.rig import SPOT_CHECK_ROWS
 from neuralmls.runtime.rig import softmax
 
 
@@ -104,18 +105,18 @@ def test_disk_cache_survives_processes_and_rejects_tampering(teapot_rig, tmp_pat
     first = Rig.load(teapot_rig, cache=WeightCache(directory=tmp_path / "c"))
     w = first.weights(x)
     files = sorted((tmp_path / "c").glob("*.npy"))
-    assert len(files) == 1 and json.loads(files[0].with_suffix(".json").read_text())["sha256"]
+    assert len(files) == 1 and json.loads(files[0].with_suffix(".json").read_text())["data_sha256"]
     fresh = Rig.load(teapot_rig, cache=WeightCache(directory=tmp_path / "c"))
-    calls = []
-    fresh._run = lambda *a: calls.append(1)  # the network must not run
+    calls, run = [], fresh._run
+    fresh._run = lambda pts, t: calls.append(len(pts)) or run(pts, t)
     np.testing.assert_array_equal(fresh.weights(x), w)
-    assert not calls and fresh.cache.hits == 1
+    assert calls == [SPOT_CHECK_ROWS] and fresh.cache.hits == 1  # only the spot check ran
     data = bytearray(files[0].read_bytes())
     data[-8:] = b"\x00" * 8  # corrupt the stored logits
     files[0].write_bytes(bytes(data))
     again = Rig.load(teapot_rig, cache=WeightCache(directory=tmp_path / "c"))
     np.testing.assert_array_equal(again.weights(x), w)  # recomputed, not the corrupt bytes
-    assert again.cache.misses == 1
+    assert again.cache.misses == 1 and "does not match its sha256" in again.cache.take_warnings()[0]
 
 
 def test_chunked_equals_unchunked(teapot_rig):

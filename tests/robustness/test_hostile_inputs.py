@@ -265,8 +265,8 @@ def test_wrong_onnx_signature(ws, capsys, monkeypatch):
     raw = model.SerializeToString()
     manifest, _ = _rig_parts(ws)
     _write_rig(ws / "bad.rig", dict(manifest, model=dict(manifest["model"], sha256=_sha(raw))), raw)
-    _check(ws, capsys, ["inspect", "bad.rig"], 5, "operator 'Identity' is not one this project "
-           "exports", monkeypatch.chdir)
+    _check(ws, capsys, ["inspect", "bad.rig"], 5, "inputs are (points), expected (points, "
+           "temperature)", monkeypatch.chdir)
 
 
 def test_output_not_writable(ws, capsys, monkeypatch):
