@@ -22,7 +22,10 @@ from neuralmls.cli import main
 from neuralmls.rig_format import package_digest
 
 from conftest import tree_hashes
-from test_hostile_inputs import D, _check, _rig_parts, ws  # noqa: F401  (ws is a fixture)
+import test_hostile_inputs
+from test_hostile_inputs import D, _check, _rig_parts
+
+ws = test_hostile_inputs.ws  # the shared workspace fixture: teapot.obj, cp.json, t.rig
 
 onnx = pytest.importorskip("onnx")
 from onnx import TensorProto, helper, numpy_helper  # noqa: E402
@@ -645,7 +648,7 @@ def test_cache_write_failure_does_not_abandon_the_deformation(ws, capsys, monkey
 
 
 def test_case_count(capsys):
-    total = len(GRAPHS) + len(ZIPS) + len(CACHE_FORGERIES) + 16
+    total = len(GRAPHS) + len(ZIPS) + len(CACHE_FORGERIES) + 14  # + the single cases above
     with capsys.disabled():
         print(f"\nrobustness (rigs and caches): {total} hostile inputs")
     assert total >= 45
