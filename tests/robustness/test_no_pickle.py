@@ -31,17 +31,20 @@ def test_cache_and_rig_reads_refuse_pickles(tmp_path):
     from neuralmls.rig_format import read_rig
     from neuralmls.runtime import WeightCache
 
-    # a pickled object array planted as a cache entry is ignored, not executed
+    # a pickled object array planted as a cache entry (metadata naming it) is ignored
+    from neuralmls.runtime.weight_cache import entry_binding
     cache = WeightCache(directory=tmp_path)
-    key = "k" * 10
+    key, binding = entry_binding("a" * 64, np.zeros((1, 3)), 1)
     buf = io.BytesIO()
-    np.save(buf, np.array([object()], dtype=object), allow_pickle=True)
+    np.save(buf, np.array([[object()]], dtype=object), allow_pickle=True)
     (tmp_path / f"{key}.npy").write_bytes(buf.getvalue())
     import hashlib
     import json
     (tmp_path / f"{key}.json").write_text(json.dumps(
-        {"shape": [1], "sha256": hashlib.sha256(buf.getvalue()).hexdigest()}))
-    assert cache.get(key) is None
+        {"format": "neuralmls-weight-cache", "version": 2, **binding,
+         "data_sha256": hashlib.sha256(buf.getvalue()).hexdigest()}))
+    assert cache.get(key, binding) is None
+    assert "header declares object" in cache.take_warnings()[0]
     # a rig that is a pickle is rejected as not a rig
     (tmp_path / "evil.rig").write_bytes(pickle.dumps({"format": "neuralmls-rig"}))
     with pytest.raises(RigError, match="not a rig package"):
