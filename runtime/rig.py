@@ -49,7 +49,7 @@ SELF_CHECK_POINTS = 2048
 SELF_CHECK_TOLERANCE = 1e-4  # max |logit difference| relative to max(1, max |logit|)
 SPOT_CHECK_ROWS = 64  # rows of a cache entry read from disk recomputed before it is used
 SPOT_CHECK_TOLERANCE = 1e-3  # relative, like SELF_CHECK_TOLERANCE (engines differ by ~1e-6)
-SPOT_CHECK_QUANTISED = 0.1   # int8 graphs quantise per chunk: measured up to 0.034 relative
+SPOT_CHECK_QUANTISED = 0.1   # int8 graphs quantise activations per chunk: measured <= 0.009 relative
 
 
 def softmax(logits, temperature):
