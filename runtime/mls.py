@@ -114,12 +114,20 @@ def _quaternion_eigh(k):
     vals, vecs = np.linalg.eigh(k)
     scale = np.maximum(np.abs(vals).max(axis=1), 1e-300)
     top = vals >= (vals[:, -1] - 1e-9 * scale)[:, None]  # (m, 4) members of the top space
-    # Project the identity quaternion e0 onto the top eigenspace.
-    coeff = vecs[:, 0, :] * top  # (m, 4): <e0, v_j> for top j
-    q = np.einsum("mij,mj->mi", vecs, coeff)
-    norm = np.linalg.norm(q, axis=1)
-    weak = norm < 1e-6  # e0 orthogonal to the top space: any member is optimal
-    q[weak] = vecs[weak, :, -1]
+    # Project the identity quaternion e0 onto the top eigenspace. Where e0 is orthogonal
+    # to it (every optimum is a half turn, e.g. a rank-1 S with a negative entry) all
+    # members are equally far from the identity: take the projection of the first of
+    # e1, e2, e3 (half turns about x, y, z) that is not orthogonal to it, so the choice
+    # depends on the space, not on round-off in eigh's basis of it (control-point order).
+    q = np.zeros((len(k), 4))
+    todo = np.ones(len(k), dtype=bool)
+    for axis, threshold in ((0, 1e-6), (1, 1e-3), (2, 1e-3), (3, 1e-3)):
+        coeff = vecs[:, axis, :] * top  # (m, 4): <e_axis, v_j> for top j
+        proj = np.einsum("mij,mj->mi", vecs, coeff)
+        take = todo & (np.linalg.norm(proj, axis=1) >= threshold)
+        q[take] = proj[take]
+        todo &= ~take
+    q[todo] = vecs[todo, :, -1]  # unreachable for a non-empty top space; kept for safety
     q /= np.linalg.norm(q, axis=1, keepdims=True)
     return q
 

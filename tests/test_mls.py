@@ -99,6 +99,35 @@ def test_degenerate_covariance_picks_rotation_closest_to_identity():
                                atol=1e-12)
 
 
+def test_half_turn_ties_do_not_depend_on_control_point_order():
+    """Rank-1 S with a negative entry: every optimum is a half turn, all equally far from
+    the identity. The choice must depend on S, not on round-off from the points' order
+    (hypothesis found this one: a permutation flipped y and z)."""
+    x = np.zeros((2, 3))
+    w = np.ones((2, 7))
+    w[:, 0] += 1e-6
+    p = np.full((7, 3), -18.691427)
+    p[0, 0] = 0.0
+    q = np.zeros((7, 3))
+    q[0, 0], q[4, 0] = 1.0, 7.0
+    out, rot = mls.rigid(x, w, p, q, return_transforms=True)
+    np.testing.assert_allclose(np.linalg.det(rot), 1.0, atol=1e-9)
+    for seed in range(6):
+        perm = np.random.default_rng(seed).permutation(7)
+        np.testing.assert_allclose(mls.rigid(x, w[:, perm], p[perm], q[perm]), out, atol=1e-6)
+
+
+def test_half_turn_ties_are_stable_under_round_off():
+    """S = diag(-1, 0, 0) up to 1e-15 noise: the optimal half turns form a circle; the
+    pick must not follow the noise (it did: eigh's basis of the tied space)."""
+    rng = np.random.default_rng(1)
+    s = np.zeros((20, 3, 3))
+    s[:, 0, 0] = -1.0
+    s += 1e-15 * rng.standard_normal(s.shape)
+    r = mls.best_rotation(s)
+    np.testing.assert_allclose(r, np.broadcast_to(np.diag([-1.0, 1.0, -1.0]), r.shape), atol=1e-9)
+
+
 def test_single_control_point_is_a_translation(rng):
     x = rng.normal(size=(100, 3))
     p = np.array([[0.0, 0, 0]])
