@@ -6,6 +6,11 @@ One adapter per file format, all with the same small surface::
     asset.points                              # (n, 3) float64 rest positions
     asset.triangles()                         # (t, 3) int, empty for point clouds
     asset.write("out.obj", new_points, maps)  # maps: (n, 3, 3) per-point linear maps
+    asset.point_normals                       # (n, 3) normals of a point cloud, or None
+
+Normals are written to fit the deformed surface (:mod:`neuralmls.runtime.normals`):
+meshes re-derive them from their faces; point clouds (``point_normals``) get maps from
+the deformation's Jacobian in the deform loop.
 
 The deformation itself lives in one place (:mod:`neuralmls.runtime.deform`); these
 classes only translate between files and arrays. Writes are atomic.
@@ -19,8 +24,9 @@ from neuralmls.atomic_io import atomic_write_bytes, atomic_write_text
 from neuralmls.errors import AssetError, UsageError
 
 from .mls import transform_normals
+from .normals import fitted_mesh_normals
 from .obj import parse_obj
-from .point_cloud import export_ply, load_ply, parse_xyz
+from .point_cloud import export_ply, load_ply, parse_xyz, ply_normals
 
 MAX_COORDINATE = 1e15
 
@@ -42,6 +48,7 @@ def check_asset_points(points, path):
 
 class ObjAsset:
     kind = "obj"
+    point_normals = None  # vn are refitted from the faces in write()
 
     def __init__(self, path):
         self.path = str(path)
@@ -50,11 +57,16 @@ class ObjAsset:
 
     def write(self, output, points, linear_maps=None):
         normals = None
-        if linear_maps is not None and len(self.doc.normals):
-            normals = self.doc.normals.copy()
-            used = self.doc.vn_vertex >= 0
-            normals[used] = transform_normals(normals[used], linear_maps[self.doc.vn_vertex[used]])
-        atomic_write_text(output, self.doc.render(points, normals))
+        doc = self.doc
+        if linear_maps is not None and len(doc.normals):
+            rotated = doc.normals.copy()
+            used = doc.vn_vertex >= 0
+            rotated[used] = transform_normals(rotated[used], linear_maps[doc.vn_vertex[used]])
+            # each vn index is one group: the faces whose corners use it
+            normals = fitted_mesh_normals(doc.normals, np.arange(len(doc.normals)),
+                                          doc.face_normal_index, doc.face_sizes,
+                                          doc.face_vertices, self.points, points, rotated)
+        atomic_write_text(output, doc.render(points, normals))
 
     def triangles(self):
         return self.doc.triangles()
@@ -67,9 +79,13 @@ class XyzAsset:
         self.path = str(path)
         self.doc = parse_xyz(path)
         self.points = check_asset_points(self.doc.positions, path)
+        self.point_normals = self.doc.normals
 
     def write(self, output, points, linear_maps=None):
-        atomic_write_text(output, self.doc.render(points))
+        normals = None
+        if linear_maps is not None and self.point_normals is not None:
+            normals = transform_normals(self.point_normals, linear_maps)
+        atomic_write_text(output, self.doc.render(points, normals))
 
     def triangles(self):
         return np.zeros((0, 3), dtype=np.int64)
@@ -82,9 +98,20 @@ class PlyAsset:
         self.path = str(path)
         self.geom, points, self.encoding = load_ply(path)
         self.points = check_asset_points(points, path)
+        self.normals = ply_normals(self.geom)
+        faces = self.triangles()
+        self.point_normals = self.normals if not len(faces) else None
 
     def write(self, output, points, linear_maps=None):
-        atomic_write_bytes(output, export_ply(self.geom, points, self.encoding))
+        normals = self.normals
+        if linear_maps is not None and normals is not None:
+            normals = transform_normals(normals, linear_maps)
+            faces = self.triangles()
+            if len(faces):  # vertex normals: one group per vertex
+                normals = fitted_mesh_normals(self.normals, np.arange(len(normals)),
+                                              faces.ravel(), np.full(len(faces), 3),
+                                              faces.ravel(), self.points, points, normals)
+        atomic_write_bytes(output, export_ply(self.geom, points, self.encoding, normals))
 
     def triangles(self):
         faces = getattr(self.geom, "faces", None)

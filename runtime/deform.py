@@ -17,6 +17,7 @@ from neuralmls.errors import UsageError
 
 from . import mls
 from .assets import asset_kind, load_asset
+from .normals import difference_step, jacobian_maps
 from .rig import check_temperature
 
 
@@ -76,6 +77,10 @@ def deform_file(rig, asset_path, targets, output, temperature=None, mode=None, f
     asset = load_asset(asset_path)
     warnings = rig.fingerprint_warnings(asset.points, label=str(asset_path))
     deformed, maps = deform_points(rig, asset.points, q, temperature=t, mode=mode)
+    if asset.point_normals is not None:  # a point cloud with normals: no faces to refit from
+        maps = jacobian_maps(asset.points, asset.point_normals,
+                             lambda x: rig.deform(x, q, temperature=t, mode=mode), maps,
+                             difference_step(asset.points))
     asset.write(output, deformed, maps)
     return DeformReport(
         input=str(asset_path), output=str(output), points=len(asset.points), mode=mode,

@@ -31,6 +31,7 @@ class ObjDocument:
     face_count : int, number of ``f``/``l``/``p`` elements
     face_sizes : (f,) int, corner count of each ``f`` polygon
     face_vertices : (sum(face_sizes),) int, 0-based vertex index of each corner
+    face_normal_index : (sum(face_sizes),) int, 0-based ``vn`` index of each corner (-1: none)
     """
 
     path: str
@@ -44,6 +45,7 @@ class ObjDocument:
     face_count: int
     face_sizes: np.ndarray
     face_vertices: np.ndarray
+    face_normal_index: np.ndarray = None
     has_cr: bool = True  # the file holds a carriage return somewhere (False: "\n" endings only)
 
     def triangles(self):
@@ -418,4 +420,4 @@ def _assemble(path, lines, pos, v_tail, normals, v_idx, vt_idx, vn_idx, el_idx, 
                        normals=np.asarray(normals, dtype=np.float64).reshape(-1, 3),
                        vn_line=np.asarray(vn_idx, dtype=np.int64), vn_vertex=vn_vertex,
                        face_count=len(el_idx), face_sizes=sizes[is_face],
-                       face_vertices=vi[corner_face])
+                       face_vertices=vi[corner_face], face_normal_index=ni[corner_face])

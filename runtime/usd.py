@@ -16,8 +16,11 @@ Output
     layer is never touched. ``flatten=True`` writes one self-contained flattened layer.
     Layer metadata (upAxis, metersPerUnit, time codes, defaultPrim) is copied.
 Normals
-    ``normals`` or ``primvars:normals`` of any interpolation are transformed with the
-    per-point linear map (rotation for rigid MLS), taken to each prim's local space.
+    ``normals`` or ``primvars:normals`` of any interpolation are fitted to the deformed
+    surface (:mod:`neuralmls.runtime.normals`): on meshes from the faces each normal
+    element belongs to (vertex: the point's faces; faceVarying: the faces sharing that
+    point and authored value or index, so split normals stay split; uniform: the face),
+    on Points and curves from the deformation's Jacobian, in each prim's local space.
     Indexed normal primvars are written flattened (their indices blocked). Where the
     element count does not fit the authored interpolation it is inferred from the count
     (vertex, faceVarying, uniform, constant) and a note says so.
@@ -56,6 +59,7 @@ from neuralmls.atomic_io import atomic_path, check_not_input
 from neuralmls.errors import AssetError, ControlPointError, UsageError
 
 from .mls import best_rotation, transform_normals
+from .normals import difference_step, fitted_mesh_normals, jacobian_maps, value_groups
 from .rig import check_temperature
 from .usd_skel import joint_frames, moved_skeleton, resolve_rest, rigid_motion, skin_bindings
 
@@ -403,12 +407,14 @@ def _normals_target(prim, UsdGeom):
 
 
 def _element_points(prim, count, interpolation, n_points, UsdGeom):
-    """Point index (count,) for each normal element, or None with a reason."""
+    """(point index (count,) for each normal element or None, note, interpolation used,
+    mesh faces (counts, indices) or None)."""
     counts = indices = None
     if prim.IsA(UsdGeom.Mesh):
         mesh = UsdGeom.Mesh(prim)
         counts = np.array(mesh.GetFaceVertexCountsAttr().Get() or [], dtype=np.int64)
         indices = np.array(mesh.GetFaceVertexIndicesAttr().Get() or [], dtype=np.int64)
+    faces = (counts, indices) if indices is not None and len(indices) == counts.sum() else None
     layouts = {"vertex": n_points, "varying": n_points, "constant": 1}
     if indices is not None:
         layouts["faceVarying"] = len(indices)
@@ -417,44 +423,78 @@ def _element_points(prim, count, interpolation, n_points, UsdGeom):
     if layouts.get(interpolation) != count:
         guess = [k for k, v in layouts.items() if v == count]
         if not guess:
-            return None, f"normals: {count} elements fit no interpolation; left unchanged"
+            return None, f"normals: {count} elements fit no interpolation; left unchanged", None, None
         note = (f"normals: {count} elements do not fit '{interpolation}' interpolation; "
                 f"treated as '{guess[0]}'")
         interpolation = guess[0]
     if interpolation in ("vertex", "varying"):
-        return np.arange(count), note
+        return np.arange(count), note, interpolation, faces
     if interpolation == "faceVarying":
-        return indices, note
+        return indices, note, interpolation, faces
     if interpolation == "uniform":
         starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
-        return indices[np.minimum(starts, len(indices) - 1)], note
-    return np.array([-1]), note  # constant: the mean map
+        return indices[np.minimum(starts, len(indices) - 1)], note, interpolation, faces
+    return np.array([-1]), note, interpolation, faces  # constant: the mean map
 
 
-def _write_normals(prim, dst_prim, maps_local, times_written, UsdGeom, notes):
-    """Read rest normals from ``prim`` (source stage), write them to ``dst_prim``."""
+def _normal_groups(interpolation, faces, normals, index_of_element):
+    """Which faces each normal element is refitted from (see runtime.normals).
+
+    Returns (element group (e,), corner group (c,)): vertex normals group by point,
+    uniform by face, constant as one, faceVarying by (point, authored index or value).
+    """
+    counts, indices = faces
+    if interpolation in ("vertex", "varying"):
+        return np.arange(len(normals)), indices
+    if interpolation == "uniform":
+        return np.arange(len(counts)), np.repeat(np.arange(len(counts)), counts)
+    if interpolation == "constant":
+        return np.zeros(1, dtype=np.int64), np.zeros(len(indices), dtype=np.int64)
+    key = index_of_element if index_of_element is not None else normals
+    groups = value_groups(np.column_stack([indices, key]))
+    return groups, groups
+
+
+def _write_normals(prim, dst_prim, maps_local, times_written, UsdGeom, notes, points_local):
+    """Read rest normals from ``prim`` (source stage), write them to ``dst_prim``.
+
+    points_local : {time: (rest, deformed) local points}: mesh normals are refitted from
+    the faces; other prims use the per-point maps (for point clouds, Jacobian maps).
+    """
     attr, primvar, interp = _normals_target(prim, UsdGeom)
     if attr is None:
         return
     dst_attr = dst_prim.GetAttribute(attr.GetName())
+    indexed = primvar is not None and primvar.IsIndexed()
     for t in times_written:
         ut = _usd_time(t)
-        if primvar is not None and primvar.IsIndexed():
+        if indexed:
             value = primvar.ComputeFlattened(_rest_time(t))
         else:
             value = attr.Get(_rest_time(t))
         normals = _vec3_array(value)
         if normals is None or not len(normals):
             return
-        owner, note = _element_points(prim, len(normals), interp, len(maps_local[t]), UsdGeom)
+        owner, note, used, faces = _element_points(prim, len(normals), interp,
+                                                   len(maps_local[t]), UsdGeom)
         if note and note not in notes:
             notes.append(note)
         if owner is None:
             return
         maps = maps_local[t]
         per = maps[owner] if owner[0] >= 0 else np.broadcast_to(maps.mean(axis=0), (1, 3, 3))
-        dst_attr.Set(_as_vt(value, transform_normals(normals, per)), ut)
-        if primvar is not None and primvar.IsIndexed():
+        out = transform_normals(normals, per)
+        if faces is not None and t in points_local:
+            element_index = (np.array(primvar.GetIndices(_rest_time(t)), dtype=np.int64)
+                             if indexed and used == "faceVarying" else None)
+            if element_index is not None and len(element_index) != len(normals):
+                element_index = None
+            groups, corner_groups = _normal_groups(used, faces, normals, element_index)
+            rest, moved = points_local[t]
+            out = fitted_mesh_normals(normals, groups, corner_groups, faces[0], faces[1],
+                                      rest, moved, out)
+        dst_attr.Set(_as_vt(value, out), ut)
+        if indexed:
             dst_prim.GetAttribute(attr.GetName() + ":indices").Block()
 
 
@@ -571,7 +611,7 @@ def deform_usd(rig, path, targets=None, output=None, temperature=None, mode=None
     for pg in geo.prims:
         prim = writer.source.GetPrimAtPath(pg.path)
         dst = writer.stage.GetPrimAtPath(pg.path)
-        written_maps = {}
+        written_maps, written_points = {}, {}
         for frame_time, q in frame_list:
             times = [frame_time] if frame_time is not None else pg.times
             for tc in times:
@@ -579,7 +619,7 @@ def deform_usd(rig, path, targets=None, output=None, temperature=None, mode=None
                 key = tc
                 if pg.kind == "skinned":
                     disp = _deform_skinned(rig, prim, dst, pg, q, t, mode, tc, rest_t,
-                                           written_maps, notes)
+                                           written_maps, notes, written_points)
                     max_disp = max(max_disp, disp)
                     continue
                 if tc not in cache:
@@ -589,10 +629,11 @@ def deform_usd(rig, path, targets=None, output=None, temperature=None, mode=None
                     notes.append(f"{pg.path}: non-invertible transform at time {tc}; skipped")
                     continue
                 disp = _deform_prim(rig, prim, dst, pg, m, q, t, mode, tc, rest_t,
-                                    written_maps, key)
+                                    written_maps, key, written_points)
                 max_disp = max(max_disp, disp)
         if pg.kind in ("points", "skinned") and written_maps:
-            _write_normals(prim, dst, written_maps, list(written_maps), UsdGeom, notes)
+            _write_normals(prim, dst, written_maps, list(written_maps), UsdGeom, notes,
+                           written_points)
         elif pg.kind == "points" and _normals_target(prim, UsdGeom)[0] is not None:
             notes.append(f"{pg.path}: normals left unchanged (singular linear part of a "
                          "projective transform)")
@@ -617,7 +658,8 @@ def deform_usd(rig, path, targets=None, output=None, temperature=None, mode=None
         skipped=[list(s) for s in geo.skipped], warnings=warnings + notes)
 
 
-def _deform_prim(rig, prim, dst, pg, m, q, t, mode, tc, rest_t, written_maps, key):
+def _deform_prim(rig, prim, dst, pg, m, q, t, mode, tc, rest_t, written_maps, key,
+                 written_points):
     """Deform one prim at one time code: rest values come from ``prim`` (the untouched
     source stage, so opinions already authored elsewhere - e.g. on a prim that this one
     references - never leak in), results go to ``dst`` (the override stage).
@@ -658,15 +700,20 @@ def _deform_prim(rig, prim, dst, pg, m, q, t, mode, tc, rest_t, written_maps, ke
         return 0.0
     world = to_world(local, m)
     moved, lin = rig.deform(world, q, temperature=t, mode=mode, return_transforms=True)
-    UsdGeom.PointBased(dst).GetPointsAttr().Set(_as_vt(value, to_local(moved, m)), ut)
+    moved_local = to_local(moved, m)
+    UsdGeom.PointBased(dst).GetPointsAttr().Set(_as_vt(value, moved_local), ut)
+    if not prim.IsA(UsdGeom.Mesh):  # points or curves: normals follow the Jacobian
+        lin = _jacobian_world_maps(rig, prim, world, lin, m, q, t, mode, rest_t, UsdGeom)
     local_maps = maps_to_local(lin, m)
     if local_maps is not None:
         written_maps[key] = local_maps
+        written_points[key] = (local, moved_local)
     _set_extent(dst, ut, UsdGeom)
     return float(np.linalg.norm(moved - world, axis=1).max())
 
 
-def _deform_skinned(rig, prim, dst, pg, q, t, mode, tc, rest_t, written_maps, notes):
+def _deform_skinned(rig, prim, dst, pg, q, t, mode, tc, rest_t, written_maps, notes,
+                    written_points):
     """Deform a skinned prim at its displayed rest pose; the result goes back to its bind
     space through each point's inverse skinning matrix. Returns the largest displacement."""
     _, _, _, _, UsdGeom, _ = _pxr()
@@ -684,6 +731,7 @@ def _deform_skinned(rig, prim, dst, pg, q, t, mode, tc, rest_t, written_maps, no
     ut = _usd_time(tc)
     UsdGeom.PointBased(dst).GetPointsAttr().Set(_as_vt(value, bind), ut)
     written_maps[tc] = pg.skin.maps_to_bind(lin)
+    written_points[tc] = (local, bind)  # normals are refitted in bind space
     _set_extent(dst, ut, UsdGeom)
     return float(np.linalg.norm(moved - world, axis=1)[ok].max(initial=0.0))
 
@@ -723,6 +771,24 @@ def _move_skeletons(rig, writer, skinned, frame_list, t, mode, notes):
         dst.GetBindTransformsAttr().Set(Vt.Matrix4dArray.FromNumpy(new_bind))
         moved_paths.append(skel_path)
     return moved_paths
+
+
+def _jacobian_world_maps(rig, prim, world, lin, m, q, t, mode, rest_t, UsdGeom):
+    """World-space maps whose normal transform follows the deformed surface (for prims
+    with one authored normal per point and no faces), else ``lin`` unchanged."""
+    attr, primvar, _ = _normals_target(prim, UsdGeom)
+    if attr is None:
+        return lin
+    value = (primvar.ComputeFlattened(rest_t) if primvar is not None and primvar.IsIndexed()
+             else attr.Get(rest_t))
+    normals = _vec3_array(value)
+    a = m[:3, :3].T  # column convention: x_w = A x_l + t, normals go by A⁻ᵀ
+    if normals is None or len(normals) != len(world) or abs(np.linalg.det(a)) < 1e-300:
+        return lin
+    world_normals = normals @ np.linalg.inv(a)
+    return jacobian_maps(world, world_normals,
+                         lambda x: rig.deform(x, q, temperature=t, mode=mode), lin,
+                         difference_step(world))
 
 
 def _set_extent(prim, ut, UsdGeom):

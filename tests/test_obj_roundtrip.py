@@ -55,7 +55,7 @@ def test_obj_round_trip_on_real_shapes(trained_rig, tmp_path, name, deformation)
     assert report.control_point_error < 0.05 * report.target_displacement
 
 
-def test_vertex_normals_rotated_and_w_and_comments_kept(teapot_rig, tmp_path):
+def test_vertex_normals_follow_the_face_and_w_and_comments_kept(teapot_rig, tmp_path):
     src = tmp_path / "quad.obj"
     src.write_text("# comment kept\nmtllib m.mtl\no quad\n"
                    "v 0 0 0 1.0\nv 0.1 0 0\nv 0.1 0.1 0\nv 0 0.1 0\n"
@@ -72,10 +72,13 @@ def test_vertex_normals_rotated_and_w_and_comments_kept(teapot_rig, tmp_path):
     doc = parse_obj(out)
     assert doc.v_tail[0] == " 1.0"
     np.testing.assert_allclose(np.linalg.norm(doc.normals, axis=1), 1.0, atol=1e-6)
-    # normal 0 belongs to vertex 1 (index 0): it turns with that vertex's rotation
-    _, rot = rig.deform(parse_obj(src).positions, targets, return_transforms=True)
-    np.testing.assert_allclose(doc.normals[0], rot[0] @ [0, 0, 1], atol=1e-6)
-    np.testing.assert_allclose(doc.normals[1], rot[0 + 2] @ [0, 0, 1], atol=1e-6)
+    # both normals see only the one (flat) quad: they become its deformed face normal,
+    # not the rotation at their first vertex
+    p = doc.positions
+    face_n = np.cross(p[2] - p[0], p[3] - p[1])
+    face_n /= np.linalg.norm(face_n)
+    np.testing.assert_allclose(doc.normals[0], face_n, atol=1e-6)
+    np.testing.assert_allclose(doc.normals[1], face_n, atol=1e-6)
 
 
 def test_point_clouds_xyz_and_ply(teapot_rig, teapot_paths, tmp_path):

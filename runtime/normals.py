@@ -1,0 +1,178 @@
+"""Normals that fit the deformed surface.
+
+Turning a normal by the local MLS rotation ignores how the transform varies across
+space: where a part stretches or bends, the rotated normal is no longer perpendicular
+to the deformed surface. Two exact-in-the-limit replacements, one per kind of asset:
+
+Meshes (faces known)
+    Corners are grouped by the authored normal they use (an OBJ ``vn`` index, a USD
+    vertex, face, or (vertex, value) of a faceVarying primvar). For each group the
+    angle-weighted normal of the faces it touches is computed at rest (N0) and after
+    deformation (N1), and the authored normal is turned by the minimal rotation taking
+    N0 to N1. An authored normal equal to the recomputed one becomes the deformed
+    surface's own normal; an authored deviation (custom or smoothed normals) is carried
+    over; a split normal (hard edge) only sees the faces on its side, so it stays split.
+Point clouds (no faces)
+    The normal of the deformed surface at x is the inverse transpose of the Jacobian J
+    of x -> T_x(x) applied to the rest normal; only J on the tangent plane matters
+    (cof(J) n = J t1 x J t2 for an orthonormal frame t1, t2, n). J t is taken by central
+    differences of the deformation along two tangents (4 extra deformed points per
+    point, through the rig's weights).
+
+Groups or points where these are undefined (no faces, degenerate faces, a turn of
+about 180°) keep the per-point linear-map result given as the fallback.
+"""
+
+import numpy as np
+
+CHUNK_CORNERS = 1 << 19  # face corners per block: bounds the temporaries (~150 MB)
+
+
+def _unit(v, eps=1e-300):
+    """Rows of v (n, 3) normalised; rows shorter than eps become zero."""
+    length = np.linalg.norm(v, axis=1, keepdims=True)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(length > eps, v / np.maximum(length, eps), 0.0)
+
+
+def corner_weighted_normals(points, face_sizes, face_vertices, corner_group, n_groups):
+    """Sum over each group of (face unit normal × corner angle).
+
+    points : (n, 3) float; face_sizes : (f,) int; face_vertices : (sum(face_sizes),) int
+    corner_group : (sum(face_sizes),) int, group of each face corner (-1: none)
+    returns : (n_groups, 3) float64, not normalised (zero where a group has no area)
+    """
+    pts = np.asarray(points, dtype=np.float64)
+    sizes = np.asarray(face_sizes, dtype=np.int64)
+    corners = np.asarray(face_vertices, dtype=np.int64)
+    group = np.asarray(corner_group, dtype=np.int64)
+    out = np.zeros((n_groups, 3))
+    if not len(sizes) or not n_groups:
+        return out
+    ends = np.cumsum(sizes)
+    starts = ends - sizes
+    face_lo = 0
+    while face_lo < len(sizes):  # blocks of whole faces, ~CHUNK_CORNERS corners each
+        face_hi = int(np.searchsorted(ends, starts[face_lo] + CHUNK_CORNERS, side="right"))
+        face_hi = max(face_hi, face_lo + 1)
+        _accumulate(out, pts, sizes[face_lo:face_hi], starts[face_lo:face_hi],
+                    corners, group)
+        face_lo = face_hi
+    return out
+
+
+def _accumulate(out, pts, sizes, starts, corners, group):
+    """Add one block of faces' corner contributions into ``out`` (n_groups, 3)."""
+    keep = sizes >= 3
+    sizes, starts = sizes[keep], starts[keep]
+    if not len(sizes):
+        return
+    offsets = np.cumsum(sizes) - sizes  # each face's first corner within the block
+    pos = np.arange(int(sizes.sum())) - np.repeat(offsets, sizes)
+    size_rep = np.repeat(sizes, sizes)
+    base = np.repeat(starts, sizes)
+    p = pts[corners[base + pos]]
+    p_next = pts[corners[base + (pos + 1) % size_rep]]
+    p_prev = pts[corners[base + (pos - 1) % size_rep]]
+    origin = np.repeat(p[offsets], sizes, axis=0)
+    # Newell's normal of each polygon (relative to its first corner), normalised
+    face_n = _unit(np.add.reduceat(np.cross(p - origin, p_next - origin), offsets, axis=0))
+    e1, e2 = p_next - p, p_prev - p
+    angle = np.arctan2(np.linalg.norm(np.cross(e1, e2), axis=1), np.einsum("ij,ij->i", e1, e2))
+    contrib = np.repeat(face_n, sizes, axis=0) * angle[:, None]
+    g = group[base + pos]
+    use = g >= 0
+    for axis in range(3):
+        out[:, axis] += np.bincount(g[use], weights=contrib[use, axis], minlength=len(out))
+
+
+def minimal_rotation_apply(a, b, v):
+    """Rotate v (n, 3) by the smallest rotation taking unit a (n, 3) to unit b (n, 3).
+
+    R v = (a·b) v + (a×b)×v + (a×b)((a×b)·v)/(1 + a·b); undefined for a·b = -1.
+    """
+    c = np.einsum("ij,ij->i", a, b)
+    w = np.cross(a, b)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        k = np.einsum("ij,ij->i", w, v) / (1.0 + c)
+    return c[:, None] * v + np.cross(w, v) + w * k[:, None]
+
+
+def fitted_mesh_normals(normals, element_group, corner_group, face_sizes, face_vertices,
+                        rest, deformed, fallback):
+    """Authored mesh normals carried onto the deformed surface (see the module docstring).
+
+    normals : (e, 3) authored normals (OBJ vn lines, USD normal elements)
+    element_group : (e,) int, the group of each element (0..g-1)
+    corner_group : (c,) int, the group of each face corner (-1: none)
+    face_sizes, face_vertices : the polygons (f,), (c,)
+    rest, deformed : (n, 3) points before and after deformation (same space as normals)
+    fallback : (e, 3) normals to use where a group is undefined (e.g. linear-map result)
+    returns : (e, 3) float64 unit normals (zero authored normals stay zero)
+    """
+    normals = np.asarray(normals, dtype=np.float64)
+    element_group = np.asarray(element_group, dtype=np.int64)
+    n_groups = int(max(element_group.max(initial=-1), np.max(corner_group, initial=-1)) + 1)
+    n0 = corner_weighted_normals(rest, face_sizes, face_vertices, corner_group, n_groups)
+    n1 = corner_weighted_normals(deformed, face_sizes, face_vertices, corner_group, n_groups)
+    scale = max(float(np.abs(n0).max(initial=0.0)), 1e-300)
+    ok = (np.linalg.norm(n0, axis=1) > 1e-9 * scale) & (np.linalg.norm(n1, axis=1) > 1e-9 * scale)
+    u0, u1 = _unit(n0), _unit(n1)
+    ok &= np.einsum("ij,ij->i", u0, u1) > -0.999
+    g = element_group
+    turned = minimal_rotation_apply(u0[g], u1[g], normals)
+    use = ok[g] & (g >= 0)
+    out = np.where(use[:, None], _unit(turned), np.asarray(fallback, dtype=np.float64))
+    return np.where((np.abs(normals).sum(axis=1) > 0)[:, None], out, 0.0)
+
+
+def value_groups(keys):
+    """Group ids (m,) for rows of an (m, d) key array (equal rows share a group)."""
+    _, inverse = np.unique(np.asarray(keys), axis=0, return_inverse=True)
+    return inverse.reshape(-1)
+
+
+def tangent_frames(normals):
+    """Two unit tangents (n, 3), (n, 3) with t1 × t2 = n for unit normals (n, 3)."""
+    n = _unit(np.asarray(normals, dtype=np.float64))
+    helper = np.where((np.abs(n[:, 0]) < 0.9)[:, None], [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]])
+    t1 = _unit(np.cross(helper, n))
+    t2 = np.cross(n, t1)
+    return t1, t2
+
+
+def jacobian_maps(points, normals, deform, linear_maps, step):
+    """Per-point linear maps whose normal transform follows the deformed surface.
+
+    Returns L (n, 3, 3) with L t = J t on each point's tangent plane (J the Jacobian of
+    x -> T_x(x), by central differences of ``deform`` with ``step``) and L n = M n
+    (M the given linear map), so ``transform_normals(normals, L)`` is
+    normalise(J⁻ᵀ n). Points with zero normals keep M.
+
+    points : (n, 3); normals : (n, 3) in the same space
+    deform : callable (m, 3) -> (m, 3), the deformation (e.g. rig.deform with targets)
+    linear_maps : (n, 3, 3) the MLS linear maps at the points
+    step : float, the difference step (in the points' units)
+    """
+    pts = np.asarray(points, dtype=np.float64)
+    maps = np.asarray(linear_maps, dtype=np.float64)
+    t1, t2 = tangent_frames(normals)
+    n = np.cross(t1, t2)
+    probes = np.concatenate([pts + step * t1, pts - step * t1, pts + step * t2, pts - step * t2])
+    moved = np.asarray(deform(probes), dtype=np.float64).reshape(4, len(pts), 3)
+    jt1 = (moved[0] - moved[1]) / (2.0 * step)
+    jt2 = (moved[2] - moved[3]) / (2.0 * step)
+    jn = np.einsum("nij,nj->ni", maps, n)
+    image = np.stack([jt1, jt2, jn], axis=2)  # columns L t1, L t2, L n
+    frame = np.stack([t1, t2, n], axis=2)  # orthonormal: inverse = transpose
+    out = image @ np.swapaxes(frame, 1, 2)
+    valid = (np.linalg.norm(n, axis=1) > 0.5)
+    return np.where(valid[:, None, None], out, maps)
+
+
+def difference_step(points):
+    """The finite-difference step for :func:`jacobian_maps`: 1e-3 of the bounding-box
+    diagonal (float32 weights keep ~1e-4 relative accuracy at that step)."""
+    pts = np.asarray(points, dtype=np.float64)
+    diag = float(np.linalg.norm(pts.max(axis=0) - pts.min(axis=0))) if len(pts) else 0.0
+    return 1e-3 * diag if diag > 0 else 1e-3

@@ -1,0 +1,265 @@
+"""Written normals fit the deformed surface (OBJ vn, PLY/XYZ point clouds, USD normals).
+
+The reference is the deformed mesh's own normals, recomputed from its faces the way
+DCCs do (angle-weighted vertex normals, here through trimesh).
+"""
+
+import json
+
+import numpy as np
+import pytest
+
+from neuralmls.runtime import Rig, deform_file, deform_obj
+from neuralmls.runtime.mls import transform_normals
+from neuralmls.runtime.obj import parse_obj
+
+trimesh = pytest.importorskip("trimesh")
+
+LIFT = {"top": [0.1, 0.0, 0.35], "px": [0.15, 0.0, 0.1]}
+
+
+def smooth_mesh(subdivisions=4):
+    """A bumpy subdivided sphere (vertices (n, 3), triangles (t, 3)) with uv."""
+    m = trimesh.creation.icosphere(subdivisions)
+    v = np.array(m.vertices)
+    r = 1 + 0.15 * np.sin(3 * v[:, 0]) * np.cos(2 * v[:, 1]) + 0.1 * v[:, 2] ** 2
+    return v * r[:, None] * [1.0, 0.8, 0.9], np.array(m.faces)
+
+
+def vertex_normals(points, faces):
+    """Angle-weighted vertex normals (n, 3) of a triangle mesh (trimesh's own code)."""
+    mesh = trimesh.Trimesh(points, faces, process=False)
+    return trimesh.geometry.weighted_vertex_normals(len(points), faces, mesh.face_normals,
+                                                    mesh.face_angles)
+
+
+def degrees(a, b):
+    a = a / np.linalg.norm(a, axis=1, keepdims=True)
+    b = b / np.linalg.norm(b, axis=1, keepdims=True)
+    return np.degrees(np.arccos(np.clip(np.einsum("ij,ij->i", a, b), -1.0, 1.0)))
+
+
+def write_smooth_obj(path, v, f, vn):
+    uv = np.c_[np.arctan2(v[:, 1], v[:, 0]) / (2 * np.pi) + 0.5, v[:, 2] * 0.5 + 0.5]
+    text = ("# smooth mesh\nmtllib m.mtl\no ball\n"
+            + "".join(f"v {a:.9g} {b:.9g} {c:.9g}\n" for a, b, c in v)
+            + "".join(f"vt {a:.6f} {b:.6f}\n" for a, b in uv)
+            + "".join(f"vn {a:.6f} {b:.6f} {c:.6f}\n" for a, b, c in vn)
+            + "usemtl skin\ns 1\n"
+            + "".join(f"f {a}/{a}/{a} {b}/{b}/{b} {c}/{c}/{c}\n" for a, b, c in f + 1))
+    path.write_text(text)
+    return path
+
+
+@pytest.fixture(scope="module")
+def ball(tmp_path_factory):
+    """(folder, rig, obj path, vertices, faces, rest normals) of the smooth test mesh."""
+    from conftest import _train
+    folder = tmp_path_factory.mktemp("ball")
+    v, f = smooth_mesh()
+    vn = vertex_normals(v, f)
+    obj = write_smooth_obj(folder / "ball.obj", v, f, vn)
+    picks = {"top": np.argmax(v[:, 2]), "bottom": np.argmin(v[:, 2]), "px": np.argmax(v[:, 0]),
+             "nx": np.argmin(v[:, 0]), "py": np.argmax(v[:, 1]), "ny": np.argmin(v[:, 1])}
+    cps = {"control_points": [{"name": n, "position": v[i].tolist()} for n, i in picks.items()],
+           "deformations": [{"name": "lift", "offsets": LIFT}]}
+    (folder / "cp.json").write_text(json.dumps(cps))
+    _train(obj, folder / "cp.json", folder / "ball.rig")
+    return folder, Rig.load(folder / "ball.rig"), obj, v, f, vn
+
+
+def lift_targets(rig):
+    q = rig.control_points.copy()
+    for i, name in enumerate(rig.names):
+        q[i] += LIFT.get(name, (0.0, 0.0, 0.0))
+    return q
+
+
+def test_smooth_obj_normals_fit_the_deformed_faces(ball, tmp_path):
+    folder, rig, obj, v, f, vn = ball
+    q = lift_targets(rig)
+    out = tmp_path / "lifted.obj"
+    deform_obj(rig, obj, q, out)
+    doc = parse_obj(out)
+    truth = vertex_normals(doc.positions, f)
+    err = degrees(doc.normals, truth)
+    assert err.mean() <= 0.5 and np.percentile(err, 99) <= 2.0, (err.mean(), err.max())
+    # the deformation is one where turning by the MLS rotation alone is visibly off
+    _, maps = rig.deform(v, q, return_transforms=True)
+    old = degrees(transform_normals(vn, maps), truth)
+    assert old.mean() > 1.0 and np.percentile(old, 99) > 4.0
+    # vt lines and faces stay byte for byte
+    keep = [ln for ln in obj.read_text().splitlines() if not ln.startswith(("v ", "vn "))]
+    assert [ln for ln in out.read_text().splitlines() if not ln.startswith(("v ", "vn "))] == keep
+
+
+def test_authored_deviation_is_carried_over(ball, tmp_path):
+    """Normals that differ from the recomputed ones at rest keep that difference."""
+    folder, rig, obj, v, f, vn = ball
+    tilt = vn + 0.05 * np.cross(vn, [0.3, 0.5, 0.8])
+    tilt /= np.linalg.norm(tilt, axis=1, keepdims=True)
+    src = write_smooth_obj(tmp_path / "tilted.obj", v, f, tilt)
+    deform_obj(rig, src, lift_targets(rig), tmp_path / "out.obj")
+    doc = parse_obj(tmp_path / "out.obj")
+    before = degrees(tilt, vn)
+    after = degrees(doc.normals, vertex_normals(doc.positions, f))
+    np.testing.assert_allclose(after, before, atol=1e-3)
+
+
+def test_rest_pose_changes_no_normal(ball, tmp_path):
+    folder, rig, obj, v, f, vn = ball
+    deform_obj(rig, obj, rig.control_points, tmp_path / "rest.obj")
+    doc, src = parse_obj(tmp_path / "rest.obj"), parse_obj(obj)
+    np.testing.assert_allclose(doc.positions, src.positions, atol=1e-9)
+    np.testing.assert_allclose(doc.normals, src.normals, atol=2e-6)
+
+
+CUBE = ("v -0.5 -0.5 -0.5\nv 0.5 -0.5 -0.5\nv 0.5 0.5 -0.5\nv -0.5 0.5 -0.5\n"
+        "v -0.5 -0.5 0.5\nv 0.5 -0.5 0.5\nv 0.5 0.5 0.5\nv -0.5 0.5 0.5\n"
+        "vn 0 0 -1\nvn 0 0 1\nvn 0 -1 0\nvn 1 0 0\nvn 0 1 0\nvn -1 0 0\ns off\n"
+        "f 1//1 4//1 3//1 2//1\nf 5//2 6//2 7//2 8//2\nf 1//3 2//3 6//3 5//3\n"
+        "f 2//4 3//4 7//4 6//4\nf 3//5 4//5 8//5 7//5\nf 4//6 1//6 5//6 8//6\n")
+CUBE_FACES = np.array([[0, 3, 2, 1], [4, 5, 6, 7], [0, 1, 5, 4], [1, 2, 6, 5], [2, 3, 7, 6],
+                       [3, 0, 4, 7]])
+
+
+def newell(points, quads):
+    p = points[quads]
+    n = np.cross(p[:, 2] - p[:, 0], p[:, 3] - p[:, 1])
+    return n / np.linalg.norm(n, axis=1, keepdims=True)
+
+
+def test_cube_hard_edges_stay_sharp(ball, tmp_path):
+    folder, rig, obj, v, f, vn = ball
+    src = tmp_path / "cube.obj"
+    src.write_text(CUBE)
+    deform_obj(rig, src, lift_targets(rig), tmp_path / "cube_out.obj")
+    doc = parse_obj(tmp_path / "cube_out.obj")
+    faces = newell(doc.positions, CUBE_FACES)
+    # each split normal is its own deformed face's normal: the edges stay ~90° sharp
+    assert degrees(doc.normals, faces).max() < 1e-3
+    assert degrees(doc.normals[[0, 1, 2, 3]], doc.normals[[2, 2, 3, 4]]).min() > 60.0
+
+
+def test_point_cloud_normals_follow_the_jacobian(ball, tmp_path):
+    """XYZ (x y z nx ny nz r g b) and PLY point clouds: normals fit the deformed surface."""
+    folder, rig, obj, v, f, vn = ball
+    q = lift_targets(rig)
+    expected_points = rig.deform(v, q)
+    truth = vertex_normals(expected_points, f)
+
+    xyz = tmp_path / "cloud.xyz"
+    xyz.write_text("# points with normals and colours\n" + "".join(
+        f"{a:.9g} {b:.9g} {c:.9g} {x:.7g} {y:.7g} {z:.7g} 200 10 10\n"
+        for (a, b, c), (x, y, z) in zip(v, vn, strict=True)))
+    deform_file(rig, xyz, q, tmp_path / "cloud_out.xyz")
+    rows = np.array([ln.split() for ln in (tmp_path / "cloud_out.xyz").read_text().splitlines()[1:]],
+                    dtype=np.float64)
+    np.testing.assert_allclose(rows[:, :3], expected_points, atol=1e-6)
+    assert (rows[:, 6:] == [200, 10, 10]).all()
+    err = degrees(rows[:, 3:6], truth)
+    assert err.mean() <= 0.5 and np.percentile(err, 99) <= 2.0, (err.mean(), err.max())
+
+    ply = tmp_path / "cloud.ply"
+    header = ("ply\nformat ascii 1.0\nelement vertex %d\nproperty float x\nproperty float y\n"
+              "property float z\nproperty float nx\nproperty float ny\nproperty float nz\n"
+              "end_header\n" % len(v))
+    ply.write_text(header + "".join("%.9g %.9g %.9g %.7g %.7g %.7g\n" % tuple(r)
+                                    for r in np.hstack([v, vn])))
+    deform_file(rig, ply, q, tmp_path / "cloud_out.ply")
+    from neuralmls.runtime.point_cloud import load_ply, ply_normals
+    geom, pts, _ = load_ply(tmp_path / "cloud_out.ply")
+    np.testing.assert_allclose(pts, expected_points, atol=1e-5)
+    got = ply_normals(geom)
+    assert got is not None, "the PLY's normals were dropped"
+    err = degrees(got, truth)
+    assert err.mean() <= 0.5 and np.percentile(err, 99) <= 2.0, (err.mean(), err.max())
+
+
+def test_ply_mesh_vertex_normals_kept_and_refitted(ball, tmp_path):
+    folder, rig, obj, v, f, vn = ball
+    q = lift_targets(rig)
+    src = tmp_path / "ball.ply"
+    src.write_bytes(trimesh.Trimesh(v, f, vertex_normals=vn, process=False)
+                    .export(file_type="ply", encoding="binary", vertex_normal=True))
+    deform_file(rig, src, q, tmp_path / "ball_out.ply")
+    from neuralmls.runtime.point_cloud import load_ply, ply_normals
+    geom, pts, _ = load_ply(tmp_path / "ball_out.ply")
+    got = ply_normals(geom)
+    assert got is not None, "the PLY's normals were dropped"
+    err = degrees(got, vertex_normals(pts, f))
+    assert err.mean() <= 0.5 and np.percentile(err, 99) <= 2.0
+
+
+# ----------------------------------------------------------------------------- USD
+def _usd_mesh_stage(path, points, counts, indices, normals, interpolation, as_primvar):
+    pxr = pytest.importorskip("pxr")
+    from pxr import Sdf, Usd, UsdGeom, Vt
+    del pxr
+    stage = Usd.Stage.CreateNew(str(path))
+    UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.z)
+    UsdGeom.Xform.Define(stage, "/World")
+    xf = UsdGeom.Xform.Define(stage, "/World/Obj")
+    xf.AddTranslateOp().Set((0.1, 0.0, 0.0))
+    mesh = UsdGeom.Mesh.Define(stage, "/World/Obj/Shape")
+    mesh.CreatePointsAttr(Vt.Vec3fArray.FromNumpy(np.asarray(points, np.float32) - [0.1, 0, 0]))
+    mesh.CreateFaceVertexCountsAttr(Vt.IntArray.FromNumpy(np.asarray(counts, np.int32)))
+    mesh.CreateFaceVertexIndicesAttr(Vt.IntArray.FromNumpy(np.asarray(indices, np.int32)))
+    values = Vt.Vec3fArray.FromNumpy(np.asarray(normals, np.float32))
+    if as_primvar:
+        pv = UsdGeom.PrimvarsAPI(mesh).CreatePrimvar("normals", Sdf.ValueTypeNames.Normal3fArray,
+                                                     interpolation)
+        pv.Set(values)
+    else:
+        mesh.CreateNormalsAttr(values)
+        mesh.SetNormalsInterpolation(interpolation)
+    stage.SetDefaultPrim(stage.GetPrimAtPath("/World"))
+    stage.GetRootLayer().Save()
+    return path
+
+
+def _read_normals(path, prim="/World/Obj/Shape"):
+    from pxr import Usd, UsdGeom
+    stage = Usd.Stage.Open(str(path))
+    p = stage.GetPrimAtPath(prim)
+    pv = UsdGeom.PrimvarsAPI(p).GetPrimvar("normals")
+    attr = pv.GetAttr() if pv and pv.HasAuthoredValue() else UsdGeom.Mesh(p).GetNormalsAttr()
+    pts = np.array(UsdGeom.Mesh(p).GetPointsAttr().Get(), dtype=np.float64)
+    return pts, np.array(attr.Get(), dtype=np.float64)
+
+
+@pytest.mark.parametrize("interpolation,as_primvar", [("faceVarying", True), ("vertex", False)])
+def test_usd_smooth_normals_fit_the_deformed_faces(ball, tmp_path, interpolation, as_primvar):
+    pytest.importorskip("pxr")
+    from neuralmls.runtime.usd import deform_usd
+    folder, rig, obj, v, f, vn = ball
+    normals = vn[f.ravel()] if interpolation == "faceVarying" else vn
+    src = _usd_mesh_stage(tmp_path / "ball.usda", v, np.full(len(f), 3), f.ravel(), normals,
+                          interpolation, as_primvar)
+    out = tmp_path / "ball_out.usda"
+    deform_usd(rig, src, targets=lift_targets(rig), output=out)
+    pts, got = _read_normals(out)
+    truth = vertex_normals(pts, f)
+    truth = truth[f.ravel()] if interpolation == "faceVarying" else truth
+    err = degrees(got, truth)
+    assert err.mean() <= 0.5 and np.percentile(err, 99) <= 2.0, (err.mean(), err.max())
+
+
+def test_usd_split_normals_stay_split(ball, tmp_path):
+    pytest.importorskip("pxr")
+    from neuralmls.runtime.usd import deform_usd
+    folder, rig, obj, v, f, vn = ball
+    doc = parse_obj_text(tmp_path, CUBE)
+    face_normals = np.repeat(doc.normals, 4, axis=0)  # faceVarying: 24 corner normals
+    src = _usd_mesh_stage(tmp_path / "cube.usda", doc.positions, np.full(6, 4),
+                          CUBE_FACES.ravel(), face_normals, "faceVarying", True)
+    deform_usd(rig, src, targets=lift_targets(rig), output=tmp_path / "cube_out.usda")
+    pts, got = _read_normals(tmp_path / "cube_out.usda")
+    expected = np.repeat(newell(pts, CUBE_FACES), 4, axis=0)
+    assert degrees(got, expected).max() < 1e-2
+
+
+def parse_obj_text(folder, text):
+    path = folder / "tmp_cube.obj"
+    path.write_text(text)
+    return parse_obj(path)
