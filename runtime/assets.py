@@ -16,14 +16,16 @@ The deformation itself lives in one place (:mod:`neuralmls.runtime.deform`); the
 classes only translate between files and arrays. Writes are atomic.
 """
 
+import contextlib
 from pathlib import Path
 
 import numpy as np
 
-from neuralmls.atomic_io import atomic_write_bytes, atomic_write_text
+from neuralmls.atomic_io import atomic_path, atomic_write_bytes, atomic_write_text, check_not_input
 from neuralmls.errors import AssetError, UsageError
 
 from .mls import transform_normals
+from .mtl import material_libraries
 from .normals import fitted_mesh_normals
 from .obj import parse_obj
 from .point_cloud import export_ply, load_ply, parse_xyz, ply_normals
@@ -66,7 +68,15 @@ class ObjAsset:
             normals = fitted_mesh_normals(doc.normals, np.arange(len(doc.normals)),
                                           doc.face_normal_index, doc.face_sizes,
                                           doc.face_vertices, self.points, points, rotated)
-        atomic_write_text(output, doc.render(points, normals))
+        replaced, copies = material_libraries(doc.lines, doc.mtllib_line, self.path, output)
+        check_not_input(output, [p for p, _ in copies.values()])
+        for copy, (source_mtl, _) in copies.items():
+            check_not_input(copy, [self.path, source_mtl])
+        with contextlib.ExitStack() as stack:  # all files appear together, or none
+            for copy, (_, data) in copies.items():
+                stack.enter_context(atomic_path(copy)).write_bytes(data)
+            stack.enter_context(atomic_path(output)).write_bytes(
+                doc.render(points, normals, replaced).encode("utf-8"))
 
     def triangles(self):
         return self.doc.triangles()

@@ -32,6 +32,7 @@ class ObjDocument:
     face_sizes : (f,) int, corner count of each ``f`` polygon
     face_vertices : (sum(face_sizes),) int, 0-based vertex index of each corner
     face_normal_index : (sum(face_sizes),) int, 0-based ``vn`` index of each corner (-1: none)
+    mtllib_line : (l,) int, line index of each ``mtllib`` statement
     """
 
     path: str
@@ -46,15 +47,19 @@ class ObjDocument:
     face_sizes: np.ndarray
     face_vertices: np.ndarray
     face_normal_index: np.ndarray = None
+    mtllib_line: np.ndarray = None  # (l,) int, line index of each ``mtllib``
     has_cr: bool = True  # the file holds a carriage return somewhere (False: "\n" endings only)
 
     def triangles(self):
         """Fan triangulation of the polygons, (t, 3) int (degenerate polygons dropped)."""
         return fan_triangulate(self.face_sizes, self.face_vertices)
 
-    def render(self, positions, normals=None):
-        """The file's text with ``positions`` (n, 3) and optionally ``normals`` (m, 3)."""
+    def render(self, positions, normals=None, replaced=None):
+        """The file's text with ``positions`` (n, 3), optionally ``normals`` (m, 3) and
+        ``replaced`` lines ({line index: new line})."""
         lines = list(self.lines)
+        for li, text in (replaced or {}).items():
+            lines[li] = text
         _replace_lines(lines, self.lines, self.v_line, positions, "v %.9g %.9g %.9g",
                        self.v_tail, self.has_cr)
         if normals is not None:
@@ -261,7 +266,8 @@ def parse_obj(path):
 def _line_kinds(data):
     """Classify every line by its first bytes, in numpy.
 
-    Returns (buf, starts, ends, kind) with kind per line: 1 v, 2 vn, 3 vt, 4 f, 5 l/p, 0 other.
+    Returns (buf, starts, ends, kind) with kind per line: 1 v, 2 vn, 3 vt, 4 f, 5 l/p,
+    6 mtllib, 0 other.
     """
     buf = np.frombuffer(data, dtype=np.uint8)
     nl = np.flatnonzero(buf == 10)
@@ -269,7 +275,7 @@ def _line_kinds(data):
     ends = np.concatenate([nl, [len(buf)]])
     if starts[-1] == len(buf):  # the file ends with a newline: no last partial line
         starts, ends = starts[:-1], ends[:-1]
-    pad = np.concatenate([buf, np.zeros(3, dtype=np.uint8)])
+    pad = np.concatenate([buf, np.zeros(7, dtype=np.uint8)])
     c0, c1, c2 = pad[starts], pad[starts + 1], pad[starts + 2]
     ws1 = (c1 == 32) | (c1 == 9)
     ws2 = (c2 == 32) | (c2 == 9)
@@ -280,6 +286,9 @@ def _line_kinds(data):
     kind[is_v & (c1 == ord("t")) & ws2] = 3
     kind[(c0 == ord("f")) & ws1] = 4
     kind[((c0 == ord("l")) | (c0 == ord("p"))) & ws1] = 5
+    head = np.stack([pad[starts + i] for i in range(7)], axis=1)
+    mtllib = (head[:, :6] == np.frombuffer(b"mtllib", dtype=np.uint8)).all(axis=1)
+    kind[mtllib & ((head[:, 6] == 32) | (head[:, 6] == 9))] = 6
     return buf, starts, ends, kind
 
 
@@ -369,6 +378,7 @@ def _parse_obj(path):
     doc = _assemble(path, lines, pos, v_tail, normals, v_idx, vt_idx, vn_idx, el_idx, sizes,
                     kind[el_idx] == 4, table, tokens)
     doc.has_cr = b"\r" in raw
+    doc.mtllib_line = np.flatnonzero(kind == 6)
     return doc
 
 
@@ -393,8 +403,11 @@ def _parse_lines(path, lines):
     normals, _ = _vectors(path, lines, vn_idx, "normal", keep_tail=False)
     tokens, sizes = _element_tokens(lines, el_idx)
     is_face = np.array([lines[i][0] == "f" for i in el_idx], dtype=bool)
-    return _assemble(path, lines, pos, v_tail, normals, v_idx, vt_idx, vn_idx, el_idx, sizes,
-                     is_face, None, tokens)
+    doc = _assemble(path, lines, pos, v_tail, normals, v_idx, vt_idx, vn_idx, el_idx, sizes,
+                    is_face, None, tokens)
+    doc.mtllib_line = np.array([i for i, ln in enumerate(lines)
+                                if ln.startswith(("mtllib ", "mtllib\t"))], dtype=np.int64)
+    return doc
 
 
 def _assemble(path, lines, pos, v_tail, normals, v_idx, vt_idx, vn_idx, el_idx, sizes, is_face,

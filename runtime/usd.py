@@ -13,7 +13,8 @@ Output
     ``positions``/``orientations``, instance-root transforms - authored on the *composed*
     prim paths. Geometry shared through references (one wheel layer referenced four
     times) is therefore deformed per composed prim, each in its own place, and the shared
-    layer is never touched. ``flatten=True`` writes one self-contained flattened layer.
+    layer is never touched. ``flatten=True`` writes one self-contained flattened layer;
+    asset paths authored as relative (textures, ...) are re-anchored to the output's folder.
     Layer metadata (upAxis, metersPerUnit, time codes, defaultPrim) is copied.
 Normals
     ``normals`` or ``primvars:normals`` of any interpolation are fitted to the deformed
@@ -557,18 +558,56 @@ class _StageWriter:
             self.layer.startTimeCode, self.layer.endTimeCode = start, end
 
     def save(self, output, flatten):
+        _, Sdf, _, _, _, _ = _pxr()
         output = Path(output)
         with atomic_path(output) as tmp:
             if flatten:
                 flat = self.stage.Flatten()
+                relative_asset_paths(flat, self.source, output.resolve().parent)
                 ok = flat.Export(str(tmp))
             else:
+                # The relative sublayer path is authored on a detached copy: set on the
+                # live layer, the open stage would recompose and resolve it against the
+                # working folder (an anonymous layer has no folder of its own).
                 rel = os.path.relpath(self.input, output.resolve().parent)
-                self.layer.subLayerPaths[0] = Path(rel).as_posix()
-                ok = self.layer.Export(str(tmp))
-                self.layer.subLayerPaths[0] = self.root_identifier
+                copy = Sdf.Layer.CreateAnonymous(output.name)
+                copy.TransferContent(self.layer)
+                copy.subLayerPaths[0] = Path(rel).as_posix()
+                ok = copy.Export(str(tmp))
             if not ok:
                 raise AssetError(f"{output}: USD could not write the layer")
+
+
+def relative_asset_paths(flat, source, folder):
+    """Re-author, in the flattened layer ``flat``, the asset paths that were relative in
+    ``source``'s layers (Flatten anchors them to absolute paths) as paths relative to
+    ``folder`` (the output's), so the file resolves its textures and other assets from
+    where it is written; absolute and URI paths stay as authored."""
+    from pxr import UsdUtils
+    anchored = {}
+
+    def record(layer):
+        def fn(asset):
+            if asset and not os.path.isabs(asset) and "://" not in asset and ":" not in asset[:2]:
+                absolute = layer.ComputeAbsolutePath(asset)
+                if absolute and os.path.isabs(absolute):
+                    anchored[absolute] = asset
+            return asset
+        return fn
+
+    for layer in source.GetUsedLayers():
+        if not layer.anonymous:
+            UsdUtils.ModifyAssetPaths(layer, record(layer))
+    if not anchored:
+        return
+
+    def rebase(asset):
+        if asset not in anchored:
+            return asset
+        outer, bracket, inner = asset.partition("[")  # package paths: a.usdz[tex.png]
+        return Path(os.path.relpath(outer, folder)).as_posix() + bracket + inner
+
+    UsdUtils.ModifyAssetPaths(flat, rebase)
 
 
 def deform_usd(rig, path, targets=None, output=None, temperature=None, mode=None,
