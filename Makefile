@@ -1,11 +1,17 @@
 # make demo : create .venv (torch CPU 2.13.0 first, then every extra), run `neuralmls demo`
-# make test : same set-up if needed, then the whole test suite
+# make test : same set-up if needed (and .venv-blender, see below), then the whole test suite
+# make blender : .venv-blender, Blender 5.0 as a module (bpy==5.0.1 needs Python 3.11 and
+#               numpy<2, so never in .venv) for the tests that open our outputs in Blender
 PYTHON ?= python3
 VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
+PYTHON311     ?= python3.11
+BLENDER_VENV  := .venv-blender
+BLENDER_STAMP := $(BLENDER_VENV)/.installed
+BLENDER_LOG   := .venv-blender.log
 
-.PHONY: demo test setup bench clean
+.PHONY: demo test setup blender bench clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -16,11 +22,28 @@ $(STAMP): pyproject.toml
 
 setup: $(STAMP)
 
+# Without python3.11 (or if the install fails: see $(BLENDER_LOG)) the Blender tests skip
+# and say why; pip's output goes to the log, so `make test` stays quiet.
+$(BLENDER_STAMP):
+	@if ! command -v $(PYTHON311) >/dev/null 2>&1; then \
+	  echo "make: $(PYTHON311) not found; the Blender client tests will be skipped"; \
+	elif { test -x $(BLENDER_VENV)/bin/python || $(PYTHON311) -m venv $(BLENDER_VENV); } >$(BLENDER_LOG) 2>&1 \
+	    && $(BLENDER_VENV)/bin/python -m pip install --quiet --disable-pip-version-check \
+	       bpy==5.0.1 'numpy<2' >>$(BLENDER_LOG) 2>&1 \
+	    && $(BLENDER_VENV)/bin/python -c "import bpy" >>$(BLENDER_LOG) 2>&1; then \
+	  touch $(BLENDER_STAMP); \
+	else \
+	  echo "make: could not install bpy into $(BLENDER_VENV) (see $(BLENDER_LOG)); the Blender client tests will be skipped"; \
+	  rm -rf $(BLENDER_VENV); \
+	fi
+
+blender: $(BLENDER_STAMP)
+
 demo: $(STAMP)
 	$(BIN)/neuralmls demo
 
-test: $(STAMP)
+test: $(STAMP) $(BLENDER_STAMP)
 	$(BIN)/python -m pytest -q
 
 clean:
-	rm -rf $(VENV) neuralmls_demo build *.egg-info
+	rm -rf $(VENV) $(BLENDER_VENV) $(BLENDER_LOG) neuralmls_demo build *.egg-info

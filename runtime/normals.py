@@ -35,55 +35,62 @@ def _unit(v, eps=1e-300):
         return np.where(length > eps, v / np.maximum(length, eps), 0.0)
 
 
-def corner_weighted_normals(points, face_sizes, face_vertices, corner_group, n_groups):
-    """Sum over each group of (face unit normal × corner angle).
+def corner_weighted_normals(point_sets, face_sizes, face_vertices, corner_group, n_groups):
+    """Sum over each group of (face unit normal × corner angle), for each point set.
 
-    points : (n, 3) float; face_sizes : (f,) int; face_vertices : (sum(face_sizes),) int
+    point_sets : list of (n, 3) float arrays sharing one topology (e.g. rest, deformed)
+    face_sizes : (f,) int; face_vertices : (sum(face_sizes),) int
     corner_group : (sum(face_sizes),) int, group of each face corner (-1: none)
-    returns : (n_groups, 3) float64, not normalised (zero where a group has no area)
+    returns : list of (n_groups, 3) float64, not normalised (zero where a group has no area)
     """
-    pts = np.asarray(points, dtype=np.float64)
+    sets = [np.asarray(p, dtype=np.float64) for p in point_sets]
     sizes = np.asarray(face_sizes, dtype=np.int64)
     corners = np.asarray(face_vertices, dtype=np.int64)
     group = np.asarray(corner_group, dtype=np.int64)
-    out = np.zeros((n_groups, 3))
+    out = [np.zeros((n_groups, 3)) for _ in sets]
     if not len(sizes) or not n_groups:
         return out
     ends = np.cumsum(sizes)
-    starts = ends - sizes
     face_lo = 0
     while face_lo < len(sizes):  # blocks of whole faces, ~CHUNK_CORNERS corners each
-        face_hi = int(np.searchsorted(ends, starts[face_lo] + CHUNK_CORNERS, side="right"))
-        face_hi = max(face_hi, face_lo + 1)
-        _accumulate(out, pts, sizes[face_lo:face_hi], starts[face_lo:face_hi],
-                    corners, group)
+        first = int(ends[face_lo] - sizes[face_lo])
+        face_hi = max(int(np.searchsorted(ends, first + CHUNK_CORNERS, side="right")), face_lo + 1)
+        block = sizes[face_lo:face_hi]
+        last = int(ends[face_hi - 1])
+        _accumulate(out, sets, block, corners[first:last], group[first:last])
         face_lo = face_hi
     return out
 
 
-def _accumulate(out, pts, sizes, starts, corners, group):
-    """Add one block of faces' corner contributions into ``out`` (n_groups, 3)."""
-    keep = sizes >= 3
-    sizes, starts = sizes[keep], starts[keep]
-    if not len(sizes):
-        return
-    offsets = np.cumsum(sizes) - sizes  # each face's first corner within the block
-    pos = np.arange(int(sizes.sum())) - np.repeat(offsets, sizes)
-    size_rep = np.repeat(sizes, sizes)
-    base = np.repeat(starts, sizes)
-    p = pts[corners[base + pos]]
-    p_next = pts[corners[base + (pos + 1) % size_rep]]
-    p_prev = pts[corners[base + (pos - 1) % size_rep]]
-    origin = np.repeat(p[offsets], sizes, axis=0)
-    # Newell's normal of each polygon (relative to its first corner), normalised
-    face_n = _unit(np.add.reduceat(np.cross(p - origin, p_next - origin), offsets, axis=0))
-    e1, e2 = p_next - p, p_prev - p
-    angle = np.arctan2(np.linalg.norm(np.cross(e1, e2), axis=1), np.einsum("ij,ij->i", e1, e2))
-    contrib = np.repeat(face_n, sizes, axis=0) * angle[:, None]
-    g = group[base + pos]
-    use = g >= 0
-    for axis in range(3):
-        out[:, axis] += np.bincount(g[use], weights=contrib[use, axis], minlength=len(out))
+def _cross(a, b):
+    """Row-wise cross products of (n, 3) arrays (faster than np.cross on long arrays)."""
+    return np.stack([a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1],
+                     a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2],
+                     a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]], axis=1)
+
+
+def _accumulate(out, sets, sizes, corners, group):
+    """Add one block of whole faces' corner contributions into each ``out`` (g, 3)."""
+    starts = np.cumsum(sizes) - sizes  # each face's first corner within the block
+    n_c = len(corners)
+    nxt = np.arange(1, n_c + 1)
+    nxt[starts + sizes - 1] = starts  # the last corner of a face wraps to its first
+    prv = np.arange(-1, n_c - 1)
+    prv[starts] = starts + sizes - 1
+    use = (group >= 0) & np.repeat(sizes >= 3, sizes)
+    g = group[use]
+    v, v_next, v_prev = corners, corners[nxt], corners[prv]
+    origin_v = np.repeat(corners[starts], sizes)
+    for acc, pts in zip(out, sets, strict=True):
+        p, p_next = pts[v], pts[v_next]
+        origin = pts[origin_v]
+        # Newell's normal of each polygon (relative to its first corner), normalised
+        face_n = _unit(np.add.reduceat(_cross(p - origin, p_next - origin), starts, axis=0))
+        e1, e2 = p_next - p, pts[v_prev] - p
+        angle = np.arctan2(np.linalg.norm(_cross(e1, e2), axis=1), np.einsum("ij,ij->i", e1, e2))
+        contrib = np.repeat(face_n, sizes, axis=0)[use] * angle[use, None]
+        for axis in range(3):
+            acc[:, axis] += np.bincount(g, weights=contrib[:, axis], minlength=len(acc))
 
 
 def minimal_rotation_apply(a, b, v):
@@ -92,10 +99,10 @@ def minimal_rotation_apply(a, b, v):
     R v = (a·b) v + (a×b)×v + (a×b)((a×b)·v)/(1 + a·b); undefined for a·b = -1.
     """
     c = np.einsum("ij,ij->i", a, b)
-    w = np.cross(a, b)
+    w = _cross(a, b)
     with np.errstate(divide="ignore", invalid="ignore"):
         k = np.einsum("ij,ij->i", w, v) / (1.0 + c)
-    return c[:, None] * v + np.cross(w, v) + w * k[:, None]
+    return c[:, None] * v + _cross(w, v) + w * k[:, None]
 
 
 def fitted_mesh_normals(normals, element_group, corner_group, face_sizes, face_vertices,
@@ -113,8 +120,8 @@ def fitted_mesh_normals(normals, element_group, corner_group, face_sizes, face_v
     normals = np.asarray(normals, dtype=np.float64)
     element_group = np.asarray(element_group, dtype=np.int64)
     n_groups = int(max(element_group.max(initial=-1), np.max(corner_group, initial=-1)) + 1)
-    n0 = corner_weighted_normals(rest, face_sizes, face_vertices, corner_group, n_groups)
-    n1 = corner_weighted_normals(deformed, face_sizes, face_vertices, corner_group, n_groups)
+    n0, n1 = corner_weighted_normals([rest, deformed], face_sizes, face_vertices, corner_group,
+                                     n_groups)
     scale = max(float(np.abs(n0).max(initial=0.0)), 1e-300)
     ok = (np.linalg.norm(n0, axis=1) > 1e-9 * scale) & (np.linalg.norm(n1, axis=1) > 1e-9 * scale)
     u0, u1 = _unit(n0), _unit(n1)

@@ -34,7 +34,8 @@ def _blender_python():
         pytest.skip("python3.11 not found: Blender's bpy 5.0.1 module needs Python 3.11")
     python = ROOT / ".venv-blender" / "bin" / "python"
     if not python.exists():
-        pytest.skip(f"{python} missing: `make test` (or `make blender`) creates it")
+        pytest.skip(f"{python} missing: `make test` (or `make blender`) creates it; "
+                    "see .venv-blender.log if that failed")
     return python
 
 
