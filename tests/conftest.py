@@ -95,3 +95,61 @@ def solver(request, monkeypatch):
         pytest.skip(mls_kernel.status())
     monkeypatch.setattr(mls, "use_kernel", request.param == "compiled")
     return request.param
+
+
+# ----------------------------------------------------------------------------- smooth mesh
+LIFT = {"top": [0.1, 0.0, 0.35], "px": [0.15, 0.0, 0.1]}
+
+
+def smooth_mesh(subdivisions=4):
+    """A bumpy subdivided sphere (vertices (n, 3), triangles (t, 3)) with uv."""
+    import trimesh
+    m = trimesh.creation.icosphere(subdivisions)
+    v = np.array(m.vertices)
+    r = 1 + 0.15 * np.sin(3 * v[:, 0]) * np.cos(2 * v[:, 1]) + 0.1 * v[:, 2] ** 2
+    return v * r[:, None] * [1.0, 0.8, 0.9], np.array(m.faces)
+
+
+def vertex_normals(points, faces):
+    """Angle-weighted vertex normals (n, 3) of a triangle mesh (trimesh's own code)."""
+    import trimesh
+    mesh = trimesh.Trimesh(points, faces, process=False)
+    return trimesh.geometry.weighted_vertex_normals(len(points), faces, mesh.face_normals,
+                                                    mesh.face_angles)
+
+
+def write_smooth_obj(path, v, f, vn):
+    uv = np.c_[np.arctan2(v[:, 1], v[:, 0]) / (2 * np.pi) + 0.5, v[:, 2] * 0.5 + 0.5]
+    text = ("# smooth mesh\nmtllib m.mtl\no ball\n"
+            + "".join(f"v {a:.9g} {b:.9g} {c:.9g}\n" for a, b, c in v)
+            + "".join(f"vt {a:.6f} {b:.6f}\n" for a, b in uv)
+            + "".join(f"vn {a:.6f} {b:.6f} {c:.6f}\n" for a, b, c in vn)
+            + "usemtl skin\ns 1\n"
+            + "".join(f"f {a}/{a}/{a} {b}/{b}/{b} {c}/{c}/{c}\n" for a, b, c in f + 1))
+    path.write_text(text)
+    return path
+
+
+@pytest.fixture(scope="module")
+def ball(tmp_path_factory):
+    """(folder, rig, obj path, vertices, faces, rest normals) of the smooth test mesh."""
+    pytest.importorskip("trimesh")
+    from neuralmls.runtime import Rig
+    folder = tmp_path_factory.mktemp("ball")
+    v, f = smooth_mesh()
+    vn = vertex_normals(v, f)
+    obj = write_smooth_obj(folder / "ball.obj", v, f, vn)
+    picks = {"top": np.argmax(v[:, 2]), "bottom": np.argmin(v[:, 2]), "px": np.argmax(v[:, 0]),
+             "nx": np.argmin(v[:, 0]), "py": np.argmax(v[:, 1]), "ny": np.argmin(v[:, 1])}
+    cps = {"control_points": [{"name": n, "position": v[i].tolist()} for n, i in picks.items()],
+           "deformations": [{"name": "lift", "offsets": LIFT}]}
+    (folder / "cp.json").write_text(json.dumps(cps))
+    _train(obj, folder / "cp.json", folder / "ball.rig")
+    return folder, Rig.load(folder / "ball.rig"), obj, v, f, vn
+
+
+def lift_targets(rig):
+    q = rig.control_points.copy()
+    for i, name in enumerate(rig.names):
+        q[i] += LIFT.get(name, (0.0, 0.0, 0.0))
+    return q

@@ -16,8 +16,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from test_normals import (CUBE, CUBE_FACES, LIFT, _usd_mesh_stage, ball, degrees,  # noqa: F401
-                          lift_targets, newell)
+from conftest import lift_targets
+from test_normals import CUBE, CUBE_FACES, _usd_mesh_stage, degrees, newell
 
 from neuralmls.runtime import deform_obj
 from neuralmls.runtime.obj import parse_obj

@@ -4,75 +4,21 @@ The reference is the deformed mesh's own normals, recomputed from its faces the 
 DCCs do (angle-weighted vertex normals, here through trimesh).
 """
 
-import json
 
 import numpy as np
 import pytest
 
-from neuralmls.runtime import Rig, deform_file, deform_obj
+from neuralmls.runtime import deform_file, deform_obj
 from neuralmls.runtime.mls import transform_normals
 from neuralmls.runtime.obj import parse_obj
 
 trimesh = pytest.importorskip("trimesh")
-
-LIFT = {"top": [0.1, 0.0, 0.35], "px": [0.15, 0.0, 0.1]}
-
-
-def smooth_mesh(subdivisions=4):
-    """A bumpy subdivided sphere (vertices (n, 3), triangles (t, 3)) with uv."""
-    m = trimesh.creation.icosphere(subdivisions)
-    v = np.array(m.vertices)
-    r = 1 + 0.15 * np.sin(3 * v[:, 0]) * np.cos(2 * v[:, 1]) + 0.1 * v[:, 2] ** 2
-    return v * r[:, None] * [1.0, 0.8, 0.9], np.array(m.faces)
-
-
-def vertex_normals(points, faces):
-    """Angle-weighted vertex normals (n, 3) of a triangle mesh (trimesh's own code)."""
-    mesh = trimesh.Trimesh(points, faces, process=False)
-    return trimesh.geometry.weighted_vertex_normals(len(points), faces, mesh.face_normals,
-                                                    mesh.face_angles)
-
+from conftest import lift_targets, vertex_normals, write_smooth_obj  # noqa: E402
 
 def degrees(a, b):
     a = a / np.linalg.norm(a, axis=1, keepdims=True)
     b = b / np.linalg.norm(b, axis=1, keepdims=True)
     return np.degrees(np.arccos(np.clip(np.einsum("ij,ij->i", a, b), -1.0, 1.0)))
-
-
-def write_smooth_obj(path, v, f, vn):
-    uv = np.c_[np.arctan2(v[:, 1], v[:, 0]) / (2 * np.pi) + 0.5, v[:, 2] * 0.5 + 0.5]
-    text = ("# smooth mesh\nmtllib m.mtl\no ball\n"
-            + "".join(f"v {a:.9g} {b:.9g} {c:.9g}\n" for a, b, c in v)
-            + "".join(f"vt {a:.6f} {b:.6f}\n" for a, b in uv)
-            + "".join(f"vn {a:.6f} {b:.6f} {c:.6f}\n" for a, b, c in vn)
-            + "usemtl skin\ns 1\n"
-            + "".join(f"f {a}/{a}/{a} {b}/{b}/{b} {c}/{c}/{c}\n" for a, b, c in f + 1))
-    path.write_text(text)
-    return path
-
-
-@pytest.fixture(scope="module")
-def ball(tmp_path_factory):
-    """(folder, rig, obj path, vertices, faces, rest normals) of the smooth test mesh."""
-    from conftest import _train
-    folder = tmp_path_factory.mktemp("ball")
-    v, f = smooth_mesh()
-    vn = vertex_normals(v, f)
-    obj = write_smooth_obj(folder / "ball.obj", v, f, vn)
-    picks = {"top": np.argmax(v[:, 2]), "bottom": np.argmin(v[:, 2]), "px": np.argmax(v[:, 0]),
-             "nx": np.argmin(v[:, 0]), "py": np.argmax(v[:, 1]), "ny": np.argmin(v[:, 1])}
-    cps = {"control_points": [{"name": n, "position": v[i].tolist()} for n, i in picks.items()],
-           "deformations": [{"name": "lift", "offsets": LIFT}]}
-    (folder / "cp.json").write_text(json.dumps(cps))
-    _train(obj, folder / "cp.json", folder / "ball.rig")
-    return folder, Rig.load(folder / "ball.rig"), obj, v, f, vn
-
-
-def lift_targets(rig):
-    q = rig.control_points.copy()
-    for i, name in enumerate(rig.names):
-        q[i] += LIFT.get(name, (0.0, 0.0, 0.0))
-    return q
 
 
 def test_smooth_obj_normals_fit_the_deformed_faces(ball, tmp_path):

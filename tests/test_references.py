@@ -10,7 +10,6 @@ import numpy as np
 import pytest
 
 from neuralmls.runtime import Rig, deform_obj
-from neuralmls.runtime.obj import parse_obj
 
 SPOUT = {"spout_tip": (0.0, 0.22, -0.32)}
 
