@@ -209,3 +209,29 @@ def parse_obj_text(folder, text):
     path = folder / "tmp_cube.obj"
     path.write_text(text)
     return parse_obj(path)
+
+
+def test_usd_points_normals_follow_the_jacobian(ball, tmp_path):
+    """A Points prim (no faces) under a non-uniform scale: normals by the Jacobian."""
+    pytest.importorskip("pxr")
+    from pxr import Usd, UsdGeom, Vt
+
+    from neuralmls.runtime.usd import deform_usd
+    folder, rig, obj, v, f, vn = ball
+    scale = np.array([2.0, 1.0, 0.5])
+    stage = Usd.Stage.CreateNew(str(tmp_path / "cloud.usda"))
+    xf = UsdGeom.Xform.Define(stage, "/Cloud")
+    xf.AddScaleOp().Set(tuple(scale))
+    pts = UsdGeom.Points.Define(stage, "/Cloud/Pts")
+    pts.CreatePointsAttr(Vt.Vec3fArray.FromNumpy((v / scale).astype(np.float32)))
+    local_n = vn * scale  # world normals n_w ∝ S⁻¹ n_l for x_w = S x_l
+    pts.CreateNormalsAttr(Vt.Vec3fArray.FromNumpy(
+        (local_n / np.linalg.norm(local_n, axis=1, keepdims=True)).astype(np.float32)))
+    stage.GetRootLayer().Save()
+    q = lift_targets(rig)
+    deform_usd(rig, tmp_path / "cloud.usda", targets=q, output=tmp_path / "out.usda")
+    out = Usd.Stage.Open(str(tmp_path / "out.usda"))
+    got = np.array(out.GetPrimAtPath("/Cloud/Pts").GetAttribute("normals").Get(), dtype=np.float64)
+    world_truth = vertex_normals(rig.deform(v, q), f)
+    err = degrees(got / scale, world_truth)  # back to world: S⁻¹ n_l
+    assert err.mean() <= 0.5 and np.percentile(err, 99) <= 2.0, (err.mean(), err.max())
