@@ -13,8 +13,26 @@ same files; nothing else in either file changes.
 import os
 from pathlib import Path
 
+from neuralmls.errors import AssetError
+
 # statements of an .mtl whose last argument(s) name a file
 FILE_STATEMENTS = ("bump", "disp", "decal", "refl", "norm")
+MAX_MTL_BYTES = 64 << 20  # a larger "material library" is not copied (the line is kept)
+
+
+def _is_file(path):
+    """Path names an existing regular file (False for names the OS cannot take)."""
+    try:
+        return Path(path).is_file()
+    except (OSError, ValueError):
+        return False
+
+
+def _library(path):
+    """A readable ``.mtl`` of sane size at ``path``, else None (the OBJ is untrusted)."""
+    if path.suffix.lower() != ".mtl" or not _is_file(path) or not os.access(path, os.R_OK):
+        return None
+    return path if path.stat().st_size <= MAX_MTL_BYTES else None
 
 
 def _relative(target, folder):
@@ -26,7 +44,7 @@ def _file_suffix(tokens, base):
     file relative to ``base`` (filenames may hold spaces; options come first), or None."""
     for start in range(1, len(tokens)):
         name = " ".join(tokens[start:])
-        if not os.path.isabs(name) and (Path(base) / name).is_file():
+        if not os.path.isabs(name) and _is_file(Path(base) / name):
             return start, name
     return None
 
@@ -67,9 +85,8 @@ def material_libraries(lines, mtllib_lines, source, output):
     for li in mtllib_lines:
         line = lines[li]
         rest = line.split(None, 1)[1].strip() if len(line.split(None, 1)) > 1 else ""
-        names = [rest] if (src_dir / rest).is_file() else rest.split()
-        libs = [(n, src_dir / n) for n in names
-                if not os.path.isabs(n) and (src_dir / n).is_file() and os.access(src_dir / n, os.R_OK)]
+        names = [rest] if _library(src_dir / rest) else rest.split()
+        libs = [(n, src_dir / n) for n in names if not os.path.isabs(n) and _library(src_dir / n)]
         if libs:
             found.append((li, names, libs))
     unique = sorted({path.resolve() for _, _, libs in found for _, path in libs})
@@ -85,7 +102,10 @@ def material_libraries(lines, mtllib_lines, source, output):
         for _, p in libs:
             copy = copy_of[p.resolve()]
             if copy not in copies:
-                text = p.read_bytes().decode("utf-8", errors="surrogateescape")
+                try:
+                    text = p.read_bytes().decode("utf-8", errors="surrogateescape")
+                except OSError:
+                    raise AssetError(f"{p}: cannot read the material library") from None
                 copies[copy] = (p, rebase_mtl(text, p.parent, out_dir)
                                 .encode("utf-8", errors="surrogateescape"))
     return replaced, copies

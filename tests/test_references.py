@@ -155,3 +155,17 @@ def test_override_layer_composes_from_any_working_folder(teapot_rig, tmp_path):
     rest = np.array([(-0.1, 0.05, -0.2), (0.1, 0.05, -0.2), (0.0, 0.2, 0.1)])
     expected = Rig.load(teapot_rig).deform(rest, SPOUT)
     np.testing.assert_allclose(got, expected, atol=1e-6)
+
+
+def test_obj_mtllib_naming_other_files_is_not_copied(teapot_rig, tmp_path):
+    """The OBJ is untrusted: only readable .mtl files are copied beside the output."""
+    (tmp_path / "src").mkdir()
+    (tmp_path / "secret.txt").write_text("not a material library\n")
+    src = tmp_path / "src" / "m.obj"
+    src.write_text("mtllib ../secret.txt\nmtllib absent.mtl\nv 0 0.1 0\nv 0.1 0.1 0\n"
+                   "v 0 0.1 0.1\nf 1 2 3\n")
+    (tmp_path / "out").mkdir()
+    deform_obj(Rig.load(teapot_rig), src, SPOUT, tmp_path / "out" / "m.obj")
+    text = (tmp_path / "out" / "m.obj").read_text()
+    assert text.startswith("mtllib ../secret.txt\nmtllib absent.mtl\n")
+    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["m.obj"]
