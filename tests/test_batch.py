@@ -84,9 +84,10 @@ def test_manifest_with_a_corrupt_asset_and_a_rerun(tmp_path, cluster):
     bad = [r for r in lines if r["status"] == "failed"]
     assert len(bad) == 1 and "not a text OBJ file" in bad[0]["error"]
     assert not (ws / "out" / "broken.obj").exists()
+    # (the chair's material library is copied beside its outputs: they are in another folder)
     assert {p.name for p in (ws / "out").iterdir()} == {
-        "chair_paper_T0.5.obj", "chair_paper_T2.0.obj", "teapot_long_spout.obj",
-        "teapot_wide_body.obj"}
+        "chair_paper_T0.5.obj", "chair_paper_T2.0.obj", "chair_paper_T0.5.mtl",
+        "chair_paper_T2.0.mtl", "teapot_long_spout.obj", "teapot_wide_body.obj"}
     assert tree_hashes(ws / "teapot") == inputs_before
     # deform jobs sharing (rig, asset) ran as one task on one worker
     pids = {r["worker_pid"] for r in lines if r["output"].endswith(("T0.5.obj", "T2.0.obj"))}
