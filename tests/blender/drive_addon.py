@@ -1,0 +1,130 @@
+"""Run inside Blender's Python (bpy): install the built extension and drive the add-on.
+
+    python drive_addon.py -- EXTENSION_ZIP RIG OBJ OUT_DIR
+
+Writes OUT_DIR/result.json and OUT_DIR/arrays.npz for tests/test_blender_addon.py to check
+against the runtime and the CLI in the project's own environment.
+"""
+
+import json
+import sys
+import time
+from pathlib import Path
+
+import bpy
+import numpy as np
+
+ZIP, RIG, OBJ, OUT = sys.argv[sys.argv.index("--") + 1:]
+OUT = Path(OUT)
+result, arrays = {}, {}
+
+
+def points(obj):
+    co = np.empty(len(obj.data.vertices) * 3, dtype=np.float32)
+    obj.data.vertices.foreach_get("co", co)
+    return co.reshape(-1, 3).astype(np.float64)
+
+
+def our_handlers():
+    return [f"{name}:{fn.__module__}" for name in ("depsgraph_update_post", "frame_change_post")
+            for fn in getattr(bpy.app.handlers, name) if "neuralmls" in fn.__module__]
+
+
+bpy.ops.wm.read_factory_settings(use_empty=True)
+result["install"] = sorted(bpy.ops.extensions.package_install_files(
+    filepath=ZIP, repo="user_default", enable_on_install=True))
+result["addon_enabled"] = "bl_ext.user_default.neuralmls_blender" in bpy.context.preferences.addons
+result["handlers_registered"] = our_handlers()
+
+bpy.ops.wm.obj_import(filepath=OBJ, forward_axis="Y", up_axis="Z")
+teapot = bpy.context.selected_objects[0]
+bpy.context.view_layer.objects.active = teapot
+arrays["imported"] = points(teapot)
+
+t0 = time.perf_counter()
+result["bind"] = sorted(bpy.ops.neuralmls.bind(filepath=RIG))
+result["bind_seconds"] = time.perf_counter() - t0
+result["engine_note"] = teapot.neuralmls.engine_note
+result["heavy_modules"] = sorted(m for m in ("pxr", "numba", "torch", "trimesh", "onnx")
+                                 if m in sys.modules)
+import neuralmls.runtime  # noqa: E402  (the bundled wheel, installed by Blender)
+result["runtime_file"] = neuralmls.runtime.__file__
+result["temperature"] = teapot.neuralmls.temperature
+empties = {c["neuralmls_cp"]: c for c in teapot.children if "neuralmls_cp" in c}
+result["empties"] = sorted(empties)
+result["empty_collections"] = sorted({c.name for e in empties.values() for c in e.users_collection})
+arrays["empty_rest"] = np.array([tuple(empties[n].matrix_world.translation)
+                                 for n in result["empties"]])
+arrays["bound"] = points(teapot)
+
+# move one empty in the viewport's way: a property change, then a depsgraph update
+move = {"spout_tip": (0.0, 0.08, 0.05), "lid_knob": (0.03, 0.0, 0.06)}
+for name, delta in move.items():
+    empties[name].location = tuple(np.add(empties[name].location, delta))
+t0 = time.perf_counter()
+bpy.context.view_layer.update()
+result["live_update_seconds"] = time.perf_counter() - t0
+arrays["moved"] = points(teapot)
+result["targets_moved"] = {n: list(empties[n].location) for n in result["empties"]}
+bpy.ops.neuralmls.save_deformation(filepath=str(OUT / "pose.json"))
+
+teapot.neuralmls.temperature = 0.5  # softmax only
+arrays["moved_t05"] = points(teapot)
+teapot.neuralmls.mode = "similarity"
+arrays["moved_t05_similarity"] = points(teapot)
+teapot.neuralmls.mode = "rigid"
+teapot.neuralmls.temperature = result["temperature"]
+arrays["moved_again"] = points(teapot)
+
+# moving the object moves the rig: mesh data (rig space) unchanged, empties follow
+teapot.location = (1.0, 2.0, 3.0)
+bpy.context.view_layer.update()
+arrays["after_object_move"] = points(teapot)
+arrays["empty_world_after_object_move"] = np.array(
+    [tuple(empties[n].matrix_world.translation) for n in result["empties"]])
+
+# two keyed frames: the moved pose at 1, a second pose at 12
+scene = bpy.context.scene
+for e in empties.values():
+    e.keyframe_insert("location", frame=1)
+empties["handle_top"].location = tuple(np.add(empties["handle_top"].location, (0.0, 0.05, 0.06)))
+empties["spout_tip"].location = tuple(np.add(empties["spout_tip"].location, (0.0, -0.1, 0.0)))
+for e in empties.values():
+    e.keyframe_insert("location", frame=12)
+scene.frame_set(12)
+arrays["frame12"] = points(teapot)
+scene.frame_set(1)
+arrays["frame1"] = points(teapot)
+scene.frame_set(12)
+arrays["frame12_again"] = points(teapot)
+bpy.ops.neuralmls.save_deformation(filepath=str(OUT / "anim.json"), keyed=True)
+
+# load: pose the empties from the single-pose file (keys stay, so clear them first)
+for e in empties.values():
+    e.animation_data_clear()
+bpy.ops.neuralmls.reset()
+arrays["reset"] = points(teapot)
+bpy.ops.neuralmls.load_deformation(filepath=str(OUT / "pose.json"))
+arrays["loaded"] = points(teapot)
+
+# apply as a shape key
+bpy.ops.neuralmls.apply()
+keys = teapot.data.shape_keys.key_blocks
+result["shape_keys"] = [k.name for k in keys]
+for k in keys:
+    co = np.empty(len(k.data) * 3, dtype=np.float32)
+    k.data.foreach_get("co", co)
+    arrays["key_" + k.name.replace(" ", "_")] = co.reshape(-1, 3).astype(np.float64)
+result["live_after_apply"] = teapot.neuralmls.live
+
+# a mesh that is not the rig's asset: bound anyway, with a warning
+bpy.ops.mesh.primitive_uv_sphere_add(radius=0.2)
+sphere = bpy.context.active_object
+result["sphere_bind"] = sorted(bpy.ops.neuralmls.bind(filepath=RIG))
+
+bpy.ops.preferences.addon_disable(module="bl_ext.user_default.neuralmls_blender")
+result["handlers_after_disable"] = our_handlers()
+result["object_property_after_disable"] = hasattr(bpy.types.Object, "neuralmls")
+np.savez(OUT / "arrays.npz", **arrays)
+(OUT / "result.json").write_text(json.dumps(result, indent=1))
+print("drive_addon: done")
