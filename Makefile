@@ -2,6 +2,7 @@
 # make test : same set-up if needed (and .venv-blender, see below), then the whole test suite
 # make blender : .venv-blender, Blender 5.0 as a module (bpy==5.0.1 needs Python 3.11 and
 #               numpy<2, so never in .venv) for the tests that open our outputs in Blender
+# make blender-addon : build the Blender extension dist/neuralmls_blender-<version>.zip
 PYTHON ?= python3
 VENV   := .venv
 BIN    := $(VENV)/bin
@@ -11,7 +12,7 @@ BLENDER_VENV  := .venv-blender
 BLENDER_STAMP := $(BLENDER_VENV)/.installed
 BLENDER_LOG   := .venv-blender.log
 
-.PHONY: demo test setup blender bench clean
+.PHONY: demo test setup blender bench clean blender-addon
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -44,6 +45,9 @@ demo: $(STAMP)
 
 test: $(STAMP) $(BLENDER_STAMP)
 	$(BIN)/python -m pytest -q
+
+blender-addon: $(STAMP)
+	$(BIN)/python blender_addon/build_extension.py
 
 clean:
 	rm -rf $(VENV) $(BLENDER_VENV) $(BLENDER_LOG) neuralmls_demo build *.egg-info

@@ -16,9 +16,16 @@ PROBE_MIN_POINTS = 8192  # below this, onnxruntime is used without probing (prob
 
 
 def _probe_points(rest):
-    """An evenly strided subset (m, 3) of the rest points for the engine timing probe."""
-    step = max(1, len(rest) // PROBE_POINTS)
-    return np.ascontiguousarray(rest[::step][:PROBE_POINTS])
+    """A dense patch (m, 3) of the rest points for the engine timing probe.
+
+    The PROBE_POINTS points nearest to a middle vertex: the piecewise engine's cost
+    depends on how densely points fill its boxes, so the probe keeps the mesh's own
+    density (a strided subset would be sparser and mislead the choice).
+    """
+    centre = rest[len(rest) // 2]
+    d = np.einsum("ij,ij->i", rest - centre, rest - centre)
+    near = np.argpartition(d, PROBE_POINTS - 1)[:PROBE_POINTS]
+    return np.ascontiguousarray(rest[np.sort(near)])
 
 
 def choose_engine(rig_path, rest):
