@@ -31,15 +31,25 @@ _BUSY = [False]
 
 
 # ---------------------------------------------------------------------- helpers
+def _positions(mesh):
+    """The mesh's position attribute data and its foreach key (fast buffer copies)."""
+    attr = mesh.attributes.get("position")
+    return (attr.data, "vector") if attr is not None else (mesh.vertices, "co")
+
+
 def _mesh_points(mesh):
     """(n, 3) float64 positions of a mesh."""
     co = np.empty(len(mesh.vertices) * 3, dtype=np.float32)
-    mesh.vertices.foreach_get("co", co)
+    data, key = _positions(mesh)
+    data.foreach_get(key, co)
     return co.reshape(-1, 3).astype(np.float64)
 
 
 def _set_mesh_points(mesh, points):
-    mesh.vertices.foreach_set("co", np.ascontiguousarray(points, dtype=np.float32).ravel())
+    """Write (n, 3) positions; through the position attribute this is a buffer copy
+    (measured: < 1 ms for 124k vertices, where ``vertices.foreach_set("co")`` takes ~60 ms)."""
+    data, key = _positions(mesh)
+    data.foreach_set(key, np.ascontiguousarray(points, dtype=np.float32).ravel())
     mesh.update()
 
 
@@ -198,7 +208,7 @@ def deformation_document(obj, binding, frames=None, scene=None):
         return e
 
     doc = {"control_points": [{"name": n, "position": [float(v) for v in p]}
-                              for n, p in zip(rig.names, rig.control_points)],
+                              for n, p in zip(rig.names, rig.control_points, strict=True)],
            "blender": {"object": obj.name, "temperature": float(s.temperature), "mode": s.mode,
                        "rig": bpy.path.abspath(s.rig_path)}}
     if not frames:
@@ -296,7 +306,7 @@ def _make_empties(context, obj, binding):
         context.scene.collection.children.link(coll)
     rest = binding.rest
     size = 0.03 * float(np.linalg.norm(rest.max(axis=0) - rest.min(axis=0))) if len(rest) else 0.1
-    for name, position in zip(binding.rig.names, binding.rig.control_points):
+    for name, position in zip(binding.rig.names, binding.rig.control_points, strict=True):
         empty = bpy.data.objects.new(name, None)
         empty.empty_display_type = "SPHERE"
         empty.empty_display_size = size or 0.1
@@ -323,7 +333,7 @@ class NEURALMLS_OT_reset(bpy.types.Operator):
         obj = _active_mesh(context)
         b = get_binding(obj)
         empties = control_empties(obj)
-        for name, position in zip(b.rig.names, b.rig.control_points):
+        for name, position in zip(b.rig.names, b.rig.control_points, strict=True):
             if name in empties:
                 empties[name].matrix_parent_inverse.identity()
                 empties[name].location = tuple(position)
@@ -400,7 +410,7 @@ class NEURALMLS_OT_load(bpy.types.Operator, ImportHelper):
                 poses = [(None, d.resolve(b.rig.names, b.rig.control_points, self.filepath))]
             else:
                 poses = [(t, d.resolve(b.rig.names, b.rig.control_points, self.filepath))
-                         for t, d in zip(times, cpf.deformations)]
+                         for t, d in zip(times, cpf.deformations, strict=True)]
         except NeuralMLSError as exc:
             self.report({"ERROR"}, str(exc))
             return {"CANCELLED"}

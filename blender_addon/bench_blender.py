@@ -35,6 +35,8 @@ t0 = time.perf_counter()
 bpy.ops.neuralmls.bind(filepath=RIG)
 print(f"bind (probe + first weights + empties): {time.perf_counter() - t0:.2f} s; "
       f"engine: {obj.neuralmls.engine_note}")
+binding = sys.modules[type(obj.neuralmls).__module__].get_binding(obj)
+print(f"  of which the full-mesh weights at bind: {binding.logits_seconds:.2f} s")
 
 from neuralmls.runtime import Rig  # noqa: E402  (the extension's bundled wheel)
 
@@ -51,7 +53,7 @@ mod = sys.modules[type(obj.neuralmls).__module__]
 empty = next(c for c in obj.children if c.get("neuralmls_cp") == "spout_tip")
 b = mod.get_binding(obj)
 live, mls_only, write = [], [], []
-for step in range(6):
+for _ in range(6):
     empty.location.z += 0.01
     t0 = time.perf_counter()
     bpy.context.view_layer.update()

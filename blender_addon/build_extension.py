@@ -11,7 +11,6 @@ once into --wheels (default build/blender_wheels) and reused, so later builds wo
 
 import argparse
 import re
-import shutil
 import subprocess
 import sys
 import tempfile

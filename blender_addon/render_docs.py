@@ -29,8 +29,9 @@ def teapot(x, pose):
     obj.location = (x, 0.0, 0.0)
     obj.color = (0.75, 0.78, 0.82, 1.0)
     for empty in [c for c in obj.children if "neuralmls_cp" in c]:
-        if pose and empty["neuralmls_cp"] in MOVES:
-            empty.location = [a + b for a, b in zip(empty.location, MOVES[empty["neuralmls_cp"]])]
+        delta = MOVES.get(empty["neuralmls_cp"]) if pose else None
+        if delta:
+            empty.location = [a + b for a, b in zip(empty.location, delta, strict=True)]
     bpy.context.view_layer.update()
     for empty in [c for c in obj.children if "neuralmls_cp" in c]:
         bpy.ops.mesh.primitive_uv_sphere_add(radius=0.012, location=empty.matrix_world.translation)
