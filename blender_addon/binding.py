@@ -36,20 +36,21 @@ def choose_engine(rig_path, rest):
     same probe of rest points and the faster one is kept.
 
     rest : (n, 3) float64 rest points in the rig's space
-    returns : (Rig, note) where note says which engine runs and why
+    returns : (Rig, note, timings) -- note says which engine runs and why; timings maps
+        engine name -> probe seconds (empty when nothing was probed)
     """
     from neuralmls.errors import RigError
     from neuralmls.runtime import Rig
 
     ort_rig = Rig.load(rig_path, engine="onnxruntime", cache=False)
     if len(rest) < PROBE_MIN_POINTS:
-        return ort_rig, f"onnxruntime ({len(rest)} points: too few to probe)"
+        return ort_rig, f"onnxruntime ({len(rest)} points: too few to probe)", {}
     try:
         pw_rig = Rig.load(rig_path, engine="piecewise", cache=False)
         probe = _probe_points(rest)
         pw_rig.logits(probe[:256])  # runs the one-time self-check against onnxruntime
     except RigError as exc:
-        return ort_rig, f"onnxruntime (piecewise not usable: {exc})"
+        return ort_rig, f"onnxruntime (piecewise not usable: {exc})", {}
     timings = {}
     for name, rig in (("onnxruntime", ort_rig), ("piecewise", pw_rig)):
         t0 = time.perf_counter()
@@ -58,7 +59,7 @@ def choose_engine(rig_path, rest):
     best = min(timings, key=timings.get)
     note = (f"{best} (probe of {len(probe)} points: onnxruntime "
             f"{timings['onnxruntime'] * 1e3:.0f} ms, piecewise {timings['piecewise'] * 1e3:.0f} ms)")
-    return (pw_rig if best == "piecewise" else ort_rig), note
+    return (pw_rig if best == "piecewise" else ort_rig), note, timings
 
 
 class Binding:
@@ -68,12 +69,13 @@ class Binding:
     rest : (n, 3) float64 rest points in the rig's space
     """
 
-    def __init__(self, rig, rest, engine_note=""):
+    def __init__(self, rig, rest, engine_note="", engine_timings=None):
         from neuralmls.runtime import softmax  # noqa: F401  (fail early if the runtime is absent)
 
         self.rig = rig
         self.rest = np.ascontiguousarray(rest, dtype=np.float64)
         self.engine_note = engine_note
+        self.engine_timings = dict(engine_timings or {})  # engine -> probe seconds
         t0 = time.perf_counter()
         self.logits = rig.logits(self.rest)  # (n, k) float32, kept for the binding's life
         self.logits_seconds = time.perf_counter() - t0
@@ -83,8 +85,8 @@ class Binding:
     @classmethod
     def bind(cls, rig_path, rest):
         """Load the rig (engine chosen by measurement) and compute the logits once."""
-        rig, note = choose_engine(rig_path, rest)
-        return cls(rig, rest, note)
+        rig, note, timings = choose_engine(rig_path, rest)
+        return cls(rig, rest, note, timings)
 
     def weights(self, temperature):
         """(n, k) float32 softmax(logits / T); a temperature change costs a softmax only."""
