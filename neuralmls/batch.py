@@ -12,7 +12,12 @@ Manifest (YAML or JSON; relative paths are relative to the manifest's folder)::
 - A list value expands into one job per value (several lists: every combination);
   ``prim`` and ``purpose`` are lists by nature and do not expand.
 - ``output`` may use ``{deformation}``, ``{temperature}``, ``{mode}``, ``{asset}`` (file stem),
-  ``{rig}`` (file stem) and ``{index}``; expanded jobs must not share an output.
+  ``{rig}`` (file stem) and ``{index}``, plain names only (no attribute or index access),
+  with at most a short numeric format spec (``{index:04d}``, ``{temperature:.2f}``);
+  expanded jobs must not share an output.
+- Bounds: the manifest file is at most MAX_MANIFEST_BYTES, YAML anchors/aliases are
+  refused (no "billion laughs"), the expanded job count (computed before expanding) is
+  at most MAX_JOBS.
 - A deform job whose rig is the output of a train job waits for that job.
 - ``rig_sha256`` (deform) pins the rig to a digest you trust (``neuralmls inspect`` prints
   it; the sha256 of the .rig file works too): a rig that differs fails that job.
@@ -33,11 +38,16 @@ successful report line. Exit code: 0 all succeeded, 1 some failed, 2 invalid man
 import hashlib
 import itertools
 import json
+import math
 import os
+import re
+import string
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from .atomic_io import check_path, file_keys, remove_stale_temporaries, shown
+from .bounded_read import read_regular_file
 from .errors import NeuralMLSError, OutputError, UsageError
 
 JOB_FIELDS = {
@@ -51,6 +61,12 @@ REQUIRED = {"train": ("asset", "control_points", "output"),
 PATH_FIELDS = {"train": ("asset", "control_points"), "deform": ("rig", "asset")}
 NO_EXPAND = {"prim", "purpose"}
 RETRIES = 2
+MAX_MANIFEST_BYTES = 8 * 1024 * 1024
+MAX_WORKERS = 1024  # local worker processes
+MAX_JOBS = 100_000  # after expansion; checked on the product of list lengths before expanding
+# a format spec in an output template: optional zero-padding and width of 1-2 digits,
+# optional precision of 1-2 digits, one numeric type (no fill characters, no nesting)
+_FORMAT_SPEC = re.compile(r"^0?[1-9]?[0-9]?(\.[0-9]{1,2})?[dfgeE]?$")
 
 
 class ManifestError(UsageError):
@@ -76,22 +92,42 @@ class Job:
         return paths
 
 
+def _yaml_loader():
+    """PyYAML's safe loader, refusing anchors and aliases (an alias tree of a few hundred
+    bytes expands to gigabytes)."""
+    import yaml
+
+    class NoAliasLoader(yaml.SafeLoader):
+        def compose_node(self, parent, index):
+            if self.check_event(yaml.AliasEvent) or (
+                    self.check_event(yaml.NodeEvent) and self.peek_event().anchor is not None):
+                mark = self.peek_event().start_mark
+                raise ManifestError(f"YAML anchors and aliases are not supported (line "
+                                    f"{mark.line + 1})")
+            return super().compose_node(parent, index)
+
+    return NoAliasLoader
+
+
 def _load_manifest_file(path):
     p = Path(path)
-    if not p.is_file():
-        raise ManifestError(f"{p}: manifest not found")
-    text = p.read_text(encoding="utf-8", errors="replace")
+    raw = read_regular_file(path, MAX_MANIFEST_BYTES, ManifestError, "manifest")
+    text = raw.decode("utf-8", errors="replace")
     try:
         if p.suffix.lower() in (".yaml", ".yml"):
             import yaml
-            data = yaml.safe_load(text)
+            data = yaml.load(text, Loader=_yaml_loader())  # noqa: S506 (a SafeLoader)
         else:
             data = json.loads(text)
     except ImportError:
         raise ManifestError(f"{p}: YAML manifests need PyYAML (the 'batch' extra)") from None
+    except ManifestError as exc:
+        raise ManifestError(f"{p}: {exc}") from None
+    except RecursionError:
+        raise ManifestError(f"{p}: malformed manifest (nested too deeply)") from None
     except Exception as exc:  # yaml and json raise their own error types
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise ManifestError(f"{p}: malformed manifest ({first})") from None
+        raise ManifestError(f"{p}: malformed manifest ({first[:200]})") from None
     if not isinstance(data, dict) or not isinstance(data.get("jobs"), list) or not data["jobs"]:
         raise ManifestError(f"{p}: manifest needs a non-empty 'jobs' list")
     return data
@@ -112,11 +148,22 @@ def _format_output(template, values, where):
              "temperature": values.get("temperature", ""), "mode": values.get("mode", ""),
              "asset": _stem(values.get("asset", "")), "rig": _stem(values.get("rig", "")),
              "index": values["_index"]}
+    known = ", ".join("{" + n + "}" for n in names)
+    out = []
     try:
-        return str(template).format(**names)
-    except (KeyError, IndexError, ValueError) as exc:
-        raise ManifestError(f"{where}.output: bad placeholder in {template!r} ({exc}); "
-                            f"known: {', '.join('{' + n + '}' for n in names)}") from None
+        for literal, name, spec, conversion in string.Formatter().parse(str(template)):
+            out.append(literal)
+            if name is None:
+                continue
+            if name not in names or conversion or not _FORMAT_SPEC.match(spec or ""):
+                raise ValueError(f"{{{name}{'!' + conversion if conversion else ''}"
+                                 f"{':' + spec if spec else ''}}}"[:60])
+            out.append(format(names[name], spec or ""))
+    except (ValueError, TypeError) as exc:
+        raise ManifestError(f"{where}.output: bad placeholder in {shown(template)} ({exc}); "
+                            f"known: {known}, plain names with at most a short numeric "
+                            "format such as {index:04d}") from None
+    return "".join(out)
 
 
 def load_jobs(manifest_path, output_root=None, allow_outside=False):
@@ -150,12 +197,19 @@ def load_jobs(manifest_path, output_root=None, allow_outside=False):
             if name not in values or values[name] in (None, "", []):
                 raise ManifestError(f"{where}: missing field '{name}'")
         expand = [k for k, v in values.items() if isinstance(v, list) and k not in NO_EXPAND]
+        count = math.prod(len(values[k]) for k in expand)
+        if len(jobs) + count > MAX_JOBS:
+            raise ManifestError(f"{where}: expands to {count:,} jobs "
+                                f"({' x '.join(str(len(values[k])) for k in expand)}); a manifest "
+                                f"may hold at most {MAX_JOBS:,}")
         combos = itertools.product(*[values[k] for k in expand]) if expand else [()]
         for combo in combos:
             v = dict(values, **dict(zip(expand, combo, strict=True)))
             v["_index"] = len(jobs)
             jobs.append(_resolve_job(kind, v, where, base, out_root, allow_outside, outputs))
     _link_dependencies(jobs, path)
+    _check_outputs_are_not_inputs(jobs, path)
+    _check_acyclic(jobs, path)
     return jobs
 
 
@@ -170,12 +224,15 @@ def _resolve_job(kind, v, where, base, out_root, allow_outside, outputs):
                 raise ManifestError(f"{where}.{k} must be a path string, got {value!r}")
         spec[k] = value
     spec["output"] = _format_output(v["output"], v, where)
+    for k in PATH_FIELDS[kind] + ("output", "deformation"):
+        if k in spec:
+            check_path(spec[k], lambda msg, k=k: ManifestError(f"{where}.{k}: {msg}"), "path")
     for k in PATH_FIELDS[kind] + ("output",):
         spec[k] = str((base / spec[k]) if not os.path.isabs(spec[k]) else Path(spec[k]))
     if kind == "deform":
         raw = spec["deformation"]
         dpath, dname = raw, None
-        if not (base / raw).exists() and ":" in raw:
+        if not os.path.exists(base / raw) and ":" in raw:
             dpath, dname = raw.rsplit(":", 1)
         dpath = str(base / dpath)
         spec["deformation"] = dpath + (f":{dname}" if dname else "")
@@ -198,10 +255,8 @@ def _resolve_job(kind, v, where, base, out_root, allow_outside, outputs):
     if spec["output"] in outputs:
         raise ManifestError(f"{where}.output: {spec['output']} is also written by job "
                             f"{outputs[spec['output']]}")
-    for k in ("temperature",):
-        if k in spec and not (isinstance(spec[k], (int, float)) and not isinstance(spec[k], bool)
-                              and spec[k] > 0 and spec[k] != float("inf")):
-            raise ManifestError(f"{where}.{k}: must be a number > 0, got {spec[k]!r}")
+    if "temperature" in spec:
+        _check_temperature(spec["temperature"], where)
     if "mode" in spec and spec["mode"] not in ("rigid", "similarity", "affine"):
         raise ManifestError(f"{where}.mode: unknown mode {spec['mode']!r}")
     if "rig_sha256" in spec:
@@ -216,6 +271,21 @@ def _resolve_job(kind, v, where, base, out_root, allow_outside, outputs):
                output=spec["output"])
 
 
+def _check_temperature(value, where):
+    from .runtime.rig import check_temperature
+    if not isinstance(value, (int, float)) or isinstance(value, bool):
+        raise ManifestError(f"{where}.temperature: must be a number, got {_short(value)}")
+    try:
+        check_temperature(value)
+    except UsageError as exc:
+        raise ManifestError(f"{where}.temperature: {exc}") from None
+
+
+def _short(value, limit=60):
+    text = repr(value)
+    return text if len(text) <= limit else text[:limit] + "..."
+
+
 def _blocking_parent(output):
     """The first existing non-folder among the output's parents, or None."""
     for parent in Path(output).parents:
@@ -225,31 +295,88 @@ def _blocking_parent(output):
 
 
 def _link_dependencies(jobs, path):
-    producer = {j.output: j for j in jobs}
+    """A job reading (as its rig or asset) a file another job writes waits for that job;
+    files are matched as files, not as strings (``a/../b.rig`` is ``b.rig``)."""
+    producer = {}
+    for j in jobs:
+        for key in file_keys(j.output):
+            producer.setdefault(key, j)
     for j in jobs:
         for f in PATH_FIELDS[j.kind]:
-            src = producer.get(j.spec[f])
+            src = next((producer[k] for k in file_keys(j.spec[f]) if k in producer), None)
             if src is not None:
-                j.needs.append(src.id)
+                if src.id not in j.needs:
+                    j.needs.append(src.id)
             elif not Path(j.spec[f]).exists():
                 raise ManifestError(f"{path}: jobs[{j.index}].{f}: {j.spec[f]} not found "
                                     "(and no job in the manifest writes it)")
+
+
+def _check_acyclic(jobs, path):
+    """ManifestError naming a dependency cycle, if any. Iterative depth-first search, so
+    a chain of any length (a 1,500-job pipeline) is fine."""
     by_id = {j.id: j for j in jobs}
-    state = {}
+    state = {}  # id -> "active" | "done"
+    for root in jobs:
+        if state.get(root.id):
+            continue
+        state[root.id] = "active"
+        stack = [(root, iter(root.needs))]
+        while stack:
+            job, deps = stack[-1]
+            dep = next(deps, None)
+            if dep is None:
+                state[job.id] = "done"
+                stack.pop()
+                continue
+            if state.get(dep) == "done":
+                continue
+            if state.get(dep) == "active":
+                chain = [j.id for j, _ in stack]
+                chain = chain[chain.index(dep):] + [dep]
+                names = [f"jobs[{by_id[c].index}]" for c in chain]
+                if len(names) > 8:
+                    names = names[:4] + [f"... ({len(names) - 8} more)"] + names[-4:]
+                raise ManifestError(f"{path}: dependency cycle {' -> '.join(names)}")
+            state[dep] = "active"
+            stack.append((by_id[dep], iter(by_id[dep].needs)))
 
-    def visit(j, chain):
-        if state.get(j.id) == "done":
-            return
-        if state.get(j.id) == "active":
-            cycle = " -> ".join(f"jobs[{by_id[c].index}]" for c in chain + [j.id])
-            raise ManifestError(f"{path}: dependency cycle {cycle}")
-        state[j.id] = "active"
-        for dep in j.needs:
-            visit(by_id[dep], chain + [j.id])
-        state[j.id] = "done"
 
+def _check_outputs_are_not_inputs(jobs, path):
+    """ManifestError when a job's output is a file some job reads, other than through a
+    dependency (a train job's rig read by a deform job, an asset written for a later job):
+    its own inputs, or a deformation or control-point file. Paths are compared as files
+    (symlinks, hard links, '..' spellings)."""
+    produced = {}
     for j in jobs:
-        visit(j, [])
+        for key in file_keys(j.output):
+            produced.setdefault(key, j)
+    for j in jobs:
+        dependency_fields = {j.spec[f] for f in PATH_FIELDS[j.kind]}
+        for p in j.inputs():
+            keys = file_keys(p)
+            producer = next((produced[k] for k in keys if k in produced), None)
+            if producer is None:
+                continue
+            if producer is j or p not in dependency_fields:
+                raise ManifestError(
+                    f"{path}: jobs[{producer.index}].output: {shown(producer.output)} would "
+                    f"overwrite {shown(p)}, an input of jobs[{j.index}]")
+    seen = {}
+    for j in jobs:
+        for key in file_keys(j.output):
+            other = seen.get(key)
+            if other is not None and other is not j:
+                raise ManifestError(f"{path}: jobs[{j.index}].output: {shown(j.output)} is the "
+                                    f"same file as the output of jobs[{other.index}]")
+            seen[key] = j
+
+
+def check_report_path(report, manifest, jobs):
+    """OutputError unless the report file is none of the manifest, an input or an output."""
+    from .atomic_io import check_outputs
+    inputs = [manifest] + [p for j in jobs for p in j.inputs()] + [j.output for j in jobs]
+    check_outputs([report], inputs)
 
 
 # --------------------------------------------------------------------------- running
@@ -402,8 +529,13 @@ def _client(scheduler, workers):
 def run_batch(manifest, report=None, workers=None, scheduler=None, output_root=None,
               allow_outside=False, client=None, progress=False, on_result=None):
     """Validate, then run a manifest. Returns BatchSummary (raises ManifestError when invalid)."""
+    if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int)
+                                or not 1 <= workers <= MAX_WORKERS):
+        raise UsageError(f"workers must be a whole number between 1 and {MAX_WORKERS}, "
+                         f"got {workers!r}")
     jobs = load_jobs(manifest, output_root=output_root, allow_outside=allow_outside)
     report = Path(report) if report else Path(manifest).with_suffix(".report.jsonl")
+    check_report_path(report, manifest, jobs)
     previous = read_report(report)
     start = time.perf_counter()
     summary = BatchSummary(report=str(report))
@@ -454,14 +586,13 @@ def run_batch(manifest, report=None, workers=None, scheduler=None, output_root=N
 
 
 def _remove_stale_temporaries(jobs):
-    """Temporary files of atomic writes whose worker was killed before the rename."""
+    """Temporary files of atomic writes whose worker was killed before the rename (every
+    job has ended: none of them is being written)."""
+    folders = {}
     for j in jobs:
-        out = Path(j.output)
-        for tmp in out.parent.glob(f".{out.name}.*.tmp{out.suffix}"):
-            try:
-                tmp.unlink()
-            except OSError:
-                pass
+        folders.setdefault(str(Path(j.output).parent), set()).add(Path(j.output).name)
+    for folder, names in sorted(folders.items()):
+        remove_stale_temporaries(folder, targets=names)
 
 
 def _payload(job):

@@ -24,14 +24,13 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message} (see '{self.prog} --help')\n")
 
 
-def _positive_float(text):
+def _temperature(text):
+    """A temperature in the documented range (see ``neuralmls.runtime.rig.check_temperature``)."""
+    from neuralmls.runtime.rig import check_temperature
     try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not (value > 0 and value != float("inf")):
-        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text}")
-    return value
+        return check_temperature(text)
+    except UsageError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
 def _positive_int(text):
@@ -45,7 +44,18 @@ def _positive_int(text):
 
 
 def _temperature_list(text):
-    return [_positive_float(t) for t in text.split(",") if t.strip()]
+    return [_temperature(t) for t in text.split(",") if t.strip()]
+
+
+def _workers(text):
+    from .batch import MAX_WORKERS
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a whole number: {text!r}") from None
+    if not 1 <= value <= MAX_WORKERS:
+        raise argparse.ArgumentTypeError(f"must be between 1 and {MAX_WORKERS}, got {value}")
+    return value
 
 
 class Console:
@@ -91,16 +101,18 @@ def _load_rest_points(path, prims=None, purposes=None):
 
 # --------------------------------------------------------------------------- train
 def train_rig(asset, control_points, output, config=None, temperature=1.0, mode="rigid",
-              progress=False, force=False, prims=None, purposes=None):
+              progress=False, prims=None, purposes=None):
     """Train on ``asset`` with ``control_points`` (a JSON path) and write a rig to ``output``.
 
     Returns the exporter's ExportReport.
     """
-    from .atomic_io import check_not_input
+    from .atomic_io import check_outputs
     from .control_points import load_control_points
 
+    check_outputs([output], [asset, control_points])
+    if config is not None:
+        config.validate()
     training, exporters = _require_training()
-    check_not_input(output, [asset, control_points], allow=force)
     cpf = load_control_points(control_points)
     rest = _load_rest_points(asset, prims=prims, purposes=purposes)
     config = config or training.TrainConfig()
@@ -120,8 +132,7 @@ def cmd_train(args, console):
                                   fourier_sigma=args.fourier_sigma, threads=args.threads)
     report = train_rig(args.asset, args.control_points, args.output, config,
                        temperature=args.temperature, mode=args.mode,
-                       progress=not console.quiet, force=args.force, prims=args.prim,
-                       purposes=args.purpose)
+                       progress=not console.quiet, prims=args.prim, purposes=args.purpose)
     tr = report.manifest["training"]
     console.result(
         {"rig": report.path, "steps": tr["steps"], "final_loss": tr["final_loss"],
@@ -315,6 +326,48 @@ def _size(text):
     return (w, h)
 
 
+# --------------------------------------------------------------------------- files
+def _spec_file(spec):
+    """The file of a ``JSON[:NAME]`` deformation argument."""
+    if spec is None:
+        return None
+    from .control_points import split_deformation_spec
+    return split_deformation_spec(spec)[0]
+
+
+def _evaluate_inputs(args):
+    target = Path(args.asset)
+    if not target.is_dir():
+        return [args.asset, args.control_points, args.rig]
+    from .evaluation import shape_folders
+    return [f for d in shape_folders(target) for f in (d / "model.obj", d / "control_points.json")]
+
+
+# verb -> args -> (inputs, outputs, inputs that --force lets an output replace)
+VERB_FILES = {
+    "train": lambda a: ([a.asset, a.control_points], [a.output], []),
+    "deform": lambda a: ([a.rig, a.asset, _spec_file(a.deformation)], [a.output],
+                         [a.asset] if a.force else []),
+    "inspect": lambda a: ([a.rig], [], []),
+    "preview": lambda a: ([a.rig, a.asset, _spec_file(a.deformation)], [a.output], []),
+    "batch": lambda a: ([a.manifest], [a.report], []),  # jobs: checked by the manifest compiler
+    "evaluate": lambda a: (_evaluate_inputs(a), [a.output], []),
+    "quantize": lambda a: ([a.rig], [a.output], []),
+    "bench": lambda a: ([a.rig], [a.output], []),
+}
+
+
+def check_verb_files(args):
+    """One check for every verb: no output names an input or another output, and every
+    path is one the operating system can represent (see :func:`atomic_io.check_outputs`)."""
+    from .atomic_io import check_outputs
+    files = VERB_FILES.get(args.command)
+    if files is None:
+        return
+    inputs, outputs, replaceable = files(args)
+    check_outputs(outputs, inputs, replaceable=replaceable)
+
+
 # --------------------------------------------------------------------------- parser
 def _lazy(module, name):
     """A verb implemented in ``module`` that is imported only when the verb runs (so that
@@ -372,14 +425,13 @@ def build_parser():
                    help="random Fourier feature encoding with M frequencies (default 0 = off)")
     p.add_argument("--fourier-sigma", type=float, default=1.0, metavar="SIGMA",
                    help="standard deviation of the Fourier frequencies (default 1)")
-    p.add_argument("--temperature", "-t", type=_positive_float, default=1.0,
+    p.add_argument("--temperature", "-t", type=_temperature, default=1.0,
                    help="default temperature stored in the rig (default 1)")
     p.add_argument("--mode", choices=("rigid", "similarity", "affine"), default="rigid",
                    help="default MLS mode stored in the rig (default rigid)")
     p.add_argument("--threads", type=_positive_int, default=0, metavar="N",
                    help="CPU threads for the optimisation (default 1: its products are small, "
                         "and busy-waiting threads slow it down on a shared machine)")
-    p.add_argument("--force", action="store_true", help="allow the output to replace an input")
     _usd_filters(p)
     common(p)
     p.set_defaults(func=cmd_train)
@@ -393,12 +445,14 @@ def build_parser():
     p.add_argument("--deformation", "-d", required=True, metavar="JSON[:NAME]",
                    help="deformation file; ':NAME' picks one of its deformations")
     p.add_argument("--output", "-o", required=True, help="file to write (same format as input)")
-    p.add_argument("--temperature", "-t", type=_positive_float, default=None,
-                   help="softmax temperature (default: the rig's); low = interpolating, "
-                        "high = smooth")
+    p.add_argument("--temperature", "-t", type=_temperature, default=None,
+                   help="softmax temperature in [1e-6, 1e6] (default: the rig's); low = "
+                        "interpolating, high = smooth")
     p.add_argument("--mode", choices=("rigid", "similarity", "affine"), default=None,
                    help="MLS mode (default: the rig's, normally rigid)")
-    p.add_argument("--force", action="store_true", help="allow the output to replace the input")
+    p.add_argument("--force", action="store_true",
+                   help="allow the output to replace the asset itself (never the rig or the "
+                        "deformation file)")
     p.add_argument("--cache-dir", default=None, metavar="DIR",
                    help="keep the network's logits for this asset in DIR (checksummed); later "
                         "deformations of the same asset with the same rig skip the network")
@@ -437,7 +491,7 @@ def build_parser():
     p.add_argument("--deformation", "-d", metavar="JSON[:NAME]")
     p.add_argument("--weights", metavar="NAME", help="heat map of this control point's weight")
     p.add_argument("--log", action="store_true", help="log-scale heat map")
-    p.add_argument("--temperature", "-t", type=_positive_float, default=None)
+    p.add_argument("--temperature", "-t", type=_temperature, default=None)
     p.add_argument("--temperatures", type=_temperature_list, default=None, metavar="T1,T2,...",
                    help="temperature strip: one panel per temperature")
     p.add_argument("--mode", choices=("rigid", "similarity", "affine"), default=None)
@@ -453,7 +507,7 @@ def build_parser():
                                    "scheduler. Resumable (a JSON-lines report), failure-isolated; "
                                    "exit 0 = all succeeded, 1 = some failed, 2 = invalid manifest.")
     p.add_argument("manifest", help="jobs.yaml or jobs.json")
-    p.add_argument("--workers", type=int, default=None,
+    p.add_argument("--workers", type=_workers, default=None,
                    help="local worker processes (default: one per core)")
     p.add_argument("--scheduler", default=None, metavar="ADDRESS",
                    help="an existing Dask scheduler, e.g. tcp://host:8786")
@@ -478,7 +532,7 @@ def build_parser():
     p.add_argument("--deformation", "-d", action="append", default=None, metavar="NAME",
                    help="evaluate only this deformation (repeatable; default: all)")
     p.add_argument("--rig", default=None, help="use this rig (default: train one on the fly)")
-    p.add_argument("--temperature", "-t", type=_positive_float, default=None)
+    p.add_argument("--temperature", "-t", type=_temperature, default=None)
     p.add_argument("--alpha", type=float, default=1.0,
                    help="plain-MLS weights 1/(d^(2 alpha) + epsilon): alpha (default 1)")
     p.add_argument("--epsilon", type=float, default=1e-8, help="plain-MLS epsilon (default 1e-8)")
@@ -540,7 +594,9 @@ def main(argv=None):
     console = Console(args)
     from neuralmls.runtime.cpu import tune_allocator
     tune_allocator()
+    previous = _raise_on_termination()
     try:
+        check_verb_files(args)
         return args.func(args, console)
     except NeuralMLSError as exc:
         print(f"neuralmls: error: {exc}", file=sys.stderr)
@@ -548,6 +604,9 @@ def main(argv=None):
     except KeyboardInterrupt:
         print("neuralmls: interrupted", file=sys.stderr)
         return 130
+    except Terminated as exc:
+        print(f"neuralmls: terminated by signal {exc.signum}", file=sys.stderr)
+        return 128 + exc.signum
     except MemoryError:
         print("neuralmls: error: out of memory", file=sys.stderr)
         return INTERNAL_ERROR
@@ -557,6 +616,40 @@ def main(argv=None):
         print(f"neuralmls: internal error: {type(exc).__name__}: {exc} "
               "(set NEURALMLS_DEBUG=1 for a traceback)", file=sys.stderr)
         return INTERNAL_ERROR
+    finally:
+        _restore_signals(previous)
+
+
+class Terminated(BaseException):
+    """SIGTERM/SIGHUP as an exception, so that ``finally`` blocks (temporary files of
+    atomic writes) run before the process ends."""
+
+    def __init__(self, signum):
+        super().__init__(signum)
+        self.signum = signum
+
+
+def _raise_on_termination():
+    import signal
+    import threading
+    if threading.current_thread() is not threading.main_thread():
+        return {}
+
+    def handler(signum, frame):
+        raise Terminated(signum)
+
+    previous = {}
+    for name in ("SIGTERM", "SIGHUP"):
+        sig = getattr(signal, name, None)
+        if sig is not None and signal.getsignal(sig) in (signal.SIG_DFL, None):
+            previous[sig] = signal.signal(sig, handler)
+    return previous
+
+
+def _restore_signals(previous):
+    import signal
+    for sig, old in previous.items():
+        signal.signal(sig, old)
 
 
 if __name__ == "__main__":

@@ -18,16 +18,22 @@ holding only deformations (no ``control_points``), or a single deformation objec
 (``{"offsets": {...}}``), is accepted as a deformation file.
 """
 
+import collections
 import json
 import math
+import os
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 
+from .bounded_read import read_regular_file
 from .errors import ControlPointError
 
 MAX_CONTROL_POINTS = 1024  # the network's output layer has one logit per control point
+MAX_FILE_BYTES = 64 * 1024 * 1024  # control-point / deformation JSON files are read whole
+MAX_COORDINATE = 1e15  # |position|, |offset|, |target| (the same bound as asset coordinates)
+COINCIDENT_TOLERANCE = 1e-9  # relative to max(1, the larger coordinate magnitude of the pair)
+_LISTED = 5  # names listed in a message before "and N more"
 
 
 @dataclass(frozen=True)
@@ -60,17 +66,22 @@ class Deformation:
             if unknown:
                 raise ControlPointError(
                     f"{source}: deformation '{self.name}' names unknown control point(s) "
-                    f"{', '.join(repr(u) for u in unknown)} in {kind} "
-                    f"(known: {', '.join(names)})")
+                    f"{_listing(unknown)} in {kind} (known: {_listing(names)})")
         both = sorted(set(self.offsets) & set(self.targets))
         if both:
             raise ControlPointError(
                 f"{source}: deformation '{self.name}' gives both an offset and a target "
-                f"for {', '.join(repr(b) for b in both)}")
+                f"for {_listing(both)}")
         for n, v in self.targets.items():
             targets[index[n]] = v
         for n, v in self.offsets.items():
             targets[index[n]] = positions[index[n]] + np.asarray(v)
+        big = np.abs(targets).max(axis=1) > MAX_COORDINATE
+        if big.any():
+            raise ControlPointError(
+                f"{source}: deformation '{self.name}' moves control point "
+                f"'{names[int(np.argmax(big))]}' to {np.abs(targets).max():.3g}, out of range "
+                f"(> {MAX_COORDINATE:g})")
         return targets
 
 
@@ -112,12 +123,25 @@ def _vec3(value, where):
         raise ControlPointError(f"{where} must be a list of 3 numbers, got {_short(value)}")
     if not all(math.isfinite(c) for c in value):
         raise ControlPointError(f"{where} is not finite: {_short(value)}")
+    if not all(abs(c) <= MAX_COORDINATE for c in value):
+        raise ControlPointError(f"{where} is out of range (|x| > {MAX_COORDINATE:g}): "
+                                f"{_short(value)}")
     return [float(c) for c in value]
 
 
 def _short(value, limit=60):
-    text = json.dumps(value) if not isinstance(value, str) else repr(value)
+    try:
+        text = json.dumps(value) if not isinstance(value, str) else repr(value)
+    except (ValueError, OverflowError):  # e.g. ints too long to print
+        text = type(value).__name__
     return text if len(text) <= limit else text[:limit] + "..."
+
+
+def _listing(names, limit=_LISTED):
+    """'a', 'b', ... and 12 more: a bounded list of names for one-line messages."""
+    names = list(names)
+    shown = ", ".join(_short(n, 40) for n in names[:limit])
+    return shown + (f" and {len(names) - limit} more" if len(names) > limit else "")
 
 
 def _reject_constant(token):
@@ -125,18 +149,16 @@ def _reject_constant(token):
 
 
 def read_json(path, what="control-point file"):
-    """Parse a JSON file strictly (no NaN/Infinity); one-line errors naming the file."""
-    p = Path(path)
+    """Parse a JSON file strictly (no NaN/Infinity); one-line errors naming the file.
+
+    Only regular files of at most MAX_FILE_BYTES are read (FIFOs, devices and
+    directories are refused without blocking)."""
+    p = path
+    raw = read_regular_file(path, MAX_FILE_BYTES, ControlPointError, what)
     try:
-        text = p.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise ControlPointError(f"{p}: {what} not found") from None
-    except IsADirectoryError:
-        raise ControlPointError(f"{p}: {what} is a directory") from None
+        text = raw.decode("utf-8")
     except UnicodeDecodeError:
         raise ControlPointError(f"{p}: {what} is not UTF-8 text") from None
-    except OSError as exc:
-        raise ControlPointError(f"{p}: cannot read {what}: {exc.strerror}") from None
     try:
         return json.loads(text, parse_constant=_reject_constant)
     except json.JSONDecodeError as exc:
@@ -146,6 +168,8 @@ def read_json(path, what="control-point file"):
         raise ControlPointError(f"{p}: malformed JSON: {exc}") from None
     except RecursionError:
         raise ControlPointError(f"{p}: malformed JSON: nested too deeply") from None
+    finally:
+        del raw
 
 
 def _parse_deformation(entry, where):
@@ -216,27 +240,43 @@ def parse_control_points(data, path="<control points>", require_points=True):
             raise ControlPointError(f"{path}: 'deformations' must be a list")
         deformations = [_parse_deformation(d, f"{path}: deformations[{i}]")
                         for i, d in enumerate(raw_defs)]
-        dnames = [d.name for d in deformations]
-        dup = sorted({n for n in dnames if dnames.count(n) > 1})
+        counts = collections.Counter(d.name for d in deformations)
+        dup = sorted(n for n, c in counts.items() if c > 1)
         if dup:
-            raise ControlPointError(f"{path}: duplicate deformation name(s) {', '.join(dup)}")
+            raise ControlPointError(f"{path}: duplicate deformation name(s) {_listing(dup)}")
     asset = data.get("asset") if isinstance(data.get("asset"), str) else None
     return ControlPointFile(path=str(path), names=names, positions=pos,
                             deformations=deformations, asset=asset)
 
 
+def coincident_pair(pos, tolerance=COINCIDENT_TOLERANCE, block=256):
+    """The first pair (i, j), i < j, of points closer than the coincidence tolerance, or None.
+
+    pos : (k, 3) float64. Points i and j coincide when their Chebyshev distance
+    max |p_i - p_j| is at most ``tolerance * max(1, max |p_i|, max |p_j|)``: a bound
+    relative to the pair's own magnitude (where float resolution lives), so one far-away
+    point does not change the verdict for the others. Exact all-pairs test, blocked:
+    O(k^2) arithmetic in (block, k, 3) pieces; k is at most MAX_CONTROL_POINTS.
+    """
+    pos = np.asarray(pos, dtype=np.float64).reshape(-1, 3)
+    k = len(pos)
+    scale = np.maximum(1.0, np.abs(pos).max(axis=1)) if k else np.zeros(0)
+    for lo in range(0, k, block):
+        part = pos[lo:lo + block]
+        dist = np.abs(part[:, None, :] - pos[None, :, :]).max(axis=2)  # (b, k)
+        tol = tolerance * np.maximum(scale[lo:lo + block, None], scale[None, :])
+        rows = np.arange(lo, lo + len(part))[:, None]
+        hit = (dist <= tol) & (np.arange(k)[None, :] > rows)
+        if hit.any():
+            i, j = np.argwhere(hit)[0]
+            return int(lo + i), int(j)
+    return None
+
+
 def _check_distinct(names, pos, path):
-    if len(pos) < 2:
-        return
-    extent = float(np.ptp(pos, axis=0).max())
-    tol = max(extent, 1.0) * 1e-9
-    # Sort-based duplicate search: O(k log k), fine for any realistic k.
-    order = np.lexsort(pos.T[::-1])
-    sorted_pos = pos[order]
-    close = np.all(np.abs(np.diff(sorted_pos, axis=0)) <= tol, axis=1)
-    if close.any():
-        i = int(np.argmax(close))
-        a, b = names[order[i]], names[order[i + 1]]
+    pair = coincident_pair(pos)
+    if pair is not None:
+        a, b = names[pair[0]], names[pair[1]]
         raise ControlPointError(f"{path}: control points '{a}' and '{b}' are at the same "
                                 "position (each control point needs its own place)")
 
@@ -251,7 +291,7 @@ def split_deformation_spec(spec):
 
     A path that exists as given is taken whole (so paths containing ':' work).
     """
-    if Path(spec).exists() or ":" not in spec:
+    if os.path.exists(spec) or ":" not in spec:
         return spec, None
     path, name = spec.rsplit(":", 1)
     return path, (name or None)

@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import DependencyError, UsageError
+from .errors import AssetError, DependencyError, UsageError
 
 DEFAULT_ALPHA = 1.0
 DEFAULT_EPSILON = 1e-8
@@ -140,6 +140,19 @@ def arap(v, f, handles, handle_targets, iterations=10):
 
 
 # --------------------------------------------------------------------------- evaluation
+def check_triangles(tris, n_points, path):
+    """(t, 3) int64 triangles, each index naming one of the ``n_points`` vertices, or an
+    error: libigl does not check indices (out-of-range ones crash the process)."""
+    tris = np.asarray(tris, dtype=np.int64).reshape(-1, 3)
+    if not len(tris):
+        raise UsageError(f"{path}: evaluation needs a mesh with faces")
+    if tris.min() < 0 or tris.max() >= n_points:
+        bad = int(tris.min()) if tris.min() < 0 else int(tris.max())
+        raise AssetError(f"{path}: a face refers to vertex {bad} but the mesh has {n_points} "
+                         "vertices")
+    return np.ascontiguousarray(tris)
+
+
 def evaluate_shape(asset_path, cp_path, deformations=None, rig=None, temperature=None,
                    alpha=DEFAULT_ALPHA, epsilon=DEFAULT_EPSILON, train_config=None, name=None):
     """Evaluate every (or the named) deformation of one shape -> list of DeformationResult."""
@@ -147,9 +160,7 @@ def evaluate_shape(asset_path, cp_path, deformations=None, rig=None, temperature
     from .runtime import Rig, load_asset, mls
     igl = _igl()  # noqa: F841  (fail early with a clear message)
     asset = load_asset(asset_path)
-    tris = asset.triangles()
-    if not len(tris):
-        raise UsageError(f"{asset_path}: evaluation needs a mesh with faces")
+    tris = check_triangles(asset.triangles(), len(asset.points), asset_path)
     cpf = load_control_points(cp_path)
     wanted = cpf.deformations if not deformations else [cpf.deformation(d) for d in deformations]
     if rig is None:

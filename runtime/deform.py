@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from neuralmls.atomic_io import check_not_input
+from neuralmls.atomic_io import check_outputs
 from neuralmls.errors import UsageError
 
 from . import mls
@@ -61,7 +61,7 @@ def deform_file(rig, asset_path, targets, output, temperature=None, mode=None, f
     """Deform an OBJ/XYZ/PLY file with ``rig`` and write ``output`` (same format).
 
     targets : (k, 3) or {name: xyz}
-    force : allow ``output`` to be the input file itself
+    force : allow ``output`` to be the asset file itself (never the rig)
     returns : DeformReport
     """
     start = time.perf_counter()
@@ -70,7 +70,7 @@ def deform_file(rig, asset_path, targets, output, temperature=None, mode=None, f
     if out_kind != kind:
         raise UsageError(f"{output}: output must be the same format as the input "
                          f"({kind}), got {out_kind}")
-    check_not_input(output, [asset_path, rig.path] if rig.path else [asset_path], allow=force)
+    check_outputs([output], [asset_path, rig.path], replaceable=[asset_path] if force else [])
     t = check_temperature(rig.default_temperature if temperature is None else temperature)
     mode = rig.default_mode if mode is None else mode
     q = rig.targets(targets)

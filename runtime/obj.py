@@ -15,6 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from neuralmls.bounded_read import read_regular_file
 from neuralmls.errors import AssetError
 
 
@@ -209,15 +210,7 @@ def _resolve_corners(path, corner_tokens, elements, table=None):
 
 
 def _read_text(path):
-    try:
-        with open(path, "rb") as fh:
-            raw = fh.read()
-    except FileNotFoundError:
-        raise AssetError(f"{path}: asset not found") from None
-    except IsADirectoryError:
-        raise AssetError(f"{path}: is a directory, expected an OBJ file") from None
-    except OSError as exc:
-        raise AssetError(f"{path}: cannot read: {exc.strerror}") from None
+    raw = read_regular_file(path, None, AssetError, "asset")
     if b"\x00" in raw[:65536]:
         raise AssetError(f"{path}: not a text OBJ file (binary data)")
     try:

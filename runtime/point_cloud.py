@@ -9,23 +9,23 @@ vertex order and count are preserved; written in the input's encoding (ascii or
 binary).
 """
 
+import re
 from dataclasses import dataclass
 
 import numpy as np
 
+from neuralmls.bounded_read import read_regular_file
 from neuralmls.errors import AssetError
+
+PLY_HEADER_MAX = 65536  # bytes searched for 'end_header'
+_PLY_SIZES = {"char": 1, "int8": 1, "uchar": 1, "uint8": 1, "short": 2, "int16": 2,
+              "ushort": 2, "uint16": 2, "int": 4, "int32": 4, "uint": 4, "uint32": 4,
+              "float": 4, "float32": 4, "double": 8, "float64": 8}
 
 
 def _read_bytes(path, what):
-    try:
-        with open(path, "rb") as fh:
-            return fh.read()
-    except FileNotFoundError:
-        raise AssetError(f"{path}: asset not found") from None
-    except IsADirectoryError:
-        raise AssetError(f"{path}: is a directory, expected a {what} file") from None
-    except OSError as exc:
-        raise AssetError(f"{path}: cannot read: {exc.strerror}") from None
+    """The whole file (a regular file: FIFOs and devices are refused without blocking)."""
+    return read_regular_file(path, None, AssetError, "asset")
 
 
 @dataclass
@@ -115,8 +115,7 @@ def load_ply(path):
     raw = _read_bytes(path, "PLY")
     if not raw.startswith(b"ply"):
         raise AssetError(f"{path}: not a PLY file (no 'ply' header)")
-    header = raw[:4096].split(b"end_header")[0]
-    encoding = "ascii" if b"format ascii" in header else "binary"
+    encoding, declared = _ply_header(raw, path)
     try:
         geom = trimesh.load(path, file_type="ply", process=False, force=None)
     except Exception as exc:  # trimesh raises many types for malformed files
@@ -125,7 +124,59 @@ def load_ply(path):
     vertices = getattr(geom, "vertices", None)
     if vertices is None or len(vertices) == 0:
         raise AssetError(f"{path}: PLY has no vertices")
+    _check_ply_contents(path, geom, declared)
     return geom, np.array(vertices, dtype=np.float64), encoding
+
+
+def _ply_header(raw, path):
+    """Encoding ('ascii' | 'binary') and {element: count} of a PLY header, after checking
+    that the body can hold what the header declares (so a header declaring 1e9 vertices
+    over a small body is refused before any reader allocates for it)."""
+    end = re.search(rb"end_header\r?\n", raw[:PLY_HEADER_MAX])
+    if end is None:
+        raise AssetError(f"{path}: malformed PLY (no 'end_header' in the first "
+                         f"{PLY_HEADER_MAX} bytes)")
+    lines = raw[:end.start()].decode("ascii", errors="replace").splitlines()
+    encoding = "ascii" if any(ln.split()[:2] == ["format", "ascii"] for ln in lines if ln.strip()) \
+        else "binary"
+    elements = []  # [name, count, minimum bytes per row]
+    for ln in lines:
+        words = ln.split()
+        if words[:1] == ["element"]:
+            if len(words) != 3 or not words[2].isdigit():
+                raise AssetError(f"{path}: malformed PLY header line {ln.strip()[:60]!r}")
+            elements.append([words[1], int(words[2]), 0])
+        elif words[:1] == ["property"] and elements:
+            if words[1:2] == ["list"]:
+                size = _PLY_SIZES.get(words[2] if len(words) > 2 else "", 1)
+            else:
+                size = _PLY_SIZES.get(words[1] if len(words) > 1 else "", 1)
+            elements[-1][2] += size if encoding == "binary" else 2
+    body = len(raw) - end.end()
+    needed = sum(count * row for _, count, row in elements) - (1 if encoding == "ascii" else 0)
+    if needed > body:
+        counts = ", ".join(f"{name}: {count:,}" for name, count, _ in elements)
+        raise AssetError(f"{path}: the PLY header declares {counts} but the body holds only "
+                         f"{body:,} bytes (truncated or forged header)")
+    return encoding, {name: count for name, count, _ in elements}
+
+
+def _check_ply_contents(path, geom, declared):
+    """AssetError unless the vertices and faces read are the ones the header declares and
+    every face index names an existing vertex."""
+    n = len(geom.vertices)
+    if "vertex" in declared and declared["vertex"] != n:
+        raise AssetError(f"{path}: the PLY header declares {declared['vertex']:,} vertices but "
+                         f"{n:,} were read")
+    faces = getattr(geom, "faces", None)
+    if faces is None or not len(faces):
+        return
+    faces = np.asarray(faces)
+    bad = (faces < 0) | (faces >= n)
+    if bad.any():
+        row = int(np.argmax(bad.any(axis=1)))
+        raise AssetError(f"{path}: face {row + 1} refers to vertex {int(faces[row][bad[row]][0])} "
+                         f"but the PLY has {n} vertices (0-based)")
 
 
 def export_ply(geom, positions, encoding, normals=None):

@@ -61,13 +61,19 @@ def softmax(logits, temperature):
     return z
 
 
+TEMPERATURE_RANGE = (1e-6, 1e6)  # logits / T stays far inside float32 at both ends
+
+
 def check_temperature(temperature):
+    """The temperature as a float, or UsageError outside TEMPERATURE_RANGE (the one place
+    every verb, the batch manifest and the Python API check it)."""
+    lo, hi = TEMPERATURE_RANGE
     try:
         t = float(temperature)
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):
         raise UsageError(f"temperature must be a number, got {temperature!r}") from None
-    if not math.isfinite(t) or t <= 0:
-        raise UsageError(f"temperature must be a finite number > 0, got {temperature}")
+    if isinstance(temperature, bool) or not math.isfinite(t) or not lo <= t <= hi:
+        raise UsageError(f"temperature must be a number in [{lo:g}, {hi:g}], got {temperature}")
     return t
 
 

@@ -56,9 +56,11 @@ from pathlib import Path
 
 import numpy as np
 
-from neuralmls.atomic_io import atomic_path, check_not_input
-from neuralmls.errors import AssetError, ControlPointError, UsageError
+from neuralmls.atomic_io import atomic_path, check_not_input, check_outputs
+from neuralmls.bounded_read import check_regular_file
+from neuralmls.errors import AssetError, ControlPointError, OutputError, UsageError
 
+from .assets import check_asset_points
 from .mls import best_rotation, transform_normals
 from .normals import difference_step, fitted_mesh_normals, jacobian_maps, value_groups
 from .rig import check_temperature
@@ -145,10 +147,7 @@ def open_stage(path):
     """Open a composed stage; AssetError for a missing or malformed root layer."""
     _, _, Tf, Usd, _, _ = _pxr()
     p = Path(path)
-    if not p.exists():
-        raise AssetError(f"{p}: USD stage not found")
-    if p.is_dir():
-        raise AssetError(f"{p}: is a directory, expected a USD file")
+    check_regular_file(p, AssetError, "USD stage")  # pxr would block on a FIFO
     try:
         stage = Usd.Stage.Open(str(p), Usd.Stage.LoadAll)
     except Tf.ErrorException as exc:
@@ -295,6 +294,9 @@ def collect_geometry(stage, path="<stage>", prims=None, purposes=None, instancin
             continue
         if not np.isfinite(local).all():
             raise AssetError(f"{path}: prim {p} has NaN or infinite points")
+        check_asset_points(local, f"{path}: prim {p}")
+        if prim.IsA(UsdGeom.Mesh):
+            check_mesh_topology(UsdGeom.Mesh(prim), len(local), f"{path}: prim {p}")
         if not is_affine(m):
             geo.warnings.append(f"{p}: projective local-to-world transform; normals use its "
                                 "affine part")
@@ -304,6 +306,8 @@ def collect_geometry(stage, path="<stage>", prims=None, purposes=None, instancin
     geo.points = np.vstack(chunks) if chunks else np.zeros((0, 3))
     if not np.isfinite(geo.points).all():
         raise AssetError(f"{path}: transforms map points to NaN or infinity")
+    if len(geo.points):
+        check_asset_points(geo.points, f"{path}: world-space points")
     return geo
 
 
@@ -327,6 +331,9 @@ def _skinned_rest(prim, skin, cache, geo, path):
         return None
     if not np.isfinite(local).all():
         raise AssetError(f"{path}: prim {p} has NaN or infinite points")
+    check_asset_points(local, f"{path}: prim {p}")
+    if prim.IsA(UsdGeom.Mesh):
+        check_mesh_topology(UsdGeom.Mesh(prim), len(local), f"{path}: prim {p}")
     skel_prim = prim.GetStage().GetPrimAtPath(skin.skeleton)
     k = _np_matrix(cache.GetLocalToWorldTransform(skel_prim))
     why = resolve_rest(skin, len(local), Usd.TimeCode.EarliestTime(), k)
@@ -335,6 +342,30 @@ def _skinned_rest(prim, skin, cache, geo, path):
         return None
     geo.prims.append(PrimGeometry(p, "skinned", _time_codes(attr), len(local), skin=skin))
     return skin.to_world(local)
+
+
+def check_mesh_topology(mesh, n_points, where):
+    """AssetError unless the mesh's faceVertexCounts/faceVertexIndices are consistent
+    (counts >= 0 summing to the number of indices) and every index names one of the
+    ``n_points`` points; checked at every authored time, before anything indexes with them."""
+    _, _, _, Usd, _, _ = _pxr()
+    counts_attr, indices_attr = mesh.GetFaceVertexCountsAttr(), mesh.GetFaceVertexIndicesAttr()
+    times = [Usd.TimeCode.Default()] + [Usd.TimeCode(t) for t in
+                                        sorted(set(counts_attr.GetTimeSamples())
+                                               | set(indices_attr.GetTimeSamples()))]
+    for tc in times:
+        counts = np.asarray(counts_attr.Get(tc) or [], dtype=np.int64)
+        indices = np.asarray(indices_attr.Get(tc) or [], dtype=np.int64)
+        when = "" if tc.IsDefault() else f" at time {tc.GetValue():g}"
+        if len(counts) and counts.min() < 0:
+            raise AssetError(f"{where}: faceVertexCounts holds a negative count{when}")
+        if int(counts.sum()) != len(indices):
+            raise AssetError(f"{where}: faceVertexCounts sum to {int(counts.sum())} but "
+                             f"faceVertexIndices has {len(indices)} entries{when}")
+        if len(indices) and (indices.min() < 0 or indices.max() >= n_points):
+            bad = int(indices.min()) if indices.min() < 0 else int(indices.max())
+            raise AssetError(f"{where}: faceVertexIndices refers to point {bad} but the mesh "
+                             f"has {n_points} points{when}")
 
 
 def _nothing_to_deform(path, geo, filtered):
@@ -558,24 +589,39 @@ class _StageWriter:
             self.layer.startTimeCode, self.layer.endTimeCode = start, end
 
     def save(self, output, flatten):
-        _, Sdf, _, _, _, _ = _pxr()
+        """Write the override layer (or the flattened stage) atomically. A failed write (a
+        full disk, a file size limit) is an OutputError with pxr's reason in one line."""
+        _, Sdf, Tf, _, _, _ = _pxr()
         output = Path(output)
         with atomic_path(output) as tmp:
-            if flatten:
-                flat = self.stage.Flatten()
-                relative_asset_paths(flat, self.source, output.resolve().parent)
-                ok = flat.Export(str(tmp))
-            else:
-                # The relative sublayer path is authored on a detached copy: set on the
-                # live layer, the open stage would recompose and resolve it against the
-                # working folder (an anonymous layer has no folder of its own).
-                rel = os.path.relpath(self.input, output.resolve().parent)
-                copy = Sdf.Layer.CreateAnonymous(output.name)
-                copy.TransferContent(self.layer)
-                copy.subLayerPaths[0] = Path(rel).as_posix()
-                ok = copy.Export(str(tmp))
+            try:
+                if flatten:
+                    flat = self.stage.Flatten()
+                    relative_asset_paths(flat, self.source, output.resolve().parent)
+                    ok = flat.Export(str(tmp))
+                else:
+                    # The relative sublayer path is authored on a detached copy: set on the
+                    # live layer, the open stage would recompose and resolve it against the
+                    # working folder (an anonymous layer has no folder of its own).
+                    rel = os.path.relpath(self.input, output.resolve().parent)
+                    copy = Sdf.Layer.CreateAnonymous(output.name)
+                    copy.TransferContent(self.layer)
+                    copy.subLayerPaths[0] = Path(rel).as_posix()
+                    ok = copy.Export(str(tmp))
+            except Tf.ErrorException as exc:
+                raise OutputError(f"{output}: cannot write: {_pxr_reason(exc)}") from None
             if not ok:
-                raise AssetError(f"{output}: USD could not write the layer")
+                raise OutputError(f"{output}: USD could not write the layer")
+
+
+def _pxr_reason(exc):
+    """The first diagnostic of a pxr ErrorException, without pxr's source locations."""
+    import re
+    for line in str(exc).splitlines():
+        m = re.search(r"^\s*Error in .* : '(.*)'\s*$", line)
+        if m:
+            return m.group(1)[:200]
+    return _first_line(exc)
 
 
 def relative_asset_paths(flat, source, folder):
@@ -636,6 +682,8 @@ def deform_usd(rig, path, targets=None, output=None, temperature=None, mode=None
         raise ControlPointError(f"{path}: the animation has no frames")
 
     writer = _StageWriter(path, prims, purposes, instancing)
+    layers = [lay.realPath for lay in writer.source.GetUsedLayers() if lay.realPath]
+    check_outputs([output], layers, replaceable=[path] if force else [])
     geo = writer.geo
     warnings = list(geo.warnings)
     if geo.prims:
@@ -737,7 +785,7 @@ def _deform_prim(rig, prim, dst, pg, m, q, t, mode, tc, rest_t, written_maps, ke
     local = _vec3_array(value)
     if local is None or len(local) != pg.n:
         return 0.0
-    world = to_world(local, m)
+    world = check_asset_points(to_world(local, m), f"{pg.path} at time {tc}")
     moved, lin = rig.deform(world, q, temperature=t, mode=mode, return_transforms=True)
     moved_local = to_local(moved, m)
     UsdGeom.PointBased(dst).GetPointsAttr().Set(_as_vt(value, moved_local), ut)

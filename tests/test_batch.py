@@ -163,7 +163,7 @@ def test_killed_worker_jobs_are_retried_and_reported(tmp_path, cluster):
      "is also written by job"),
     ({"jobs": [{"deform": {"rig": "x.rig", "asset": "teapot/model.obj", "temperature": -1,
                            "deformation": "teapot/control_points.json:tall_lid", "output": "o.obj"}}]},
-     "must be a number > 0"),
+     "must be a number in"),
     ({"jobs": []}, "non-empty 'jobs' list"),
 ])
 def test_invalid_manifests_rejected_before_any_work(tmp_path, capsys, case, message):

@@ -31,15 +31,36 @@ class TrainConfig:
     threads: int = 0  # 0 = torch's default
 
     def validate(self):
+        """UsageError unless every setting is in its range (TRAIN_LIMITS): bounded time
+        and memory whatever a command line or a batch manifest asks for."""
         from neuralmls.errors import UsageError
-        if self.max_steps < 0:
-            raise UsageError(f"--steps must be >= 0, got {self.max_steps}")
-        if not (self.lr > 0 and np.isfinite(self.lr)):
-            raise UsageError(f"--lr must be a positive number, got {self.lr}")
-        if not 0 < self.target_confidence < 1:
-            raise UsageError(f"--confidence must be in (0, 1), got {self.target_confidence}")
-        if self.fourier_frequencies < 0 or not (self.fourier_sigma > 0):
-            raise UsageError("Fourier features need frequencies >= 0 and sigma > 0")
+        for name, (kind, lo, hi, flag) in TRAIN_LIMITS.items():
+            value = getattr(self, name)
+            ok_type = (isinstance(value, int) if kind is int
+                       else isinstance(value, (int, float))) and not isinstance(value, bool)
+            if not ok_type or not np.isfinite(value) or not lo <= value <= hi:
+                raise UsageError(f"{flag} must be {'a whole' if kind is int else 'a'} number in "
+                                 f"[{lo:g}, {hi:g}], got {value!r}")
+        if not self.lr > 0 or not 0 < self.target_confidence < 1 or not self.fourier_sigma > 0:
+            bad = ("--lr", self.lr) if not self.lr > 0 else (
+                ("--confidence", self.target_confidence) if not 0 < self.target_confidence < 1
+                else ("--fourier-sigma", self.fourier_sigma))
+            raise UsageError(f"{bad[0]} must be > 0{' and < 1' if bad[0] == '--confidence' else ''}"
+                             f", got {bad[1]!r}")
+
+
+# (type, lowest, highest, option): the first Fourier layer holds 2·M·hidden weights, so M
+# bounds memory (M = 4096: 32 MB); steps bound time.
+TRAIN_LIMITS = {
+    "max_steps": (int, 0, 1_000_000, "--steps"),
+    "lr": (float, 0.0, 10.0, "--lr"),
+    "target_confidence": (float, 0.0, 1.0, "--confidence"),
+    "seed": (int, 0, 2**63 - 1, "--seed"),
+    "fourier_frequencies": (int, 0, 4096, "--fourier-frequencies"),
+    "fourier_sigma": (float, 0.0, 1e6, "--fourier-sigma"),
+    "hidden": (int, 1, 8192, "hidden"),
+    "threads": (int, 0, 4096, "threads"),
+}
 
 
 @dataclass
