@@ -10,8 +10,8 @@ Writes
     path inside a private temporary folder beside the target, renamed over the target on
     success and removed on any error, on SIGTERM/SIGINT (the CLI turns them into
     exceptions) and, after a SIGKILL, by the next write into the same folder.
-    Every named temporary is ``.<name>.~<host>-<pid>-<random>.tmp<suffix>``; a write
-    sweeps the ones of this host whose process is gone.
+    Every named temporary is ``.<name>.~<host>-<pid>-<random>.tmp<suffix>``; the first
+    write of a process into a folder sweeps the ones of this host whose process is gone.
 Inputs and outputs
     :func:`check_outputs` refuses an output that names an input (or another output),
     however the two paths are spelled: the same real path (symlinks, ``..``, ``//``) or
@@ -172,6 +172,16 @@ def remove_stale_temporaries(folder, targets=()):
     return removed
 
 
+_SWEPT = set()  # folders this process has already swept (a folder may hold many outputs)
+
+
+def _sweep_once(folder):
+    key = os.path.realpath(folder)
+    if key not in _SWEPT:
+        _SWEPT.add(key)
+        remove_stale_temporaries(folder)
+
+
 def _folder_of(target):
     check_path(target, OutputError, "output path")
     folder = target.parent if str(target.parent) else Path(".")
@@ -202,7 +212,7 @@ def atomic_path(path):
     """
     target = Path(path)
     folder = _folder_of(target)
-    remove_stale_temporaries(folder)
+    _sweep_once(folder)
     private = folder / _temporary_name(target)
     try:
         os.mkdir(private, 0o700)
@@ -269,7 +279,7 @@ def atomic_write_bytes(path, data):
     including the process being killed mid-write."""
     target = Path(path)
     folder = _folder_of(target)
-    remove_stale_temporaries(folder)
+    _sweep_once(folder)
     try:
         fd = _open_unnamed(folder)
     except OSError as exc:

@@ -230,7 +230,11 @@ def cmd_demo(args, console):
     training, _ = _require_training()
     asset, cp_path = demo_paths()
     out = Path(args.output)
-    out.mkdir(parents=True, exist_ok=True)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        from .errors import OutputError
+        raise OutputError(f"{out}: cannot create the folder ({exc.strerror or exc})") from None
     start = time.perf_counter()
     console.info(f"NeuralMLS demo: the Utah teapot (CC0), {asset.name} with {cp_path.name}")
     rig_path = out / "teapot.rig"
@@ -274,13 +278,11 @@ def _demo_preview(rig, asset, cpf, out, console):
 
 # --------------------------------------------------------------------------- quantize
 def cmd_quantize(args, console):
-    from .atomic_io import check_not_input
     try:
         import onnx  # noqa: F401
     except ImportError:
         raise DependencyError("quantize needs onnx (the 'train' extra)") from None
     from neuralmls.exporters.quantize import quantize_rig
-    check_not_input(args.output, [args.rig])
     figures = quantize_rig(args.rig, args.output, expect_sha256=args.expect_sha256)
     console.result({"rig": args.output, **figures},
                    f"wrote {args.output}: int8 weights {figures['speedup']:.2f}x faster; max "
@@ -294,8 +296,6 @@ def cmd_quantize(args, console):
 def cmd_preview(args, console):
     from neuralmls import preview
 
-    from .atomic_io import check_not_input
-    check_not_input(args.output, [args.asset, args.rig])
     rig = _load_rig(args, console)
     if args.weights:
         path = preview.render_weights(rig, args.asset, args.weights, args.output,
@@ -354,6 +354,7 @@ VERB_FILES = {
     "evaluate": lambda a: (_evaluate_inputs(a), [a.output], []),
     "quantize": lambda a: ([a.rig], [a.output], []),
     "bench": lambda a: ([a.rig], [a.output], []),
+    "demo": lambda a: (list(demo_paths()), [a.output], []),
 }
 
 

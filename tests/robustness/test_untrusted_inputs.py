@@ -20,10 +20,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from neuralmls.cli import build_parser, main
+import test_hostile_inputs as hostile
+from neuralmls.cli import build_parser
 
 from conftest import ROOT, tree_hashes
-from test_hostile_inputs import D, _check, ws  # noqa: F401  (ws is a fixture)
+from test_hostile_inputs import D, _check
+
+ws = hostile.ws  # the same workspace fixture: teapot.obj, cp.json, t.rig
 
 LONG = "x" * 300  # one path component longer than NAME_MAX
 
@@ -548,8 +551,7 @@ def test_train_config_bounds():
 def test_case_count(capsys):
     """The README's count: every hostile input the robustness suite feeds (this file and
     test_hostile_inputs)."""
-    import test_hostile_inputs as older
-    earlier = len(older.CASES) + len(older.RIG_CASES) + 1 + 2 + len(older.BATCH)
+    earlier = len(hostile.CASES) + len(hostile.RIG_CASES) + 1 + 2 + len(hostile.BATCH)
     here = (len(CASES) + len(SUBPROCESS_CASES)
             + 3  # full disk: OBJ, usda, usdc
             + 2 + 1  # SIGKILL (path and bytes writers), SIGTERM
