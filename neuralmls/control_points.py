@@ -31,7 +31,7 @@ from .errors import ControlPointError
 
 MAX_CONTROL_POINTS = 1024  # the network's output layer has one logit per control point
 MAX_FILE_BYTES = 64 * 1024 * 1024  # control-point / deformation JSON files are read whole
-MAX_COORDINATE = 1e15  # |position|, |offset|, |target| (the same bound as asset coordinates)
+MAX_COORDINATE = 1e15  # |x| of every coordinate read: control points, targets, asset points
 COINCIDENT_TOLERANCE = 1e-9  # relative to max(1, the larger coordinate magnitude of the pair)
 _LISTED = 5  # names listed in a message before "and N more"
 

@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from neuralmls.atomic_io import atomic_path, atomic_write_bytes, atomic_write_text, check_not_input
+from neuralmls.control_points import MAX_COORDINATE  # one bound for every coordinate read
 from neuralmls.errors import AssetError, UsageError
 
 from .mls import transform_normals
@@ -30,7 +31,6 @@ from .normals import fitted_mesh_normals
 from .obj import parse_obj
 from .point_cloud import export_ply, load_ply, parse_xyz, ply_normals
 
-MAX_COORDINATE = 1e15
 
 
 def check_asset_points(points, path):

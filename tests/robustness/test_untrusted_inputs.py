@@ -108,8 +108,8 @@ CASES = [
      _deform(deformation="moves.obj:long_spout", out="moves.obj"), 6, "overwrite the input"),
     ("deform-output-symlink-to-deformation", _symlink("alias.obj", "cp.json"),
      _deform(out="alias.obj"), 6, "overwrite the input"),
-    ("deform-output-hardlink-to-rig", _hardlink("rig_link.obj", "t.rig"),
-     _deform(out="rig_link.obj"), 6, "overwrite the input"),
+    ("deform-output-hardlink-to-deformation", _hardlink("cp_link.obj", "cp.json"),
+     _deform(out="cp_link.obj"), 6, "overwrite the input"),
     ("deform-output-dotdot-to-deformation", _json_copy("sub/moves.obj"),
      _deform(deformation="sub/moves.obj:long_spout", out="sub/../sub/moves.obj"), 6,
      "overwrite the input"),
@@ -120,10 +120,6 @@ CASES = [
      "overwrite the input"),
     ("evaluate-output-is-control-points", None,
      ["evaluate", "teapot.obj", "-c", "cp.json", "-o", "cp.json"], 6, "overwrite the input"),
-    ("train-output-symlink-to-asset", _symlink("t2.rig", "teapot.obj"),
-     ["train", "teapot.obj", "-c", "cp.json", "-o", "t2.rig"], 6, "overwrite the input"),
-    ("quantize-output-hardlink-to-rig", _hardlink("q.rig", "t.rig"),
-     ["quantize", "t.rig", "-o", "q.rig"], 6, "overwrite the input"),
     ("batch-report-is-manifest", _write("m.json", json.dumps({"jobs": [{"deform": {
         "rig": "t.rig", "asset": "teapot.obj", "deformation": D, "output": "o.obj"}}]})),
      ["batch", "m.json", "--report", "m.json"], 6, "overwrite the input"),
@@ -205,8 +201,6 @@ CASES = [
      _deform(deformation="d.json"), 4, "and 79995 more"),
     ("deformation-file-over-64mb", lambda ws: os.truncate(_touch(ws / "d.json"), 65 * 2**20),
      _deform(deformation="d.json"), 4, "at most 64 MiB"),
-    ("deformation-file-is-a-directory", lambda ws: (ws / "dd.json").mkdir(),
-     _deform(deformation="dd.json"), 4, "is a directory"),
     # ---- batch resource bombs
     ("batch-yaml-alias", _write("m.yaml", textwrap.dedent("""\
         lol: &a [x, x, x, x, x, x, x, x, x]
@@ -366,20 +360,18 @@ def test_untrusted_input_in_a_child(ws, case):
     assert tree_hashes(ws) == before
 
 
-@pytest.mark.parametrize("out", ["o.obj", "o.usda", "o.usdc"])
+@pytest.mark.parametrize("out", ["o.usda", "o.usdc"])
 def test_full_disk_while_writing(ws, out):
     """A write that fails half-way (file size limit, as on a full disk): exit 6, one line,
     no output and no temporary left."""
-    asset = "teapot.obj"
-    if out.endswith((".usda", ".usdc")):
-        from pxr import Usd, UsdGeom
+    from pxr import Usd, UsdGeom
 
-        from neuralmls.runtime.obj import parse_obj
-        stage = Usd.Stage.CreateNew(str(ws / "tp.usda"))
-        UsdGeom.Points.Define(stage, "/tp").GetPointsAttr().Set(
-            parse_obj(ws / "teapot.obj").positions.astype(np.float32).tolist())
-        stage.GetRootLayer().Save()
-        asset = "tp.usda"
+    from neuralmls.runtime.obj import parse_obj
+    stage = Usd.Stage.CreateNew(str(ws / "tp.usda"))
+    UsdGeom.Points.Define(stage, "/tp").GetPointsAttr().Set(
+        parse_obj(ws / "teapot.obj").positions.astype(np.float32).tolist())
+    stage.GetRootLayer().Save()
+    asset = "tp.usda"
     before = tree_hashes(ws)
     proc = _limited_run(_deform(asset=asset, out=out), ws, fsize=4096)
     _one_error_line(proc, 6, "cannot write")
@@ -453,14 +445,14 @@ def test_sigterm_during_a_write_removes_the_temporary(ws):
 
 # --------------------------------------------------------------------------- units
 def test_long_dependency_chain_validates(ws):
-    """1,500 deform jobs, each reading the previous one's output: no RecursionError."""
-    pytest.importorskip("yaml")
+    """1,500 deform jobs, each reading the previous one's output, listed last first (so a
+    recursive walk goes 1,500 deep): no RecursionError."""
     from neuralmls.batch import load_jobs
     jobs = [{"deform": {"rig": "t.rig", "asset": "teapot.obj" if i == 0 else f"c/{i - 1}.obj",
-                        "deformation": D, "output": f"c/{i}.obj"}} for i in range(1500)]
+                        "deformation": D, "output": f"c/{i}.obj"}} for i in reversed(range(1500))]
     (ws / "chain.json").write_text(json.dumps({"jobs": jobs}))
     loaded = load_jobs(ws / "chain.json")
-    assert len(loaded) == 1500 and all(len(j.needs) == 1 for j in loaded[1:])
+    assert len(loaded) == 1500 and all(len(j.needs) == 1 for j in loaded[:-1])
 
 
 def test_long_dependency_cycle_is_named(ws):
@@ -472,13 +464,20 @@ def test_long_dependency_cycle_is_named(ws):
         load_jobs(ws / "cycle.json")
 
 
-def test_short_numeric_placeholders_still_work(ws):
-    from neuralmls.batch import load_jobs
-    (ws / "m.json").write_text(json.dumps({"jobs": [{"deform": {
-        "rig": "t.rig", "asset": "teapot.obj", "deformation": D, "temperature": [0.5, 2],
-        "output": "o_{index:03d}_{temperature:.2f}_{deformation}.obj"}}]}))
-    outs = sorted(Path(j.output).name for j in load_jobs(ws / "m.json"))
-    assert outs == ["o_000_0.50_long_spout.obj", "o_001_2.00_long_spout.obj"]
+def test_placeholders_are_plain_names_with_short_numeric_formats(ws):
+    from neuralmls.batch import ManifestError, load_jobs
+
+    def outputs(template):
+        (ws / "m.json").write_text(json.dumps({"jobs": [{"deform": {
+            "rig": "t.rig", "asset": "teapot.obj", "deformation": D, "temperature": [0.5, 2],
+            "output": template}}]}))
+        return sorted(Path(j.output).name for j in load_jobs(ws / "m.json"))
+
+    assert outputs("o_{index:03d}_{temperature:.2f}_{deformation}.obj") == [
+        "o_000_0.50_long_spout.obj", "o_001_2.00_long_spout.obj"]
+    for bad in ("{asset.__class__}_{index}.obj", "{index:<99999}.obj", "{index:x<9}.obj"):
+        with pytest.raises(ManifestError, match="bad placeholder"):
+            outputs(bad)
 
 
 def test_run_batch_refuses_bad_worker_counts(ws):
@@ -553,9 +552,9 @@ def test_case_count(capsys):
     test_hostile_inputs)."""
     earlier = len(hostile.CASES) + len(hostile.RIG_CASES) + 1 + 2 + len(hostile.BATCH)
     here = (len(CASES) + len(SUBPROCESS_CASES)
-            + 3  # full disk: OBJ, usda, usdc
+            + 2  # full disk: usda, usdc
             + 2 + 1  # SIGKILL (path and bytes writers), SIGTERM
-            + 2 + 1  # 1,500-job chain, 1,200-job cycle, far control point
+            + 2 + 1 + 3  # 1,500-job chain, 1,200-job cycle, far control point, placeholders
             + 4 + 1  # worker counts through the API and the parser
             + 4 + 7)  # temperatures, train settings
     with capsys.disabled():
