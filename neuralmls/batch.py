@@ -265,10 +265,38 @@ def _resolve_job(kind, v, where, base, out_root, allow_outside, outputs):
             spec["rig_sha256"] = check_expected_digest(spec["rig_sha256"])
         except UsageError as exc:
             raise ManifestError(f"{where}.rig_sha256: {exc}") from None
+    if kind == "train":
+        _check_train_settings(spec, where)
     outputs[spec["output"]] = v["_index"]
     digest = hashlib.sha256(json.dumps([kind, spec], sort_keys=True, default=str).encode())
     return Job(id=f"{kind}-{digest.hexdigest()[:12]}", index=v["_index"], kind=kind, spec=spec,
                output=spec["output"])
+
+
+TRAIN_SETTINGS = {"steps": "max_steps", "confidence": "target_confidence", "seed": "seed",
+                  "lr": "lr", "fourier_frequencies": "fourier_frequencies",
+                  "fourier_sigma": "fourier_sigma"}
+
+
+def train_config(spec):
+    """The TrainConfig of a train job's spec (needs the 'train' extra)."""
+    from .training import TrainConfig
+    return TrainConfig(**{TRAIN_SETTINGS[k]: spec[k] for k in TRAIN_SETTINGS if k in spec})
+
+
+def _check_train_settings(spec, where):
+    """ManifestError for train settings outside ``TRAIN_LIMITS``, before anything runs.
+    Without torch nothing is checked here: the job fails with the missing dependency."""
+    try:
+        config = train_config(spec)
+    except ImportError:
+        return
+    try:
+        config.validate()
+    except UsageError as exc:
+        hint = (" (YAML reads a number like 3e-4 as text: write 3.0e-4)"
+                if any(isinstance(spec.get(k), str) for k in TRAIN_SETTINGS) else "")
+        raise ManifestError(f"{where}.train: {exc}{hint}") from None
 
 
 def _check_temperature(value, where):
@@ -428,12 +456,7 @@ def run_task(jobs_payload):
 
 def _run_train(spec):
     from .cli import train_rig
-    from .training import TrainConfig
-    cfg = TrainConfig(**{k: spec[k] for k in ("seed", "lr", "fourier_frequencies",
-                                              "fourier_sigma") if k in spec},
-                      **({"max_steps": spec["steps"]} if "steps" in spec else {}),
-                      **({"target_confidence": spec["confidence"]} if "confidence" in spec else {}))
-    train_rig(spec["asset"], spec["control_points"], spec["output"], cfg,
+    train_rig(spec["asset"], spec["control_points"], spec["output"], train_config(spec),
               temperature=spec.get("temperature", 1.0), mode=spec.get("mode", "rigid"),
               prims=spec.get("prim"), purposes=spec.get("purpose"))
 

@@ -178,6 +178,13 @@ CASES = [
      "must be between 1 and"),
     ("batch-workers-negative", _write("m.json", "{}"), ["batch", "m.json", "--workers", "-1"], 2,
      "must be between 1 and"),
+    ("batch-fourier-frequencies-huge", _write("m.json", json.dumps({"jobs": [{"train": {
+        "asset": "teapot.obj", "control_points": "cp.json", "output": "n.rig",
+        "fourier_frequencies": 100000000}}]})), ["batch", "m.json"], 2,
+     "--fourier-frequencies must be a whole number in"),
+    ("batch-steps-not-a-number", _write("m.json", json.dumps({"jobs": [{"train": {
+        "asset": "teapot.obj", "control_points": "cp.json", "output": "n.rig",
+        "steps": "many"}}]})), ["batch", "m.json"], 2, "--steps must be a whole number"),
     ("batch-temperature-underflows", _write("m.json", json.dumps({"jobs": [{"deform": {
         "rig": "t.rig", "asset": "teapot.obj", "deformation": D, "temperature": 1e-40,
         "output": "o.obj"}}]})), ["batch", "m.json"], 2, "must be a number in"),
