@@ -62,14 +62,26 @@ def check_path(path, error=UsageError, what="path"):
     return path
 
 
-def file_keys(path):
+def resolved(path, realpath=os.path.realpath):
+    """``os.path.realpath(path)``, resolving the parent folder (which many paths share, so a
+    memoised ``realpath`` pays off) and the last component only when it is a symlink."""
+    text = os.fspath(path)
+    head, name = os.path.split(text)
+    if name in ("", ".", ".."):
+        return realpath(text)
+    real = os.path.join(realpath(head or "."), name)
+    return realpath(real) if os.path.islink(real) else real
+
+
+def file_keys(path, realpath=os.path.realpath):
     """Keys under which ``path`` is known: its real path, and its inode when it exists.
 
     Two paths name the same file exactly when their key sets intersect.
     """
-    keys = {("path", os.path.realpath(path))}
+    real = resolved(path, realpath)
+    keys = {("path", real)}
     try:
-        st = os.stat(path)
+        st = os.stat(real)
     except (OSError, ValueError):
         return keys
     keys.add(("inode", st.st_dev, st.st_ino))

@@ -35,6 +35,7 @@ skips every job whose output exists and whose input and output hashes match its 
 successful report line. Exit code: 0 all succeeded, 1 some failed, 2 invalid manifest.
 """
 
+import functools
 import hashlib
 import itertools
 import json
@@ -46,7 +47,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from .atomic_io import check_path, file_keys, remove_stale_temporaries, shown
+from .atomic_io import check_path, file_keys, remove_stale_temporaries, resolved, shown
 from .bounded_read import read_regular_file
 from .errors import NeuralMLSError, OutputError, UsageError
 
@@ -133,8 +134,19 @@ def _load_manifest_file(path):
     return data
 
 
+@functools.lru_cache(maxsize=1 << 16)
+def _realpath(path):
+    """os.path.realpath, memoised while one manifest is validated (cleared per manifest):
+    thousands of jobs share a few folders."""
+    return os.path.realpath(path)
+
+
+def _keys(path):
+    return file_keys(path, realpath=_realpath)
+
+
 def _inside(path, roots):
-    path = os.path.realpath(path)
+    path = resolved(path, _realpath)
     return any(path == r or path.startswith(r.rstrip(os.sep) + os.sep) for r in roots)
 
 
@@ -169,6 +181,7 @@ def _format_output(template, values, where):
 def load_jobs(manifest_path, output_root=None, allow_outside=False):
     """Validate and expand a manifest -> list of Job (raises ManifestError)."""
     path = Path(manifest_path)
+    _realpath.cache_clear()
     data = _load_manifest_file(path)
     base = path.resolve().parent
     out_root = Path(output_root).resolve() if output_root else base
@@ -327,11 +340,11 @@ def _link_dependencies(jobs, path):
     files are matched as files, not as strings (``a/../b.rig`` is ``b.rig``)."""
     producer = {}
     for j in jobs:
-        for key in file_keys(j.output):
+        for key in _keys(j.output):
             producer.setdefault(key, j)
     for j in jobs:
         for f in PATH_FIELDS[j.kind]:
-            src = next((producer[k] for k in file_keys(j.spec[f]) if k in producer), None)
+            src = next((producer[k] for k in _keys(j.spec[f]) if k in producer), None)
             if src is not None:
                 if src.id not in j.needs:
                     j.needs.append(src.id)
@@ -377,12 +390,12 @@ def _check_outputs_are_not_inputs(jobs, path):
     (symlinks, hard links, '..' spellings)."""
     produced = {}
     for j in jobs:
-        for key in file_keys(j.output):
+        for key in _keys(j.output):
             produced.setdefault(key, j)
     for j in jobs:
         dependency_fields = {j.spec[f] for f in PATH_FIELDS[j.kind]}
         for p in j.inputs():
-            keys = file_keys(p)
+            keys = _keys(p)
             producer = next((produced[k] for k in keys if k in produced), None)
             if producer is None:
                 continue
@@ -392,7 +405,7 @@ def _check_outputs_are_not_inputs(jobs, path):
                     f"overwrite {shown(p)}, an input of jobs[{j.index}]")
     seen = {}
     for j in jobs:
-        for key in file_keys(j.output):
+        for key in _keys(j.output):
             other = seen.get(key)
             if other is not None and other is not j:
                 raise ManifestError(f"{path}: jobs[{j.index}].output: {shown(j.output)} is the "
