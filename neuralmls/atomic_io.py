@@ -227,7 +227,7 @@ def atomic_path(path):
     _sweep_once(folder)
     private = folder / _temporary_name(target)
     try:
-        os.mkdir(private, 0o700)
+        _mkdir_private(private)
     except OSError as exc:
         raise OutputError(f"{shown(target)}: cannot write to {shown(folder)}: "
                           f"{exc.strerror}") from None
@@ -242,6 +242,11 @@ def atomic_path(path):
         raise _write_error(target, exc) from None
     finally:
         shutil.rmtree(private, ignore_errors=True)
+
+
+def _mkdir_private(path):
+    """The private temporary folder of one atomic write (a seam for tests)."""
+    os.mkdir(path, 0o700)
 
 
 _UNNAMED_FAILS = set()  # st_dev of folders where unnamed files cannot be linked in

@@ -626,12 +626,14 @@ def test_cache_write_failure_does_not_abandon_the_deformation(ws, capsys, monkey
     real_open = open
 
     if failure == "read-only":
-        def mkstemp(*args, dir=None, **kw):
-            if "cache" in str(dir):
-                raise OSError(errno.EROFS, "Read-only file system")
-            return real_mkstemp(*args, dir=dir, **kw)
-        real_mkstemp = atomic_io.tempfile.mkstemp
-        monkeypatch.setattr(atomic_io.tempfile, "mkstemp", mkstemp)
+        def refusing(real):
+            def create(path, *args, **kw):
+                if "cache" in str(path):
+                    raise OSError(errno.EROFS, "Read-only file system")
+                return real(path, *args, **kw)
+            return create
+        for name in ("_mkdir_private", "_open_unnamed"):  # every way atomic_io creates files
+            monkeypatch.setattr(atomic_io, name, refusing(getattr(atomic_io, name)))
         reason = "Read-only file system"
     else:  # writes under the cache folder land on /dev/full: the kernel's ENOSPC
         def full_open(path, mode="r", *args, **kw):

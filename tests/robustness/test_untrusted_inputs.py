@@ -430,16 +430,18 @@ def test_sigkilled_write_leaves_nothing_for_good(tmp_path, how):
 def test_sigterm_during_a_write_removes_the_temporary(ws):
     """SIGTERM mid-write ends the CLI with 128 + 15 after removing its temporary."""
     script = textwrap.dedent("""
-        import os, signal, sys, time
+        import contextlib, os, signal, sys, time
         import neuralmls.runtime.assets as assets
-        from neuralmls.atomic_io import atomic_path
         from neuralmls.cli import main
-        def slow(path, text):
-            with atomic_path(path) as tmp:
-                tmp.write_text(text[:10])
+        real = assets.atomic_path
+        @contextlib.contextmanager
+        def dying(path):
+            with real(path) as tmp:
+                tmp.write_bytes(b"partial")
                 os.kill(os.getpid(), signal.SIGTERM)
                 time.sleep(30)
-        assets.atomic_write_text = slow
+                yield tmp
+        assets.atomic_path = dying
         sys.exit(main(sys.argv[1:]))
     """)
     env = dict(os.environ, PYTHONPATH=str(ROOT))
