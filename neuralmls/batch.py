@@ -53,7 +53,8 @@ from .errors import NeuralMLSError, OutputError, UsageError
 
 JOB_FIELDS = {
     "train": {"asset", "control_points", "output", "steps", "seed", "lr", "confidence",
-              "temperature", "mode", "prim", "purpose", "fourier_frequencies", "fourier_sigma"},
+              "temperature", "mode", "prim", "purpose", "fourier_frequencies", "fourier_sigma",
+              "objective"},
     "deform": {"rig", "asset", "deformation", "output", "temperature", "mode", "flatten",
                "prim", "purpose", "animate", "instancing", "rig_sha256"},
 }
@@ -288,7 +289,7 @@ def _resolve_job(kind, v, where, base, out_root, allow_outside, outputs):
 
 TRAIN_SETTINGS = {"steps": "max_steps", "confidence": "target_confidence", "seed": "seed",
                   "lr": "lr", "fourier_frequencies": "fourier_frequencies",
-                  "fourier_sigma": "fourier_sigma"}
+                  "fourier_sigma": "fourier_sigma", "objective": "objective"}
 
 
 def train_config(spec):
@@ -308,7 +309,7 @@ def _check_train_settings(spec, where):
         config.validate()
     except UsageError as exc:
         hint = (" (YAML reads a number like 3e-4 as text: write 3.0e-4)"
-                if any(isinstance(spec.get(k), str) for k in TRAIN_SETTINGS) else "")
+                if any(isinstance(spec.get(k), str) for k in TRAIN_SETTINGS if k != "objective") else "")
         raise ManifestError(f"{where}.train: {exc}{hint}") from None
 
 
@@ -470,7 +471,7 @@ def run_task(jobs_payload):
 def _run_train(spec):
     from .cli import train_rig
     train_rig(spec["asset"], spec["control_points"], spec["output"], train_config(spec),
-              temperature=spec.get("temperature", 1.0), mode=spec.get("mode", "rigid"),
+              temperature=spec.get("temperature"), mode=spec.get("mode", "rigid"),
               prims=spec.get("prim"), purposes=spec.get("purpose"))
 
 

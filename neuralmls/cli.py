@@ -91,19 +91,23 @@ def _require_training():
     return training, exporters
 
 
-def _load_rest_points(path, prims=None, purposes=None):
+def _load_surface(path, prims=None, purposes=None):
+    """(rest points (n, 3), triangles (t, 3) indexing them; empty for point clouds)."""
     from neuralmls.runtime.assets import asset_kind, load_asset
     if asset_kind(path) == "usd":
-        from neuralmls.runtime.usd import load_stage_points
-        return load_stage_points(path, prims=prims, purposes=purposes).points
-    return load_asset(path).points
+        from neuralmls.runtime.usd import load_stage_points, stage_triangles
+        geo = load_stage_points(path, prims=prims, purposes=purposes)
+        return geo.points, stage_triangles(geo)
+    asset = load_asset(path)
+    return asset.points, asset.triangles()
 
 
 # --------------------------------------------------------------------------- train
-def train_rig(asset, control_points, output, config=None, temperature=1.0, mode="rigid",
+def train_rig(asset, control_points, output, config=None, temperature=None, mode="rigid",
               progress=False, prims=None, purposes=None):
     """Train on ``asset`` with ``control_points`` (a JSON path) and write a rig to ``output``.
 
+    temperature : the rig's default temperature; None = the one the training chose
     Returns the exporter's ExportReport.
     """
     from .atomic_io import check_outputs
@@ -114,19 +118,22 @@ def train_rig(asset, control_points, output, config=None, temperature=1.0, mode=
         config.validate()
     training, exporters = _require_training()
     cpf = load_control_points(control_points)
-    rest = _load_rest_points(asset, prims=prims, purposes=purposes)
+    rest, triangles = _load_surface(asset, prims=prims, purposes=purposes)
     config = config or training.TrainConfig()
     with training.torch_threads(config.threads or training.TRAINING_THREADS):
-        result = training.train_weightnet(cpf.positions, rest, config, progress=progress)
+        result = training.train_weightnet(cpf.positions, rest, config, progress=progress,
+                                          triangles=triangles)
     space = "world" if Path(asset).suffix.lower() in (".usd", ".usda", ".usdc", ".usdz") else "asset"
     return exporters.export_rig(result, output, cpf.names, cpf.positions, rest,
                                 asset_path=os.path.basename(str(asset)),
-                                temperature=temperature, mode=mode, space=space)
+                                temperature=result.temperature if temperature is None
+                                else temperature, mode=mode, space=space)
 
 
 def cmd_train(args, console):
     training, _ = _require_training()
     config = training.TrainConfig(max_steps=args.steps, lr=args.lr, seed=args.seed,
+                                  objective=args.objective,
                                   target_confidence=args.confidence,
                                   fourier_frequencies=args.fourier_frequencies,
                                   fourier_sigma=args.fourier_sigma, threads=args.threads)
@@ -137,12 +144,16 @@ def cmd_train(args, console):
     console.result(
         {"rig": report.path, "steps": tr["steps"], "final_loss": tr["final_loss"],
          "min_confidence": min(tr["confidence"]), "seconds": tr["seconds"],
+         "objective": tr["objective"],
+         "default_temperature": report.manifest["defaults"]["temperature"],
          "parity_error": report.parity_error, "parity_max_abs": report.parity_max_abs,
          "model_sha256": report.manifest["model"]["sha256"],
          "rig_sha256": report.manifest["package_sha256"]},
         f"trained {len(tr['confidence'])} control points in {tr['steps']} steps "
-        f"({tr['seconds']:.1f} s): loss {tr['final_loss']:.3g}, min confidence "
-        f"{min(tr['confidence']):.3f}; ONNX parity {report.parity_error:.1e}; wrote {report.path}")
+        f"({tr['seconds']:.1f} s, {tr['objective']} objective): loss {tr['final_loss']:.3g}, "
+        f"min confidence {min(tr['confidence']):.3f}, default T "
+        f"{report.manifest['defaults']['temperature']:g}; ONNX parity "
+        f"{report.parity_error:.1e}; wrote {report.path}")
     return 0
 
 
@@ -417,17 +428,26 @@ def build_parser():
     p.add_argument("--control-points", "-c", required=True, metavar="JSON",
                    help="control-point JSON (see README: file formats)")
     p.add_argument("--output", "-o", required=True, metavar="RIG", help="rig file to write")
-    p.add_argument("--steps", type=int, default=2000, help="maximum Adam steps (default 2000)")
+    p.add_argument("--objective", choices=("surface", "paper"), default="surface",
+                   help="surface (default): fit the weights on the asset's own surface to "
+                        "inverse graph-distance weights, plus the control points' cross-"
+                        "entropy; paper: control points only (the paper's cross-entropy)")
+    p.add_argument("--steps", type=int, default=None,
+                   help="Adam steps: surface runs exactly this many (default 200); paper "
+                        "stops at --confidence or after this many (default 2000)")
     p.add_argument("--lr", type=float, default=3e-4, help="Adam learning rate (default 3e-4)")
     p.add_argument("--confidence", type=float, default=0.99,
-                   help="stop once every control point has this softmax confidence (default 0.99)")
+                   help="paper objective: stop once every control point has this softmax "
+                        "confidence (default 0.99)")
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     p.add_argument("--fourier-frequencies", type=int, default=0, metavar="M",
                    help="random Fourier feature encoding with M frequencies (default 0 = off)")
     p.add_argument("--fourier-sigma", type=float, default=1.0, metavar="SIGMA",
                    help="standard deviation of the Fourier frequencies (default 1)")
-    p.add_argument("--temperature", "-t", type=_temperature, default=1.0,
-                   help="default temperature stored in the rig (default 1)")
+    p.add_argument("--temperature", "-t", type=_temperature, default=None,
+                   help="default temperature stored in the rig (default: surface objective, "
+                        "the largest T at which every control point keeps --confidence on "
+                        "itself; paper objective, 1)")
     p.add_argument("--mode", choices=("rigid", "similarity", "affine"), default="rigid",
                    help="default MLS mode stored in the rig (default rigid)")
     p.add_argument("--threads", type=_positive_int, default=0, metavar="N",

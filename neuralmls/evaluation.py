@@ -2,12 +2,17 @@
 
 For each deformation of a shape this compares
 
-- **NeuralMLS**: the learned weights (a given rig, or one trained on the fly), rigid MLS;
+- **NeuralMLS**: the learned weights (a given rig, or one trained on the fly with the
+  default surface objective), rigid MLS;
+- **NeuralMLS (paper)**: a rig trained on the fly with ``objective="paper"`` (the paper's
+  control-point-only cross-entropy), rigid MLS; only when no rig is given;
 - **MLS**: the same rigid solver with Euclidean inverse-distance weights
   w_i = 1 / (|x - p_i|^(2α) + ε) (Schaefer et al. 2006; α and ε configurable);
 - **ARAP** (libigl): the vertex nearest to each control point is a handle dragged to the
   control point's target; only where the mesh is edge- and vertex-manifold (the
-  supplement notes that ARAP fails on polygon soups), otherwise "skipped: not manifold".
+  supplement notes that ARAP fails on polygon soups), otherwise "skipped: not manifold";
+- **BBW**: bounded biharmonic weights (libigl ``bbw``, the same handle vertices, rows
+  normalised), the same rigid MLS solver: a smooth-weights anchor, manifold meshes only.
 
 and reports per method:
 
@@ -32,7 +37,8 @@ from .errors import AssetError, DependencyError, UsageError
 
 DEFAULT_ALPHA = 1.0
 DEFAULT_EPSILON = 1e-8
-METHODS = ("NeuralMLS", "MLS", "ARAP")
+METHODS = ("NeuralMLS", "NeuralMLS (paper)", "MLS", "ARAP", "BBW")
+MANIFOLD_ONLY = ("ARAP", "BBW")
 
 
 def _igl():
@@ -139,6 +145,24 @@ def arap(v, f, handles, handle_targets, iterations=10):
     return igl.arap_solve(np.ascontiguousarray(handle_targets, dtype=np.float64), data, v.copy())
 
 
+def bounded_biharmonic_weights(v, f, handles, control_handle):
+    """libigl bounded biharmonic weights, rows normalised.
+
+    v : (n, 3); f : (t, 3); handles : (h,) unique vertex indices
+    control_handle : (k,) index into handles of each control point's handle
+    returns : (n, k) float64 (control points sharing a handle share its weight)
+    """
+    igl = _igl()
+    k = len(control_handle)
+    bc = np.zeros((len(handles), k))
+    bc[control_handle, np.arange(k)] = 1.0
+    bc /= bc.sum(axis=1, keepdims=True)
+    w = igl.bbw(np.ascontiguousarray(v, dtype=np.float64), np.ascontiguousarray(f, dtype=np.int64),
+                np.ascontiguousarray(handles, dtype=np.int64), bc, partition_unity=True)
+    w = np.clip(w, 0.0, None)
+    return w / np.maximum(w.sum(axis=1, keepdims=True), 1e-300)
+
+
 # --------------------------------------------------------------------------- evaluation
 def check_triangles(tris, n_points, path):
     """(t, 3) int64 triangles, each index naming one of the ``n_points`` vertices, or an
@@ -154,8 +178,13 @@ def check_triangles(tris, n_points, path):
 
 
 def evaluate_shape(asset_path, cp_path, deformations=None, rig=None, temperature=None,
-                   alpha=DEFAULT_ALPHA, epsilon=DEFAULT_EPSILON, train_config=None, name=None):
-    """Evaluate every (or the named) deformation of one shape -> list of DeformationResult."""
+                   alpha=DEFAULT_ALPHA, epsilon=DEFAULT_EPSILON, train_config=None, name=None,
+                   paper_rig=None):
+    """Evaluate every (or the named) deformation of one shape -> list of DeformationResult.
+
+    rig : the NeuralMLS rig (None: train one with ``train_config``, and a paper-objective
+    rig for "NeuralMLS (paper)" unless ``paper_rig`` is given)
+    """
     from .control_points import load_control_points
     from .runtime import Rig, load_asset, mls
     igl = _igl()  # noqa: F841  (fail early with a clear message)
@@ -164,17 +193,27 @@ def evaluate_shape(asset_path, cp_path, deformations=None, rig=None, temperature
     cpf = load_control_points(cp_path)
     wanted = cpf.deformations if not deformations else [cpf.deformation(d) for d in deformations]
     if rig is None:
+        from dataclasses import replace
+
         from .cli import train_rig
+        from .training import TrainConfig
+        config = train_config or TrainConfig()
+        paper = replace(config, objective="paper",
+                        max_steps=None if config.objective != "paper" else config.max_steps)
         with tempfile.TemporaryDirectory() as tmp:
-            rig = Rig.load(train_rig(asset_path, cp_path, Path(tmp) / "r.rig",
-                                     train_config).path)
+            rig = Rig.load(train_rig(asset_path, cp_path, Path(tmp) / "r.rig", config).path)
+            if paper_rig is None:
+                paper_rig = Rig.load(train_rig(asset_path, cp_path, Path(tmp) / "p.rig",
+                                               paper).path)
     v0 = asset.points
     used = np.unique(tris)
     measures0 = curvature_and_laplacian(v0, tris)
     manifold = is_manifold(tris)
     # ARAP handles: the vertex nearest each control point (shared ones count once)
-    unique_handles, first = np.unique(nearest_vertices(v0, rig.control_points), return_index=True)
+    unique_handles, first, inverse = np.unique(nearest_vertices(v0, rig.control_points),
+                                               return_index=True, return_inverse=True)
     w_mls = euclidean_weights(v0, rig.control_points, alpha, epsilon)
+    w_bbw = bounded_biharmonic_weights(v0, tris, unique_handles, inverse) if manifold else None
     results = []
     for deformation in wanted:
         targets = deformation.resolve(rig.names, rig.control_points, source=str(cp_path))
@@ -184,15 +223,23 @@ def evaluate_shape(asset_path, cp_path, deformations=None, rig=None, temperature
         for method in METHODS:
             start = time.perf_counter()
             res = MethodResult(method)
+            if method in MANIFOLD_ONLY and not manifold:
+                res.note = "skipped: not manifold"
+                row.methods.append(res)
+                continue
+            if method == "NeuralMLS (paper)" and paper_rig is None:
+                res.note = "skipped: a rig was given"
+                row.methods.append(res)
+                continue
             if method == "NeuralMLS":
                 v1 = rig.deform(v0, targets, temperature=temperature)
+            elif method == "NeuralMLS (paper)":
+                v1 = paper_rig.deform(v0, targets, temperature=temperature)
             elif method == "MLS":
                 v1 = mls.rigid(v0, w_mls, rig.control_points, targets)
+            elif method == "BBW":
+                v1 = mls.rigid(v0, w_bbw, rig.control_points, targets)
             else:
-                if not manifold:
-                    res.note = "skipped: not manifold"
-                    row.methods.append(res)
-                    continue
                 v1 = arap(v0, tris, unique_handles, targets[first])
             res.mean_abs_delta_mean_curvature, res.mean_abs_delta_laplacian, \
                 res.undefined_vertices = distortion(v0, v1, tris, measures0)
@@ -227,11 +274,13 @@ def results_markdown(results, title=None):
 def summary_ratios(results):
     """Per method: geometric mean over deformations of its ΔH / MLS's ΔH (and Δ|Lx|)."""
     ratios = {}
-    for method in ("NeuralMLS", "ARAP"):
+    for method in (m for m in METHODS if m != "MLS"):
         rh, rl = [], []
         for row in results:
             by = {m.method: m for m in row.methods}
-            base, mine = by["MLS"], by[method]
+            base, mine = by["MLS"], by.get(method)
+            if mine is None:
+                continue
             if mine.mean_abs_delta_mean_curvature is None or not base.mean_abs_delta_mean_curvature:
                 continue
             rh.append(mine.mean_abs_delta_mean_curvature / base.mean_abs_delta_mean_curvature)

@@ -3,7 +3,8 @@
 - :func:`render_comparison` - rest shape and deformed shape side by side, same camera,
   control points as spheres and their displacements as arrows;
 - :func:`render_weights` - the weight of one control point as a heat map (linear or log);
-- :func:`render_temperature_strip` - the same deformation at several temperatures.
+- :func:`render_temperature_strip` - the same deformation at several temperatures;
+- :func:`render_strip` - several embeddings of one mesh (methods, objectives), same camera.
 
 Meshes are drawn as shaded surfaces; point clouds as points. No display or GPU is
 needed. Requires the ``preview`` extra (pyvista, which brings VTK).
@@ -153,6 +154,32 @@ def render_temperature_strip(rig, asset_path, targets, temperatures, output, mod
         plotter.add_mesh(pv.PolyData(q).glyph(geom=pv.Sphere(radius=radius), scale=False,
                                               orient=False), color="#d03030")
         plotter.add_text(f"T = {t:g}", font_size=12, color="black")
+        _camera(plotter, everything)
+    return _write_png(plotter, output)
+
+
+def render_strip(panels, triangles, output, targets=None, panel=(360, 360)):
+    """Several embeddings of one mesh side by side, same camera.
+
+    panels : list of (label, (n, 3) points); triangles : (t, 3) int (empty: points)
+    targets : (k, 3) control-point targets drawn as red spheres on all but the first panel
+    Returns the path written.
+    """
+    pv = _pyvista()
+    tris = np.asarray(triangles, dtype=np.int64).reshape(-1, 3)
+    plotter = pv.Plotter(shape=(1, len(panels)), off_screen=True, border=False,
+                         window_size=[panel[0] * len(panels), panel[1]])
+    everything = np.vstack([pts for _, pts in panels] + ([targets] if targets is not None else []))
+    radius = 0.012 * float(np.linalg.norm(np.ptp(everything, axis=0)))
+    for col, (label, pts) in enumerate(panels):
+        plotter.subplot(0, col)
+        plotter.set_background("white")
+        _add_shape(plotter, _surface(pv, pts, tris), len(tris) > 0,
+                   color=SOURCE_COLOR if col == 0 else DEFORMED_COLOR)
+        if targets is not None and col > 0:
+            plotter.add_mesh(pv.PolyData(np.asarray(targets, dtype=np.float64)).glyph(
+                geom=pv.Sphere(radius=radius), scale=False, orient=False), color="#d03030")
+        plotter.add_text(label, font_size=10, color="black")
         _camera(plotter, everything)
     return _write_png(plotter, output)
 

@@ -63,6 +63,7 @@ from neuralmls.errors import AssetError, ControlPointError, OutputError, UsageEr
 from .assets import check_asset_points
 from .mls import best_rotation, transform_normals
 from .normals import difference_step, fitted_mesh_normals, jacobian_maps, value_groups
+from .obj import fan_triangulate
 from .rig import check_temperature
 from .usd_skel import joint_frames, moved_skeleton, resolve_rest, rigid_motion, skin_bindings
 
@@ -383,6 +384,26 @@ def load_stage_points(path, prims=None, purposes=None, instancing="transform"):
     if not len(geo.points):
         raise AssetError(_nothing_to_deform(path, geo, prims or purposes))
     return geo
+
+
+def stage_triangles(geo):
+    """Triangles of every Mesh prim in ``geo``, fan-triangulated at the rest time, as
+    indices into ``geo.points`` (t, 3) int. Non-mesh prims and meshes whose topology does
+    not fit their points add none (the surface objective then sees their points only)."""
+    _, _, _, Usd, UsdGeom, _ = _pxr()
+    out, offset = [], 0
+    for pg in geo.prims:
+        prim = geo.stage.GetPrimAtPath(pg.path)
+        if pg.kind == "points" and prim.IsA(UsdGeom.Mesh):
+            mesh = UsdGeom.Mesh(prim)
+            t = Usd.TimeCode.EarliestTime()
+            counts = np.asarray(mesh.GetFaceVertexCountsAttr().Get(t) or [], dtype=np.int64)
+            corners = np.asarray(mesh.GetFaceVertexIndicesAttr().Get(t) or [], dtype=np.int64)
+            if (len(counts) and (counts >= 0).all() and int(counts.sum()) == len(corners)
+                    and len(corners) and corners.min() >= 0 and corners.max() < pg.n):
+                out.append(fan_triangulate(counts, corners) + offset)
+        offset += pg.n
+    return np.vstack(out) if out else np.zeros((0, 3), dtype=np.int64)
 
 
 # ----------------------------------------------------------------------------- writing

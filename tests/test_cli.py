@@ -34,7 +34,8 @@ def test_train_inspect_deform(capsys, work):
                          "-o", work / "t.rig", "--json")
     assert code == 0, err
     info = json.loads(out)
-    assert info["min_confidence"] >= 0.99 and info["parity_max_abs"] <= 1e-5
+    assert info["objective"] == "surface" and info["parity_max_abs"] <= 1e-5
+    assert 0.1 <= info["default_temperature"] <= 10
     code, out, _ = run(capsys, "inspect", work / "t.rig")
     assert code == 0 and "spout_tip" in out and "format 2" in out
     assert "weight engine: piecewise" in out

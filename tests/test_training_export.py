@@ -30,7 +30,7 @@ def chair():
 
 def test_every_control_point_classified_as_itself(chair):
     _, cpf, rest = chair
-    result = train_weightnet(cpf.positions, rest, TrainConfig())
+    result = train_weightnet(cpf.positions, rest, TrainConfig(objective="paper"))
     with torch.no_grad():
         w = result.model.weights(torch.as_tensor(cpf.positions, dtype=torch.float32)).numpy()
     np.testing.assert_array_equal(w.argmax(axis=1), np.arange(cpf.k))
@@ -71,7 +71,7 @@ def test_normalisation_is_the_bounding_box(chair):
 
 def test_graph_checks_and_parity_on_vertices_and_random_points(chair, tmp_path):
     _, cpf, rest = chair
-    result = train_weightnet(cpf.positions, rest, TrainConfig(max_steps=300))
+    result = train_weightnet(cpf.positions, rest, TrainConfig(max_steps=300, objective="paper"))
     proto = build_weight_graph(result.model)
     onnx.checker.check_model(proto, full_check=True)
     assert [o.version for o in proto.opset_import] == [OPSET]
@@ -93,7 +93,8 @@ def test_graph_checks_and_parity_on_vertices_and_random_points(chair, tmp_path):
 
 def test_fourier_features_option(chair, tmp_path):
     _, cpf, rest = chair
-    cfg = TrainConfig(fourier_frequencies=16, fourier_sigma=2.0, max_steps=400)
+    cfg = TrainConfig(fourier_frequencies=16, fourier_sigma=2.0, max_steps=400,
+                      objective="paper")
     result = train_weightnet(cpf.positions, rest, cfg)
     assert result.model.layers[0].weight.shape == (1024, 32)
     report = export_rig(result, tmp_path / "f.rig", cpf.names, cpf.positions, rest)

@@ -7,6 +7,7 @@ point is classified as itself with softmax confidence >= ``target_confidence``
 (at temperature 1).
 """
 
+import math
 import time
 from dataclasses import asdict, dataclass, field
 
@@ -14,14 +15,48 @@ import numpy as np
 import torch
 from torch import nn
 
+from .surface import graph_distances, knn_graph, sample_surface, target_weights
 from .weightnet import HIDDEN, WeightNet, bbox_normalization
+
+
+OBJECTIVES = ("surface", "paper")
+PAPER_MAX_STEPS = 2000
+SURFACE_STEPS = 200
+
+
+TEMPERATURE_RULE = {
+    "paper": "1",
+    "surface": "largest T in [0.1, 10] with every control point's weight on itself >= "
+               "target_confidence",
+}
+
+
+def choose_temperature(logits, confidence, lo=0.1, hi=10.0, iterations=40):
+    """The largest T in [lo, hi] at which softmax(logits / T)[i, i] >= confidence for all i.
+
+    logits : (k, k) tensor, the network at the control points
+    returns : float; ``lo`` when even that fails (some control point is not its own
+    argmax), ``hi`` when every T passes. The own weight of an argmax class falls
+    monotonically with T, so bisection on log T finds the boundary.
+    """
+    def ok(t):
+        return float(torch.softmax(logits / t, dim=1).diagonal().min()) >= confidence
+    if ok(hi):
+        return hi
+    if not ok(lo):
+        return lo
+    a, b = math.log(lo), math.log(hi)
+    for _ in range(iterations):
+        mid = 0.5 * (a + b)
+        a, b = (mid, b) if ok(math.exp(mid)) else (a, mid)
+    return round(math.exp(a), 4)
 
 
 @dataclass
 class TrainConfig:
     """Training settings (all recorded in the rig)."""
 
-    max_steps: int = 2000
+    max_steps: int = None  # None: 2000 for "paper" (it stops early), 200 for "surface"
     lr: float = 3e-4
     target_confidence: float = 0.99
     seed: int = 0
@@ -29,11 +64,25 @@ class TrainConfig:
     fourier_sigma: float = 1.0
     hidden: int = HIDDEN
     threads: int = 0  # 0 = torch's default
+    objective: str = "surface"  # "surface" (default) or "paper" (control points only)
+    samples: int = 2048  # surface samples (surface objective)
+    batch: int = 256  # samples per step
+    neighbours: int = 8  # k-NN graph of the samples
+    fit_weight: float = 1.0  # KL(graph-distance target || weights) on the samples
+    smooth_weight: float = 0.0  # Dirichlet energy of the weights over k-NN edges
+    softening: float = 0.15  # target 1/(d² + h²): h as a fraction of the normalisation scale
+
+    def __post_init__(self):
+        if self.max_steps is None:
+            self.max_steps = PAPER_MAX_STEPS if self.objective == "paper" else SURFACE_STEPS
 
     def validate(self):
         """UsageError unless every setting is in its range (TRAIN_LIMITS): bounded time
         and memory whatever a command line or a batch manifest asks for."""
         from neuralmls.errors import UsageError
+        if self.objective not in OBJECTIVES:
+            raise UsageError(f"--objective must be one of {', '.join(OBJECTIVES)}, "
+                             f"got {self.objective!r}")
         for name, (kind, lo, hi, flag) in TRAIN_LIMITS.items():
             value = getattr(self, name)
             ok_type = (isinstance(value, int) if kind is int
@@ -60,6 +109,12 @@ TRAIN_LIMITS = {
     "fourier_sigma": (float, 0.0, 1e6, "--fourier-sigma"),
     "hidden": (int, 1, 8192, "hidden"),
     "threads": (int, 0, 4096, "threads"),
+    "samples": (int, 1, 65_536, "samples"),
+    "batch": (int, 1, 65_536, "batch"),
+    "neighbours": (int, 1, 64, "neighbours"),
+    "fit_weight": (float, 0.0, 1e6, "fit_weight"),
+    "smooth_weight": (float, 0.0, 1e6, "smooth_weight"),
+    "softening": (float, 1e-6, 100.0, "softening"),
 }
 
 
@@ -73,6 +128,7 @@ class TrainResult:
     confidence: list = field(default_factory=list)  # per control point, at T = 1
     stopped_early: bool = False
     seconds: float = 0.0
+    temperature: float = 1.0  # the default temperature this training chose for the rig
 
     def record(self):
         """JSON-ready training record for the rig manifest."""
@@ -83,33 +139,80 @@ class TrainResult:
             "loss_curve": self.loss_curve,
             "confidence": self.confidence,
             "stopped_early": self.stopped_early,
+            "temperature": self.temperature,
+            "temperature_rule": TEMPERATURE_RULE[self.config.objective],
             "seconds": round(self.seconds, 3),
             "torch_version": torch.__version__,
         }
 
 
-def train_weightnet(control_points, rest_points, config=None, progress=False):
+class SurfaceTerms:
+    """The surface objective's data: samples, their k-NN graph and target weights.
+
+    samples : (m, 3) float32 tensor; index, length : (m, K) k-NN graph
+    target : (m, k) float32 graph-distance inverse-distance weights (rows sum to 1)
+    """
+
+    def __init__(self, cps, rest_points, triangles, config, scale=1.0):
+        pts = sample_surface(rest_points, triangles, config.samples, config.seed)
+        self.samples = torch.as_tensor(pts, dtype=torch.float32)
+        self.index, self.length = knn_graph(self.samples, config.neighbours)
+        sources = torch.as_tensor(cps, dtype=torch.float32)
+        dist = graph_distances(self.samples, self.index, self.length, sources)
+        spacing = float(self.length[:, 0].median()) if self.length.numel() else 1.0
+        self.target = target_weights(dist, max(spacing, config.softening * scale))
+
+    def loss(self, model, rows, config):
+        """fit_weight · KL(target || w) + smooth_weight · Dirichlet over the rows' edges."""
+        x = self.samples[rows]
+        total = 0.0
+        if self.index.shape[1] and config.smooth_weight:
+            col = rows % self.index.shape[1]
+            nb = self.index[rows, col]
+            logits = model(torch.cat([x, self.samples[nb]]))
+            w = torch.softmax(logits, dim=1)
+            wa, wb = w[:len(rows)], w[len(rows):]
+            total = total + config.smooth_weight * (
+                ((wa - wb) ** 2).sum(dim=1) / (self.length[rows, col] ** 2 + 1e-12)).mean() \
+                * float(self.length.median()) ** 2
+            logits = logits[:len(rows)]
+        else:
+            logits = model(x)
+        if config.fit_weight:
+            t = self.target[rows]
+            logp = torch.log_softmax(logits, dim=1)
+            total = total + config.fit_weight * (t * (torch.log(t + 1e-12) - logp)).sum(dim=1).mean()
+        return total
+
+
+def train_weightnet(control_points, rest_points, config=None, progress=False, triangles=None):
     """Train a WeightNet for one shape.
 
     control_points : (k, 3) float, asset space
-    rest_points : (n, 3) float, the asset's points (only their bounding box is used)
+    rest_points : (n, 3) float, the asset's points: the normalisation box, and for the
+        surface objective the surface (with ``triangles``) or the point cloud itself
     config : TrainConfig
     progress : show a tqdm progress bar on stderr
+    triangles : (t, 3) int indices into rest_points (meshes and soups), or None
     returns : TrainResult
     """
     config = config or TrainConfig()
     config.validate()
     cps = np.asarray(control_points, dtype=np.float64).reshape(-1, 3)
+    rest = np.asarray(rest_points, dtype=np.float64).reshape(-1, 3)
     k = len(cps)
-    center, scale = bbox_normalization(np.vstack([np.asarray(rest_points).reshape(-1, 3), cps]))
+    center, scale = bbox_normalization(np.vstack([rest, cps]))
 
     torch.manual_seed(config.seed)
     generator = torch.Generator().manual_seed(config.seed)
     if config.threads:
         torch.set_num_threads(config.threads)
+    start = time.perf_counter()
     model = WeightNet(k, center, scale, hidden=config.hidden,
                       fourier_frequencies=config.fourier_frequencies,
                       fourier_sigma=config.fourier_sigma, generator=generator)
+    surface = SurfaceTerms(cps, rest, triangles, config, scale) if config.objective == "surface" else None
+    batch_gen = torch.Generator().manual_seed(config.seed + 1)
     x = torch.as_tensor(cps, dtype=torch.float32)
     labels = torch.arange(k)
     optimizer = torch.optim.Adam(model.parameters(), lr=config.lr)
@@ -121,17 +224,20 @@ def train_weightnet(control_points, rest_points, config=None, progress=False):
         bar = tqdm(total=config.max_steps, desc="train", unit="step", leave=False)
     every = max(1, config.max_steps // 200)
     curve = []
-    start = time.perf_counter()
     steps, stopped_early = 0, False
     with torch.no_grad():
         conf = torch.softmax(model(x), dim=1).diagonal()
     try:
         while steps < config.max_steps:
-            if float(conf.min()) >= config.target_confidence:
+            if surface is None and float(conf.min()) >= config.target_confidence:
                 stopped_early = True
                 break
             logits = model(x)
             loss = loss_fn(logits, labels)
+            if surface is not None:
+                rows = torch.randint(len(surface.samples), (min(config.batch, len(surface.samples)),),
+                                     generator=batch_gen)
+                loss = loss + surface.loss(model, rows, config)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()
@@ -154,6 +260,10 @@ def train_weightnet(control_points, rest_points, config=None, progress=False):
         conf = torch.softmax(logits, dim=1).diagonal()
     if not curve or curve[-1][0] != steps:
         curve.append([steps, final_loss])
+    temperature = 1.0
+    if surface is not None:
+        temperature = choose_temperature(logits, config.target_confidence)
     return TrainResult(model=model, config=config, steps=steps, final_loss=final_loss,
                        loss_curve=curve, confidence=[float(c) for c in conf],
-                       stopped_early=stopped_early, seconds=time.perf_counter() - start)
+                       stopped_early=stopped_early, seconds=time.perf_counter() - start,
+                       temperature=temperature)
