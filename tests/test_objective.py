@@ -158,7 +158,8 @@ def test_paper_objective_is_the_control_point_cross_entropy():
         opt.step()
         steps += 1
     assert result.steps == steps
-    for a, b in zip(result.model.state_dict().values(), model.state_dict().values()):
+    for a, b in zip(result.model.state_dict().values(), model.state_dict().values(),
+                    strict=True):
         torch.testing.assert_close(a, b, rtol=0, atol=0)
 
 
@@ -183,3 +184,30 @@ def test_a_surface_rig_loads_and_records_its_objective(tmp_path, teapot_paths):
     w = rig.weights(pts, temperature=rig.default_temperature)
     assert w.shape == (len(pts), rig.k)
     np.testing.assert_allclose(w.sum(axis=1), 1.0, rtol=1e-5)
+
+
+def test_usd_stage_triangles_index_the_stage_points(tmp_path):
+    """Every mesh of a stage gives its triangles, offset into the concatenated points, so
+    area samples lie on the geometry (wrong offsets would join unrelated prims)."""
+    pytest.importorskip("pxr")
+    from pxr import Usd, UsdGeom
+
+    from neuralmls.runtime.usd import load_stage_points, stage_triangles
+    path = tmp_path / "two.usda"
+    stage = Usd.Stage.CreateNew(str(path))
+    quad = [(0, 0, 0), (1, 0, 0), (1, 1, 0), (0, 1, 0)]
+    for name, shift, points, counts in (("a", 0.0, quad, [4]), ("b", 100.0, quad[:3], [3])):
+        UsdGeom.Xform.Define(stage, f"/{name}").AddTranslateOp().Set((shift, 0, 0))
+        mesh = UsdGeom.Mesh.Define(stage, f"/{name}/m")
+        mesh.CreatePointsAttr(points)
+        mesh.CreateFaceVertexCountsAttr(counts)
+        mesh.CreateFaceVertexIndicesAttr(list(range(len(points))))
+    UsdGeom.Points.Define(stage, "/cloud").CreatePointsAttr([(50, 50, 50)])
+    stage.Save()
+    geo = load_stage_points(path)
+    tris = stage_triangles(geo)
+    assert len(geo.points) == 8 and tris.shape == (3, 3)
+    assert tris[:2].max() < 4 and sorted(tris[2]) == [4, 5, 6]
+    s = sample_surface(geo.points, tris, count=2000, seed=0)
+    nearest = np.linalg.norm(s[:, None] - geo.points[None], axis=2).min(axis=1)
+    assert nearest.max() < 1.5  # on a unit square or triangle, never between prims

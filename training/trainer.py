@@ -1,10 +1,19 @@
-"""The per-shape trainer: each control point is its own class.
+"""The per-shape trainer, with two objectives.
 
-The network sees only the k control points. Cross-entropy pushes the weight of
-control point i to 1 at its own position; the smoothness of the MLP shapes the
-field everywhere else. Training stops at ``max_steps`` or as soon as every control
-point is classified as itself with softmax confidence >= ``target_confidence``
-(at temperature 1).
+``objective="paper"`` - each control point is its own class. The network sees only the
+k control points; cross-entropy pushes the weight of control point i to 1 at its own
+position and the smoothness of the MLP shapes the field everywhere else. Training stops
+at ``max_steps`` or as soon as every control point is classified as itself with softmax
+confidence >= ``target_confidence`` (at temperature 1).
+
+``objective="surface"`` (the default) - the same cross-entropy at the control points,
+plus, on area-weighted samples of the asset's surface (:mod:`.surface`), the KL
+divergence from target weights t_i(x) ∝ 1 / (d_i(x)² + h²), d_i the shortest-path
+distance from control point i along a k-NN graph of the samples and h = ``softening`` ×
+the normalisation scale; optionally the Dirichlet energy of the weights along the graph's
+edges (``smooth_weight``). It runs a fixed number of steps on minibatches of samples, then
+chooses the rig's default temperature: the largest T in [0.1, 10] at which every control
+point keeps weight >= ``target_confidence`` on itself.
 """
 
 import math
@@ -70,7 +79,7 @@ class TrainConfig:
     neighbours: int = 8  # k-NN graph of the samples
     fit_weight: float = 1.0  # KL(graph-distance target || weights) on the samples
     smooth_weight: float = 0.0  # Dirichlet energy of the weights over k-NN edges
-    softening: float = 0.15  # target 1/(d² + h²): h as a fraction of the normalisation scale
+    softening: float = 0.3  # target 1/(d² + h²): h as a fraction of the normalisation scale
 
     def __post_init__(self):
         if self.max_steps is None:
