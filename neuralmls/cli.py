@@ -153,11 +153,7 @@ def cmd_train(args, console):
         f"({tr['seconds']:.1f} s, {tr['objective']} objective): loss {tr['final_loss']:.3g}, "
         f"min confidence {min(tr['confidence']):.3f}, default T "
         f"{report.manifest['defaults']['temperature']:g}; ONNX parity "
-<<<<<<< HEAD
         f"{report.parity_error:.1e}; wrote {report.path}")
-=======
-        f"{report.parity_max_abs:.1e}; wrote {report.path}")
->>>>>>> f888495 (EVALUATION.md: both objectives side by side with MLS, ARAP and BBW, what was tried, strips and weight maps; README: training paragraph and CLI)
     return 0
 
 
