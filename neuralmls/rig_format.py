@@ -359,7 +359,8 @@ def manifest_summary(manifest, digest=None):
                      "of the bounding-box diagonal")
     tr = manifest.get("training")
     if tr:
-        lines.append(f"  training       {tr.get('steps')} steps (max {tr.get('max_steps')}), "
+        lines.append(f"  training       {tr.get('objective', 'paper')} objective, "
+                     f"{tr.get('steps')} steps (max {tr.get('max_steps')}), "
                      f"lr {tr.get('lr'):g}, seed {tr.get('seed')}, final loss "
                      f"{tr.get('final_loss'):.3g}, min confidence {min(tr.get('confidence', [0])):.3f}, "
                      f"{tr.get('seconds', 0):.1f} s"

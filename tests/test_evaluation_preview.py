@@ -50,13 +50,26 @@ def test_evaluate_chair_against_mls_and_arap(tmp_path, capsys):
     report = json.loads(capsys.readouterr().out)
     (row,) = report["results"]
     methods = {m["method"]: m for m in row["methods"]}
-    assert set(methods) == {"NeuralMLS", "MLS", "ARAP"}
-    for name in ("NeuralMLS", "MLS"):
+    assert set(methods) == {"NeuralMLS", "NeuralMLS (paper)", "MLS", "ARAP", "BBW"}
+    for name in ("NeuralMLS", "NeuralMLS (paper)", "MLS"):
         m = methods[name]
         assert m["mean_abs_delta_mean_curvature"] > 0 and m["control_point_error"] < 0.2
     assert methods["ARAP"]["note"].startswith("skipped: not manifold")  # a ShapeNet soup
+    assert methods["BBW"]["note"].startswith("skipped: not manifold")
+    assert set(report["ratios"]) == {"NeuralMLS", "NeuralMLS (paper)"}
     text = out.read_text()
     assert "| chair_b | paper | NeuralMLS |" in text and "plain MLS" in text
+
+
+def test_bbw_weights_interpolate_the_handles_and_partition_unity():
+    from neuralmls.evaluation import bounded_biharmonic_weights, nearest_vertices
+    v, f = _sphere()
+    handles = np.unique(nearest_vertices(v, np.array([[0, 0, 1.0], [0, 0, -1.0], [1.0, 0, 0]])))
+    w = bounded_biharmonic_weights(v, f, handles, np.arange(len(handles)))
+    assert w.shape == (len(v), len(handles))
+    np.testing.assert_allclose(w.sum(axis=1), 1.0, atol=1e-9)
+    np.testing.assert_allclose(w[handles], np.eye(len(handles)), atol=1e-6)
+    assert (w >= 0).all() and 0.05 < w[:, 0].mean() < 0.95
 
 
 def test_arap_runs_on_a_manifold_mesh(tmp_path):

@@ -180,6 +180,9 @@ def test_a_surface_rig_loads_and_records_its_objective(tmp_path, teapot_paths):
     assert record["objective"] == "surface"
     assert {"samples", "batch", "neighbours", "fit_weight", "smooth_weight"} <= set(record)
     assert record["steps"] == 20
+    assert rig.default_temperature == record["temperature"]
+    from neuralmls.rig_format import manifest_summary
+    assert "surface objective, 20 steps" in manifest_summary(rig.manifest)
     pts = load_asset(teapot_paths[0]).points
     w = rig.weights(pts, temperature=rig.default_temperature)
     assert w.shape == (len(pts), rig.k)

@@ -109,8 +109,9 @@ def test_manifest_is_self_describing(trained_rig):
     manifest, model_bytes = read_rig(trained_rig("chair_a"))
     assert manifest["format_version"] == FORMAT_VERSION
     assert len(manifest["control_points"]["names"]) == 10
-    assert manifest["defaults"] == {"temperature": 1.0, "mode": "rigid"}
     tr = manifest["training"]
+    assert manifest["defaults"] == {"temperature": tr["temperature"], "mode": "rigid"}
+    assert tr["objective"] == "surface" and 0.1 <= tr["temperature"] <= 10
     assert tr["lr"] == 3e-4 and len(tr["confidence"]) == 10 and tr["loss_curve"]
     assert manifest["asset"]["vertex_count"] == 922 and len(manifest["asset"]["points_sha256"]) == 64
     assert manifest["model"]["parity_max_abs"] <= 1e-5

@@ -75,7 +75,7 @@ class TrainConfig:
     threads: int = 0  # 0 = torch's default
     objective: str = "surface"  # "surface" (default) or "paper" (control points only)
     samples: int = 2048  # surface samples (surface objective)
-    batch: int = 256  # samples per step
+    batch: int = 64  # samples per step
     neighbours: int = 8  # k-NN graph of the samples
     fit_weight: float = 1.0  # KL(graph-distance target || weights) on the samples
     smooth_weight: float = 0.0  # Dirichlet energy of the weights over k-NN edges
