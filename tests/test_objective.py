@@ -151,7 +151,7 @@ def test_paper_objective_is_the_control_point_cross_entropy():
     opt = torch.optim.Adam(model.parameters(), lr=3e-4)
     x, labels = torch.as_tensor(cps, dtype=torch.float32), torch.arange(3)
     steps = 0
-    while float(torch.softmax(model(x), 1).diagonal().min()) < 0.99:
+    while float(torch.softmax(model(x), 1).diagonal().min().detach()) < 0.99:
         loss = torch.nn.functional.cross_entropy(model(x), labels)
         opt.zero_grad()
         loss.backward()
