@@ -394,7 +394,7 @@ def stage_triangles(geo):
     out, offset = [], 0
     for pg in geo.prims:
         prim = geo.stage.GetPrimAtPath(pg.path)
-        if pg.kind == "points" and prim.IsA(UsdGeom.Mesh):
+        if pg.kind in ("points", "skinned") and prim.IsA(UsdGeom.Mesh):
             mesh = UsdGeom.Mesh(prim)
             t = Usd.TimeCode.EarliestTime()
             counts = np.asarray(mesh.GetFaceVertexCountsAttr().Get(t) or [], dtype=np.int64)
