@@ -110,7 +110,7 @@ def test_killed_worker_jobs_are_retried_and_reported(tmp_path, cluster):
     ws = _workspace(tmp_path, shapes=("chair_b", "teapot", "shapenet_plane_2"))
     jobs = [{"train": {"asset": f"{s}/model.obj", "control_points": f"{s}/control_points.json",
                        "output": f"rigs/{s}_{seed}.rig", "seed": seed, "steps": 3000,
-                       "confidence": 0.999}}
+                       "confidence": 0.999, "objective": "paper"}}  # long, early-stopping jobs
             for s in ("chair_b", "teapot", "shapenet_plane_2") for seed in (0, 1)]
     manifest = _write(ws / "jobs.yaml", {"jobs": jobs})
     killed = []
