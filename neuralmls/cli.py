@@ -631,6 +631,10 @@ def main(argv=None):
     except MemoryError:
         print("neuralmls: error: out of memory", file=sys.stderr)
         return INTERNAL_ERROR
+    except BrokenPipeError:  # the reader of stdout went away (`neuralmls inspect r | head`)
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())  # no second error when Python flushes at exit
+        return 128 + 13  # as a shell tool killed by SIGPIPE
     except Exception as exc:  # a bug, not a user mistake: say so in one line
         if os.environ.get("NEURALMLS_DEBUG"):
             raise

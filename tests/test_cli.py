@@ -269,3 +269,16 @@ def test_deformation_file_with_moved_control_points_warns(capsys, rig_and_inputs
     assert "control-point positions differ from the rig's" in err and "spout_tip" in err
     code, _, err = run(capsys, *_deform(w, output=w / "o2.obj"))
     assert code == 0 and "differ" not in err
+
+
+def test_closed_stdout_is_not_an_internal_error(teapot_rig):
+    """`neuralmls inspect RIG | head -1`: the reader leaves; no 'internal error' line."""
+    read_end, write_end = os.pipe()
+    os.close(read_end)  # the reader is gone before anything is written
+    try:
+        proc = subprocess.run([sys.executable, "-m", "neuralmls.cli", "inspect", str(teapot_rig)],
+                              stdout=write_end, stderr=subprocess.PIPE, text=True, timeout=120)
+    finally:
+        os.close(write_end)
+    assert proc.returncode == 141, proc.stderr
+    assert "internal error" not in proc.stderr and "Traceback" not in proc.stderr
