@@ -200,7 +200,8 @@ def cmd_deform(args, console):
     for w in report.warnings:
         console.warn(w)
     _cache_warnings(rig, console)
-    console.result({"deformation": deformation.name, **report.as_dict()}, report.summary())
+    console.result({"deformation": deformation.name, **report.as_dict()},
+                   "\n  ".join([report.summary(), *report.notes]))
     return 0
 
 

@@ -5,7 +5,8 @@ One adapter per file format, all with the same small surface::
     asset = load_asset("chair.obj")          # .obj, .xyz, .ply
     asset.points                              # (n, 3) float64 rest positions
     asset.triangles()                         # (t, 3) int, empty for point clouds
-    asset.write("out.obj", new_points, maps)  # maps: (n, 3, 3) per-point linear maps
+    asset.write("out.obj", new_points, maps)  # maps: (n, 3, 3) per-point linear maps;
+                                              # returns notes (list of str) on what it did
     asset.point_normals                       # (n, 3) normals of a point cloud, or None
 
 Normals are written to fit the deformed surface (:mod:`neuralmls.runtime.normals`):
@@ -77,6 +78,12 @@ class ObjAsset:
                 stack.enter_context(atomic_path(copy)).write_bytes(data)
             stack.enter_context(atomic_path(output)).write_bytes(
                 doc.render(points, normals, replaced).encode("utf-8"))
+        notes = [f"material library {source} copied to {copy} (file references re-anchored "
+                 "to the output's folder; mtllib names the copy)"
+                 for copy, (source, _) in copies.items()]
+        if normals is not None:
+            notes.append(f"{len(normals)} vn normal(s) refitted to the deformed faces")
+        return notes
 
     def triangles(self):
         return self.doc.triangles()
@@ -96,6 +103,8 @@ class XyzAsset:
         if linear_maps is not None and self.point_normals is not None:
             normals = transform_normals(self.point_normals, linear_maps)
         atomic_write_text(output, self.doc.render(points, normals))
+        return [] if normals is None else [
+            f"{len(normals)} point normal(s) turned by the deformation's Jacobian"]
 
     def triangles(self):
         return np.zeros((0, 3), dtype=np.int64)
@@ -122,6 +131,11 @@ class PlyAsset:
                                               faces.ravel(), np.full(len(faces), 3),
                                               faces.ravel(), self.points, points, normals)
         atomic_write_bytes(output, export_ply(self.geom, points, self.encoding, normals))
+        if linear_maps is None or self.normals is None:
+            return []
+        how = "refitted to the deformed faces" if len(self.triangles()) else \
+            "turned by the deformation's Jacobian"
+        return [f"{len(normals)} vertex normal(s) {how}"]
 
     def triangles(self):
         faces = getattr(self.geom, "faces", None)

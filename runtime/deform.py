@@ -33,6 +33,7 @@ class DeformReport:
     target_displacement: float  # max |q_i - p_i|, for scale
     seconds: float
     warnings: list = field(default_factory=list)
+    notes: list = field(default_factory=list)  # what happened to normals, extra files written
 
     def as_dict(self):
         return asdict(self)
@@ -81,14 +82,14 @@ def deform_file(rig, asset_path, targets, output, temperature=None, mode=None, f
         maps = jacobian_maps(asset.points, asset.point_normals,
                              lambda x: rig.deform(x, q, temperature=t, mode=mode), maps,
                              difference_step(asset.points))
-    asset.write(output, deformed, maps)
+    notes = asset.write(output, deformed, maps)
     return DeformReport(
         input=str(asset_path), output=str(output), points=len(asset.points), mode=mode,
         temperature=t,
         max_displacement=float(np.linalg.norm(deformed - asset.points, axis=1).max()),
         control_point_error=control_point_error(rig, q, t, mode),
         target_displacement=float(np.linalg.norm(q - rig.control_points, axis=1).max()),
-        seconds=time.perf_counter() - start, warnings=warnings)
+        seconds=time.perf_counter() - start, warnings=warnings, notes=notes)
 
 
 def deform_obj(rig, path, targets, output, temperature=None, mode=None, force=False):

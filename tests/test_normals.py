@@ -25,7 +25,8 @@ def test_smooth_obj_normals_fit_the_deformed_faces(ball, tmp_path):
     folder, rig, obj, v, f, vn = ball
     q = lift_targets(rig)
     out = tmp_path / "lifted.obj"
-    deform_obj(rig, obj, q, out)
+    report = deform_obj(rig, obj, q, out)
+    assert any("refitted to the deformed faces" in n for n in report.notes)
     doc = parse_obj(out)
     truth = vertex_normals(doc.positions, f)
     err = degrees(doc.normals, truth)
@@ -98,7 +99,8 @@ def test_point_cloud_normals_follow_the_jacobian(ball, tmp_path):
     xyz.write_text("# points with normals and colours\n" + "".join(
         f"{a:.9g} {b:.9g} {c:.9g} {x:.7g} {y:.7g} {z:.7g} 200 10 10\n"
         for (a, b, c), (x, y, z) in zip(v, vn, strict=True)))
-    deform_file(rig, xyz, q, tmp_path / "cloud_out.xyz")
+    report = deform_file(rig, xyz, q, tmp_path / "cloud_out.xyz")
+    assert any("Jacobian" in n for n in report.notes)
     rows = np.array([ln.split() for ln in (tmp_path / "cloud_out.xyz").read_text().splitlines()[1:]],
                     dtype=np.float64)
     np.testing.assert_allclose(rows[:, :3], expected_points, atol=1e-6)

@@ -49,7 +49,9 @@ def test_obj_written_elsewhere_keeps_its_textures(teapot_rig, tmp_path):
     out_dir.mkdir(parents=True)
     out = out_dir / "deformed.obj"
     rig = Rig.load(teapot_rig)
-    deform_obj(rig, src, SPOUT, out)
+    report = deform_obj(rig, src, SPOUT, out)
+    copied = [n for n in report.notes if "copied to" in n]  # the report says so
+    assert len(copied) == 1 and str(out.with_suffix(".mtl")) in copied[0]
     # only the mtllib line differs; it names a copy beside the output
     a, b = src.read_text().splitlines(), out.read_text().splitlines()
     changed = [(x, y) for x, y in zip(a, b, strict=True)
@@ -76,7 +78,8 @@ def test_obj_written_elsewhere_keeps_its_textures(teapot_rig, tmp_path):
 def test_obj_in_the_input_folder_is_unchanged_but_positions(teapot_rig, tmp_path):
     src = textured_obj(tmp_path / "src")
     out = src.parent / "deformed.obj"
-    deform_obj(Rig.load(teapot_rig), src, SPOUT, out)
+    notes = deform_obj(Rig.load(teapot_rig), src, SPOUT, out).notes
+    assert not any("copied to" in n for n in notes)  # nothing copied
     a, b = src.read_text().splitlines(), out.read_text().splitlines()
     assert ([x for x in a if not x.startswith(("v ", "vn "))]
             == [y for y in b if not y.startswith(("v ", "vn "))])
