@@ -168,6 +168,12 @@ def _active_mesh(context):
     return ob if ob is not None and ob.type == "MESH" else None
 
 
+def _bound_mesh(context):
+    """The active mesh object if it is bound to a rig, else None (operators' poll)."""
+    ob = _active_mesh(context)
+    return ob if ob is not None and ob.neuralmls.bound else None
+
+
 def keyed_frames(obj):
     """Sorted frames (ints) at which any of ``obj``'s control empties has a keyframe."""
     frames = set()
@@ -326,8 +332,7 @@ class NEURALMLS_OT_reset(bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        ob = _active_mesh(context)
-        return ob is not None and ob.neuralmls.bound
+        return _bound_mesh(context) is not None
 
     def execute(self, context):
         obj = _active_mesh(context)
@@ -355,8 +360,7 @@ class NEURALMLS_OT_save(bpy.types.Operator, ExportHelper):
 
     @classmethod
     def poll(cls, context):
-        ob = _active_mesh(context)
-        return ob is not None and ob.neuralmls.bound
+        return _bound_mesh(context) is not None
 
     def execute(self, context):
         from neuralmls.atomic_io import atomic_write_text
@@ -390,8 +394,7 @@ class NEURALMLS_OT_load(bpy.types.Operator, ImportHelper):
 
     @classmethod
     def poll(cls, context):
-        ob = _active_mesh(context)
-        return ob is not None and ob.neuralmls.bound
+        return _bound_mesh(context) is not None
 
     def execute(self, context):
         from neuralmls.control_points import load_control_points, read_json
@@ -441,8 +444,7 @@ class NEURALMLS_OT_apply(bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        ob = _active_mesh(context)
-        return ob is not None and ob.neuralmls.bound
+        return _bound_mesh(context) is not None
 
     def execute(self, context):
         obj = _active_mesh(context)
