@@ -262,7 +262,7 @@ class NEURALMLS_OT_bind(bpy.types.Operator, ImportHelper):
         return _active_mesh(context) is not None
 
     def execute(self, context):
-        from neuralmls.errors import NeuralMLSError
+        from neuralmls.runtime.errors import NeuralMLSError
 
         obj = _active_mesh(context)
         mesh = obj.data
@@ -363,7 +363,7 @@ class NEURALMLS_OT_save(bpy.types.Operator, ExportHelper):
         return _bound_mesh(context) is not None
 
     def execute(self, context):
-        from neuralmls.atomic_io import atomic_write_text
+        from neuralmls.runtime.atomic_io import atomic_write_text
 
         obj = _active_mesh(context)
         b = get_binding(obj)
@@ -397,8 +397,8 @@ class NEURALMLS_OT_load(bpy.types.Operator, ImportHelper):
         return _bound_mesh(context) is not None
 
     def execute(self, context):
-        from neuralmls.control_points import load_control_points, read_json
-        from neuralmls.errors import NeuralMLSError
+        from neuralmls.runtime.control_points import load_control_points, read_json
+        from neuralmls.runtime.errors import NeuralMLSError
 
         obj = _active_mesh(context)
         b = get_binding(obj)

@@ -39,7 +39,7 @@ def choose_engine(rig_path, rest):
     returns : (Rig, note, timings) -- note says which engine runs and why; timings maps
         engine name -> probe seconds (empty when nothing was probed)
     """
-    from neuralmls.errors import RigError
+    from neuralmls.runtime.errors import RigError
     from neuralmls.runtime import Rig
 
     ort_rig = Rig.load(rig_path, engine="onnxruntime", cache=False)

@@ -15,8 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
-from neuralmls.errors import RigError, TrainingError
-from neuralmls.rig_format import read_rig, write_rig
+from neuralmls.runtime.errors import RigError, TrainingError
+from neuralmls.runtime.rig_format import read_rig, write_rig
 
 
 def _best_time(fn, repeat=3):

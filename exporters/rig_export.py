@@ -7,8 +7,8 @@ import onnxruntime as ort
 import torch
 
 from neuralmls import __version__
-from neuralmls.errors import TrainingError
-from neuralmls.rig_format import MLS_MODES, points_fingerprint, write_rig
+from neuralmls.runtime.errors import TrainingError
+from neuralmls.runtime.rig_format import MLS_MODES, points_fingerprint, write_rig
 
 from .onnx_graph import (
     INPUT_POINTS,

@@ -6,9 +6,9 @@ The installed package is namespaced:
 - ``neuralmls.exporters`` – torch model -> ONNX weighting graph + rig package
 - ``neuralmls.runtime``   – numpy + onnxruntime deformation (no torch)
 
-Shared, dependency-light pieces live at this level: the rig package format
-(:mod:`neuralmls.rig_format`), the control-point JSON (:mod:`neuralmls.control_points`),
-errors (:mod:`neuralmls.errors`) and atomic file writes (:mod:`neuralmls.atomic_io`).
+The rig package format, control-point files, errors and atomic writes belong to the
+runtime (``neuralmls.runtime.rig_format``, ``.control_points``, ``.errors``, ``.atomic_io``);
+this package is the application on top: CLI, services, batch, bench, evaluation, preview.
 """
 
 __version__ = "0.1.0"

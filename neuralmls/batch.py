@@ -47,9 +47,9 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from .atomic_io import check_path, file_keys, remove_stale_temporaries, resolved, shown
-from .bounded_read import read_regular_file
-from .errors import NeuralMLSError, OutputError, UsageError
+from neuralmls.runtime.atomic_io import check_path, file_keys, remove_stale_temporaries, resolved, shown
+from neuralmls.runtime.bounded_read import read_regular_file
+from neuralmls.runtime.errors import NeuralMLSError, OutputError, UsageError
 
 JOB_FIELDS = {
     "train": {"asset", "control_points", "output", "steps", "seed", "lr", "confidence",
@@ -274,7 +274,7 @@ def _resolve_job(kind, v, where, base, out_root, allow_outside, outputs):
     if "mode" in spec and spec["mode"] not in ("rigid", "similarity", "affine"):
         raise ManifestError(f"{where}.mode: unknown mode {spec['mode']!r}")
     if "rig_sha256" in spec:
-        from .rig_format import check_expected_digest
+        from neuralmls.runtime.rig_format import check_expected_digest
         try:
             spec["rig_sha256"] = check_expected_digest(spec["rig_sha256"])
         except UsageError as exc:
@@ -416,7 +416,7 @@ def _check_outputs_are_not_inputs(jobs, path):
 
 def check_report_path(report, manifest, jobs):
     """OutputError unless the report file is none of the manifest, an input or an output."""
-    from .atomic_io import check_outputs
+    from neuralmls.runtime.atomic_io import check_outputs
     inputs = [manifest] + [p for j in jobs for p in j.inputs()] + [j.output for j in jobs]
     check_outputs([report], inputs)
 
@@ -476,7 +476,7 @@ def _run_train(spec):
 
 
 def _run_deform(spec, rig):
-    from .control_points import load_deformation
+    from neuralmls.runtime.control_points import load_deformation
     from .runtime import Rig
     from .runtime.assets import asset_kind
     from .runtime.deform import deform_file

@@ -31,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import DependencyError
+from neuralmls.runtime.errors import DependencyError
 
 
 def _best(fn, repeat):
@@ -363,7 +363,7 @@ def run_bench(rig_path=None, subdivisions=5, repeat=2, memory_points=1_000_000, 
         torch.set_num_threads(len(os.sched_getaffinity(0)))
     except ImportError:
         torch = None
-    from .rig_format import read_rig
+    from neuralmls.runtime.rig_format import read_rig
     from .runtime import Rig
     with tempfile.TemporaryDirectory() as tmp:
         if rig_path is None:
@@ -421,7 +421,7 @@ def cmd_bench(args, console):
                        memory_points=args.memory_points, int8=args.int8,
                        console=None if console.quiet else console)
     if args.output:
-        from .atomic_io import atomic_write_text
+        from neuralmls.runtime.atomic_io import atomic_write_text
         atomic_write_text(args.output, json.dumps(report, indent=2))
     if args.json:
         print(json.dumps(report, indent=2))

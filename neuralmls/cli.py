@@ -2,7 +2,7 @@
 
 Every verb exits 0 on success. User mistakes end in one line on stderr
 (``neuralmls: error: ...``) and the exit code of their error class (see
-:mod:`neuralmls.errors`); nothing is half-written. ``NEURALMLS_DEBUG=1`` shows
+:mod:`neuralmls.runtime.errors`); nothing is half-written. ``NEURALMLS_DEBUG=1`` shows
 tracebacks of unexpected errors.
 """
 
@@ -14,7 +14,7 @@ import time
 from pathlib import Path
 
 from . import __version__
-from .errors import DependencyError, NeuralMLSError, UsageError
+from neuralmls.runtime.errors import DependencyError, NeuralMLSError, UsageError
 
 INTERNAL_ERROR = 70
 
@@ -110,8 +110,8 @@ def train_rig(asset, control_points, output, config=None, temperature=None, mode
     temperature : the rig's default temperature; None = the one the training chose
     Returns the exporter's ExportReport.
     """
-    from .atomic_io import check_outputs
-    from .control_points import load_control_points
+    from neuralmls.runtime.atomic_io import check_outputs
+    from neuralmls.runtime.control_points import load_control_points
 
     check_outputs([output], [asset, control_points])
     if config is not None:
@@ -159,7 +159,7 @@ def cmd_train(args, console):
 
 # --------------------------------------------------------------------------- deform
 def _targets_from_spec(rig, spec, console=None):
-    from .control_points import load_deformation
+    from neuralmls.runtime.control_points import load_deformation
     notes = []
     deformation, targets = load_deformation(spec, rig.names, rig.control_points, warnings=notes)
     for note in notes if console is not None else []:
@@ -172,7 +172,7 @@ def _load_rig(args, console=None, cache=None):
     are printed as warnings."""
     from neuralmls.runtime import DEFAULT_CACHE, Rig, WeightCache
 
-    from .rig_format import rig_notes
+    from neuralmls.runtime.rig_format import rig_notes
     if cache is None:
         cache_dir = getattr(args, "cache_dir", None)
         cache = WeightCache(directory=cache_dir) if cache_dir else DEFAULT_CACHE
@@ -213,7 +213,7 @@ def _cache_warnings(rig, console):
 
 # --------------------------------------------------------------------------- inspect
 def cmd_inspect(args, console):
-    from .rig_format import manifest_summary
+    from neuralmls.runtime.rig_format import manifest_summary
     rig = _load_rig(args, console, cache=False)  # verifies the package and the graph too
     if args.json:
         print(json.dumps(dict(rig.manifest, package_sha256=rig.sha256), indent=2))
@@ -237,7 +237,7 @@ def cmd_demo(args, console):
     from neuralmls.runtime import Rig
     from neuralmls.runtime.deform import deform_file
 
-    from .control_points import load_control_points
+    from neuralmls.runtime.control_points import load_control_points
 
     training, _ = _require_training()
     asset, cp_path = demo_paths()
@@ -245,7 +245,7 @@ def cmd_demo(args, console):
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
-        from .errors import OutputError
+        from neuralmls.runtime.errors import OutputError
         raise OutputError(f"{out}: cannot create the folder ({exc.strerror or exc})") from None
     start = time.perf_counter()
     console.info(f"NeuralMLS demo: the Utah teapot (CC0), {asset.name} with {cp_path.name}")
@@ -343,7 +343,7 @@ def _spec_file(spec):
     """The file of a ``JSON[:NAME]`` deformation argument."""
     if spec is None:
         return None
-    from .control_points import split_deformation_spec
+    from neuralmls.runtime.control_points import split_deformation_spec
     return split_deformation_spec(spec)[0]
 
 
@@ -373,7 +373,7 @@ VERB_FILES = {
 def check_verb_files(args):
     """One check for every verb: no output names an input or another output, and every
     path is one the operating system can represent (see :func:`atomic_io.check_outputs`)."""
-    from .atomic_io import check_outputs
+    from neuralmls.runtime.atomic_io import check_outputs
     files = VERB_FILES.get(args.command)
     if files is None:
         return

@@ -33,7 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import AssetError, DependencyError, UsageError
+from neuralmls.runtime.errors import AssetError, DependencyError, UsageError
 
 DEFAULT_ALPHA = 1.0
 DEFAULT_EPSILON = 1e-8
@@ -185,7 +185,7 @@ def evaluate_shape(asset_path, cp_path, deformations=None, rig=None, temperature
     rig : the NeuralMLS rig (None: train one with ``train_config``, and a paper-objective
     rig for "NeuralMLS (paper)" unless ``paper_rig`` is given)
     """
-    from .control_points import load_control_points
+    from neuralmls.runtime.control_points import load_control_points
     from .runtime import Rig, load_asset, mls
     igl = _igl()  # noqa: F841  (fail early with a clear message)
     asset = load_asset(asset_path)
@@ -304,7 +304,7 @@ def shape_folders(root):
 
 
 def cmd_evaluate(args, console):
-    from .atomic_io import atomic_write_text
+    from neuralmls.runtime.atomic_io import atomic_write_text
     from .runtime import Rig
     target = Path(args.asset)
     rig = Rig.load(args.rig) if args.rig else None

@@ -14,8 +14,8 @@ import os
 
 import numpy as np
 
-from .atomic_io import atomic_path
-from .errors import DependencyError, UsageError
+from neuralmls.runtime.atomic_io import atomic_path
+from neuralmls.runtime.errors import DependencyError, UsageError
 
 SOURCE_COLOR = "#b8c4d6"
 DEFORMED_COLOR = "#e8b48a"

@@ -22,9 +22,9 @@ from pathlib import Path
 
 import numpy as np
 
-from neuralmls.atomic_io import atomic_path, atomic_write_bytes, atomic_write_text, check_not_input
-from neuralmls.control_points import MAX_COORDINATE  # one bound for every coordinate read
-from neuralmls.errors import AssetError, UsageError
+from .atomic_io import atomic_path, atomic_write_bytes, atomic_write_text, check_not_input
+from .control_points import MAX_COORDINATE  # one bound for every coordinate read
+from .errors import AssetError, UsageError
 
 from .mls import transform_normals
 from .mtl import material_libraries

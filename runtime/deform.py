@@ -12,8 +12,8 @@ from pathlib import Path
 
 import numpy as np
 
-from neuralmls.atomic_io import check_outputs
-from neuralmls.errors import UsageError
+from .atomic_io import check_outputs
+from .errors import UsageError
 
 from . import mls
 from .assets import asset_kind, load_asset

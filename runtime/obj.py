@@ -15,8 +15,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from neuralmls.bounded_read import read_regular_file
-from neuralmls.errors import AssetError
+from .bounded_read import read_regular_file
+from .errors import AssetError
 
 
 @dataclass

@@ -29,8 +29,8 @@ import math
 import numpy as np
 import onnxruntime as ort
 
-from neuralmls.errors import RigError, UsageError
-from neuralmls.rig_format import MLS_MODES, package_digest, points_fingerprint, read_rig
+from .errors import RigError, UsageError
+from .rig_format import MLS_MODES, package_digest, points_fingerprint, read_rig
 
 from . import mls
 from .graph_check import GraphRejected, check_graph

@@ -56,9 +56,9 @@ from pathlib import Path
 
 import numpy as np
 
-from neuralmls.atomic_io import atomic_path, check_not_input, check_outputs
-from neuralmls.bounded_read import check_regular_file
-from neuralmls.errors import AssetError, ControlPointError, OutputError, UsageError
+from .atomic_io import atomic_path, check_not_input, check_outputs
+from .bounded_read import check_regular_file
+from .errors import AssetError, ControlPointError, OutputError, UsageError
 
 from .assets import check_asset_points
 from .mls import best_rotation, transform_normals
@@ -958,7 +958,7 @@ def load_frames(spec, names, positions):
 
     Returns [(time code, (k, 3) targets)] sorted by time.
     """
-    from neuralmls.control_points import parse_control_points, read_json, split_deformation_spec
+    from .control_points import parse_control_points, read_json, split_deformation_spec
     path, name = split_deformation_spec(spec)
     if name:
         raise ControlPointError(f"{spec}: --animate uses every deformation in the file; "
@@ -986,7 +986,7 @@ def load_frames(spec, names, positions):
 
 def deform_usd_cli(rig, args, console):
     """``neuralmls deform`` for USD inputs."""
-    from neuralmls.control_points import load_deformation
+    from .control_points import load_deformation
     name = None
     if args.animate:
         frames = load_frames(args.deformation, rig.names, rig.control_points)

@@ -36,8 +36,8 @@ from pathlib import Path
 import numpy as np
 from numpy.lib import format as npy_format
 
-from neuralmls.atomic_io import atomic_path, atomic_write_text
-from neuralmls.errors import OutputError
+from .atomic_io import atomic_path, atomic_write_text
+from .errors import OutputError
 
 FORMAT = "neuralmls-weight-cache"
 VERSION = 2

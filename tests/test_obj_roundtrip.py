@@ -8,7 +8,7 @@ from conftest import SHAPES, file_sha, shape_dir
 from neuralmls.runtime import Rig, deform_obj
 from neuralmls.runtime.obj import parse_obj
 
-from neuralmls.control_points import load_control_points
+from neuralmls.runtime.control_points import load_control_points
 
 SHAPE_DEFORMATIONS = [("chair_a", "paper"), ("chair_b", "paper"), ("shapenet_plane_2", "user_study_1"),
                       ("shapenet_chair_2", "user_study_2"), ("teapot", "long_spout")]

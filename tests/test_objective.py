@@ -164,7 +164,7 @@ def test_paper_objective_is_the_control_point_cross_entropy():
 
 
 def test_unknown_objective_is_a_usage_error():
-    from neuralmls.errors import UsageError
+    from neuralmls.runtime.errors import UsageError
     with pytest.raises(UsageError, match="objective"):
         TrainConfig(objective="geodesic").validate()
 
@@ -181,7 +181,7 @@ def test_a_surface_rig_loads_and_records_its_objective(tmp_path, teapot_paths):
     assert {"samples", "batch", "neighbours", "fit_weight", "smooth_weight"} <= set(record)
     assert record["steps"] == 20
     assert rig.default_temperature == record["temperature"]
-    from neuralmls.rig_format import manifest_summary
+    from neuralmls.runtime.rig_format import manifest_summary
     assert "surface objective, 20 steps" in manifest_summary(rig.manifest)
     pts = load_asset(teapot_paths[0]).points
     w = rig.weights(pts, temperature=rig.default_temperature)

@@ -70,7 +70,7 @@ def test_last_weights_are_reused_but_never_shared_or_stale(counted):
 def test_cached_weights_equal_graph_weights(teapot_rig):
     """The runtime's softmax over cached logits equals the ONNX graph's own weights output."""
     import onnxruntime as ort
-    from neuralmls.rig_format import read_rig
+    from neuralmls.runtime.rig_format import read_rig
     rig = Rig.load(teapot_rig, cache=WeightCache())
     _, model = read_rig(teapot_rig)
     sess = ort.InferenceSession(model, providers=["CPUExecutionProvider"])

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from neuralmls.errors import RigError, UsageError
-from neuralmls.rig_format import read_rig
+from neuralmls.runtime.errors import RigError, UsageError
+from neuralmls.runtime.rig_format import read_rig
 from neuralmls.runtime import Rig
 from neuralmls.runtime.onnx_reader import OnnxReadError, read_graph
 from neuralmls.runtime.piecewise import NotPiecewise, PiecewiseMLP, kd_boxes, parse_mlp

@@ -16,9 +16,9 @@ from neuralmls.runtime import Rig
 from neuralmls.runtime.assets import load_asset
 from neuralmls.training import TrainConfig, train_weightnet
 
-from neuralmls.control_points import load_control_points
-from neuralmls.errors import RigError
-from neuralmls.rig_format import FORMAT_VERSION, MANIFEST_NAME, MODEL_NAME, package_digest, read_rig
+from neuralmls.runtime.control_points import load_control_points
+from neuralmls.runtime.errors import RigError
+from neuralmls.runtime.rig_format import FORMAT_VERSION, MANIFEST_NAME, MODEL_NAME, package_digest, read_rig
 
 
 @pytest.fixture(scope="module")

@@ -68,7 +68,7 @@ def box_rig(tmp_path_factory, teapot_paths, box_cp):
 
 
 def _targets(rig, cp, name):
-    from neuralmls.control_points import load_deformation
+    from neuralmls.runtime.control_points import load_deformation
     return load_deformation(f"{cp}:{name}", rig.names, rig.control_points)[1]
 
 

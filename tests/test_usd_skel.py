@@ -209,7 +209,7 @@ def test_skinned_prim_listed_by_the_cli(character, tmp_path, capsys):
 
 
 def test_dual_quaternion_skinning_is_refused_with_a_reason(tmp_path, character):
-    from neuralmls.errors import AssetError
+    from neuralmls.runtime.errors import AssetError
     stage = make_character(tmp_path / "dq.usda", method="dualQuaternion")
     with pytest.raises(AssetError, match="dual-quaternion skinning is not supported"):
         load_stage_points(stage)

@@ -88,7 +88,7 @@ class TrainConfig:
     def validate(self):
         """UsageError unless every setting is in its range (TRAIN_LIMITS): bounded time
         and memory whatever a command line or a batch manifest asks for."""
-        from neuralmls.errors import UsageError
+        from neuralmls.runtime.errors import UsageError
         if self.objective not in OBJECTIVES:
             raise UsageError(f"--objective must be one of {', '.join(OBJECTIVES)}, "
                              f"got {self.objective!r}")

@@ -36,7 +36,7 @@ def _rig_parts(ws):
 
 def _write_rig(path, manifest, model):
     """A rig whose checksums an author recomputed (the package digest of a dict manifest)."""
-    from neuralmls.rig_format import package_digest
+    from neuralmls.runtime.rig_format import package_digest
     if isinstance(manifest, dict):
         manifest = dict(manifest, package_sha256=package_digest(manifest, model))
     with zipfile.ZipFile(path, "w") as zf:

@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 
 from neuralmls.cli import main
-from neuralmls.rig_format import package_digest
+from neuralmls.runtime.rig_format import package_digest
 
 from conftest import tree_hashes
 import test_hostile_inputs
@@ -225,7 +225,7 @@ def test_logits_overflowing_to_inf_are_a_rig_error(ws, capsys, monkeypatch):
 @pytest.mark.parametrize("rows", [-1, +1])
 def test_engine_output_shape_is_checked(ws, rows):
     """Whatever evaluates the graph, an output of the wrong shape is a RigError."""
-    from neuralmls.errors import RigError
+    from neuralmls.runtime.errors import RigError
     from neuralmls.runtime import Rig
     rig = Rig.load(ws / "t.rig", cache=None, engine="onnxruntime")
 
@@ -620,7 +620,7 @@ def test_cache_dir_naming_a_file(ws, capsys, monkeypatch):
 
 @pytest.mark.parametrize("failure", ["read-only", "disk-full"])
 def test_cache_write_failure_does_not_abandon_the_deformation(ws, capsys, monkeypatch, failure):
-    import neuralmls.atomic_io as atomic_io
+    import neuralmls.runtime.atomic_io as atomic_io
     import neuralmls.runtime.weight_cache as wc
     monkeypatch.chdir(ws)
     real_open = open

@@ -27,8 +27,8 @@ def test_cache_and_rig_reads_refuse_pickles(tmp_path):
     import numpy as np
     import pytest
 
-    from neuralmls.errors import RigError
-    from neuralmls.rig_format import read_rig
+    from neuralmls.runtime.errors import RigError
+    from neuralmls.runtime.rig_format import read_rig
     from neuralmls.runtime import WeightCache
 
     # a pickled object array planted as a cache entry (metadata naming it) is ignored

@@ -9,8 +9,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from neuralmls.control_points import parse_control_points
-from neuralmls.errors import AssetError, ControlPointError
+from neuralmls.runtime.control_points import parse_control_points
+from neuralmls.runtime.errors import AssetError, ControlPointError
 from neuralmls.runtime import mls
 from neuralmls.runtime.obj import parse_obj
 
@@ -160,7 +160,7 @@ def test_fuzz_obj_reader_bytes(tmp_path, raw):
 
 
 def test_json_file_reader_rejects_constants(tmp_path):
-    from neuralmls.control_points import load_control_points
+    from neuralmls.runtime.control_points import load_control_points
     for text in ('{"control_points": [{"name": "a", "position": [Infinity, 0, 0]}]}',
                  '{"control_points": [{"name": "a", "position": [-Infinity, 0, 0]}]}'):
         (tmp_path / "c.json").write_text(text)

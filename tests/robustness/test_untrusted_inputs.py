@@ -390,7 +390,7 @@ def test_full_disk_while_writing(ws, out):
 KILLED_WRITER = """
 import os, signal, sys
 from pathlib import Path
-import neuralmls.atomic_io as aio
+import neuralmls.runtime.atomic_io as aio
 target = Path(sys.argv[1])
 if sys.argv[2] == "path":
     with aio.atomic_path(target) as tmp:
@@ -415,7 +415,7 @@ def test_sigkilled_write_leaves_nothing_for_good(tmp_path, how):
     """A writer killed with SIGKILL: the output is untouched, and no temporary survives
     the next write into the folder (an unnamed O_TMPFILE never has one; a named one is
     swept once its process is gone)."""
-    from neuralmls.atomic_io import atomic_write_bytes
+    from neuralmls.runtime.atomic_io import atomic_write_bytes
     target = tmp_path / "out.obj"
     target.write_bytes(b"old")
     env = dict(os.environ, PYTHONPATH=str(ROOT))
@@ -491,7 +491,7 @@ def test_placeholders_are_plain_names_with_short_numeric_formats(ws):
 
 def test_run_batch_refuses_bad_worker_counts(ws):
     from neuralmls.batch import run_batch
-    from neuralmls.errors import UsageError
+    from neuralmls.runtime.errors import UsageError
     for bad in (-1, 0, 10**6, True):
         with pytest.raises(UsageError, match="workers must be"):
             run_batch(ws / "never-read.json", workers=bad)
@@ -505,7 +505,7 @@ def test_workers_argument_is_validated():
 def test_far_point_does_not_make_near_points_coincident():
     """A control point at 1e14 (within range) must not widen the tolerance for the others:
     points 0.15 apart are distinct."""
-    from neuralmls.control_points import parse_control_points
+    from neuralmls.runtime.control_points import parse_control_points
     cpf = parse_control_points({"control_points": [
         {"name": "a", "position": [0, 0, 0]}, {"name": "b", "position": [0.15, 0, 0]},
         {"name": "far", "position": [1e14, 0, 0]}]})
@@ -513,7 +513,7 @@ def test_far_point_does_not_make_near_points_coincident():
 
 
 def test_coincidence_is_exact_all_pairs():
-    from neuralmls.control_points import coincident_pair
+    from neuralmls.runtime.control_points import coincident_pair
     rng = np.random.default_rng(5)
     pts = rng.uniform(-1, 1, size=(1024, 3))
     assert coincident_pair(pts) is None
@@ -546,7 +546,7 @@ def test_extreme_temperatures_in_range_give_finite_weights(teapot_rig, teapot_pa
 
 def test_train_config_bounds():
     pytest.importorskip("torch")
-    from neuralmls.errors import UsageError
+    from neuralmls.runtime.errors import UsageError
     from neuralmls.training import TrainConfig
     TrainConfig().validate()
     for bad in ({"max_steps": 10**10}, {"fourier_frequencies": 10**8}, {"lr": float("nan")},
