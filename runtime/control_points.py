@@ -329,3 +329,33 @@ def load_deformation(spec, names, positions, warnings=None):
                             "positions")
     deformation = cpf.deformation(name)
     return deformation, deformation.resolve(names, positions, source=path)
+
+
+def load_frames(spec, names, positions):
+    """Frames for ``--animate``: a deformation file whose deformations carry a ``time``.
+
+    Returns [(time code, (k, 3) targets)] sorted by time.
+    """
+    path, name = split_deformation_spec(spec)
+    if name:
+        raise ControlPointError(f"{spec}: --animate uses every deformation in the file; "
+                                "drop ':NAME'")
+    data = read_json(path)
+    raw = data.get("deformations") if isinstance(data, dict) else None
+    if not isinstance(raw, list) or not raw:
+        raise ControlPointError(f"{path}: --animate needs a 'deformations' list with a 'time' "
+                                "on each")
+    cpf = parse_control_points(data, path=str(path), require_points=False)
+    if cpf.k and set(cpf.names) != set(names):
+        raise ControlPointError(f"{path}: control-point names differ from the rig's")
+    frames = []
+    for i, (entry, deformation) in enumerate(zip(raw, cpf.deformations, strict=True)):
+        tc = entry.get("time") if isinstance(entry, dict) else None
+        if not isinstance(tc, (int, float)) or isinstance(tc, bool) or not math.isfinite(tc):
+            raise ControlPointError(f"{path}: deformations[{i}] ('{deformation.name}') needs a "
+                                    "finite numeric 'time' (time code) for --animate")
+        frames.append((float(tc), deformation.resolve(names, positions, source=str(path))))
+    times = [f[0] for f in frames]
+    if len(set(times)) != len(times):
+        raise ControlPointError(f"{path}: two deformations share a time code")
+    return sorted(frames, key=lambda f: f[0])

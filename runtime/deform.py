@@ -1,22 +1,23 @@
-"""Deform asset files: the one pipeline every format adapter goes through.
+"""The one deform loop every format goes through.
 
-    load asset -> rest points -> weights (cached) -> MLS -> adapter writes the result
+    open asset -> each sample's rest points -> weights (cached) -> MLS -> the asset takes
+    the results back -> the asset writes its file
 
-The report says what happened (points, mode, temperature, how far things moved, how
-closely the deformed control points reach their targets, warnings).
+The report says what happened (points, pieces, frames, mode, temperature, how far things
+moved, how closely the deformed control points reach their targets, warnings, what was
+done beyond positions, and the format's own facts).
 """
 
+import os
 import time
 from dataclasses import asdict, dataclass, field
-from pathlib import Path
 
 import numpy as np
 
-from .atomic_io import check_outputs
-from .errors import UsageError
-
 from . import mls
-from .assets import asset_kind, load_asset
+from .atomic_io import check_outputs
+from .errors import ControlPointError, UsageError
+from .formats import AssetOptions, format_for
 from .normals import difference_step, jacobian_maps
 from .rig import check_temperature
 
@@ -25,24 +26,44 @@ from .rig import check_temperature
 class DeformReport:
     input: str
     output: str
-    points: int
+    format: str
+    points: int  # rest points of every piece
+    pieces: int  # deformable pieces (1 for OBJ/PLY/XYZ; prims of a stage, glTF primitives)
+    frames: int
     mode: str
     temperature: float
-    max_displacement: float  # largest |deformed - rest| over the asset's points
-    control_point_error: float  # max |MLS(p_i) - q_i| over control points
+    max_displacement: float  # largest |deformed - rest| over every sample
+    control_point_error: float  # max |MLS(p_i) - q_i| over control points (and frames)
     target_displacement: float  # max |q_i - p_i|, for scale
     seconds: float
     warnings: list = field(default_factory=list)
-    notes: list = field(default_factory=list)  # what happened to normals, extra files written
+    notes: list = field(default_factory=list)  # normals, extra files written, ...
+    deformed: list = field(default_factory=list)  # names of the pieces deformed
+    skipped: list = field(default_factory=list)  # [name, reason]
+    details: dict = field(default_factory=dict)  # the format's own facts (USD: flatten, ...)
+    description: str = ""  # the format's few words for the summary
 
     def as_dict(self):
-        return asdict(self)
+        """Flat JSON-able dict: the fields, with ``details`` merged in."""
+        d = asdict(self)
+        d.pop("description")
+        d.update(d.pop("details"))
+        return d
 
     def summary(self):
-        return (f"{self.input} -> {self.output}: {self.points} points, {self.mode} MLS at "
+        parts = f"{self.points} points"
+        if self.deformed != [""]:
+            parts += f" in {self.pieces} piece{'s' if self.pieces != 1 else ''}"
+        if self.frames > 1:
+            parts += f", {self.frames} frames"
+        extra = "".join(f"; {x}" for x in (self.description,
+                                           f"{len(self.skipped)} skipped" if self.skipped
+                                           else "") if x)
+        return (f"{self.input} -> {self.output}: {parts}, {self.mode} MLS at "
                 f"T={self.temperature:g}; max displacement {self.max_displacement:.4g}, "
                 f"control points within {self.control_point_error:.3g} of their targets "
-                f"(largest target offset {self.target_displacement:.3g}), {self.seconds:.2f} s")
+                f"(largest target offset {self.target_displacement:.3g}){extra}, "
+                f"{self.seconds:.2f} s")
 
 
 def control_point_error(rig, targets, temperature, mode):
@@ -58,44 +79,109 @@ def deform_points(rig, points, targets, temperature=None, mode=None):
     return rig.deform(points, targets, temperature=temperature, mode=mode, return_transforms=True)
 
 
-def deform_file(rig, asset_path, targets, output, temperature=None, mode=None, force=False):
-    """Deform an OBJ/XYZ/PLY file with ``rig`` and write ``output`` (same format).
+def _frame_list(rig, targets, frames, path):
+    if (targets is None) == (frames is None):
+        raise UsageError("give either targets or frames")
+    if frames is None:
+        return [(None, rig.targets(targets))]
+    frame_list = [(float(tc), rig.targets(tg)) for tc, tg in frames]
+    if not frame_list:
+        raise ControlPointError(f"{path}: the animation has no frames")
+    return frame_list
 
-    targets : (k, 3) or {name: xyz}
-    force : allow ``output`` to be the asset file itself (never the rig)
+
+def deform_asset(rig, asset, output, targets=None, frames=None, temperature=None, mode=None,
+                 force=False):
+    """Deform an opened asset (:func:`neuralmls.runtime.formats.open_asset`) and write
+    ``output`` in the same format.
+
+    targets : (k, 3) or {name: xyz} - one static deformation; or
+    frames : [(time code, targets)] - one time sample per frame (formats that animate)
+    force : allow ``output`` to replace the asset's own file (never the rig or a layer
+        it references)
     returns : DeformReport
     """
     start = time.perf_counter()
-    kind = asset_kind(asset_path)
-    out_kind = asset_kind(output)
-    if out_kind != kind:
-        raise UsageError(f"{output}: output must be the same format as the input "
-                         f"({kind}), got {out_kind}")
-    check_outputs([output], [asset_path, rig.path], replaceable=[asset_path] if force else [])
+    fmt = format_for(asset.path)
+    fmt.check_output(output)
+    if frames is not None and not fmt.animates:
+        raise UsageError(f"{asset.path}: {fmt.name} files hold one pose; frames (--animate) "
+                         "need a format with time samples")
     t = check_temperature(rig.default_temperature if temperature is None else temperature)
     mode = rig.default_mode if mode is None else mode
-    q = rig.targets(targets)
-    asset = load_asset(asset_path)
-    warnings = rig.fingerprint_warnings(asset.points, label=str(asset_path))
-    deformed, maps = deform_points(rig, asset.points, q, temperature=t, mode=mode)
-    if asset.point_normals is not None:  # a point cloud with normals: no faces to refit from
-        maps = jacobian_maps(asset.points, asset.point_normals,
-                             lambda x: rig.deform(x, q, temperature=t, mode=mode), maps,
-                             difference_step(asset.points))
-    notes = asset.write(output, deformed, maps)
+    frame_list = _frame_list(rig, targets, frames, asset.path)
+    check_outputs([output], asset.inputs() + ([rig.path] if rig.path else []),
+                  replaceable=[asset.path] if force else [])
+    read_warnings = list(asset.warnings)
+    fingerprint = (rig.fingerprint_warnings(asset.points, label=str(asset.path))
+                   if len(asset.points) else [])
+    max_disp = 0.0
+    for tc, q in frame_list:
+        for sample in asset.samples(tc):
+            moved, maps = deform_points(rig, sample.points, q, temperature=t, mode=mode)
+            if sample.normals is not None:  # no faces to refit from: follow the Jacobian
+                maps = jacobian_maps(sample.points, sample.normals,
+                                     lambda x, q=q: rig.deform(x, q, temperature=t, mode=mode),
+                                     maps, difference_step(sample.points))
+            sample.accept(moved, maps)
+            if len(moved):
+                max_disp = max(max_disp, float(np.linalg.norm(moved - sample.points, axis=1).max()))
+    info = {"rig_sha256": rig.sha256, "rig": os.path.basename(rig.path or ""),
+            "temperature": t, "mode": mode, "frames": len(frame_list),
+            "times": [tc for tc, _ in frame_list if tc is not None]}
+    notes = asset.write(output, info)
     return DeformReport(
-        input=str(asset_path), output=str(output), points=len(asset.points), mode=mode,
-        temperature=t,
-        max_displacement=float(np.linalg.norm(deformed - asset.points, axis=1).max()),
-        control_point_error=control_point_error(rig, q, t, mode),
-        target_displacement=float(np.linalg.norm(q - rig.control_points, axis=1).max()),
-        seconds=time.perf_counter() - start, warnings=warnings, notes=notes)
+        input=str(asset.path), output=str(output), format=fmt.name, points=len(asset.points),
+        pieces=len(asset.pieces), frames=len(frame_list), mode=mode, temperature=t,
+        max_displacement=max_disp,
+        control_point_error=max(control_point_error(rig, q, t, mode) for _, q in frame_list),
+        target_displacement=max(float(np.linalg.norm(q - rig.control_points, axis=1).max())
+                                for _, q in frame_list),
+        seconds=time.perf_counter() - start,
+        warnings=read_warnings + fingerprint + asset.warnings[len(read_warnings):],
+        notes=notes, deformed=list(asset.pieces), skipped=[list(s) for s in asset.skipped],
+        details=asset.details(), description=asset.describe())
+
+
+def deform_file(rig, asset_path, targets, output, temperature=None, mode=None, force=False,
+                frames=None, options=None):
+    """Open ``asset_path`` (any registered format) and :func:`deform_asset` it.
+
+    options : AssetOptions (USD/glTF scene options: prims, purposes, instancing, flatten)
+    """
+    fmt = format_for(asset_path)
+    fmt.check_output(output)
+    # before anything is read: the output may be neither the asset nor the rig
+    check_outputs([output], [asset_path] + ([rig.path] if rig.path else []),
+                  replaceable=[asset_path] if force else [])
+    asset = fmt.open(asset_path, options or AssetOptions())
+    return deform_asset(rig, asset, output, targets=targets, frames=frames,
+                        temperature=temperature, mode=mode, force=force)
 
 
 def deform_obj(rig, path, targets, output, temperature=None, mode=None, force=False):
     """Deform an OBJ file (see :func:`deform_file`); the output keeps every line but
     ``v``/``vn`` byte for byte."""
-    if Path(path).suffix.lower() != ".obj":
+    if format_for(path).name != "obj":
         raise UsageError(f"{path}: deform_obj expects an .obj file")
     return deform_file(rig, path, targets, output, temperature=temperature, mode=mode,
                        force=force)
+
+
+def deform_usd(rig, path, targets=None, output=None, temperature=None, mode=None,
+               frames=None, flatten=False, prims=None, purposes=None, instancing="transform",
+               force=False):
+    """Deform a USD stage with ``rig`` and write an override layer (or a flattened stage):
+    :func:`deform_file` with the stage's options.
+
+    targets : (k, 3) or {name: xyz} - one static deformation; or
+    frames : list of (time code, targets) - one time sample per frame (``--animate``)
+    prims : fnmatch patterns of prim paths; purposes : subset of PURPOSES
+    instancing : "transform" (move native instances rigidly) or "deinstance"
+    returns : DeformReport
+    """
+    options = AssetOptions(prims=tuple(prims) if prims else None,
+                           purposes=tuple(purposes) if purposes else None,
+                           instancing=instancing, flatten=bool(flatten))
+    return deform_file(rig, path, targets, output, temperature=temperature, mode=mode,
+                       force=force, frames=frames, options=options)

@@ -15,8 +15,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .bounded_read import read_regular_file
-from .errors import AssetError
+from ..bounded_read import read_regular_file
+from ..errors import AssetError
+from .base import fan_triangulate
 
 
 @dataclass
@@ -93,21 +94,6 @@ def _replace_lines(lines, src, line_index, values, fmt, tails, has_cr):
     tails = tails if tails is not None else [""] * n
     for li, row, tail in zip(line_index.tolist(), values.tolist(), tails, strict=True):
         lines[li] = fmt % tuple(row) + tail + _ending(src[li])
-
-
-def fan_triangulate(sizes, corners):
-    """Polygons given as sizes (f,) and flat corner indices -> triangles (t, 3) int."""
-    sizes = np.asarray(sizes, dtype=np.int64)
-    corners = np.asarray(corners, dtype=np.int64)
-    keep = sizes >= 3
-    starts = np.concatenate([[0], np.cumsum(sizes)[:-1]])[keep]
-    n_tri = sizes[keep] - 2
-    if not len(n_tri):
-        return np.zeros((0, 3), dtype=np.int64)
-    first = np.repeat(starts, n_tri)
-    offset = np.arange(n_tri.sum()) - np.repeat(np.cumsum(n_tri) - n_tri, n_tri)
-    return np.stack([corners[first], corners[first + offset + 1], corners[first + offset + 2]],
-                    axis=1)
 
 
 def _ending(line):

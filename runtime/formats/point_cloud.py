@@ -14,8 +14,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .bounded_read import read_regular_file
-from .errors import AssetError
+from ..bounded_read import read_regular_file
+from ..errors import AssetError
 
 PLY_HEADER_MAX = 65536  # bytes searched for 'end_header'
 _PLY_SIZES = {"char": 1, "int8": 1, "uchar": 1, "uint8": 1, "short": 2, "int16": 2,

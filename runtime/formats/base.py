@@ -1,0 +1,223 @@
+"""The one asset interface every file format implements.
+
+An asset is opened once, says what deforms, takes the deformed points back and writes a
+file of its own format, keeping everything else as it was::
+
+    asset = open_asset("stage.usda", AssetOptions(prims=["/World/Car*"]))
+    asset.points            # (n, 3) float64 rest points of every piece, in the rig's space
+    asset.triangles()       # (t, 3) int64 indices into asset.points (empty: point cloud)
+    for sample in asset.samples(time):      # time: None = the asset's own time samples
+        moved, maps = ...                   # (m, 3) deformed points, (m, 3, 3) linear maps
+        sample.accept(moved, maps)
+    notes = asset.write("out.usda", info)   # [str]: what was done beyond positions
+
+A *piece* is something deformable with its own map back to its file: an OBJ is one piece,
+a USD stage one per prim, a glTF scene one per mesh primitive under its node. A *sample*
+is one piece at one time: its rest points in the rig's space (through the piece's
+transforms), and, for pieces without faces whose normals must follow the deformation,
+those normals in the rig's space (the deform loop then turns the maps into the
+deformation's Jacobian). ``accept`` maps the result back into the piece's own space.
+
+Formats register in :mod:`neuralmls.runtime.formats`; callers never branch on them. The
+deform loop is :func:`neuralmls.runtime.deform.deform_asset`.
+"""
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..control_points import MAX_COORDINATE  # one bound for every coordinate read
+from ..errors import AssetError, UsageError
+
+PURPOSES = ("default", "render", "proxy", "guide")
+INSTANCING = ("transform", "deinstance")
+
+
+@dataclass(frozen=True)
+class AssetOptions:
+    """How to read and write a scene; a format rejects options it does not understand.
+
+    prims : fnmatch patterns of piece paths to deform (USD prim paths, glTF node paths);
+        a pattern matching an ancestor selects its subtree. None = everything.
+    purposes : USD purposes to deform (subset of PURPOSES); None = all
+    instancing : "transform" (move native instances rigidly) or "deinstance"
+    flatten : write one self-contained file instead of an override layer
+    """
+
+    prims: tuple = None
+    purposes: tuple = None
+    instancing: str = "transform"
+    flatten: bool = False
+
+    def given(self):
+        """Names of the options that differ from their defaults."""
+        return [name for name, default in (("prims", None), ("purposes", None),
+                                           ("instancing", "transform"), ("flatten", False))
+                if getattr(self, name) not in (default, (), [])]
+
+
+OPTION_FLAGS = {"prims": "--prim", "purposes": "--purpose", "instancing": "--instancing",
+                "flatten": "--flatten"}
+
+
+@dataclass
+class Sample:
+    """One piece at one time, to be deformed as a whole.
+
+    piece : str, the piece's name ("" for a one-piece file)
+    time : float or None, the time code (None: the static/default value)
+    points : (m, 3) float64 rest points in the rig's space
+    accept : callable(moved (m, 3), maps (m, 3, 3)) handing the result back to the asset
+    normals : (m, 3) float64 or None: rig-space normals of a piece without faces; the loop
+        then passes maps whose normal transform follows the deformed surface (Jacobian)
+    """
+
+    piece: str
+    time: object
+    points: np.ndarray
+    accept: object
+    normals: np.ndarray = None
+
+
+@dataclass
+class Asset:
+    """Base of every format's asset; subclasses fill these in when opened.
+
+    path : the file opened
+    points : (n, 3) float64 rest points of all pieces in the rig's space, concatenated
+    pieces : [str] the deformable pieces' names, in the order of ``points``
+    warnings : [str] found while reading (composition errors, ...)
+    skipped : [(name, reason)] what could have deformed and will not
+    empty_reason : why nothing deforms (one line), when ``pieces`` is empty
+    """
+
+    path: str
+    points: np.ndarray = None
+    pieces: list = field(default_factory=list)
+    warnings: list = field(default_factory=list)
+    skipped: list = field(default_factory=list)
+    empty_reason: str = None
+
+    def triangles(self):
+        """(t, 3) int64 triangles indexing ``points``; empty for point clouds."""
+        return np.zeros((0, 3), dtype=np.int64)
+
+    def inputs(self):
+        """Every file the asset was read from (an output may replace none of them)."""
+        return [self.path]
+
+    def samples(self, time=None):
+        """Yield the :class:`Sample` objects to deform for one frame (``time`` None: the
+        static deformation, every piece at each of its own time samples)."""
+        raise NotImplementedError
+
+    def write(self, output, info):
+        """Write the deformed asset to ``output`` atomically; returns notes (list of str).
+
+        info : {"rig_sha256", "rig", "temperature", "mode", "frames": [time codes]}
+        """
+        raise NotImplementedError
+
+    def details(self):
+        """Format-specific facts for the report (JSON-able dict)."""
+        return {}
+
+    def describe(self):
+        """A few words for the report's summary line ('' when nothing to add)."""
+        return ""
+
+
+class OnePieceAsset(Asset):
+    """An asset that deforms as one piece: the whole file, in its own coordinates.
+    Subclasses set ``points`` and may override :meth:`point_normals`; ``result`` holds
+    the accepted (moved (n, 3), maps (n, 3, 3)) for ``write``."""
+
+    def __init__(self, path):
+        super().__init__(path=str(path), pieces=[""])
+        self.result = None
+
+    def point_normals(self):
+        """(n, 3) normals that follow the Jacobian (a point cloud's), or None."""
+        return None
+
+    def samples(self, time=None):
+        yield Sample("", None, self.points, self._accept, normals=self.point_normals())
+
+    def _accept(self, moved, maps):
+        self.result = (moved, maps)
+
+
+@dataclass(frozen=True)
+class Format:
+    """A registered file format.
+
+    name : short name ("obj", "usd", ...)
+    suffixes : lower-case suffixes it reads; writable : those it writes (default: same)
+    opener : callable(path, AssetOptions) -> Asset
+    options : AssetOptions fields it understands
+    animates : whether it can hold several frames of targets (``--animate``)
+    space : "asset" (the file's coordinates) or "world" (a scene's world space)
+    """
+
+    name: str
+    suffixes: tuple
+    opener: object
+    writable: tuple = None
+    options: tuple = ()
+    animates: bool = False
+    space: str = "asset"
+
+    def open(self, path, options=None):
+        options = options or AssetOptions()
+        unknown = [o for o in options.given() if o not in self.options]
+        if unknown:
+            flags = ", ".join(OPTION_FLAGS[o] for o in unknown)
+            raise UsageError(f"{path}: {flags} cannot be used with {self.name} files")
+        if options.instancing not in INSTANCING:
+            raise UsageError(f"instancing must be one of {', '.join(INSTANCING)}")
+        if options.purposes:
+            bad = sorted(set(options.purposes) - set(PURPOSES))
+            if bad:
+                raise UsageError(f"unknown purpose(s) {', '.join(bad)} "
+                                 f"(one of {', '.join(PURPOSES)})")
+        return self.opener(path, options)
+
+    def check_output(self, output):
+        """UsageError unless ``output`` has a suffix this format writes."""
+        suffix = Path(output).suffix.lower()
+        writable = self.writable or self.suffixes
+        if suffix not in writable:
+            raise UsageError(f"{output}: output must be the same format as the input "
+                             f"({self.name}: {', '.join(writable)}), got "
+                             f"'{suffix or '(none)'}'")
+
+
+def check_asset_points(points, path):
+    """AssetError unless ``points`` is a non-empty finite array of sane magnitude."""
+    pts = np.asarray(points, dtype=np.float64)
+    if pts.size == 0:
+        raise AssetError(f"{path}: no points")
+    if not np.isfinite(pts).all():
+        raise AssetError(f"{path}: {int((~np.isfinite(pts).all(axis=1)).sum())} point(s) are "
+                         "NaN or infinite")
+    big = float(np.abs(pts).max())
+    if big > MAX_COORDINATE:
+        raise AssetError(f"{path}: coordinate magnitude {big:.3g} is out of range "
+                         f"(> {MAX_COORDINATE:g})")
+    return pts
+
+
+def fan_triangulate(sizes, corners):
+    """Polygons given as sizes (f,) and flat corner indices -> triangles (t, 3) int."""
+    sizes = np.asarray(sizes, dtype=np.int64)
+    corners = np.asarray(corners, dtype=np.int64)
+    keep = sizes >= 3
+    starts = np.concatenate([[0], np.cumsum(sizes)[:-1]])[keep]
+    n_tri = sizes[keep] - 2
+    if not len(n_tri):
+        return np.zeros((0, 3), dtype=np.int64)
+    first = np.repeat(starts, n_tri)
+    offset = np.arange(n_tri.sum()) - np.repeat(np.cumsum(n_tri) - n_tri, n_tri)
+    return np.stack([corners[first], corners[first + offset + 1], corners[first + offset + 2]],
+                    axis=1)

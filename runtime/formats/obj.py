@@ -1,0 +1,59 @@
+"""OBJ meshes and polygon soups as a one-piece asset.
+
+The output is the input file with new ``v`` positions and ``vn`` normals refitted to the
+deformed faces (:mod:`neuralmls.runtime.normals`); every other line is kept byte for byte
+(:mod:`.obj_document`). An output in another folder gets a copy of each material library
+beside it with its map paths re-anchored (:mod:`.mtl`). All files appear together or none.
+"""
+
+import contextlib
+
+import numpy as np
+
+from ..atomic_io import atomic_path, check_not_input
+from ..mls import transform_normals
+from ..normals import fitted_mesh_normals
+from .base import Format, OnePieceAsset, check_asset_points
+from .mtl import material_libraries
+from .obj_document import parse_obj
+
+
+class ObjAsset(OnePieceAsset):
+    def __init__(self, path, options=None):
+        super().__init__(path)
+        self.doc = parse_obj(path)
+        self.points = check_asset_points(self.doc.positions, path)
+
+    def triangles(self):
+        return self.doc.triangles()
+
+    def write(self, output, info=None):
+        moved, maps = self.result
+        doc = self.doc
+        normals = None
+        if maps is not None and len(doc.normals):
+            rotated = doc.normals.copy()
+            used = doc.vn_vertex >= 0
+            rotated[used] = transform_normals(rotated[used], maps[doc.vn_vertex[used]])
+            # each vn index is one group: the faces whose corners use it
+            normals = fitted_mesh_normals(doc.normals, np.arange(len(doc.normals)),
+                                          doc.face_normal_index, doc.face_sizes,
+                                          doc.face_vertices, self.points, moved, rotated)
+        replaced, copies = material_libraries(doc.lines, doc.mtllib_line, self.path, output)
+        check_not_input(output, [p for p, _ in copies.values()])
+        for copy, (source_mtl, _) in copies.items():
+            check_not_input(copy, [self.path, source_mtl])
+        with contextlib.ExitStack() as stack:  # all files appear together, or none
+            for copy, (_, data) in copies.items():
+                stack.enter_context(atomic_path(copy)).write_bytes(data)
+            stack.enter_context(atomic_path(output)).write_bytes(
+                doc.render(moved, normals, replaced).encode("utf-8"))
+        notes = [f"material library {source} copied to {copy} (file references re-anchored "
+                 "to the output's folder; mtllib names the copy)"
+                 for copy, (source, _) in copies.items()]
+        if normals is not None:
+            notes.append(f"{len(normals)} vn normal(s) refitted to the deformed faces")
+        return notes
+
+
+FORMAT = Format("obj", (".obj",), ObjAsset)
