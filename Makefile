@@ -14,12 +14,17 @@ BLENDER_LOG   := .venv-blender.log
 
 .PHONY: demo test setup blender bench clean blender-addon
 
+SETUP_LOG := .venv-setup.log
+
+# pip's and setuptools' output goes to $(SETUP_LOG); its tail is shown if a step fails.
 $(STAMP): pyproject.toml
-	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
-	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet torch==2.13.0
-	$(BIN)/python -m pip install --quiet -e '.[train,preview,evaluate,batch,fast,dev]'
-	touch $(STAMP)
+	@echo "make: setting up $(VENV) (torch==2.13.0 CPU, then the project with every extra; log: $(SETUP_LOG))"
+	@{ test -x $(BIN)/python || $(PYTHON) -m venv $(VENV); } >$(SETUP_LOG) 2>&1 \
+	  && $(BIN)/python -m pip install --disable-pip-version-check --upgrade pip >>$(SETUP_LOG) 2>&1 \
+	  && $(BIN)/python -m pip install --disable-pip-version-check torch==2.13.0 >>$(SETUP_LOG) 2>&1 \
+	  && $(BIN)/python -m pip install --disable-pip-version-check -e '.[train,preview,evaluate,batch,fast,dev]' >>$(SETUP_LOG) 2>&1 \
+	  || { tail -n 40 $(SETUP_LOG); echo "make: set-up failed (see $(SETUP_LOG))"; exit 1; }
+	@touch $(STAMP)
 
 setup: $(STAMP)
 
@@ -50,4 +55,4 @@ blender-addon: $(STAMP)
 	$(BIN)/python blender_addon/build_extension.py
 
 clean:
-	rm -rf $(VENV) $(BLENDER_VENV) $(BLENDER_LOG) neuralmls_demo build *.egg-info
+	rm -rf $(VENV) $(BLENDER_VENV) $(BLENDER_LOG) $(SETUP_LOG) neuralmls_demo build *.egg-info

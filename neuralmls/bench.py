@@ -103,8 +103,8 @@ def large_teapot(subdivisions=5):
     returns (vertices (n, 3), triangles (t, 3)); 5 gives ~1.27M vertices."""
     import trimesh
 
-    from .cli import demo_paths
-    from .runtime.obj import parse_obj
+    from neuralmls.runtime.formats.obj_document import parse_obj
+    from .service import demo_paths
     doc = parse_obj(demo_paths()[0])
     v, f = doc.positions, doc.triangles()
     for _ in range(subdivisions):
@@ -185,7 +185,7 @@ def bench_weights(rig, points, repeat, console):
 
 def bench_mls(torch, repeat, console, n=200_000):
     """Rigid MLS throughput: the numpy solver and (if numba is there) the compiled kernel."""
-    from .runtime import mls, mls_kernel
+    from neuralmls.runtime import mls, mls_kernel
     rng = np.random.default_rng(1)
     x = rng.uniform(-1, 1, size=(n, 3))
     saved = mls.use_kernel
@@ -235,8 +235,8 @@ def bench_mls(torch, repeat, console, n=200_000):
 
 
 def bench_end_to_end(rig, torch, points, faces, tmp, repeat, console, manifest, model_bytes):
-    from .runtime import Rig, WeightCache, deform_file
-    from .runtime.obj import parse_obj
+    from neuralmls.runtime import Rig, WeightCache, deform_file
+    from neuralmls.runtime.obj import parse_obj
     rng = np.random.default_rng(2)
     n = len(points)
     t = rig.default_temperature
@@ -331,13 +331,13 @@ print([ln.split()[1] for ln in open("/proc/self/status") if ln.startswith("VmHWM
 
 
 def bench_int8(rig_path, points, reference_s, tmp, console):
-    """Quantise the rig (recording its error, see exporters.quantize) and time a cold
+    """Quantise the rig (recording its error, see neuralmls.quantize) and time a cold
     end-to-end deform with it."""
     try:
-        from .exporters.quantize import quantize_rig
+        from .quantize import quantize_rig
     except ImportError:
         return {"skipped": "quantisation needs onnx (the 'train' extra)"}
-    from .runtime import Rig, WeightCache
+    from neuralmls.runtime import Rig, WeightCache
     q_path = Path(tmp) / "int8.rig"
     figures = quantize_rig(rig_path, q_path)
     q_rig = Rig.load(q_path, cache=WeightCache(max_bytes=4 << 30))
@@ -364,13 +364,13 @@ def run_bench(rig_path=None, subdivisions=5, repeat=2, memory_points=1_000_000, 
     except ImportError:
         torch = None
     from neuralmls.runtime.rig_format import read_rig
-    from .runtime import Rig
+    from neuralmls.runtime import Rig
     with tempfile.TemporaryDirectory() as tmp:
         if rig_path is None:
             if torch is None:
                 raise DependencyError("bench trains the teapot rig first: it needs the 'train' "
                                       "extra, or pass --rig")
-            from .cli import demo_paths, train_rig
+            from .service import demo_paths, train_rig
             rig_path = Path(tmp) / "teapot.rig"
             asset, cps = demo_paths()
             train_rig(asset, cps, rig_path)

@@ -13,7 +13,7 @@ import sys
 import time
 from pathlib import Path
 
-from . import __version__
+from . import __version__, service
 from neuralmls.runtime.errors import DependencyError, NeuralMLSError, UsageError
 
 INTERNAL_ERROR = 70
@@ -79,65 +79,15 @@ class Console:
             print(text)
 
 
-def _require_training():
-    try:
-        import onnx  # noqa: F401
-        import torch  # noqa: F401
-    except ImportError as exc:
-        raise DependencyError(
-            f"training needs the 'train' extra ({exc.name} is not installed): "
-            "pip install torch==2.13.0 && pip install 'neuralmls[train]'") from None
-    from neuralmls import exporters, training
-    return training, exporters
-
-
-def _load_surface(path, prims=None, purposes=None):
-    """(rest points (n, 3), triangles (t, 3) indexing them; empty for point clouds)."""
-    from neuralmls.runtime.assets import asset_kind, load_asset
-    if asset_kind(path) == "usd":
-        from neuralmls.runtime.usd import load_stage_points, stage_triangles
-        geo = load_stage_points(path, prims=prims, purposes=purposes)
-        return geo.points, stage_triangles(geo)
-    asset = load_asset(path)
-    return asset.points, asset.triangles()
-
-
 # --------------------------------------------------------------------------- train
-def train_rig(asset, control_points, output, config=None, temperature=None, mode="rigid",
-              progress=False, prims=None, purposes=None):
-    """Train on ``asset`` with ``control_points`` (a JSON path) and write a rig to ``output``.
-
-    temperature : the rig's default temperature; None = the one the training chose
-    Returns the exporter's ExportReport.
-    """
-    from neuralmls.runtime.atomic_io import check_outputs
-    from neuralmls.runtime.control_points import load_control_points
-
-    check_outputs([output], [asset, control_points])
-    if config is not None:
-        config.validate()
-    training, exporters = _require_training()
-    cpf = load_control_points(control_points)
-    rest, triangles = _load_surface(asset, prims=prims, purposes=purposes)
-    config = config or training.TrainConfig()
-    with training.torch_threads(config.threads or training.TRAINING_THREADS):
-        result = training.train_weightnet(cpf.positions, rest, config, progress=progress,
-                                          triangles=triangles)
-    space = "world" if Path(asset).suffix.lower() in (".usd", ".usda", ".usdc", ".usdz") else "asset"
-    return exporters.export_rig(result, output, cpf.names, cpf.positions, rest,
-                                asset_path=os.path.basename(str(asset)),
-                                temperature=result.temperature if temperature is None
-                                else temperature, mode=mode, space=space)
-
-
 def cmd_train(args, console):
-    training, _ = _require_training()
+    training, _ = service.require_training()
     config = training.TrainConfig(max_steps=args.steps, lr=args.lr, seed=args.seed,
                                   objective=args.objective,
                                   target_confidence=args.confidence,
                                   fourier_frequencies=args.fourier_frequencies,
                                   fourier_sigma=args.fourier_sigma, threads=args.threads)
-    report = train_rig(args.asset, args.control_points, args.output, config,
+    report = service.train_rig(args.asset, args.control_points, args.output, config,
                        temperature=args.temperature, mode=args.mode,
                        progress=not console.quiet, prims=args.prim, purposes=args.purpose)
     tr = report.manifest["training"]
@@ -158,50 +108,34 @@ def cmd_train(args, console):
 
 
 # --------------------------------------------------------------------------- deform
-def _targets_from_spec(rig, spec, console=None):
-    from neuralmls.runtime.control_points import load_deformation
-    notes = []
-    deformation, targets = load_deformation(spec, rig.names, rig.control_points, warnings=notes)
-    for note in notes if console is not None else []:
-        console.warn(note)
-    return deformation, targets
-
-
 def _load_rig(args, console=None, cache=None):
-    """Rig.load with the verb's --cache-dir, --engine and --expect-sha256; format notes
+    """The verb's rig with its --cache-dir, --engine and --expect-sha256; format notes
     are printed as warnings."""
-    from neuralmls.runtime import DEFAULT_CACHE, Rig, WeightCache
+    return service.load_rig(args.rig, cache_dir=getattr(args, "cache_dir", None),
+                            engine=getattr(args, "engine", "auto"),
+                            expect_sha256=getattr(args, "expect_sha256", None), cache=cache,
+                            warn=console.warn if console is not None else None)
 
-    from neuralmls.runtime.rig_format import rig_notes
-    if cache is None:
-        cache_dir = getattr(args, "cache_dir", None)
-        cache = WeightCache(directory=cache_dir) if cache_dir else DEFAULT_CACHE
-    rig = Rig.load(args.rig, cache=cache, engine=getattr(args, "engine", "auto"),
-                   expect_sha256=getattr(args, "expect_sha256", None))
-    for note in rig_notes(rig.manifest) if console is not None else []:
-        console.warn(f"{args.rig}: {note}")
-    return rig
+
+def _options(args):
+    """The scene options the verb was given (formats without scenes refuse them)."""
+    return service.asset_options(getattr(args, "prim", None), getattr(args, "purpose", None),
+                                 getattr(args, "instancing", "transform"),
+                                 getattr(args, "flatten", False))
 
 
 def cmd_deform(args, console):
-    from neuralmls.runtime.assets import asset_kind
-    from neuralmls.runtime.deform import deform_file
-
     rig = _load_rig(args, console)
-    kind = asset_kind(args.asset)
-    if kind == "usd":
-        from neuralmls.runtime.usd import deform_usd_cli
-        code = deform_usd_cli(rig, args, console)
-        _cache_warnings(rig, console)
-        return code
-    deformation, targets = _targets_from_spec(rig, args.deformation, console)
-    report = deform_file(rig, args.asset, targets, args.output, temperature=args.temperature,
-                         mode=args.mode, force=args.force)
+    name, report = service.deform(rig, args.asset, args.deformation, args.output,
+                                  temperature=args.temperature, mode=args.mode,
+                                  animate=args.animate, options=_options(args),
+                                  force=args.force, warn=console.warn)
     for w in report.warnings:
         console.warn(w)
     _cache_warnings(rig, console)
-    console.result({"deformation": deformation.name, **report.as_dict()},
-                   "\n  ".join([report.summary(), *report.notes]))
+    lines = [report.summary(), *report.notes,
+             *(f"skipped {piece}: {why}" for piece, why in report.skipped)]
+    console.result({"deformation": name, **report.as_dict()}, "\n  ".join(lines))
     return 0
 
 
@@ -227,20 +161,14 @@ def cmd_inspect(args, console):
 DEMO_TEMPERATURES = (0.25, 1.0, 4.0)
 
 
-def demo_paths():
-    from importlib import resources
-    root = resources.files("neuralmls.data") / "teapot"
-    return Path(str(root / "model.obj")), Path(str(root / "control_points.json"))
-
-
 def cmd_demo(args, console):
     from neuralmls.runtime import Rig
     from neuralmls.runtime.deform import deform_file
 
     from neuralmls.runtime.control_points import load_control_points
 
-    training, _ = _require_training()
-    asset, cp_path = demo_paths()
+    training, _ = service.require_training()
+    asset, cp_path = service.demo_paths()
     out = Path(args.output)
     try:
         out.mkdir(parents=True, exist_ok=True)
@@ -250,7 +178,7 @@ def cmd_demo(args, console):
     start = time.perf_counter()
     console.info(f"NeuralMLS demo: the Utah teapot (CC0), {asset.name} with {cp_path.name}")
     rig_path = out / "teapot.rig"
-    report = train_rig(asset, cp_path, rig_path, training.TrainConfig(seed=args.seed),
+    report = service.train_rig(asset, cp_path, rig_path, training.TrainConfig(seed=args.seed),
                        progress=not console.quiet)
     tr = report.manifest["training"]
     console.info(f"  trained {len(tr['confidence'])} control points in {tr['steps']} steps "
@@ -294,7 +222,7 @@ def cmd_quantize(args, console):
         import onnx  # noqa: F401
     except ImportError:
         raise DependencyError("quantize needs onnx (the 'train' extra)") from None
-    from neuralmls.exporters.quantize import quantize_rig
+    from neuralmls.quantize import quantize_rig
     figures = quantize_rig(args.rig, args.output, expect_sha256=args.expect_sha256)
     console.result({"rig": args.output, **figures},
                    f"wrote {args.output}: int8 weights {figures['speedup']:.2f}x faster; max "
@@ -316,7 +244,7 @@ def cmd_preview(args, console):
     else:
         if not args.deformation:
             raise UsageError("preview needs --deformation JSON[:NAME] or --weights NAME")
-        _, targets = _targets_from_spec(rig, args.deformation, console)
+        _, targets, _ = service.targets_of(rig, args.deformation, warn=console.warn)
         if args.temperatures:
             path = preview.render_temperature_strip(rig, args.asset, targets, args.temperatures,
                                                     args.output, mode=args.mode)
@@ -366,7 +294,7 @@ VERB_FILES = {
     "evaluate": lambda a: (_evaluate_inputs(a), [a.output], []),
     "quantize": lambda a: ([a.rig], [a.output], []),
     "bench": lambda a: ([a.rig], [a.output], []),
-    "demo": lambda a: (list(demo_paths()), [a.output], []),
+    "demo": lambda a: (list(service.demo_paths()), [a.output], []),
 }
 
 

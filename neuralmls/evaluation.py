@@ -186,17 +186,17 @@ def evaluate_shape(asset_path, cp_path, deformations=None, rig=None, temperature
     rig for "NeuralMLS (paper)" unless ``paper_rig`` is given)
     """
     from neuralmls.runtime.control_points import load_control_points
-    from .runtime import Rig, load_asset, mls
+    from neuralmls.runtime import Rig, mls
+    from .service import load_surface, train_rig
     igl = _igl()  # noqa: F841  (fail early with a clear message)
-    asset = load_asset(asset_path)
+    asset = load_surface(asset_path)
     tris = check_triangles(asset.triangles(), len(asset.points), asset_path)
     cpf = load_control_points(cp_path)
     wanted = cpf.deformations if not deformations else [cpf.deformation(d) for d in deformations]
     if rig is None:
         from dataclasses import replace
 
-        from .cli import train_rig
-        from .training import TrainConfig
+        from neuralmls.training import TrainConfig
         config = train_config or TrainConfig()
         paper = replace(config, objective="paper",
                         max_steps=None if config.objective != "paper" else config.max_steps)
@@ -305,7 +305,7 @@ def shape_folders(root):
 
 def cmd_evaluate(args, console):
     from neuralmls.runtime.atomic_io import atomic_write_text
-    from .runtime import Rig
+    from neuralmls.runtime import Rig
     target = Path(args.asset)
     rig = Rig.load(args.rig) if args.rig else None
     if target.is_dir():

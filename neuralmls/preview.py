@@ -6,7 +6,8 @@
 - :func:`render_temperature_strip` - the same deformation at several temperatures;
 - :func:`render_strip` - several embeddings of one mesh (methods, objectives), same camera.
 
-Meshes are drawn as shaded surfaces; point clouds as points. No display or GPU is
+Any asset format (OBJ, PLY, XYZ, USD stages in world space, ...): meshes are drawn as
+shaded surfaces; point clouds as points. No display or GPU is
 needed. Requires the ``preview`` extra (pyvista, which brings VTK).
 """
 
@@ -69,8 +70,9 @@ def _write_png(plotter, output):
 
 
 def _load(rig, asset_path):
-    from neuralmls.runtime import load_asset
-    asset = load_asset(asset_path)
+    """Any format's rest points (in the rig's space) and triangles."""
+    from neuralmls.service import load_surface
+    asset = load_surface(asset_path)
     return asset, asset.triangles()
 
 

@@ -33,7 +33,7 @@ def tree_hashes(folder):
 
 @pytest.fixture(scope="session")
 def teapot_paths():
-    from neuralmls.cli import demo_paths
+    from neuralmls.service import demo_paths
     return demo_paths()
 
 
@@ -41,7 +41,7 @@ def _train(asset, cps, out, **cfg):
     pytest.importorskip("torch")
     from neuralmls.training import TrainConfig
 
-    from neuralmls.cli import train_rig
+    from neuralmls.service import train_rig
     report = train_rig(asset, cps, out, TrainConfig(**cfg))
     return report
 

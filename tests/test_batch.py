@@ -15,7 +15,8 @@ pytest.importorskip("distributed")
 pytest.importorskip("yaml")
 pytest.importorskip("torch")
 
-from neuralmls.batch import ManifestError, load_jobs, run_batch  # noqa: E402
+from neuralmls.batch import run_batch  # noqa: E402
+from neuralmls.manifest import ManifestError, load_jobs  # noqa: E402
 from neuralmls.cli import main  # noqa: E402
 from neuralmls.runtime import Rig  # noqa: E402
 

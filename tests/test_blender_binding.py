@@ -22,7 +22,7 @@ def binding_module():
 @pytest.fixture(scope="module")
 def dense_points(teapot_paths):
     """The teapot's vertices plus points jittered around them: enough to probe engines."""
-    from neuralmls.runtime import load_asset
+    from neuralmls.runtime import open_asset as load_asset
 
     verts = np.asarray(load_asset(teapot_paths[0]).points, dtype=np.float64)
     rng = np.random.default_rng(3)

@@ -20,7 +20,7 @@ from conftest import lift_targets
 from test_normals import CUBE, CUBE_FACES, _usd_mesh_stage, degrees, newell
 
 from neuralmls.runtime import deform_obj
-from neuralmls.runtime.obj import parse_obj
+from neuralmls.runtime.formats.obj_document import parse_obj
 
 ROOT = Path(__file__).resolve().parents[1]
 CLIENT = Path(__file__).with_name("blender_client.py")
@@ -117,7 +117,7 @@ def test_blender_opens_the_deformed_usd(ball, blender, tmp_path, flatten):
     pytest.importorskip("pxr")
     from pxr import Sdf, Usd, UsdGeom, UsdShade
 
-    from neuralmls.runtime.usd import deform_usd
+    from neuralmls.runtime import deform_usd
     _, rig, obj, v, f, vn = ball
     src_dir = tmp_path / "src"
     src_dir.mkdir()

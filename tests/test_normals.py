@@ -10,7 +10,7 @@ import pytest
 
 from neuralmls.runtime import deform_file, deform_obj
 from neuralmls.runtime.mls import transform_normals
-from neuralmls.runtime.obj import parse_obj
+from neuralmls.runtime.formats.obj_document import parse_obj
 
 trimesh = pytest.importorskip("trimesh")
 from conftest import lift_targets, vertex_normals, write_smooth_obj  # noqa: E402
@@ -115,7 +115,7 @@ def test_point_cloud_normals_follow_the_jacobian(ball, tmp_path):
     ply.write_text(header + "".join("%.9g %.9g %.9g %.7g %.7g %.7g\n" % tuple(r)
                                     for r in np.hstack([v, vn])))
     deform_file(rig, ply, q, tmp_path / "cloud_out.ply")
-    from neuralmls.runtime.point_cloud import load_ply, ply_normals
+    from neuralmls.runtime.formats.point_cloud import load_ply, ply_normals
     geom, pts, _ = load_ply(tmp_path / "cloud_out.ply")
     np.testing.assert_allclose(pts, expected_points, atol=1e-5)
     got = ply_normals(geom)
@@ -131,7 +131,7 @@ def test_ply_mesh_vertex_normals_kept_and_refitted(ball, tmp_path):
     src.write_bytes(trimesh.Trimesh(v, f, vertex_normals=vn, process=False)
                     .export(file_type="ply", encoding="binary", vertex_normal=True))
     deform_file(rig, src, q, tmp_path / "ball_out.ply")
-    from neuralmls.runtime.point_cloud import load_ply, ply_normals
+    from neuralmls.runtime.formats.point_cloud import load_ply, ply_normals
     geom, pts, _ = load_ply(tmp_path / "ball_out.ply")
     got = ply_normals(geom)
     assert got is not None, "the PLY's normals were dropped"
@@ -179,7 +179,7 @@ def _read_normals(path, prim="/World/Obj/Shape"):
 @pytest.mark.parametrize("interpolation,as_primvar", [("faceVarying", True), ("vertex", False)])
 def test_usd_smooth_normals_fit_the_deformed_faces(ball, tmp_path, interpolation, as_primvar):
     pytest.importorskip("pxr")
-    from neuralmls.runtime.usd import deform_usd
+    from neuralmls.runtime import deform_usd
     folder, rig, obj, v, f, vn = ball
     normals = vn[f.ravel()] if interpolation == "faceVarying" else vn
     src = _usd_mesh_stage(tmp_path / "ball.usda", v, np.full(len(f), 3), f.ravel(), normals,
@@ -195,7 +195,7 @@ def test_usd_smooth_normals_fit_the_deformed_faces(ball, tmp_path, interpolation
 
 def test_usd_split_normals_stay_split(ball, tmp_path):
     pytest.importorskip("pxr")
-    from neuralmls.runtime.usd import deform_usd
+    from neuralmls.runtime import deform_usd
     folder, rig, obj, v, f, vn = ball
     doc = parse_obj_text(tmp_path, CUBE)
     face_normals = np.repeat(doc.normals, 4, axis=0)  # faceVarying: 24 corner normals
@@ -218,7 +218,7 @@ def test_usd_points_normals_follow_the_jacobian(ball, tmp_path):
     pytest.importorskip("pxr")
     from pxr import Usd, UsdGeom, Vt
 
-    from neuralmls.runtime.usd import deform_usd
+    from neuralmls.runtime import deform_usd
     folder, rig, obj, v, f, vn = ball
     scale = np.array([2.0, 1.0, 0.5])
     stage = Usd.Stage.CreateNew(str(tmp_path / "cloud.usda"))

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from conftest import SHAPES, file_sha, shape_dir
 from neuralmls.runtime import Rig, deform_obj
-from neuralmls.runtime.obj import parse_obj
+from neuralmls.runtime.formats.obj_document import parse_obj
 
 from neuralmls.runtime.control_points import load_control_points
 
@@ -112,7 +112,7 @@ def test_shared_shapes_present_or_skipped():
 
 @pytest.mark.parametrize("name", ["chair_a", "shapenet_chair_1", "teapot"])
 def test_bulk_parser_equals_line_by_line_parser(name):
-    from neuralmls.runtime.obj import _parse_lines
+    from neuralmls.runtime.formats.obj_document import _parse_lines
     path = shape_dir(name) / "model.obj"
     fast = parse_obj(path)
     slow = _parse_lines(str(path), fast.lines)

@@ -164,15 +164,15 @@ def test_paper_objective_is_the_control_point_cross_entropy():
 
 
 def test_unknown_objective_is_a_usage_error():
-    from neuralmls.runtime.errors import UsageError
-    with pytest.raises(UsageError, match="objective"):
+    from neuralmls.training import ConfigError
+    with pytest.raises(ConfigError, match="objective"):
         TrainConfig(objective="geodesic").validate()
 
 
 def test_a_surface_rig_loads_and_records_its_objective(tmp_path, teapot_paths):
-    from neuralmls.cli import train_rig
+    from neuralmls.service import train_rig
     from neuralmls.runtime import Rig
-    from neuralmls.runtime.assets import load_asset
+    from neuralmls.runtime import open_asset as load_asset
     report = train_rig(teapot_paths[0], teapot_paths[1], tmp_path / "t.rig",
                        TrainConfig(max_steps=20))
     rig = Rig.load(report.path)
@@ -195,7 +195,8 @@ def test_usd_stage_triangles_index_the_stage_points(tmp_path):
     pytest.importorskip("pxr")
     from pxr import Usd, UsdGeom
 
-    from neuralmls.runtime.usd import load_stage_points, stage_triangles
+    from neuralmls.runtime.formats.usd import load_stage_points
+    from neuralmls.runtime.formats.usd_stage import stage_triangles
     path = tmp_path / "two.usda"
     stage = Usd.Stage.CreateNew(str(path))
     quad = [(0, 0, 0), (1, 0, 0), (1, 1, 0), (0, 1, 0)]

@@ -89,7 +89,7 @@ def test_changed_points_or_rig_never_hit_a_stale_entry(counted, tmp_path, teapot
     y[17, 1] += 1e-6  # one point moved a little
     rig.weights(y)
     assert calls == [1000, 1000]
-    from neuralmls.cli import train_rig
+    from neuralmls.service import train_rig
     from neuralmls.training import TrainConfig
     other = tmp_path / "other.rig"
     train_rig(teapot_paths[0], teapot_paths[1], other, TrainConfig(seed=7))

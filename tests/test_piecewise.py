@@ -63,7 +63,7 @@ def test_kd_boxes_partition(rng):
 
 def test_same_logits_as_onnxruntime_on_assets(teapot, teapot_paths, rng):
     _, model, ort_rig = teapot
-    from neuralmls.runtime.obj import parse_obj
+    from neuralmls.runtime.formats.obj_document import parse_obj
     pts = parse_obj(teapot_paths[0]).positions
     # dense surface samples (many small boxes) plus points well outside the shape
     lo, hi = pts.min(0), pts.max(0)
@@ -131,7 +131,7 @@ def test_self_check_failure_falls_back(teapot, rng):
 
 @pytest.mark.parametrize("shape", ["chair_a", "airplane_a"])
 def test_shared_shapes(trained_rig, shape, rng):
-    from neuralmls.runtime.obj import parse_obj
+    from neuralmls.runtime.formats.obj_document import parse_obj
 
     from conftest import shape_dir
     manifest, model = read_rig(trained_rig(shape))
@@ -158,7 +158,7 @@ def test_fourier_and_quantised_rigs_use_onnxruntime(trained_rig, tmp_path, rng):
 def test_fourier_graph_is_not_piecewise(tmp_path):
     pytest.importorskip("torch")
     from neuralmls.training import TrainConfig
-    from neuralmls.cli import demo_paths, train_rig
+    from neuralmls.service import demo_paths, train_rig
     out = tmp_path / "f.rig"
     train_rig(*demo_paths(), out, TrainConfig(fourier_frequencies=8, max_steps=20))
     manifest, model = read_rig(out)

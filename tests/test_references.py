@@ -116,7 +116,7 @@ def test_flattened_usd_asset_paths_resolve_from_the_output(teapot_rig, tmp_path)
     pytest.importorskip("pxr")
     from pxr import Usd
 
-    from neuralmls.runtime.usd import deform_usd
+    from neuralmls.runtime import deform_usd
     src = _textured_stage(tmp_path / "src")
     out_dir = tmp_path / "out" / "flat"
     out_dir.mkdir(parents=True)

@@ -64,7 +64,7 @@ def test_runtime_api_and_cli_without_torch(teapot_rig, teapot_paths, tmp_path):
 def test_runtime_modules_never_import_torch():
     proc = _run("""
         import sys
-        import neuralmls.runtime, neuralmls.runtime.assets, neuralmls.runtime.deform
+        import neuralmls.runtime, neuralmls.runtime.formats.usd, neuralmls.runtime.deform, neuralmls.service
         import neuralmls.cli
         print(sorted(m for m in sys.modules if m.split('.')[0] in ('torch', 'onnx', 'numba')))
     """)

@@ -13,7 +13,7 @@ from conftest import shape_dir
 from neuralmls.exporters import OPSET, build_weight_graph, export_rig
 from neuralmls.exporters.rig_export import check_parity, parity_points
 from neuralmls.runtime import Rig
-from neuralmls.runtime.assets import load_asset
+from neuralmls.runtime import open_asset as load_asset
 from neuralmls.training import TrainConfig, train_weightnet
 
 from neuralmls.runtime.control_points import load_control_points
@@ -278,7 +278,7 @@ def test_training_runs_on_one_thread_unless_asked_and_restores_torch(threads, mo
     2-core machine: the optimisation uses one thread by default, and torch's own setting
     is left as it was."""
     from neuralmls import training
-    from neuralmls.cli import train_rig
+    from neuralmls.service import train_rig
     seen = []
     real = training.train_weightnet
 

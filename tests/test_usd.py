@@ -12,7 +12,10 @@ from pxr import Gf, Sdf, Usd, UsdGeom, Vt  # noqa: E402
 
 from neuralmls.cli import main  # noqa: E402
 from neuralmls.runtime import Rig  # noqa: E402
-from neuralmls.runtime.usd import deform_usd, load_frames, load_stage_points, to_world  # noqa: E402
+from neuralmls.runtime import deform_usd  # noqa: E402
+from neuralmls.runtime.control_points import load_frames  # noqa: E402
+from neuralmls.runtime.formats.usd import load_stage_points  # noqa: E402
+from neuralmls.runtime.transforms import to_world  # noqa: E402
 
 from conftest import USD, tree_hashes, write_json  # noqa: E402
 
@@ -39,7 +42,7 @@ def world_points(stage_path_or_stage, prim_path, time=None):
 
 def _train(asset, cps, out):
     pytest.importorskip("torch")
-    from neuralmls.cli import train_rig
+    from neuralmls.service import train_rig
     train_rig(asset, cps, out)
     return out
 
@@ -166,12 +169,12 @@ def test_teapot_payload_variants_match_the_obj_path(teapot_rig, teapot_paths, tm
     out = tmp_path / "teapot_tall.usd"
     report = deform_usd(rig, teapot, targets=q, output=out)
     assert tree_hashes(teapot.parent) == before
-    assert report.prims == 1 and report.points == 1286
+    assert report.pieces == 1 and report.points == 1286
     (path,) = report.deformed
     rest = world_points(teapot, path)
     np.testing.assert_allclose(world_points(out, path), rig.deform(rest, q), atol=1e-5)
     # the OBJ export of the same teapot deforms to the same positions
-    from neuralmls.runtime.obj import parse_obj
+    from neuralmls.runtime.formats.obj_document import parse_obj
     obj = parse_obj(teapot_paths[0]).positions
     np.testing.assert_allclose(obj, rest, atol=1e-5)  # same points, same order
     np.testing.assert_allclose(world_points(out, path), rig.deform(obj, q), atol=1e-4)
@@ -185,7 +188,7 @@ def test_drawmodes_many_meshes_with_references(box_rig, box_cp, tmp_path):
     q = _targets(rig, box_cp, "twist")
     out = tmp_path / "dm.usdc"
     report = deform_usd(rig, stage_path, targets=q, output=out)
-    assert report.prims == 35 and report.points == 68940
+    assert report.pieces == 35 and report.points == 68940
     src = Usd.Stage.Open(str(stage_path))
     dst = Usd.Stage.Open(str(out))
     assert not dst.GetCompositionErrors()
@@ -200,7 +203,7 @@ def test_vehicle_variants(box_rig, sedan_rig, tmp_path):
     q = _targets(rig, HERE / "data" / "sedan_control_points.json", "lift_roof")
     out = tmp_path / "variants.usda"
     report = deform_usd(rig, stage_path, targets=q, output=out)
-    assert report.prims == 6
+    assert report.pieces == 6
     dst = Usd.Stage.Open(str(out))
     src = Usd.Stage.Open(str(stage_path))
     for path in report.deformed:
@@ -417,7 +420,7 @@ def test_usd_errors(box_rig, box_cp, tmp_path, capsys):
     _expect(capsys, ["deform", box_rig, nan, "-d", f"{wrong_k}:x", "-o", tmp_path / "o.usda"],
             4, "defines 1 control points but the rig has 9")
     _expect(capsys, ["deform", box_rig, nan, "-d", f"{box_cp}:twist", "-o", tmp_path / "o.obj"],
-            2, "USD output must end in")
+            2, "output must be the same format as the input (usd")
     assert not list(tmp_path.glob("o.*"))
 
 

@@ -10,7 +10,9 @@ from pxr import Gf, Usd, UsdGeom, UsdSkel, Vt  # noqa: E402
 
 from neuralmls.cli import main  # noqa: E402
 from neuralmls.runtime import Rig  # noqa: E402
-from neuralmls.runtime.usd import deform_usd, load_stage_points, to_world  # noqa: E402
+from neuralmls.runtime import deform_usd  # noqa: E402
+from neuralmls.runtime.formats.usd import load_stage_points  # noqa: E402
+from neuralmls.runtime.transforms import to_world  # noqa: E402
 
 from conftest import tree_hashes, write_json  # noqa: E402
 
@@ -127,7 +129,7 @@ def character(tmp_path_factory):
         "control_points": [{"name": n, "position": p.tolist()} for n, p in picks.items()],
         "deformations": [{"name": "bend", "offsets": {"top": [0.6, 0.3, 0.0],
                                                       "foot": [-0.4, -0.2, 0.3]}}]})
-    from neuralmls.cli import train_rig
+    from neuralmls.service import train_rig
     train_rig(stage, cps, folder / "char.rig")
     return stage, cps, folder / "char.rig"
 
@@ -175,7 +177,8 @@ def test_deformed_character_skinned_at_rest_is_mls_of_the_displayed_pose(charact
     diag = float(np.linalg.norm(shown.max(0) - shown.min(0)))
     assert np.abs(expected - shown).max() > 0.05 * diag  # a real deformation
     assert np.abs(got - expected).max() <= 1e-4 * diag
-    assert report.skinned == [BODY] and BODY in report.deformed and report.skeletons == [SKEL]
+    assert report.details["skinned"] == [BODY] and BODY in report.deformed
+    assert report.details["skeletons"] == [SKEL]
     assert "1 skinned" in report.summary()
     # the skeleton follows: each joint sits where MLS moves its rest position
     joints = joint_world_positions(stage)
@@ -214,7 +217,7 @@ def test_dual_quaternion_skinning_is_refused_with_a_reason(tmp_path, character):
     with pytest.raises(AssetError, match="dual-quaternion skinning is not supported"):
         load_stage_points(stage)
     report = deform_usd(Rig.load(character[2]), stage, targets={}, output=tmp_path / "o.usda")
-    assert report.skinned == [] and any("dual-quaternion" in why for _, why in report.skipped)
+    assert report.details["skinned"] == [] and any("dual-quaternion" in why for _, why in report.skipped)
 
 
 def test_animate_time_samples_skinned_points_and_keeps_the_skeleton(character, tmp_path):
@@ -226,7 +229,7 @@ def test_animate_time_samples_skinned_points_and_keeps_the_skeleton(character, t
     b[0] += [0.5, 0.0, 0.0]
     out = tmp_path / "anim.usda"
     report = deform_usd(rig, stage, frames=[(1.0, a), (5.0, b)], output=out)
-    assert report.skinned == [BODY] and report.skeletons == []
+    assert report.details["skinned"] == [BODY] and report.details["skeletons"] == []
     assert any("kept at their rest pose" in w for w in report.warnings)
     diag = float(np.linalg.norm(shown.max(0) - shown.min(0)))
     for time, targets in ((1.0, a), (5.0, b)):

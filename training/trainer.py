@@ -61,6 +61,11 @@ def choose_temperature(logits, confidence, lo=0.1, hi=10.0, iterations=40):
     return round(math.exp(a), 4)
 
 
+
+class ConfigError(ValueError):
+    """A training setting out of its range; the message names the CLI flag."""
+
+
 @dataclass
 class TrainConfig:
     """Training settings (all recorded in the rig)."""
@@ -86,24 +91,23 @@ class TrainConfig:
             self.max_steps = PAPER_MAX_STEPS if self.objective == "paper" else SURFACE_STEPS
 
     def validate(self):
-        """UsageError unless every setting is in its range (TRAIN_LIMITS): bounded time
+        """ConfigError unless every setting is in its range (TRAIN_LIMITS): bounded time
         and memory whatever a command line or a batch manifest asks for."""
-        from neuralmls.runtime.errors import UsageError
         if self.objective not in OBJECTIVES:
-            raise UsageError(f"--objective must be one of {', '.join(OBJECTIVES)}, "
+            raise ConfigError(f"--objective must be one of {', '.join(OBJECTIVES)}, "
                              f"got {self.objective!r}")
         for name, (kind, lo, hi, flag) in TRAIN_LIMITS.items():
             value = getattr(self, name)
             ok_type = (isinstance(value, int) if kind is int
                        else isinstance(value, (int, float))) and not isinstance(value, bool)
             if not ok_type or not np.isfinite(value) or not lo <= value <= hi:
-                raise UsageError(f"{flag} must be {'a whole' if kind is int else 'a'} number in "
+                raise ConfigError(f"{flag} must be {'a whole' if kind is int else 'a'} number in "
                                  f"[{lo:g}, {hi:g}], got {value!r}")
         if not self.lr > 0 or not 0 < self.target_confidence < 1 or not self.fourier_sigma > 0:
             bad = ("--lr", self.lr) if not self.lr > 0 else (
                 ("--confidence", self.target_confidence) if not 0 < self.target_confidence < 1
                 else ("--fourier-sigma", self.fourier_sigma))
-            raise UsageError(f"{bad[0]} must be > 0{' and < 1' if bad[0] == '--confidence' else ''}"
+            raise ConfigError(f"{bad[0]} must be > 0{' and < 1' if bad[0] == '--confidence' else ''}"
                              f", got {bad[1]!r}")
 
 

@@ -267,7 +267,8 @@ class UsdAsset(Asset):
         meta = {key: info[key] for key in ("rig_sha256", "rig", "temperature", "mode", "frames")}
         self._author_metadata(dict(meta, instancing=self.options.instancing), info["times"])
         self._save(output, self.options.flatten)
-        return []
+        return [f"skinned {pg.path}: deformed at its skeleton's rest pose"
+                for pg in self.geo.prims if pg.kind == "skinned"]
 
     def details(self):
         return {"flatten": bool(self.options.flatten), "instancing": self.options.instancing,

@@ -373,7 +373,7 @@ def test_full_disk_while_writing(ws, out):
     no output and no temporary left."""
     from pxr import Usd, UsdGeom
 
-    from neuralmls.runtime.obj import parse_obj
+    from neuralmls.runtime.formats.obj_document import parse_obj
     stage = Usd.Stage.CreateNew(str(ws / "tp.usda"))
     UsdGeom.Points.Define(stage, "/tp").GetPointsAttr().Set(
         parse_obj(ws / "teapot.obj").positions.astype(np.float32).tolist())
@@ -431,7 +431,7 @@ def test_sigterm_during_a_write_removes_the_temporary(ws):
     """SIGTERM mid-write ends the CLI with 128 + 15 after removing its temporary."""
     script = textwrap.dedent("""
         import contextlib, os, signal, sys, time
-        import neuralmls.runtime.assets as assets
+        import neuralmls.runtime.formats.obj as assets
         from neuralmls.cli import main
         real = assets.atomic_path
         @contextlib.contextmanager
@@ -456,7 +456,7 @@ def test_sigterm_during_a_write_removes_the_temporary(ws):
 def test_long_dependency_chain_validates(ws):
     """1,500 deform jobs, each reading the previous one's output, listed last first (so a
     recursive walk goes 1,500 deep): no RecursionError."""
-    from neuralmls.batch import load_jobs
+    from neuralmls.manifest import load_jobs
     jobs = [{"deform": {"rig": "t.rig", "asset": "teapot.obj" if i == 0 else f"c/{i - 1}.obj",
                         "deformation": D, "output": f"c/{i}.obj"}} for i in reversed(range(1500))]
     (ws / "chain.json").write_text(json.dumps({"jobs": jobs}))
@@ -465,7 +465,7 @@ def test_long_dependency_chain_validates(ws):
 
 
 def test_long_dependency_cycle_is_named(ws):
-    from neuralmls.batch import ManifestError, load_jobs
+    from neuralmls.manifest import ManifestError, load_jobs
     jobs = [{"deform": {"rig": "t.rig", "asset": f"c/{(i - 1) % 1200}.obj",
                         "deformation": D, "output": f"c/{i}.obj"}} for i in range(1200)]
     (ws / "cycle.json").write_text(json.dumps({"jobs": jobs}))
@@ -474,7 +474,7 @@ def test_long_dependency_cycle_is_named(ws):
 
 
 def test_placeholders_are_plain_names_with_short_numeric_formats(ws):
-    from neuralmls.batch import ManifestError, load_jobs
+    from neuralmls.manifest import ManifestError, load_jobs
 
     def outputs(template):
         (ws / "m.json").write_text(json.dumps({"jobs": [{"deform": {
@@ -533,7 +533,7 @@ def test_temperature_range_is_one_definition():
 
 def test_extreme_temperatures_in_range_give_finite_weights(teapot_rig, teapot_paths):
     from neuralmls.runtime import Rig
-    from neuralmls.runtime.obj import parse_obj
+    from neuralmls.runtime.formats.obj_document import parse_obj
     from neuralmls.runtime.rig import TEMPERATURE_RANGE
     pts = parse_obj(teapot_paths[0]).positions
     for engine in ("onnxruntime", "piecewise"):

@@ -1,0 +1,134 @@
+"""The application's services: what the CLI verbs, batch jobs, the bench and the
+evaluation do, as functions over paths (no argparse here).
+
+    from neuralmls import service
+    report = service.train_rig("chair.obj", "cp.json", "chair.rig")     # ExportReport
+    rig = service.load_rig("chair.rig", cache_dir="cache/")
+    name, report = service.deform(rig, "chair.obj", "cp.json:paper", "out.obj")
+
+Every format goes through the same calls (:mod:`neuralmls.runtime.formats`); the
+scene options (prims, purposes, instancing, flatten) are an
+:class:`~neuralmls.runtime.formats.AssetOptions` that formats without scenes refuse
+when given.
+"""
+
+import os
+from importlib import resources
+from pathlib import Path
+
+from neuralmls.runtime.errors import AssetError, DependencyError, UsageError
+
+
+def asset_options(prims=None, purposes=None, instancing="transform", flatten=False):
+    """AssetOptions from CLI/manifest values (lists or None)."""
+    from neuralmls.runtime.formats import AssetOptions
+    return AssetOptions(prims=tuple(prims) if prims else None,
+                        purposes=tuple(purposes) if purposes else None,
+                        instancing=instancing or "transform", flatten=bool(flatten))
+
+
+def require_training():
+    """(training, exporters) packages, or DependencyError naming the install command."""
+    try:
+        import onnx  # noqa: F401
+        import torch  # noqa: F401
+    except ImportError as exc:
+        raise DependencyError(
+            f"training needs the 'train' extra ({exc.name} is not installed): "
+            "pip install torch==2.13.0 && pip install 'neuralmls[train]'") from None
+    from neuralmls import exporters, training
+    return training, exporters
+
+
+def load_surface(path, options=None):
+    """The asset (any format) whose rest points and triangles a rig is trained on;
+    AssetError when nothing in it deforms."""
+    from neuralmls.runtime.formats import open_asset
+    asset = open_asset(path, options)
+    if not len(asset.points):
+        raise AssetError(asset.empty_reason or f"{path}: no points")
+    return asset
+
+
+def train_rig(asset, control_points, output, config=None, temperature=None, mode="rigid",
+              progress=False, prims=None, purposes=None):
+    """Train on ``asset`` with ``control_points`` (a JSON path) and write a rig to ``output``.
+
+    temperature : the rig's default temperature; None = the one the training chose
+    prims, purposes : scene filters (USD), as for ``deform``
+    Returns the exporter's ExportReport.
+    """
+    from neuralmls.runtime.atomic_io import check_outputs
+    from neuralmls.runtime.control_points import load_control_points
+    from neuralmls.runtime.formats import format_for
+
+    check_outputs([output], [asset, control_points])
+    training, exporters = require_training()
+    config = config or training.TrainConfig()
+    check_train_config(config)
+    cpf = load_control_points(control_points)
+    surface = load_surface(asset, asset_options(prims, purposes))
+    with training.torch_threads(config.threads or training.TRAINING_THREADS):
+        result = training.train_weightnet(cpf.positions, surface.points, config,
+                                          progress=progress, triangles=surface.triangles())
+    return exporters.export_rig(result, output, cpf.names, cpf.positions, surface.points,
+                                asset_path=os.path.basename(str(asset)),
+                                temperature=result.temperature if temperature is None
+                                else temperature, mode=mode, space=format_for(asset).space)
+
+
+def check_train_config(config):
+    """UsageError unless the training settings are within ``TRAIN_LIMITS``."""
+    from neuralmls.training import ConfigError
+    try:
+        config.validate()
+    except ConfigError as exc:
+        raise UsageError(str(exc)) from None
+
+
+def load_rig(path, cache_dir=None, engine="auto", expect_sha256=None, cache=None, warn=None):
+    """Rig.load with a weight cache folder (default: the per-user one; ``cache=False``
+    none), an engine and a trusted digest; format notes go to ``warn(text)``."""
+    from neuralmls.runtime import DEFAULT_CACHE, Rig, WeightCache
+    from neuralmls.runtime.rig_format import rig_notes
+    if cache is None:
+        cache = WeightCache(directory=cache_dir) if cache_dir else DEFAULT_CACHE
+    rig = Rig.load(path, cache=cache, engine=engine, expect_sha256=expect_sha256)
+    for note in rig_notes(rig.manifest) if warn is not None else []:
+        warn(f"{path}: {note}")
+    return rig
+
+
+def targets_of(rig, spec, animate=False, warn=None):
+    """(deformation name or None, targets (k, 3) or None, frames or None) of a
+    ``JSON[:NAME]`` deformation argument; ``animate`` reads every deformation of the file
+    as a frame keyed by its ``time``."""
+    from neuralmls.runtime.control_points import load_deformation, load_frames
+    if animate:
+        return None, None, load_frames(spec, rig.names, rig.control_points)
+    notes = []
+    deformation, targets = load_deformation(spec, rig.names, rig.control_points, warnings=notes)
+    for note in notes if warn is not None else []:
+        warn(note)
+    return deformation.name, targets, None
+
+
+def deform(rig, asset, spec, output, temperature=None, mode=None, animate=False, options=None,
+           force=False, warn=None):
+    """Deform ``asset`` (any format) with the deformation ``spec`` (``JSON[:NAME]``) and
+    write ``output``. Returns (deformation name or None, DeformReport)."""
+    from neuralmls.runtime.deform import deform_file
+    name, targets, frames = targets_of(rig, spec, animate=animate, warn=warn)
+    report = deform_file(rig, asset, targets, output, temperature=temperature, mode=mode,
+                         force=force, frames=frames, options=options)
+    return name, report
+
+
+def demo_paths():
+    """(teapot OBJ, its control-point JSON), bundled with the package."""
+    root = resources.files("neuralmls.data") / "teapot"
+    return Path(str(root / "model.obj")), Path(str(root / "control_points.json"))
+
+
+__all__ = ["asset_options", "check_train_config", "deform", "demo_paths",
+           "load_rig", "load_surface", "require_training", "targets_of", "train_rig"]
