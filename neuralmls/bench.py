@@ -188,14 +188,12 @@ def bench_mls(torch, repeat, console, n=200_000):
     from neuralmls.runtime import mls, mls_kernel
     rng = np.random.default_rng(1)
     x = rng.uniform(-1, 1, size=(n, 3))
-    saved = mls.use_kernel
     t0 = time.perf_counter()
     compiled = mls_kernel.kernel() is not None
     if compiled:  # first use in this process: numba import + the cached (or new) machine code
-        mls.use_kernel = True
-        mls.rigid(x[:10], np.full((10, 4), 0.25), x[:4], x[:4])
+        mls.rigid(x[:10], np.full((10, 4), 0.25), x[:4], x[:4], solver="compiled")
     load_s = time.perf_counter() - t0
-    backends = {"numpy": False, "compiled": True} if compiled else {"numpy": False}
+    backends = ("numpy", "compiled") if compiled else ("numpy",)
     out = {"points": n, "compiled_kernel": mls_kernel.status(),
            "compiled_first_use_s": load_s if compiled else None, "by_backend": {}}
     k = 10
@@ -207,27 +205,24 @@ def bench_mls(torch, repeat, console, n=200_000):
     out.update({"numpy_svd_points_per_s": n / t_np,
                 "torch_reference_points_per_s": n / t_torch if t_torch else None})
     line = "2. rigid MLS"
-    try:
-        for name, use in backends.items():
-            mls.use_kernel = use
-            by_k = {}
-            for kk in (8, 16, 32, 64):
-                pk = rng.uniform(-1, 1, size=(kk, 3))
-                qk = pk + rng.normal(scale=0.1, size=pk.shape)
-                wk = _smooth_weights(x, pk)
-                by_k[str(kk)] = n / _best(lambda p=pk, q=qk, w=wk: mls.rigid(x, w, p, q), repeat)[0]
-            t_ours, ours = _best(lambda: mls.rigid(x, w, p, q), repeat)
-            r = {"points_per_s_by_k": by_k, "k10_points_per_s": n / t_ours,
-                 "ratio_to_numpy_svd": t_np / t_ours,
-                 "max_abs_difference_to_numpy_svd": float(np.abs(ours - ref).max())}
-            if t_torch:
-                r["ratio_to_torch_reference"] = t_torch / t_ours
-            out["by_backend"][name] = r
-            line += (f"\n   {name}: k=8/16/32/64: " + ", ".join(f"{v / 1e6:.2f}M" for v in by_k.values())
-                     + f" points/s; k=10: {n / t_ours / 1e6:.2f}M/s = {t_np / t_ours:.1f}x numpy+svd"
-                     + (f", {t_torch / t_ours:.1f}x torch reference" if t_torch else ""))
-    finally:
-        mls.use_kernel = saved
+    for name in backends:
+        by_k = {}
+        for kk in (8, 16, 32, 64):
+            pk = rng.uniform(-1, 1, size=(kk, 3))
+            qk = pk + rng.normal(scale=0.1, size=pk.shape)
+            wk = _smooth_weights(x, pk)
+            by_k[str(kk)] = n / _best(lambda p=pk, q=qk, w=wk, s=name: mls.rigid(x, w, p, q, solver=s),
+                                      repeat)[0]
+        t_ours, ours = _best(lambda s=name: mls.rigid(x, w, p, q, solver=s), repeat)
+        r = {"points_per_s_by_k": by_k, "k10_points_per_s": n / t_ours,
+             "ratio_to_numpy_svd": t_np / t_ours,
+             "max_abs_difference_to_numpy_svd": float(np.abs(ours - ref).max())}
+        if t_torch:
+            r["ratio_to_torch_reference"] = t_torch / t_ours
+        out["by_backend"][name] = r
+        line += (f"\n   {name}: k=8/16/32/64: " + ", ".join(f"{v / 1e6:.2f}M" for v in by_k.values())
+                 + f" points/s; k=10: {n / t_ours / 1e6:.2f}M/s = {t_np / t_ours:.1f}x numpy+svd"
+                 + (f", {t_torch / t_ours:.1f}x torch reference" if t_torch else ""))
     if compiled:
         line += f"\n   compiled kernel's first use in a process: {load_s:.2f} s"
     _log(console, line)
@@ -236,7 +231,7 @@ def bench_mls(torch, repeat, console, n=200_000):
 
 def bench_end_to_end(rig, torch, points, faces, tmp, repeat, console, manifest, model_bytes):
     from neuralmls.runtime import Rig, WeightCache, deform_file
-    from neuralmls.runtime.obj import parse_obj
+    from neuralmls.runtime.formats.obj_document import parse_obj
     rng = np.random.default_rng(2)
     n = len(points)
     t = rig.default_temperature

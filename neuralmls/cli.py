@@ -13,8 +13,10 @@ import sys
 import time
 from pathlib import Path
 
-from . import __version__, service
 from neuralmls.runtime.errors import DependencyError, NeuralMLSError, UsageError
+from neuralmls.runtime.rig_format import MLS_MODES
+
+from . import __version__, service
 
 INTERNAL_ERROR = 70
 
@@ -321,11 +323,11 @@ def _lazy(module, name):
 
 def _usd_filters(p):
     p.add_argument("--prim", action="append", default=None, metavar="PATTERN",
-                   help="USD only: use only prims whose path (or an ancestor's) matches this "
+                   help="scenes (USD) only: use only prims whose path (or an ancestor's) matches this "
                         "fnmatch pattern (repeatable)")
     p.add_argument("--purpose", action="append", default=None,
                    choices=("default", "render", "proxy", "guide"),
-                   help="USD only: use only prims of this purpose (repeatable)")
+                   help="scenes (USD) only: use only prims of this purpose (repeatable)")
 
 
 def _expect_sha256(p):
@@ -377,7 +379,7 @@ def build_parser():
                    help="default temperature stored in the rig (default: surface objective, "
                         "the largest T at which every control point keeps --confidence on "
                         "itself; paper objective, 1)")
-    p.add_argument("--mode", choices=("rigid", "similarity", "affine"), default="rigid",
+    p.add_argument("--mode", choices=MLS_MODES, default="rigid",
                    help="default MLS mode stored in the rig (default rigid)")
     p.add_argument("--threads", type=_positive_int, default=0, metavar="N",
                    help="CPU threads for the optimisation (default 1: its products are small, "
@@ -398,7 +400,7 @@ def build_parser():
     p.add_argument("--temperature", "-t", type=_temperature, default=None,
                    help="softmax temperature in [1e-6, 1e6] (default: the rig's); low = "
                         "interpolating, high = smooth")
-    p.add_argument("--mode", choices=("rigid", "similarity", "affine"), default=None,
+    p.add_argument("--mode", choices=MLS_MODES, default=None,
                    help="MLS mode (default: the rig's, normally rigid)")
     p.add_argument("--force", action="store_true",
                    help="allow the output to replace the asset itself (never the rig or the "
@@ -414,12 +416,12 @@ def build_parser():
     _expect_sha256(p)
     _usd_filters(p)
     p.add_argument("--instancing", choices=("transform", "deinstance"), default="transform",
-                   help="USD only: move native instances rigidly at their root (default) or "
+                   help="scenes (USD) only: move native instances rigidly at their root (default) or "
                         "de-instance them and deform their points")
     p.add_argument("--flatten", action="store_true",
-                   help="USD only: write one self-contained flattened layer")
+                   help="scenes (USD) only: write one self-contained flattened layer")
     p.add_argument("--animate", action="store_true",
-                   help="USD only: the deformation file holds frames keyed by time code; "
+                   help="scenes (USD) only: the deformation file holds frames keyed by time code; "
                         "write time-sampled points")
     common(p)
     p.set_defaults(func=cmd_deform)
@@ -437,14 +439,14 @@ def build_parser():
                                    "(--deformation), one control point's weight heat map "
                                    "(--weights NAME), or a temperature strip (--temperatures).")
     p.add_argument("rig")
-    p.add_argument("asset", help="OBJ, PLY or XYZ asset")
+    p.add_argument("asset", help="asset of any format (OBJ, PLY, XYZ, USD: its world space)")
     p.add_argument("--deformation", "-d", metavar="JSON[:NAME]")
     p.add_argument("--weights", metavar="NAME", help="heat map of this control point's weight")
     p.add_argument("--log", action="store_true", help="log-scale heat map")
     p.add_argument("--temperature", "-t", type=_temperature, default=None)
     p.add_argument("--temperatures", type=_temperature_list, default=None, metavar="T1,T2,...",
                    help="temperature strip: one panel per temperature")
-    p.add_argument("--mode", choices=("rigid", "similarity", "affine"), default=None)
+    p.add_argument("--mode", choices=MLS_MODES, default=None)
     p.add_argument("--size", type=_size, default=(1200, 600), help="WIDTHxHEIGHT (default 1200x600)")
     p.add_argument("--output", "-o", required=True, help="PNG file to write")
     _expect_sha256(p)

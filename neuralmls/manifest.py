@@ -41,6 +41,8 @@ from pathlib import Path
 
 from neuralmls.runtime.atomic_io import check_path, file_keys, resolved, shown
 from neuralmls.runtime.bounded_read import read_regular_file
+from neuralmls.runtime.control_points import split_deformation_spec
+from neuralmls.runtime.rig_format import MLS_MODES
 from neuralmls.runtime.errors import UsageError
 
 JOB_FIELDS = {
@@ -234,10 +236,7 @@ def _resolve_job(kind, v, where, base, out_root, allow_outside, outputs):
     for k in PATH_FIELDS[kind] + ("output",):
         spec[k] = str((base / spec[k]) if not os.path.isabs(spec[k]) else Path(spec[k]))
     if kind == "deform":
-        raw = spec["deformation"]
-        dpath, dname = raw, None
-        if not os.path.exists(base / raw) and ":" in raw:
-            dpath, dname = raw.rsplit(":", 1)
+        dpath, dname = split_deformation_spec(spec["deformation"], base=base)
         dpath = str(base / dpath)
         spec["deformation"] = dpath + (f":{dname}" if dname else "")
         spec["deformation_file"] = dpath
@@ -262,7 +261,7 @@ def _resolve_job(kind, v, where, base, out_root, allow_outside, outputs):
                             f"{outputs[spec['output']]}")
     if "temperature" in spec:
         _check_temperature(spec["temperature"], where)
-    if "mode" in spec and spec["mode"] not in ("rigid", "similarity", "affine"):
+    if "mode" in spec and spec["mode"] not in MLS_MODES:
         raise ManifestError(f"{where}.mode: unknown mode {spec['mode']!r}")
     if "rig_sha256" in spec:
         from neuralmls.runtime.rig_format import check_expected_digest

@@ -286,12 +286,13 @@ def load_control_points(path, require_points=True):
     return parse_control_points(read_json(path), path=str(path), require_points=require_points)
 
 
-def split_deformation_spec(spec):
+def split_deformation_spec(spec, base=None):
     """Split ``path[:name]`` into (path, name or None).
 
-    A path that exists as given is taken whole (so paths containing ':' work).
+    A path that exists as given (relative to ``base``, default the working folder) is
+    taken whole, so paths containing ':' work.
     """
-    if os.path.exists(spec) or ":" not in spec:
+    if os.path.exists(os.path.join(base, spec) if base else spec) or ":" not in spec:
         return spec, None
     path, name = spec.rsplit(":", 1)
     return path, (name or None)

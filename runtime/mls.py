@@ -32,6 +32,7 @@ rotation, so no reflection can come out. Blocks run in parallel threads.
 import numpy as np
 
 from . import mls_kernel
+from .rig_format import MLS_MODES
 from .cpu import default_threads, run_blocks
 
 # Rigid and similarity MLS of large inputs use the compiled kernel (mls_kernel, needs
@@ -42,7 +43,7 @@ use_kernel = "auto"
 KERNEL_MIN_POINTS = 100_000
 
 CHUNK = 16384  # points per block: keeps the per-component temporaries in cache (measured)
-MODES = ("rigid", "similarity", "affine")
+MODES = MLS_MODES  # the modes a rig may name (runtime.rig_format)
 
 
 def backend(n=None):
@@ -57,8 +58,16 @@ def backend(n=None):
     return f"numpy ({mls_kernel.status()})"
 
 
-def _kernel_for(n):
-    if use_kernel is False or (use_kernel == "auto" and n < KERNEL_MIN_POINTS):
+SOLVERS = ("auto", "numpy", "compiled")
+
+
+def _kernel_for(n, solver=None):
+    """Whether the compiled kernel solves n points: ``solver`` "numpy"/"compiled" decides
+    for one call; None follows the process default ``use_kernel``."""
+    if solver not in (None, *SOLVERS):
+        raise ValueError(f"unknown MLS solver {solver!r} (one of {', '.join(SOLVERS)})")
+    use = {None: use_kernel, "auto": "auto", "numpy": False, "compiled": True}[solver]
+    if use is False or (use == "auto" and n < KERNEL_MIN_POINTS):
         return False
     return mls_kernel.kernel() is not None
 
@@ -422,7 +431,7 @@ def _solve_block(x, w, p, q, table, mode, rotation, extent2):
 
 
 def _solve(points, weights, sources, targets, mode, return_transforms, chunk_size, rotation,
-           threads=None):
+           threads=None, solver=None):
     x, w, p, q = _check(points, weights, sources, targets)
     # Centre both point sets (the solution is translation invariant): keeps the moment
     # arithmetic well conditioned for assets far from the origin.
@@ -435,7 +444,8 @@ def _solve(points, weights, sources, targets, mode, return_transforms, chunk_siz
     maps = np.empty((len(x), 3, 3)) if return_transforms else None
     starts = range(0, len(x), chunk_size)
 
-    compiled = mode in ("rigid", "similarity") and rotation is best_rotation and _kernel_for(len(x))
+    compiled = (mode in ("rigid", "similarity") and rotation is best_rotation
+                and _kernel_for(len(x), solver))
 
     def run(lo):
         hi = min(lo + chunk_size, len(x))
@@ -466,7 +476,7 @@ def _solve(points, weights, sources, targets, mode, return_transforms, chunk_siz
 
 
 def rigid(points, weights, sources, targets, return_transforms=False, chunk_size=CHUNK,
-          rotation=best_rotation, threads=None):
+          rotation=best_rotation, threads=None, solver=None):
     """Rigid MLS.
 
     points : (n, 3) float, positions to deform
@@ -476,20 +486,22 @@ def rigid(points, weights, sources, targets, return_transforms=False, chunk_size
     return_transforms : also return the per-point rotation (n, 3, 3)
     chunk_size : points per block (bounded memory); threads : blocks solved in parallel
         (default: one per core; results do not depend on it)
+    solver : "auto" (the compiled kernel on large inputs when numba is there), "numpy",
+        "compiled" (where numba is there), or None: the process default ``use_kernel``
     returns : (n, 3) float64 deformed points [, (n, 3, 3) rotations]
     """
     return _solve(points, weights, sources, targets, "rigid", return_transforms, chunk_size,
-                  rotation, threads)
+                  rotation, threads, solver)
 
 
 def similarity(points, weights, sources, targets, return_transforms=False, chunk_size=CHUNK,
-               rotation=best_rotation, threads=None):
+               rotation=best_rotation, threads=None, solver=None):
     """Similarity MLS (rotation + uniform scale); same arguments as :func:`rigid`.
 
     The optional second result is the per-point linear map s·R (n, 3, 3).
     """
     return _solve(points, weights, sources, targets, "similarity", return_transforms,
-                  chunk_size, rotation, threads)
+                  chunk_size, rotation, threads, solver)
 
 
 def affine(points, weights, sources, targets, return_transforms=False, chunk_size=CHUNK,
@@ -505,13 +517,16 @@ def affine(points, weights, sources, targets, return_transforms=False, chunk_siz
 
 
 def deform(points, weights, sources, targets, mode="rigid", return_transforms=False,
-           chunk_size=CHUNK, threads=None):
+           chunk_size=CHUNK, threads=None, solver=None):
     """Dispatch to :func:`rigid`, :func:`similarity` or :func:`affine` by ``mode``."""
     if mode not in MODES:
         raise ValueError(f"unknown MLS mode {mode!r} (one of {', '.join(MODES)})")
-    fn = {"rigid": rigid, "similarity": similarity, "affine": affine}[mode]
+    if mode == "affine":  # no compiled kernel: numpy always
+        return affine(points, weights, sources, targets, return_transforms=return_transforms,
+                      chunk_size=chunk_size, threads=threads)
+    fn = rigid if mode == "rigid" else similarity
     return fn(points, weights, sources, targets, return_transforms=return_transforms,
-              chunk_size=chunk_size, threads=threads)
+              chunk_size=chunk_size, threads=threads, solver=solver)
 
 
 def transform_normals(normals, linear_maps):

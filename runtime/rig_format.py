@@ -26,8 +26,6 @@ import hashlib
 import io
 import json
 import math
-import os
-import stat
 import struct
 import zipfile
 from pathlib import Path
@@ -35,6 +33,7 @@ from pathlib import Path
 import numpy as np
 
 from .atomic_io import atomic_path
+from .bounded_read import read_regular_file
 from .errors import RigError, UsageError
 
 FORMAT_NAME = "neuralmls-rig"
@@ -192,30 +191,6 @@ def _unique_keys(pairs):
     return out
 
 
-def _read_file(p):
-    """The bytes of a regular file of at most MAX_RIG_BYTES, or RigError."""
-    try:
-        st = os.stat(p)
-    except FileNotFoundError:
-        raise RigError(f"{p}: rig not found") from None
-    except OSError as exc:
-        raise RigError(f"{p}: cannot read rig: {exc.strerror or exc}") from None
-    if stat.S_ISDIR(st.st_mode):
-        raise RigError(f"{p}: is a directory, expected a .rig file")
-    if not stat.S_ISREG(st.st_mode):
-        raise RigError(f"{p}: is not a regular file (a rig is a .rig file)")
-    if st.st_size > MAX_RIG_BYTES:
-        raise RigError(f"{p}: is {st.st_size} bytes; a rig is at most {MAX_RIG_BYTES} bytes")
-    try:
-        with open(p, "rb") as fh:
-            data = fh.read(MAX_RIG_BYTES + 1)
-    except OSError as exc:
-        raise RigError(f"{p}: cannot read rig: {exc.strerror or exc}") from None
-    if len(data) > MAX_RIG_BYTES:
-        raise RigError(f"{p}: grew past {MAX_RIG_BYTES} bytes while being read")
-    return data
-
-
 def _check_members(p, data, zf):
     """Enforce the layout: exactly MEMBERS, each once, in order, stored, unencrypted,
     no comments or extra fields, sizes within limits, nothing before, between or after."""
@@ -300,7 +275,7 @@ def read_rig(path, expect_sha256=None):
     """
     p = Path(path)
     expected = check_expected_digest(expect_sha256) if expect_sha256 is not None else None
-    data = _read_file(p)
+    data = read_regular_file(p, MAX_RIG_BYTES, RigError, "rig")  # FIFOs, devices, bombs
     manifest_bytes, model_bytes = _read_members(p, data)
     try:
         manifest = json.loads(manifest_bytes.decode("utf-8"), object_pairs_hook=_unique_keys,

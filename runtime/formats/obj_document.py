@@ -5,7 +5,7 @@ Nothing is merged, split or reordered: every ``v`` keeps its index, faces keep t
 ``v/vt/vn`` indices, and ``vt``, groups, ``usemtl``, smoothing groups and comments are
 copied byte for byte. Only ``v`` lines (positions; a ``w`` or vertex colour tail is
 kept), ``vn`` lines (refitted to the deformed faces, :mod:`neuralmls.runtime.normals`)
-and, for an output in another folder, ``mtllib`` lines (:mod:`neuralmls.runtime.mtl`)
+and, for an output in another folder, ``mtllib`` lines (:mod:`neuralmls.runtime.formats.mtl`)
 are rewritten. (trimesh re-serialises and
 splits vertices at UV seams, which is why it is not used to write OBJ here.)
 """

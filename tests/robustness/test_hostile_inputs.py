@@ -124,7 +124,7 @@ CASES = [
     ("usd-nan-points", {"bad.usda": _usda('def Mesh "m" {\n point3f[] points = [(0, 0, 0), (nan, 0, 0)]\n}')},
      deform_obj_args(asset="bad.usda", out="o.usda"), 3, "NaN or infinite"),
     ("usd-output-not-usd", {"ok.usda": _usda('def Mesh "m" {\n ' + CUBE + '\n}')},
-     deform_obj_args(asset="ok.usda", out="o.obj"), 2, "USD output must end in"),
+     deform_obj_args(asset="ok.usda", out="o.obj"), 2, "output must be the same format as the input (usd"),
     # ---- control-point / deformation JSON
     ("json-malformed", cp_file('{"control_points": ['), train_args(), 4, "malformed JSON"),
     ("json-empty-file", cp_file(""), train_args(), 4, "malformed JSON"),

@@ -547,13 +547,16 @@ def test_extreme_temperatures_in_range_give_finite_weights(teapot_rig, teapot_pa
 def test_train_config_bounds():
     pytest.importorskip("torch")
     from neuralmls.runtime.errors import UsageError
-    from neuralmls.training import TrainConfig
+    from neuralmls.service import check_train_config
+    from neuralmls.training import ConfigError, TrainConfig
     TrainConfig().validate()
     for bad in ({"max_steps": 10**10}, {"fourier_frequencies": 10**8}, {"lr": float("nan")},
                 {"max_steps": "100"}, {"seed": -1}, {"target_confidence": 1.0},
                 {"fourier_sigma": 0.0}):
-        with pytest.raises(UsageError):
+        with pytest.raises(ConfigError):
             TrainConfig(**bad).validate()
+        with pytest.raises(UsageError):  # what the CLI and manifests see (exit 2)
+            check_train_config(TrainConfig(**bad))
 
 
 def test_case_count(capsys):
