@@ -42,6 +42,7 @@ class DeformReport:
     skipped: list = field(default_factory=list)  # [name, reason]
     details: dict = field(default_factory=dict)  # the format's own facts (USD: flatten, ...)
     description: str = ""  # the format's few words for the summary
+    stages: dict = field(default_factory=dict)  # seconds: read, weights, mls, write
 
     def as_dict(self):
         """Flat JSON-able dict: the fields, with ``details`` merged in."""
@@ -91,7 +92,7 @@ def _frame_list(rig, targets, frames, path):
 
 
 def deform_asset(rig, asset, output, targets=None, frames=None, temperature=None, mode=None,
-                 force=False):
+                 force=False, read_seconds=0.0):
     """Deform an opened asset (:func:`neuralmls.runtime.formats.open_asset`) and write
     ``output`` in the same format.
 
@@ -99,7 +100,9 @@ def deform_asset(rig, asset, output, targets=None, frames=None, temperature=None
     frames : [(time code, targets)] - one time sample per frame (formats that animate)
     force : allow ``output`` to replace the asset's own file (never the rig or a layer
         it references)
-    returns : DeformReport
+    read_seconds : time already spent opening the asset (reported as part of "read")
+    returns : DeformReport (``stages``: seconds spent reading, in the weights, in MLS and
+        writing)
     """
     start = time.perf_counter()
     fmt = format_for(asset.path)
@@ -109,27 +112,51 @@ def deform_asset(rig, asset, output, targets=None, frames=None, temperature=None
                          "need a format with time samples")
     t = check_temperature(rig.default_temperature if temperature is None else temperature)
     mode = rig.default_mode if mode is None else mode
+    if mode not in mls.MODES:
+        raise UsageError(f"unknown mode {mode!r} (one of {', '.join(mls.MODES)})")
     frame_list = _frame_list(rig, targets, frames, asset.path)
     check_outputs([output], asset.inputs() + ([rig.path] if rig.path else []),
                   replaceable=[asset.path] if force else [])
     read_warnings = list(asset.warnings)
     fingerprint = (rig.fingerprint_warnings(asset.points, label=str(asset.path))
                    if len(asset.points) else [])
+    stages = dict.fromkeys(("read", "weights", "mls", "write"), 0.0)
+    stages["read"] = read_seconds
+    clock = time.perf_counter
     max_disp = 0.0
     for tc, q in frame_list:
-        for sample in asset.samples(tc):
-            moved, maps = deform_points(rig, sample.points, q, temperature=t, mode=mode)
+        samples = asset.samples(tc)
+        while True:
+            t0 = clock()
+            sample = next(samples, None)
+            t1 = clock()
+            stages["read"] += t1 - t0
+            if sample is None:
+                break
+            w = rig.weights(sample.points, t)
+            t2 = clock()
+            maps_wanted = sample.wants_maps or sample.normals is not None
+            result = mls.deform(sample.points, w, rig.control_points, q, mode=mode,
+                                return_transforms=maps_wanted, threads=rig.threads or None)
+            moved, maps = result if maps_wanted else (result, None)
+            del w
             if sample.normals is not None:  # no faces to refit from: follow the Jacobian
                 maps = jacobian_maps(sample.points, sample.normals,
                                      lambda x, q=q: rig.deform(x, q, temperature=t, mode=mode),
                                      maps, difference_step(sample.points))
+            t3 = clock()
             sample.accept(moved, maps)
             if len(moved):
                 max_disp = max(max_disp, float(np.linalg.norm(moved - sample.points, axis=1).max()))
+            stages["weights"] += t2 - t1
+            stages["mls"] += t3 - t2
+            stages["write"] += clock() - t3
     info = {"rig_sha256": rig.sha256, "rig": os.path.basename(rig.path or ""),
             "temperature": t, "mode": mode, "frames": len(frame_list),
             "times": [tc for tc, _ in frame_list if tc is not None]}
+    t0 = clock()
     notes = asset.write(output, info)
+    stages["write"] += clock() - t0
     return DeformReport(
         input=str(asset.path), output=str(output), format=fmt.name, points=len(asset.points),
         pieces=len(asset.pieces), frames=len(frame_list), mode=mode, temperature=t,
@@ -137,10 +164,11 @@ def deform_asset(rig, asset, output, targets=None, frames=None, temperature=None
         control_point_error=max(control_point_error(rig, q, t, mode) for _, q in frame_list),
         target_displacement=max(float(np.linalg.norm(q - rig.control_points, axis=1).max())
                                 for _, q in frame_list),
-        seconds=time.perf_counter() - start,
+        seconds=time.perf_counter() - start + read_seconds,
         warnings=read_warnings + fingerprint + asset.warnings[len(read_warnings):],
         notes=notes, deformed=list(asset.pieces), skipped=[list(s) for s in asset.skipped],
-        details=asset.details(), description=asset.describe())
+        details=asset.details(), description=asset.describe(),
+        stages={k: round(v, 4) for k, v in stages.items()})
 
 
 def deform_file(rig, asset_path, targets, output, temperature=None, mode=None, force=False,
@@ -154,9 +182,11 @@ def deform_file(rig, asset_path, targets, output, temperature=None, mode=None, f
     # before anything is read: the output may be neither the asset nor the rig
     check_outputs([output], [asset_path] + ([rig.path] if rig.path else []),
                   replaceable=[asset_path] if force else [])
+    t0 = time.perf_counter()
     asset = fmt.open(asset_path, options or AssetOptions())
     return deform_asset(rig, asset, output, targets=targets, frames=frames,
-                        temperature=temperature, mode=mode, force=force)
+                        temperature=temperature, mode=mode, force=force,
+                        read_seconds=time.perf_counter() - t0)
 
 
 def deform_obj(rig, path, targets, output, temperature=None, mode=None, force=False):

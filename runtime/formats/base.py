@@ -71,6 +71,8 @@ class Sample:
     accept : callable(moved (m, 3), maps (m, 3, 3)) handing the result back to the asset
     normals : (m, 3) float64 or None: rig-space normals of a piece without faces; the loop
         then passes maps whose normal transform follows the deformed surface (Jacobian)
+    wants_maps : False when the piece has nothing the maps would change (no normals,
+        no orientations): ``accept`` then gets None for them, and MLS skips them
     """
 
     piece: str
@@ -78,6 +80,7 @@ class Sample:
     points: np.ndarray
     accept: object
     normals: np.ndarray = None
+    wants_maps: bool = True
 
 
 @dataclass
@@ -141,8 +144,13 @@ class OnePieceAsset(Asset):
         """(n, 3) normals that follow the Jacobian (a point cloud's), or None."""
         return None
 
+    def has_normals(self):
+        """Whether the file holds normals (else the deformation's maps are not needed)."""
+        return True
+
     def samples(self, time=None):
-        yield Sample("", None, self.points, self._accept, normals=self.point_normals())
+        yield Sample("", None, self.points, self._accept, normals=self.point_normals(),
+                     wants_maps=self.has_normals())
 
     def _accept(self, moved, maps):
         self.result = (moved, maps)

@@ -27,6 +27,9 @@ class ObjAsset(OnePieceAsset):
     def triangles(self):
         return self.doc.triangles()
 
+    def has_normals(self):
+        return bool(len(self.doc.normals))
+
     def write(self, output, info=None):
         moved, maps = self.result
         doc = self.doc
@@ -39,7 +42,8 @@ class ObjAsset(OnePieceAsset):
             normals = fitted_mesh_normals(doc.normals, np.arange(len(doc.normals)),
                                           doc.face_normal_index, doc.face_sizes,
                                           doc.face_vertices, self.points, moved, rotated)
-        replaced, copies = material_libraries(doc.lines, doc.mtllib_line, self.path, output)
+        mtllib = {int(i): doc.line(int(i)) for i in doc.mtllib_line}
+        replaced, copies = material_libraries(mtllib, doc.mtllib_line, self.path, output)
         check_not_input(output, [p for p, _ in copies.values()])
         for copy, (source_mtl, _) in copies.items():
             check_not_input(copy, [self.path, source_mtl])
@@ -47,7 +51,7 @@ class ObjAsset(OnePieceAsset):
             for copy, (_, data) in copies.items():
                 stack.enter_context(atomic_path(copy)).write_bytes(data)
             stack.enter_context(atomic_path(output)).write_bytes(
-                doc.render(moved, normals, replaced).encode("utf-8"))
+                doc.render_bytes(moved, normals, replaced))
         notes = [f"material library {source} copied to {copy} (file references re-anchored "
                  "to the output's folder; mtllib names the copy)"
                  for copy, (source, _) in copies.items()]

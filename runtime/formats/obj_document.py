@@ -17,6 +17,7 @@ import numpy as np
 
 from ..bounded_read import read_regular_file
 from ..errors import AssetError
+from . import text_kernel
 from .base import fan_triangulate
 
 
@@ -24,10 +25,11 @@ from .base import fan_triangulate
 class ObjDocument:
     """A parsed OBJ file.
 
-    lines : list of str, the file's lines with their line endings
+    lines : list of str, the file's lines with their line endings (None when the compiled
+        scanner read it: ``raw`` and the line spans stand in, see :meth:`line`)
     positions : (n, 3) float64, the ``v`` positions in file order
     v_line : (n,) int, line index of each ``v``
-    v_tail : list of n str, tokens after x y z (w or colours), kept verbatim
+    v_tail : list of n str, tokens after x y z (w or colours), kept verbatim (None: none)
     normals : (m, 3) float64, the ``vn`` normals in file order
     vn_line : (m,) int, line index of each ``vn``
     vn_vertex : (m,) int, a vertex index using each normal (-1 when unused)
@@ -52,10 +54,39 @@ class ObjDocument:
     face_normal_index: np.ndarray = None
     mtllib_line: np.ndarray = None  # (l,) int, line index of each ``mtllib``
     has_cr: bool = True  # the file holds a carriage return somewhere (False: "\n" endings only)
+    raw: bytes = None  # the file's bytes, kept when read by the compiled scanner (lines None)
+    line_starts: np.ndarray = None  # (lines,) byte offset of each line in ``raw``
+    line_ends: np.ndarray = None  # (lines,) byte offset of each line's newline
+
+    def line(self, i):
+        """The text of line ``i`` with its line ending."""
+        if self.lines is not None:
+            return self.lines[i]
+        end = int(self.line_ends[i])
+        return self.raw[int(self.line_starts[i]):end + 1].decode("utf-8", "surrogateescape")
 
     def triangles(self):
         """Fan triangulation of the polygons, (t, 3) int (degenerate polygons dropped)."""
         return fan_triangulate(self.face_sizes, self.face_vertices)
+
+    def render_bytes(self, positions, normals=None, replaced=None):
+        """The file's bytes with ``positions`` (n, 3), optionally ``normals`` (m, 3) and
+        ``replaced`` lines ({line index: new line with its ending}): every other byte as
+        read. Large files read by the compiled scanner are spliced without building
+        text (:mod:`.text_kernel`; then a uint8 array, bytes-like); the result is the
+        same."""
+        if self.raw is None:
+            return self.render(positions, normals, replaced).encode("utf-8")
+        parts = [(self.v_line, *text_kernel.format_lines(positions, b"v ", 9))]
+        if normals is not None and len(self.vn_line):
+            parts.append((self.vn_line, *text_kernel.format_lines(normals, b"vn ", 7)))
+        if replaced:
+            idx = np.array(sorted(replaced), dtype=np.int64)
+            texts = [replaced[i].rstrip("\r\n").encode("utf-8", "surrogateescape")
+                     for i in idx.tolist()]
+            offsets = np.concatenate([[0], np.cumsum([len(t) for t in texts])]).astype(np.int64)
+            parts.append((idx, np.frombuffer(b"".join(texts), np.uint8), offsets))
+        return text_kernel.splice_lines(self.raw, self.line_starts, self.line_ends, parts)
 
     def render(self, positions, normals=None, replaced=None):
         """The file's text with ``positions`` (n, 3), optionally ``normals`` (m, 3) and
@@ -195,14 +226,18 @@ def _resolve_corners(path, corner_tokens, elements, table=None):
     return sizes, resolved[:, 0], resolved[:, 2], is_face
 
 
-def _read_text(path):
+def _read_bytes(path):
     raw = read_regular_file(path, None, AssetError, "asset")
     if b"\x00" in raw[:65536]:
         raise AssetError(f"{path}: not a text OBJ file (binary data)")
+    return raw
+
+
+def _decode(raw):
     try:
-        return raw, raw.decode("utf-8")
+        return raw.decode("utf-8")
     except UnicodeDecodeError:
-        return raw, raw.decode("latin-1")
+        return raw.decode("latin-1")
 
 
 def _vectors(path, lines, index, what, keep_tail):
@@ -327,7 +362,12 @@ def _bulk_corners(buf, starts, ends, line_mask):
 
 
 def _parse_obj(path):
-    raw, text = _read_text(path)
+    raw = _read_bytes(path)
+    if text_kernel.worth_it(len(raw)):
+        doc = _parse_compiled(path, raw)
+        if doc is not None:
+            return doc
+    text = _decode(raw)
     body = text.split("\n")
     lines = [ln + "\n" for ln in body[:-1]]
     if body[-1]:
@@ -360,6 +400,39 @@ def _parse_obj(path):
     doc.has_cr = b"\r" in raw
     doc.mtllib_line = np.flatnonzero(kind == 6)
     return doc
+
+
+def _parse_compiled(path, raw):
+    """The compiled scanner's document, or None when the file needs the numpy/Python
+    reader (anything irregular: that reader owns every error message)."""
+    scan = text_kernel.scan_obj(raw)
+    if scan is None or not len(scan["positions"]) or not np.isfinite(scan["positions"]).all():
+        return None
+    sizes, is_face = scan["sizes"], scan["is_face"]
+    vi, ni = scan["corner_v"], scan["corner_n"]
+    normals = scan["normals"]
+    vn_vertex = np.full(len(normals), -1, dtype=np.int64)
+    if ni is not None:
+        used = ni >= 0
+        if used.any():
+            first_use, where = np.unique(ni[used], return_index=True)
+            vn_vertex[first_use] = vi[used][where]
+    if is_face.all():  # the usual case: no l/p elements to leave out
+        face_vertices, face_ni, face_sizes = vi, ni, sizes
+    else:
+        corner_face = np.repeat(is_face, sizes)
+        face_vertices, face_sizes = vi[corner_face], sizes[is_face]
+        face_ni = None if ni is None else ni[corner_face]
+    if face_ni is None:  # no vn in the file: no corner names a normal (read only)
+        face_ni = np.broadcast_to(np.int64(-1), face_vertices.shape)
+    return ObjDocument(path=str(path), lines=None, positions=scan["positions"],
+                       v_line=scan["v_line"], v_tail=None, normals=normals,
+                       vn_line=scan["vn_line"], vn_vertex=vn_vertex, face_count=len(sizes),
+                       face_sizes=face_sizes, face_vertices=face_vertices,
+                       face_normal_index=face_ni,
+                       mtllib_line=np.flatnonzero(scan["kind"] == text_kernel.MTLLIB),
+                       has_cr=b"\r" in raw, raw=raw, line_starts=scan["starts"],
+                       line_ends=scan["ends"])
 
 
 def _element_tokens(lines, el_idx):

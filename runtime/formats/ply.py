@@ -25,6 +25,9 @@ class PlyAsset(OnePieceAsset):
     def point_normals(self):
         return self.normals if not len(self.triangles()) else None
 
+    def has_normals(self):
+        return self.normals is not None
+
     def write(self, output, info=None):
         moved, maps = self.result
         normals = self.normals

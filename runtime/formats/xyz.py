@@ -16,6 +16,9 @@ class XyzAsset(OnePieceAsset):
     def point_normals(self):
         return self.doc.normals
 
+    def has_normals(self):
+        return self.doc.normals is not None
+
     def write(self, output, info=None):
         moved, maps = self.result
         normals = None

@@ -1,0 +1,565 @@
+"""Compiled reading and writing of large text assets (optional: numba, the 'fast' extra).
+
+One pass over the bytes of an OBJ classifies its lines and parses ``v``/``vn`` numbers
+and ``f``/``l``/``p`` corners; writing splices newly formatted lines into the original
+bytes. Both give exactly what the numpy/Python path gives:
+
+- numbers are read with the exact fast path of decimal conversion (an integer mantissa
+  of at most 15 digits times a power of ten up to 10^22 is one correctly rounded float
+  operation); any other number is marked and parsed by Python's ``float``;
+- numbers are written as ``%.{p}g`` would: the scaled value's fraction is checked
+  against the rounding boundary with a margin above the arithmetic's error bound, and
+  the few values too close to call (or outside 1e-14..1e30) are formatted by Python;
+- anything unusual (a malformed or out-of-range index, a vertex with extra columns,
+  nothing but three numbers expected) returns a status, and the caller uses the
+  numpy/Python reader, which owns every error message.
+
+numba is imported on first use (~0.5 s once per process), so callers use these only for
+large files (``worth_it``). Compiled code is cached on disk after the first use.
+"""
+
+import math
+import os
+
+import numpy as np
+
+MIN_BYTES = 8 << 20  # below this the numpy/Python path is as fast (numba's import dominates)
+
+OK, IRREGULAR = 0, 1
+V, VN, VT, ELEMENT, MTLLIB, OTHER = 1, 2, 3, 4, 6, 0  # line kinds, as obj_document's
+
+POW10 = np.array([10.0 ** i for i in range(23)])  # exact doubles 1e0 .. 1e22
+
+_compiled = None
+_error = None
+
+
+_HELPERS = ("_number", "_index", "_digits", "_put_g")
+
+
+def worth_it(size):
+    """Whether a file of ``size`` bytes should take the compiled path (and numba is there)."""
+    return size >= MIN_BYTES and kernels() is not None
+
+
+def kernels():
+    """{name: compiled function}, or None when numba is missing or cannot compile."""
+    global _compiled, _error
+    if _compiled is None and _error is None:
+        if os.environ.get("NEURALMLS_NO_NUMBA"):
+            _error = "numba disabled by NEURALMLS_NO_NUMBA"
+            return None
+        try:
+            import numba
+        except ImportError:
+            _error = "numba not installed"
+            return None
+        for cache in (True, False):
+            try:
+                jit = numba.njit(nogil=True, cache=cache)
+                module = globals()
+                inline = numba.njit(inline="always")  # compiled into each kernel: 3 caches
+                for name in _HELPERS:  # callees first: the kernels look them up as globals
+                    module[name] = inline(getattr(module[name], "py_func", module[name]))
+                found = {"scan": jit(_scan), "format": jit(_format_rows),
+                         "splice": jit(_splice)}
+                _self_test(found)
+            except Exception as exc:  # never let numba stop a read or a write
+                _error = str(exc).splitlines()[0][:200] if str(exc) else type(exc).__name__
+                continue
+            _compiled, _error = found, None
+            break
+    return _compiled
+
+
+# ----------------------------------------------------------------------------- reading
+def _number(buf, i, end, out, row, col, unsure):
+    """Parse one decimal number at buf[i:] (after whitespace). Returns the index after it,
+    or -1 when the token is not a number. Sets unsure[row] when the exact fast path does
+    not apply (the caller re-parses that row)."""
+    n = end
+    while i < n and (buf[i] == 32 or buf[i] == 9):
+        i += 1
+    if i >= n:
+        return -1
+    neg = False
+    if buf[i] == 45 or buf[i] == 43:
+        neg = buf[i] == 45
+        i += 1
+    mant = 0
+    digits = 0
+    scale = 0
+    seen = False
+    while i < n and 48 <= buf[i] <= 57:
+        seen = True
+        if mant or buf[i] != 48:
+            if digits < 19:
+                mant = mant * 10 + (buf[i] - 48)
+                digits += 1
+            else:
+                scale += 1
+                unsure[row] = True
+        i += 1
+    if i < n and buf[i] == 46:
+        i += 1
+        while i < n and 48 <= buf[i] <= 57:
+            seen = True
+            if mant or buf[i] != 48:
+                if digits < 19:
+                    mant = mant * 10 + (buf[i] - 48)
+                    digits += 1
+                    scale -= 1
+                else:
+                    unsure[row] = True
+            else:
+                scale -= 1
+            i += 1
+    if not seen:
+        return -1
+    if i < n and (buf[i] == 101 or buf[i] == 69):
+        i += 1
+        eneg = False
+        if i < n and (buf[i] == 45 or buf[i] == 43):
+            eneg = buf[i] == 45
+            i += 1
+        e = 0
+        edigits = 0
+        while i < n and 48 <= buf[i] <= 57:
+            if e < 100000:
+                e = e * 10 + (buf[i] - 48)
+            edigits += 1
+            i += 1
+        if not edigits:
+            return -1
+        scale += -e if eneg else e
+    if i < n and not (buf[i] == 32 or buf[i] == 9 or buf[i] == 13):
+        return -1
+    if digits > 15 or scale > 22 or scale < -22:
+        unsure[row] = True
+        value = 0.0
+    elif mant == 0:
+        value = 0.0
+    elif scale >= 0:
+        value = float(mant) * POW10[scale]
+    else:
+        value = float(mant) / POW10[-scale]
+    out[row, col] = -value if neg else value
+    return i
+
+
+def _index(buf, i, end):
+    """(value, index after it) of a signed integer at buf[i:end]; value 0 = absent/bad
+    (0 is never a valid OBJ index); index -1 when malformed."""
+    neg = False
+    if i < end and buf[i] == 45:
+        neg = True
+        i += 1
+    v = 0
+    d = 0
+    while i < end and 48 <= buf[i] <= 57:
+        if v < 1 << 40:
+            v = v * 10 + (buf[i] - 48)
+        d += 1
+        i += 1
+    if d == 0:
+        return 0, (i if not neg else -1)
+    return (-v if neg else v), i
+
+
+def _scan(buf, starts, ends, kind, pos, nrm, unsure_v, unsure_n, sizes, is_face, corner_v,
+          corner_n1, v_line, vn_line, counts):
+    """One pass over an OBJ's bytes, filling arrays sized by upper bounds (lines for the
+    per-line arrays, bytes / 2 for corners): untouched pages cost no memory. corner_n1
+    holds normal index + 1 (0: none) and must come zeroed. ``counts`` gets lines, v, vn,
+    vt, elements, corners. Returns OK or IRREGULAR (then the caller uses the numpy/Python
+    reader)."""
+    n = len(buf)
+    line = 0
+    nv = nvn = nvt = ne = nc = 0
+    i = 0
+    while i < n:
+        s = i
+        while i < n and buf[i] != 10:
+            i += 1
+        e = i
+        i += 1  # past the newline
+        ce = e - 1 if e > s and buf[e - 1] == 13 else e  # content end (before a CR)
+        c0 = buf[s] if s < ce else 0
+        c1 = buf[s + 1] if s + 1 < ce else 0
+        c2 = buf[s + 2] if s + 2 < ce else 0
+        k = OTHER
+        if c0 == 118 and (c1 == 32 or c1 == 9):
+            k = V
+        elif c0 == 118 and c1 == 110 and (c2 == 32 or c2 == 9):
+            k = VN
+        elif c0 == 118 and c1 == 116 and (c2 == 32 or c2 == 9):
+            k = VT
+        elif (c0 == 102 or c0 == 108 or c0 == 112) and (c1 == 32 or c1 == 9):
+            k = ELEMENT
+        elif (ce - s > 6 and c0 == 109 and c1 == 116 and c2 == 108 and buf[s + 3] == 108
+              and buf[s + 4] == 105 and buf[s + 5] == 98 and (buf[s + 6] == 32 or buf[s + 6] == 9)):
+            k = MTLLIB
+        starts[line] = s
+        ends[line] = e
+        kind[line] = k
+        if k == V or k == VN:
+            j = s + (1 if k == V else 2)
+            for col in range(3):
+                j = (_number(buf, j, ce, pos, nv, col, unsure_v) if k == V
+                     else _number(buf, j, ce, nrm, nvn, col, unsure_n))
+                if j < 0:
+                    return IRREGULAR
+            while j < ce and (buf[j] == 32 or buf[j] == 9):
+                j += 1
+            if j != ce:  # a tail (w, colours) or a fourth number
+                return IRREGULAR
+            if k == V:
+                v_line[nv] = line
+                nv += 1
+            else:
+                vn_line[nvn] = line
+                nvn += 1
+        elif k == VT:
+            nvt += 1
+        elif k == ELEMENT:
+            j = s + 1
+            corners = 0
+            while True:
+                while j < ce and (buf[j] == 32 or buf[j] == 9):
+                    j += 1
+                if j >= ce:
+                    break
+                a, j = _index(buf, j, ce)
+                if j < 0 or a == 0:
+                    return IRREGULAR
+                b = 0
+                c = 0
+                if j < ce and buf[j] == 47:
+                    b, j = _index(buf, j + 1, ce)
+                    if j < 0:
+                        return IRREGULAR
+                    if j < ce and buf[j] == 47:
+                        c, j = _index(buf, j + 1, ce)
+                        if j < 0 or c == 0:
+                            return IRREGULAR
+                if j < ce and not (buf[j] == 32 or buf[j] == 9):
+                    return IRREGULAR
+                vi = a - 1 if a > 0 else a + nv
+                if vi < 0 or vi >= nv:
+                    return IRREGULAR
+                if b != 0:
+                    ti = b - 1 if b > 0 else b + nvt
+                    if ti < 0 or ti >= nvt:
+                        return IRREGULAR
+                if c != 0:
+                    ni = c - 1 if c > 0 else c + nvn
+                    if ni < 0 or ni >= nvn:
+                        return IRREGULAR
+                    corner_n1[nc] = ni + 1
+                corner_v[nc] = vi
+                nc += 1
+                corners += 1
+            sizes[ne] = corners
+            is_face[ne] = c0 == 102
+            ne += 1
+        line += 1
+    counts[0] = line
+    counts[1] = nv
+    counts[2] = nvn
+    counts[3] = nvt
+    counts[4] = ne
+    counts[5] = nc
+    return OK
+
+
+def _scan_arrays(buf):
+    """Upper-bound-sized arrays for :func:`_scan` (lines <= newlines + 1, corners <=
+    bytes / 2: every corner takes a digit and a separator)."""
+    lines = int(np.count_nonzero(buf == 10)) + 1
+    corners = len(buf) // 2 + 1
+    return (np.empty(lines, np.int64), np.empty(lines, np.int64), np.empty(lines, np.int8),
+            np.empty((lines, 3)), np.empty((lines, 3)), np.zeros(lines, np.bool_),
+            np.zeros(lines, np.bool_), np.empty(lines, np.int64), np.empty(lines, np.bool_),
+            np.empty(corners, np.int64), np.zeros(corners, np.int64), np.empty(lines, np.int64),
+            np.empty(lines, np.int64), np.zeros(6, np.int64))
+
+
+def scan_obj(raw):
+    """Parse an OBJ's bytes with the compiled scanner.
+
+    Returns None (use the numpy/Python reader) or a dict: starts, ends (line byte spans,
+    the newline excluded), kind (per line), positions (n, 3), normals (m, 3), v_line (n,),
+    vn_line (m,), sizes (e,), is_face (e,), corner_v (c,), corner_n (c,) (-1: no normal;
+    None when the file has no normals).
+    """
+    k = kernels()
+    buf = np.frombuffer(raw, dtype=np.uint8)
+    arrays = _scan_arrays(buf)
+    if k["scan"](buf, *arrays) != OK:
+        return None
+    (starts, ends, kind, pos, nrm, unsure_v, unsure_n, sizes, is_face, corner_v, corner_n1,
+     v_line, vn_line, counts) = arrays
+    lines, nv, nvn, _, ne, nc = (int(c) for c in counts)
+    out = {"starts": starts[:lines], "ends": ends[:lines], "kind": kind[:lines],
+           "positions": pos[:nv], "normals": nrm[:nvn], "v_line": v_line[:nv],
+           "vn_line": vn_line[:nvn], "sizes": sizes[:ne], "is_face": is_face[:ne],
+           "corner_v": corner_v[:nc],
+           "corner_n": corner_n1[:nc] - 1 if nvn else None}
+    for rows, unsure, line_of in ((out["positions"], unsure_v[:nv], out["v_line"]),
+                                  (out["normals"], unsure_n[:nvn], out["vn_line"])):
+        for r in np.flatnonzero(unsure).tolist():  # Python's float: correctly rounded too
+            li = line_of[r]
+            tokens = bytes(buf[starts[li]:ends[li]]).split()
+            try:
+                rows[r] = [float(t) for t in tokens[1:4]]
+            except ValueError:
+                return None
+    return out
+
+
+# ----------------------------------------------------------------------------- writing
+def _digits(a, prec):
+    """(d, e, ok): a > 0 rounded to ``prec`` significant digits is d·10^(e-prec+1) with
+    10^(prec-1) <= d < 10^prec; ok False when the rounding is too close to call exactly
+    (the value's scaled fraction within 4x the arithmetic's error of one half) or the
+    scale is beyond 10^±22."""
+    e = int(math.floor(math.log10(a)))
+    lo = POW10[prec - 1]
+    for _ in range(4):
+        k = prec - 1 - e
+        if k > 22 or k < -22:
+            return 0, e, False
+        y = a * POW10[k] if k >= 0 else a / POW10[-k]  # one correctly rounded operation
+        if y < lo:
+            e -= 1
+            continue
+        if y >= lo * 10.0:
+            e += 1
+            continue
+        f = math.floor(y)
+        frac = y - f
+        if abs(frac - 0.5) <= y * 4.5e-16:
+            return 0, e, False
+        d = int(f) + (1 if frac > 0.5 else 0)
+        if d >= int(lo) * 10:  # rounded up to the next power of ten
+            d //= 10
+            e += 1
+        return d, e, True
+    return 0, e, False
+
+
+def _put_g(x, prec, out, p, dig):
+    """Write ``%.{prec}g`` of x at out[p:]; returns the new end, or -1 if not exact.
+    dig : (prec,) uint8 scratch."""
+    if x == 0.0:
+        if math.copysign(1.0, x) < 0:
+            out[p] = 45
+            p += 1
+        out[p] = 48
+        return p + 1
+    a = x
+    if x < 0:
+        out[p] = 45
+        p += 1
+        a = -x
+    d, e, ok = _digits(a, prec)
+    if not ok:
+        return -1
+    for i in range(prec - 1, -1, -1):
+        dig[i] = 48 + d % 10
+        d //= 10
+    last = prec - 1
+    while last > 0 and dig[last] == 48:
+        last -= 1
+    if e < -4 or e >= prec:  # exponent form: d.ddde+XX
+        out[p] = dig[0]
+        p += 1
+        if last > 0:
+            out[p] = 46
+            p += 1
+            for i in range(1, last + 1):
+                out[p] = dig[i]
+                p += 1
+        out[p] = 101
+        p += 1
+        out[p] = 45 if e < 0 else 43
+        p += 1
+        ae = -e if e < 0 else e
+        if ae >= 100:
+            out[p] = 48 + ae // 100
+            p += 1
+        out[p] = 48 + (ae // 10) % 10
+        out[p + 1] = 48 + ae % 10
+        return p + 2
+    if e >= 0:
+        for i in range(e + 1):
+            out[p] = dig[i]
+            p += 1
+        if last > e:
+            out[p] = 46
+            p += 1
+            for i in range(e + 1, last + 1):
+                out[p] = dig[i]
+                p += 1
+        return p
+    out[p] = 48
+    out[p + 1] = 46
+    p += 2
+    for _ in range(-e - 1):
+        out[p] = 48
+        p += 1
+    for i in range(last + 1):
+        out[p] = dig[i]
+        p += 1
+    return p
+
+
+def _format_rows(values, prefix, prec, out, offsets, unsure):
+    """Lines ``prefix x y z`` (%.{prec}g, single spaces) of every row into out, row r at
+    out[offsets[r]:offsets[r + 1]]; rows with a number too close to call are left empty
+    and flagged in ``unsure``. Returns the bytes written."""
+    p = 0
+    dig = np.empty(prec, np.uint8)
+    for r in range(values.shape[0]):
+        offsets[r] = p
+        start = p
+        for i in range(len(prefix)):
+            out[p] = prefix[i]
+            p += 1
+        for c in range(3):
+            if c:
+                out[p] = 32
+                p += 1
+            p = _put_g(values[r, c], prec, out, p, dig)
+            if p < 0:
+                break
+        if p < 0:
+            unsure[r] = True
+            p = start
+    offsets[values.shape[0]] = p
+    return p
+
+
+def _splice(raw, starts, content_ends, lines, text, tstart, tlen, out):
+    """out = raw with raw[starts[l]:content_ends[l]] replaced by text[tstart[i]:
+    tstart[i] + tlen[i]] for l = lines[i] (ascending). Returns the bytes written."""
+    p = 0
+    src = 0
+    for i in range(len(lines)):
+        s = starts[lines[i]]
+        n = s - src
+        out[p:p + n] = raw[src:s]
+        p += n
+        a = tstart[i]
+        out[p:p + tlen[i]] = text[a:a + tlen[i]]
+        p += tlen[i]
+        src = content_ends[lines[i]]
+    n = len(raw) - src
+    out[p:p + n] = raw[src:]
+    return p + n
+
+
+def format_lines(values, prefix, prec, threads=None):
+    """(text bytes as uint8, offsets (n + 1,)) of ``prefix x y z`` lines, exactly as
+    ``prefix + "%.{prec}g %.{prec}g %.{prec}g" % row``; rows are formatted in blocks on
+    ``threads`` threads (default: one per core; the kernel releases the GIL)."""
+    from ..cpu import default_threads, run_blocks
+    values = np.ascontiguousarray(values, dtype=np.float64).reshape(-1, 3)
+    threads = default_threads() if threads is None else max(1, int(threads))
+    n = len(values)
+    step = max(1 << 16, -(-n // threads))
+    parts = run_blocks(lambda lo: _format_block(values[lo:lo + step], prefix, prec),
+                       range(0, max(n, 1), step), threads, limit_blas=False)
+    if len(parts) == 1:
+        return parts[0]
+    text = np.concatenate([t for t, _ in parts])
+    base = np.cumsum([0] + [len(t) for t, _ in parts[:-1]])
+    offsets = np.concatenate([o[:-1] + b for (_, o), b in zip(parts, base, strict=True)]
+                             + [[len(text)]]).astype(np.int64)
+    return text, offsets
+
+
+def _format_block(values, prefix, prec):
+    k = kernels()
+    n = len(values)
+    out = np.empty(n * (len(prefix) + 3 * (prec + 8)) + 1, np.uint8)
+    offsets = np.empty(n + 1, np.int64)
+    unsure = np.zeros(n, np.bool_)
+    size = k["format"](values, np.frombuffer(prefix, np.uint8), prec, out, offsets, unsure)
+    if not unsure.any():
+        return out[:size], offsets
+    # the rows too close to call get Python's text, spliced in (each such row is empty)
+    rows = np.flatnonzero(unsure)
+    fmt = prefix.decode() + " ".join([f"%.{prec}g"] * 3)
+    fixed = [(fmt % tuple(values[r].tolist())).encode() for r in rows.tolist()]
+    lengths = np.array([len(f) for f in fixed], np.int64)
+    text = np.frombuffer(b"".join(fixed), np.uint8)
+    tstart = np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int64)
+    merged = np.empty(size + int(lengths.sum()), np.uint8)
+    k["splice"](out[:size], offsets[:-1], offsets[1:], rows.astype(np.int64), text, tstart,
+                lengths, merged)
+    grown = np.zeros(n, np.int64)
+    grown[rows] = lengths
+    return merged, offsets + np.concatenate([[0], np.cumsum(grown)])
+
+
+def splice_lines(raw, starts, ends, replacements):
+    """``raw`` with whole lines replaced, keeping each line's ending (``\\n``, ``\\r\\n``,
+    or none on an unterminated last line).
+
+    starts, ends : (lines,) byte spans of every line (the newline excluded)
+    replacements : list of (line indices (r,), text uint8, offsets (r + 1,)), in any
+        order (v and vn lines may interleave)
+    Returns a uint8 array (write it as is: no copy into a bytes object).
+    """
+    k = kernels()
+    buf = np.frombuffer(raw, dtype=np.uint8)
+    lines = np.concatenate([np.asarray(r[0], np.int64) for r in replacements])
+    texts, tstart, tlen, base = [], [], [], 0
+    for _, text, offsets in replacements:
+        texts.append(text)
+        tstart.append(offsets[:-1] + base)
+        tlen.append(np.diff(offsets))
+        base += len(text)
+    text = np.concatenate(texts) if len(texts) > 1 else texts[0]
+    tstart = np.concatenate(tstart) if len(tstart) > 1 else tstart[0]
+    tlen = np.concatenate(tlen) if len(tlen) > 1 else tlen[0]
+    if len(lines) > 1 and (np.diff(lines) <= 0).any():
+        order = np.argsort(lines, kind="stable")
+        lines, tstart, tlen = lines[order], tstart[order], tlen[order]
+    starts = np.asarray(starts, dtype=np.int64)
+    line_start = starts[lines]
+    line_end = np.asarray(ends, dtype=np.int64)[lines]
+    cr = (line_end > line_start) & (buf[np.maximum(line_end - 1, 0)] == 13)
+    content_ends = np.asarray(ends, dtype=np.int64).copy()
+    content_ends[lines] = line_end - cr
+    size = len(buf) + int(tlen.sum() - (line_end - cr - line_start).sum())
+    out = np.empty(size, np.uint8)
+    written = k["splice"](buf, starts, content_ends, lines, text,
+                          np.ascontiguousarray(tstart, np.int64),
+                          np.ascontiguousarray(tlen, np.int64), out)
+    return out[:written]
+
+
+def _self_test(found):
+    """Compile every kernel now on tiny inputs and check them against Python."""
+    raw = b"v 1.5 -2 3e2\r\nvn 0 0 1\nf 1//1 1//1 1//1\n"
+    buf = np.frombuffer(raw, np.uint8)
+    arrays = _scan_arrays(buf)
+    found["scan"](buf, *arrays)
+    if arrays[-1].tolist() != [3, 1, 1, 0, 1, 3] or arrays[3][0].tolist() != [1.5, -2.0, 300.0]:
+        raise RuntimeError(f"scanner self-test failed: {arrays[-1].tolist()}")
+    values = np.array([[1.5, -2.0, 300.0], [1e-7, 123456789.0, -0.0]])
+    out, offsets = np.empty(200, np.uint8), np.empty(3, np.int64)
+    unsure = np.zeros(2, np.bool_)
+    size = found["format"](values, np.frombuffer(b"v ", np.uint8), 9, out, offsets, unsure)
+    want = "".join("v %.9g %.9g %.9g" % tuple(r) for r in values.tolist())
+    if bytes(out[:size]).decode() != want or unsure.any():
+        raise RuntimeError("formatter self-test failed")
+    lines = np.array([0], np.int64)
+    text = np.frombuffer(b"v 0 0 0", np.uint8)
+    spliced = np.empty(64, np.uint8)
+    n = found["splice"](buf, np.array([0, 14, 23]), np.array([13, 22, 40]), lines, text,
+                        np.array([0], np.int64), np.array([7], np.int64), spliced)
+    if bytes(spliced[:n]) != b"v 0 0 0" + raw[13:]:
+        raise RuntimeError("splice self-test failed")

@@ -1,0 +1,138 @@
+"""The compiled OBJ reader/writer (numba, the 'fast' extra) gives exactly what the
+numpy/Python path gives: the same document, the same bytes, the same errors."""
+
+import numpy as np
+import pytest
+
+from neuralmls.runtime.errors import AssetError
+from neuralmls.runtime.formats import obj_document, text_kernel
+
+pytestmark = pytest.mark.skipif(text_kernel.kernels() is None,
+                                reason=f"compiled kernels unavailable ({text_kernel._error})")
+
+FIELDS = ("positions", "normals", "v_line", "vn_line", "vn_vertex", "face_sizes",
+          "face_vertices", "face_normal_index", "mtllib_line", "face_count", "has_cr")
+
+
+def _both(path, monkeypatch):
+    """(compiled document or None, numpy/Python document)."""
+    monkeypatch.setattr(text_kernel, "MIN_BYTES", 0)
+    fast = obj_document.parse_obj(path)
+    monkeypatch.setattr(text_kernel, "MIN_BYTES", 1 << 62)
+    slow = obj_document.parse_obj(path)
+    monkeypatch.setattr(text_kernel, "MIN_BYTES", 0)
+    return (fast if fast.raw is not None else None), slow
+
+
+@pytest.mark.parametrize("prec", [9, 7])
+def test_numbers_are_written_exactly_as_percent_g(prec):
+    rng = np.random.default_rng(prec)
+    values = np.concatenate([
+        rng.normal(size=30000) * 10.0 ** rng.integers(-16, 32, size=30000),  # every range
+        rng.uniform(-1, 1, 30000), np.round(rng.uniform(-50, 50, 30000), 6),  # typical
+        np.round(rng.uniform(-1, 1, 3000), 3) + 5e-10,  # near rounding boundaries
+        [0.5, 1.5, 2.5, 0.125, -0.0, 0.0, 1e-5, 1e-4, 99999999.5, 999999999.5, 1e9, 1e16,
+         123456789.0, 5e-324, 1.7e308, 0.1, 0.3, 1 / 3, 9.9999999995, 0.00012345678949]])
+    values = values[: len(values) // 3 * 3].reshape(-1, 3)
+    text, offsets = text_kernel.format_lines(values, b"v ", prec, threads=2)
+    fmt = "v " + " ".join([f"%.{prec}g"] * 3)
+    got = bytes(text).decode()
+    want = "".join(fmt % tuple(row) for row in values.tolist())
+    assert got == want
+    assert offsets[-1] == len(text) and (np.diff(offsets) > 0).all()
+
+
+def _write_random_obj(path, rng, crlf, last_newline):
+    nv = 40
+    lines = ["# random", "mtllib a.mtl", "o x"]
+    for i in range(nv):
+        lines.append("v " + " ".join(rng.choice(["%.6f", "%.17g", "%g", "%.3e", "%d"]) %
+                                     x for x in rng.normal(scale=10, size=3)))
+        if i % 5 == 0:
+            lines.append("vn %.6f %.6f %.6f" % tuple(rng.normal(size=3)))
+        if i % 4 == 0:
+            lines.append("vt %.4f %.4f" % tuple(rng.uniform(size=2)))
+    seen_v = seen_vn = seen_vt = 0
+    for line in lines:
+        seen_v += line.startswith("v ")
+        seen_vn += line.startswith("vn ")
+        seen_vt += line.startswith("vt ")
+    for _ in range(30):
+        n = int(rng.integers(3, 6))
+        style = int(rng.integers(4))
+
+        def corner(style=style):
+            v = int(rng.integers(1, seen_v + 1))
+            v = v if rng.random() < 0.7 else v - seen_v - 1  # negative (relative) indices
+            t = int(rng.integers(1, seen_vt + 1))
+            nn = int(rng.integers(1, seen_vn + 1))
+            return [f"{v}", f"{v}/{t}", f"{v}//{nn}", f"{v}/{t}/{nn}"][style]
+        lines.append(rng.choice(["f", "f", "l", "p"]) + " " + " ".join(corner() for _ in range(n)))
+    lines += ["usemtl m", "s 1", "g end"]
+    sep = "\r\n" if crlf else "\n"
+    text = sep.join(lines) + (sep if last_newline else "")
+    path.write_bytes(text.encode())
+    return path
+
+
+@pytest.mark.parametrize("seed", range(12))
+def test_reading_and_writing_match_the_numpy_path(tmp_path, monkeypatch, seed):
+    rng = np.random.default_rng(seed)
+    path = _write_random_obj(tmp_path / "r.obj", rng, crlf=seed % 3 == 0,
+                             last_newline=seed % 2 == 0)
+    fast, slow = _both(path, monkeypatch)
+    assert fast is not None
+    for name in FIELDS:
+        assert np.array_equal(getattr(fast, name), getattr(slow, name)), name
+    moved = slow.positions + rng.normal(size=slow.positions.shape)
+    normals = rng.normal(size=slow.normals.shape)
+    replaced = {int(slow.mtllib_line[0]): "mtllib b.mtl" + ("\r\n" if seed % 3 == 0 else "\n")}
+    assert bytes(fast.render_bytes(moved, normals, replaced)) == \
+        slow.render_bytes(moved, normals, replaced)
+
+
+@pytest.mark.parametrize("text, needle", [
+    ("v 1 2 3\nf 1 2 3\n", "face refers to vertex 2"),
+    ("v 1 2 3\nv 1 2 3\nv 1 2 3\nf 1 0 3\n", "index 0 is not valid"),
+    ("v 1 2 nan\n", "not finite"),
+    ("v 1 2\n", "malformed vertex"),
+    ("v 1 2 3\nv 4 5 6\nv 7 8 9\nf 1//4 2 3\n", "face refers to normal"),
+])
+def test_irregular_files_get_the_numpy_paths_errors(tmp_path, monkeypatch, text, needle):
+    path = tmp_path / "bad.obj"
+    path.write_text(text)
+    monkeypatch.setattr(text_kernel, "MIN_BYTES", 0)
+    with pytest.raises(AssetError, match=needle):
+        obj_document.parse_obj(path)
+
+
+def test_tails_and_unusual_numbers_fall_back_or_stay_exact(tmp_path, monkeypatch):
+    path = tmp_path / "t.obj"
+    path.write_text("v 1 2 3 1.0\nv 0.1234567890123456789 2e400 3\nf 1 2 1\n")
+    monkeypatch.setattr(text_kernel, "MIN_BYTES", 0)
+    with pytest.raises(AssetError, match="not finite"):  # 2e400 overflows: the error stays
+        obj_document.parse_obj(path)
+    path.write_text("v 0.12345678901234567890 1e-30 -3.5E+2\nv 1 1 1\nf 1 2 1\n")
+    fast, slow = _both(path, monkeypatch)
+    assert fast is not None and np.array_equal(fast.positions, slow.positions)
+    assert fast.positions[0].tolist() == [float("0.12345678901234567890"), 1e-30, -350.0]
+
+
+def test_large_deform_through_the_cli_is_byte_identical(tmp_path, monkeypatch, teapot_rig,
+                                                        teapot_paths):
+    from neuralmls.cli import main
+    asset, cp = teapot_paths
+    outs = []
+    for limit, name in ((0, "fast.obj"), (1 << 62, "slow.obj")):
+        monkeypatch.setattr(text_kernel, "MIN_BYTES", limit)
+        assert main(["deform", str(teapot_rig), str(asset), "-d", f"{cp}:tall_lid", "-o",
+                     str(tmp_path / name), "-q"]) == 0
+        outs.append((tmp_path / name).read_bytes())
+    assert outs[0] == outs[1]
+
+
+def test_without_numba_the_numpy_path_is_used(monkeypatch):
+    monkeypatch.setattr(text_kernel, "_compiled", None)
+    monkeypatch.setattr(text_kernel, "_error", None)
+    monkeypatch.setenv("NEURALMLS_NO_NUMBA", "1")
+    assert text_kernel.kernels() is None and not text_kernel.worth_it(1 << 40)
