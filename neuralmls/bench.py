@@ -7,14 +7,16 @@
    numpy version (batched ``np.linalg.svd``) and the research code's dense torch MLS,
    for the numpy solver and the compiled kernel (the 'fast' extra) separately;
 3. end-to-end deformation of a large asset (the bundled teapot, midpoint-subdivided),
-   cold (weights computed) and warm (weights cached, new displacements), in memory and
-   through OBJ files;
+   cold (weights computed) and warm (weights cached, new displacements), in memory;
 4. the same work through a reference-style implementation that lives only here: torch
    MLP forward + dense MLS with broadcast (N, k, 3) tensors and ``torch.linalg.svd``;
 5. peak resident memory of a 1M-point deform, in a fresh process without torch;
 6. optionally (``--int8``) an onnxruntime dynamic int8 quantisation of the weight
    network: speed ratio and error (weights, and deformation relative to the asset's
-   bounding-box diagonal).
+   bounding-box diagonal);
+7. the large asset through files (OBJ, PLY, XYZ, USD; :mod:`neuralmls.bench_files`): a
+   fresh ``neuralmls deform`` process cold and warm, its stages and peak memory, against
+   Blender's import + export of the same file (or reading and writing its bytes).
 
 Timings are the best of ``--repeat`` runs. Nothing here is asserted: the numbers are
 printed (``--json`` for tools) and recorded in BENCHMARKS.md.
@@ -230,8 +232,7 @@ def bench_mls(torch, repeat, console, n=200_000):
 
 
 def bench_end_to_end(rig, torch, points, faces, tmp, repeat, console, manifest, model_bytes):
-    from neuralmls.runtime import Rig, WeightCache, deform_file
-    from neuralmls.runtime.formats.obj_document import parse_obj
+    from neuralmls.runtime import Rig, WeightCache
     rng = np.random.default_rng(2)
     n = len(points)
     t = rig.default_temperature
@@ -262,22 +263,6 @@ def bench_end_to_end(rig, torch, points, faces, tmp, repeat, console, manifest, 
     line = (f"3. end-to-end ({n:,} points, in memory): cold {t_cold:.2f} s ({engine} engine"
             + (f"; {t_cold_ort:.2f} s with onnxruntime" if t_cold_ort else "")
             + f"), warm {t_warm:.3f} s -> warm {t_cold / t_warm:.0f}x faster")
-    # through files: OBJ in, OBJ out (the mesh's own faces)
-    obj = Path(tmp) / "large.obj"
-    _write_obj(obj, points, faces)
-    rig.cache.clear()
-    t0 = time.perf_counter()
-    deform_file(rig, obj, rig.control_points + offsets[0], Path(tmp) / "cold.obj")
-    t_file_cold = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    deform_file(rig, obj, rig.control_points + offsets[1], Path(tmp) / "warm.obj")
-    t_file_warm = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    parse_obj(obj)
-    t_parse = time.perf_counter() - t0
-    result.update({"file_cold_s": t_file_cold, "file_warm_s": t_file_warm, "obj_parse_s": t_parse})
-    line += (f"; OBJ files: cold {t_file_cold:.2f} s, warm {t_file_warm:.2f} s "
-             f"(of which parsing {t_parse:.2f} s)")
     _log(console, line)
     if torch is not None:
         def reference():
@@ -351,7 +336,7 @@ def bench_int8(rig_path, points, reference_s, tmp, console):
 
 
 def run_bench(rig_path=None, subdivisions=5, repeat=2, memory_points=1_000_000, int8=False,
-              console=None):
+              console=None, files=("obj", "ply", "xyz", "usd"), anchor="auto"):
     """Run every section; returns a JSON-ready dict."""
     try:
         import torch
@@ -387,6 +372,12 @@ def run_bench(rig_path=None, subdivisions=5, repeat=2, memory_points=1_000_000, 
                                            manifest, model_bytes),
             "memory": bench_memory(rig_path, memory_points, console) if memory_points else None,
         }
+        if files:
+            from .bench_files import bench_files
+            _log(console, f"7. through files ({len(points):,} points; a fresh process per "
+                          "deform, cold then warm; ratio = deform / anchor)")
+            report["files"] = bench_files(rig_path, points, faces, tmp, console=console,
+                                          log=_log, formats=files, anchor=anchor)
         if int8:
             report["int8"] = bench_int8(rig_path, points, report["end_to_end"].get("reference_s"),
                                         tmp, console)
@@ -414,7 +405,8 @@ def _cpu_name():
 def cmd_bench(args, console):
     report = run_bench(rig_path=args.rig, subdivisions=args.subdivisions, repeat=args.repeat,
                        memory_points=args.memory_points, int8=args.int8,
-                       console=None if console.quiet else console)
+                       console=None if console.quiet else console, files=args.files,
+                       anchor=args.anchor)
     if args.output:
         from neuralmls.runtime.atomic_io import atomic_write_text
         atomic_write_text(args.output, json.dumps(report, indent=2))

@@ -45,6 +45,16 @@ def _positive_int(text):
     return value
 
 
+def _file_formats(text):
+    names = tuple(t.strip() for t in text.split(",") if t.strip())
+    if names == ("none",):
+        return ()
+    bad = sorted(set(names) - {"obj", "ply", "xyz", "usd"})
+    if bad or not names:
+        raise argparse.ArgumentTypeError(f"formats are obj, ply, xyz, usd or none, got {text!r}")
+    return names
+
+
 def _temperature_list(text):
     return [_temperature(t) for t in text.split(",") if t.strip()]
 
@@ -507,7 +517,9 @@ def build_parser():
                        description="Benchmark in one process: weights vs numpy sgemm, MLS vs "
                                    "numpy+SVD and the research code's torch MLS, end-to-end cold "
                                    "and warm on a ~1.27M-point subdivided teapot, peak memory of "
-                                   "a 1M-point deform. Prints ratios (--json for all figures).")
+                                   "a 1M-point deform, and that asset through OBJ/PLY/XYZ/USD "
+                                   "files against Blender's import + export of them. Prints "
+                                   "ratios (--json for all figures).")
     p.add_argument("--rig", default=None, help="rig to use (default: train the bundled teapot)")
     p.add_argument("--subdivisions", type=int, default=5,
                    help="subdivisions of the teapot for the large asset (default 5: 1.27M points)")
@@ -516,6 +528,13 @@ def build_parser():
                    help="points in the peak-memory run (0 = skip; default 1,000,000)")
     p.add_argument("--int8", action="store_true",
                    help="also measure an int8 dynamically quantised weight network")
+    p.add_argument("--files", type=_file_formats, default=("obj", "ply", "xyz", "usd"),
+                   metavar="F1,F2", help="formats deformed through files, each in a fresh "
+                   "process, cold and warm (default obj,ply,xyz,usd; 'none' to skip)")
+    p.add_argument("--anchor", choices=("auto", "blender", "bytes"), default="auto",
+                   help="what file deforms are compared with: Blender's import + export of "
+                        "the same file where Blender reads the format (auto, default), or "
+                        "reading and writing its bytes")
     p.add_argument("--output", "-o", default=None, metavar="JSON",
                    help="also write the full report to this JSON file")
     common(p)

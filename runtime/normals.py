@@ -23,9 +23,14 @@ Groups or points where these are undefined (no faces, degenerate faces, a turn o
 about 180°) keep the per-point linear-map result given as the fallback.
 """
 
+import math
+
 import numpy as np
 
+from .compiled import Kernels
+
 CHUNK_CORNERS = 1 << 19  # face corners per block: bounds the temporaries (~150 MB)
+COMPILED_MIN_CORNERS = 1 << 18  # fewer: numpy is as fast as numba's first use
 
 
 def _unit(v, eps=1e-300):
@@ -51,13 +56,22 @@ def corner_weighted_normals(point_sets, face_sizes, face_vertices, corner_group,
     if not len(sizes) or not n_groups:
         return out
     ends = np.cumsum(sizes)
+    compiled = _KERNELS.get() if len(corners) >= COMPILED_MIN_CORNERS else None
+    temp = np.empty((n_groups, 3)) if compiled is not None else None
     face_lo = 0
     while face_lo < len(sizes):  # blocks of whole faces, ~CHUNK_CORNERS corners each
         first = int(ends[face_lo] - sizes[face_lo])
         face_hi = max(int(np.searchsorted(ends, first + CHUNK_CORNERS, side="right")), face_lo + 1)
         block = sizes[face_lo:face_hi]
         last = int(ends[face_hi - 1])
-        _accumulate(out, sets, block, corners[first:last], group[first:last])
+        if compiled is None:
+            _accumulate(out, sets, block, corners[first:last], group[first:last])
+        else:  # the same arithmetic in the same order, per corner: identical sums
+            for acc, pts in zip(out, sets, strict=True):
+                temp.fill(0.0)
+                compiled["accumulate"](pts, block, corners[first:last], group[first:last],
+                                       temp)
+                acc += temp
         face_lo = face_hi
     return out
 
@@ -91,6 +105,73 @@ def _accumulate(out, sets, sizes, corners, group):
         contrib = np.repeat(face_n, sizes, axis=0)[use] * angle[use, None]
         for axis in range(3):
             acc[:, axis] += np.bincount(g, weights=contrib[:, axis], minlength=len(acc))
+
+
+def _accumulate_one(pts, sizes, corners, group, temp):
+    """Compiled :func:`_accumulate` for one point set: temp (g, 3) += each used corner's
+    face unit normal × corner angle, with numpy's operations in numpy's order (Newell sum
+    over the face's corners in order, norms as ((x² + y²) + z²), einsum's dot, sums per
+    group in corner order), so the results are the same floats (checked at load)."""
+    start = 0
+    for f in range(len(sizes)):
+        m = sizes[f]
+        if m >= 3:
+            o = corners[start]
+            ox, oy, oz = pts[o, 0], pts[o, 1], pts[o, 2]
+            sx = sy = sz = 0.0
+            for c in range(m):
+                a = corners[start + c]
+                b = corners[start + (c + 1 if c + 1 < m else 0)]
+                ax, ay, az = pts[a, 0] - ox, pts[a, 1] - oy, pts[a, 2] - oz
+                bx, by, bz = pts[b, 0] - ox, pts[b, 1] - oy, pts[b, 2] - oz
+                cx, cy, cz = ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx
+                if c == 0:
+                    sx, sy, sz = cx, cy, cz
+                else:
+                    sx, sy, sz = sx + cx, sy + cy, sz + cz
+            length = math.sqrt(sx * sx + sy * sy + sz * sz)
+            if length > 1e-300:
+                nx, ny, nz = sx / length, sy / length, sz / length
+            else:
+                nx = ny = nz = 0.0
+            for c in range(m):
+                g = group[start + c]
+                if g < 0:
+                    continue
+                v = corners[start + c]
+                nxt = corners[start + (c + 1 if c + 1 < m else 0)]
+                prv = corners[start + (c - 1 if c > 0 else m - 1)]
+                px, py, pz = pts[v, 0], pts[v, 1], pts[v, 2]
+                e1x, e1y, e1z = pts[nxt, 0] - px, pts[nxt, 1] - py, pts[nxt, 2] - pz
+                e2x, e2y, e2z = pts[prv, 0] - px, pts[prv, 1] - py, pts[prv, 2] - pz
+                kx = e1y * e2z - e1z * e2y
+                ky = e1z * e2x - e1x * e2z
+                kz = e1x * e2y - e1y * e2x
+                # numpy's einsum dot of 3: two lanes from +0, ((0 + x) + z) + (0 + y)
+                dot = ((0.0 + e1x * e2x) + e1z * e2z) + (0.0 + e1y * e2y)
+                angle = math.atan2(math.sqrt(kx * kx + ky * ky + kz * kz), dot)
+                temp[g, 0] += nx * angle
+                temp[g, 1] += ny * angle
+                temp[g, 2] += nz * angle
+        start += m
+
+
+def _self_test(found):
+    """Compile now and check against the numpy path, bit for bit, on a random polygon soup
+    (repeated vertices, signed zeros and all): a platform whose numpy orders its sums
+    differently keeps the numpy path."""
+    rng = np.random.default_rng(0)
+    pts = rng.normal(size=(500, 3))
+    pts[:50] = 0.0
+    sizes = rng.integers(1, 7, size=1000)
+    corners = rng.integers(0, 500, size=int(sizes.sum()))
+    group = rng.integers(-1, 500, size=len(corners))
+    want = [np.zeros((500, 3))]
+    _accumulate(want, [pts], sizes, corners, group)
+    got = np.zeros((500, 3))
+    found["accumulate"](pts, sizes, corners, group, got)
+    if not np.array_equal(got, want[0]):
+        raise RuntimeError("normals kernel self-test: results differ from numpy's")
 
 
 def minimal_rotation_apply(a, b, v):
@@ -183,3 +264,6 @@ def difference_step(points):
     pts = np.asarray(points, dtype=np.float64)
     diag = float(np.linalg.norm(pts.max(axis=0) - pts.min(axis=0))) if len(pts) else 0.0
     return 1e-3 * diag if diag > 0 else 1e-3
+
+
+_KERNELS = Kernels(globals(), {"accumulate": _accumulate_one}, self_test=_self_test)

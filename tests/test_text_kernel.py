@@ -8,7 +8,7 @@ from neuralmls.runtime.errors import AssetError
 from neuralmls.runtime.formats import obj_document, text_kernel
 
 pytestmark = pytest.mark.skipif(text_kernel.kernels() is None,
-                                reason=f"compiled kernels unavailable ({text_kernel._error})")
+                                reason=f"compiled kernels unavailable ({text_kernel._KERNELS.error})")
 
 FIELDS = ("positions", "normals", "v_line", "vn_line", "vn_vertex", "face_sizes",
           "face_vertices", "face_normal_index", "mtllib_line", "face_count", "has_cr")
@@ -132,7 +132,29 @@ def test_large_deform_through_the_cli_is_byte_identical(tmp_path, monkeypatch, t
 
 
 def test_without_numba_the_numpy_path_is_used(monkeypatch):
-    monkeypatch.setattr(text_kernel, "_compiled", None)
-    monkeypatch.setattr(text_kernel, "_error", None)
+    from neuralmls.runtime.compiled import Kernels
+    fresh = Kernels(vars(text_kernel), {"format": text_kernel._format_rows})
+    monkeypatch.setattr(text_kernel, "_KERNELS", fresh)
     monkeypatch.setenv("NEURALMLS_NO_NUMBA", "1")
     assert text_kernel.kernels() is None and not text_kernel.worth_it(1 << 40)
+    assert "NEURALMLS_NO_NUMBA" in fresh.error
+
+
+def test_compiled_normal_sums_are_numpys_bit_for_bit(monkeypatch):
+    from neuralmls.runtime import normals
+    if normals._KERNELS.get() is None:
+        pytest.skip(f"normals kernel unavailable ({normals._KERNELS.error})")
+    rng = np.random.default_rng(3)
+    n = 3000
+    pts = [rng.normal(size=(n, 3)), rng.normal(size=(n, 3))]
+    pts[0][:100] = 0.0  # signed zeros and degenerate faces
+    sizes = rng.integers(1, 8, size=60000)
+    corners = rng.integers(0, n, size=int(sizes.sum()))
+    group = rng.integers(-1, n, size=len(corners))
+    monkeypatch.setattr(normals, "COMPILED_MIN_CORNERS", 0)
+    monkeypatch.setattr(normals, "CHUNK_CORNERS", 50000)  # several blocks
+    fast = normals.corner_weighted_normals(pts, sizes, corners, group, n)
+    monkeypatch.setattr(normals, "COMPILED_MIN_CORNERS", 1 << 62)
+    slow = normals.corner_weighted_normals(pts, sizes, corners, group, n)
+    for a, b in zip(fast, slow, strict=True):
+        assert np.array_equal(a, b)

@@ -19,9 +19,10 @@ large files (``worth_it``). Compiled code is cached on disk after the first use.
 """
 
 import math
-import os
 
 import numpy as np
+
+from ..compiled import Kernels
 
 MIN_BYTES = 8 << 20  # below this the numpy/Python path is as fast (numba's import dominates)
 
@@ -29,10 +30,6 @@ OK, IRREGULAR = 0, 1
 V, VN, VT, ELEMENT, MTLLIB, OTHER = 1, 2, 3, 4, 6, 0  # line kinds, as obj_document's
 
 POW10 = np.array([10.0 ** i for i in range(23)])  # exact doubles 1e0 .. 1e22
-
-_compiled = None
-_error = None
-
 
 _HELPERS = ("_number", "_index", "_digits", "_put_g")
 
@@ -43,33 +40,9 @@ def worth_it(size):
 
 
 def kernels():
-    """{name: compiled function}, or None when numba is missing or cannot compile."""
-    global _compiled, _error
-    if _compiled is None and _error is None:
-        if os.environ.get("NEURALMLS_NO_NUMBA"):
-            _error = "numba disabled by NEURALMLS_NO_NUMBA"
-            return None
-        try:
-            import numba
-        except ImportError:
-            _error = "numba not installed"
-            return None
-        for cache in (True, False):
-            try:
-                jit = numba.njit(nogil=True, cache=cache)
-                module = globals()
-                inline = numba.njit(inline="always")  # compiled into each kernel: 3 caches
-                for name in _HELPERS:  # callees first: the kernels look them up as globals
-                    module[name] = inline(getattr(module[name], "py_func", module[name]))
-                found = {"scan": jit(_scan), "format": jit(_format_rows),
-                         "splice": jit(_splice)}
-                _self_test(found)
-            except Exception as exc:  # never let numba stop a read or a write
-                _error = str(exc).splitlines()[0][:200] if str(exc) else type(exc).__name__
-                continue
-            _compiled, _error = found, None
-            break
-    return _compiled
+    """{name: compiled function}, or None when numba is missing or cannot compile
+    (``_KERNELS.error`` says why)."""
+    return _KERNELS.get()
 
 
 # ----------------------------------------------------------------------------- reading
@@ -563,3 +536,7 @@ def _self_test(found):
                         np.array([0], np.int64), np.array([7], np.int64), spliced)
     if bytes(spliced[:n]) != b"v 0 0 0" + raw[13:]:
         raise RuntimeError("splice self-test failed")
+
+
+_KERNELS = Kernels(globals(), {"scan": _scan, "format": _format_rows, "splice": _splice},
+                   helpers=_HELPERS, self_test=_self_test)

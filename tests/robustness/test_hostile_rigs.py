@@ -393,7 +393,7 @@ ZIPS = {
     "member-declares-3.75-gib": (z_declares_4gib, "member model.onnx declares 4026531840 bytes"),
     "bytes-before-first-member": (z_prepended_bytes, "unexpected bytes before the first member"),
     "members-out-of-order": (z_out_of_order, "members are out of order"),
-    "file-over-the-size-limit": (z_oversized_file, "a rig is at most"),
+    "file-over-the-size-limit": (z_oversized_file, "MiB are accepted"),
 }
 
 
@@ -418,7 +418,7 @@ def test_fifo_as_rig_does_not_block(ws, capsys, monkeypatch):
         worker.join(5)
         pytest.fail("reading a FIFO as a rig blocked")
     err = capsys.readouterr().err
-    assert result["rc"] == 5 and "is not a regular file" in err and len(err.splitlines()) == 1
+    assert result["rc"] == 5 and "is a FIFO (named pipe), not a regular file" in err and len(err.splitlines()) == 1
 
 
 # --------------------------------------------------------------------------- checksums

@@ -1,0 +1,55 @@
+"""Optional compiled kernels (numba, the 'fast' extra), loaded once per process.
+
+A module with numba kernels describes them as pure-Python functions; :class:`Kernels`
+compiles them on first use (``nogil``, cached on disk after the first compilation in an
+environment), with their helpers inlined, runs the module's self-test, and otherwise
+reports why the numpy path is used. numba's import costs ~0.5 s once per process, so
+callers use kernels only for inputs large enough to repay it.
+"""
+
+import os
+
+
+class Kernels:
+    """kernels = Kernels(globals(), {"scan": _scan}, helpers=("_number",), self_test=fn)
+    kernels.get() -> {name: compiled} or None; kernels.error -> why None."""
+
+    def __init__(self, module_globals, functions, helpers=(), self_test=None):
+        self._globals = module_globals
+        self._functions = dict(functions)
+        self._helpers = tuple(helpers)
+        self._self_test = self_test
+        self._compiled = None
+        self.error = None
+
+    def get(self):
+        if self._compiled is None and self.error is None:
+            if os.environ.get("NEURALMLS_NO_NUMBA"):
+                self.error = "numba disabled by NEURALMLS_NO_NUMBA"
+                return None
+            try:
+                import numba
+            except ImportError:
+                self.error = "numba not installed (the 'fast' extra provides it)"
+                return None
+            for cache in (True, False):  # no writable cache folder: compile per process
+                try:
+                    inline = numba.njit(inline="always")
+                    for name in self._helpers:  # the kernels find them as module globals
+                        fn = self._globals[name]
+                        self._globals[name] = inline(getattr(fn, "py_func", fn))
+                    jit = numba.njit(nogil=True, cache=cache)
+                    found = {name: jit(fn) for name, fn in self._functions.items()}
+                    if self._self_test is not None:
+                        self._self_test(found)
+                except Exception as exc:  # numba/LLVM trouble must never stop the work
+                    self.error = (str(exc).splitlines()[0][:200] if str(exc)
+                                  else type(exc).__name__)
+                    continue
+                self._compiled, self.error = found, None
+                break
+        return self._compiled
+
+    def reset(self):
+        """Forget the compiled kernels (tests)."""
+        self._compiled, self.error = None, None
