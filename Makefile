@@ -3,6 +3,8 @@
 # make blender : .venv-blender, Blender 5.0 as a module (bpy==5.0.1 needs Python 3.11 and
 #               numpy<2, so never in .venv) for the tests that open our outputs in Blender
 # make blender-addon : build the Blender extension dist/neuralmls_blender-<version>.zip
+# make gltf-validator : the Khronos glTF-Validator (npm package gltf-validator) in .node/,
+#               for the tests that validate our glTF outputs (they skip without node)
 PYTHON ?= python3
 VENV   := .venv
 BIN    := $(VENV)/bin
@@ -11,8 +13,10 @@ PYTHON311     ?= python3.11
 BLENDER_VENV  := .venv-blender
 BLENDER_STAMP := $(BLENDER_VENV)/.installed
 BLENDER_LOG   := .venv-blender.log
+NODE_DIR      := .node
+GLTF_VALIDATOR := $(NODE_DIR)/node_modules/gltf-validator/package.json
 
-.PHONY: demo test setup blender bench clean blender-addon
+.PHONY: demo test setup blender bench clean blender-addon gltf-validator
 
 SETUP_LOG := .venv-setup.log
 
@@ -47,14 +51,26 @@ $(BLENDER_STAMP):
 
 blender: $(BLENDER_STAMP)
 
+# Without node/npm (or if the install fails) the validator tests skip and say why.
+$(GLTF_VALIDATOR):
+	@if ! command -v npm >/dev/null 2>&1; then \
+	  echo "make: npm not found; the glTF-Validator tests will be skipped"; \
+	else \
+	  mkdir -p $(NODE_DIR) && npm install --silent --no-audit --no-fund --prefix $(NODE_DIR) \
+	    gltf-validator@2.0.0-dev.3.10 >/dev/null 2>&1 \
+	  || echo "make: could not install gltf-validator into $(NODE_DIR); the glTF-Validator tests will be skipped"; \
+	fi
+
+gltf-validator: $(GLTF_VALIDATOR)
+
 demo: $(STAMP)
 	$(BIN)/neuralmls demo
 
-test: $(STAMP) $(BLENDER_STAMP)
+test: $(STAMP) $(BLENDER_STAMP) $(GLTF_VALIDATOR)
 	$(BIN)/python -m pytest -q
 
 blender-addon: $(STAMP)
 	$(BIN)/python blender_addon/build_extension.py
 
 clean:
-	rm -rf $(VENV) $(BLENDER_VENV) $(BLENDER_LOG) $(SETUP_LOG) neuralmls_demo build *.egg-info
+	rm -rf $(VENV) $(BLENDER_VENV) $(BLENDER_LOG) $(SETUP_LOG) $(NODE_DIR) neuralmls_demo build *.egg-info

@@ -1,7 +1,7 @@
 """Every file format behind one asset interface (:mod:`.base`).
 
     from neuralmls.runtime.formats import open_asset, format_for
-    asset = open_asset("chair.obj")                 # .obj .ply .xyz .usd .usda .usdc .usdz
+    asset = open_asset("chair.obj")                 # .obj .ply .xyz .usd .usda .usdc .usdz .gltf .glb
     fmt = format_for("stage.usda")                  # Format: name, suffixes, options, space
 
 A format is a module here defining ``FORMAT`` (a :class:`.base.Format`); registering one
@@ -17,7 +17,7 @@ from ..errors import UsageError
 from .base import (INSTANCING, PURPOSES, Asset, AssetOptions, Format, Sample,
                    check_asset_points)
 
-FORMAT_MODULES = ("obj", "ply", "xyz", "usd")
+FORMAT_MODULES = ("obj", "ply", "xyz", "usd", "gltf")
 
 
 @lru_cache(maxsize=1)

@@ -1,0 +1,309 @@
+"""glTF 2.0 (``.gltf``, ``.glb``): every mesh primitive under the node hierarchy, in world
+space, written back as a glTF of the same kind with everything else kept.
+
+Geometry
+    Each primitive of each node of the default scene (else of every scene) is a piece
+    (:mod:`.gltf_scene`); ``--prim`` patterns select node paths (a pattern matching an
+    ancestor selects its subtree). ``POSITION`` goes to world space through the node's
+    world matrix (the rig's space is the scene's world space) and back through its inverse.
+Output
+    The input's JSON with only these changes: ``POSITION``, ``NORMAL`` and ``TANGENT``
+    rewritten (in place in their buffer views, interleaved or not), ``POSITION`` min/max
+    (and any other rewritten accessor's) updated, ``asset.extras.neuralmls`` recording the
+    rig and settings. Materials, textures, images, UVs, colours, joints/weights, skins,
+    animations, cameras, extensions, extras and node transforms are untouched. Normals
+    are refitted to the deformed faces where the primitive has triangles (strips and fans
+    triangulated; vertices with the same rest position and normal are one group, so UV
+    seams stay closed), else follow the deformation's Jacobian (points, lines). Tangents
+    turn with the surface: the MLS rotation, then the rotation that takes that normal to
+    the refitted one; ``w`` (handedness) is kept.
+Shared data
+    A mesh used by several nodes, or an accessor used by several primitives, is written
+    once where every user's result is the same; a user whose result differs gets its own
+    copy of the accessor (a new buffer view at the end of buffer 0), and a node that
+    shares its mesh with another gets its own copy of the mesh. A sparse accessor that is
+    rewritten becomes a dense one.
+Buffers and files
+    A ``.glb`` keeps its binary chunk. A rewritten external buffer is written beside the
+    output as ``<output stem>.bin`` (``<stem>_<i>.bin`` for more than one), a rewritten
+    ``data:`` buffer stays a ``data:`` URI. When the output goes to another folder, the
+    external images and unchanged buffers it names are copied beside it under the same
+    relative URIs (so the output resolves them, and is itself readable here: URIs may
+    not leave a file's folder). All files appear together or none.
+Refused in one line (exit 3)
+    Draco and meshopt compression, morph targets, skinned meshes, EXT_mesh_gpu_instancing,
+    quantized (non-float) POSITION/NORMAL/TANGENT, and any malformed container, index,
+    offset, count or URI (:mod:`.gltf_document`).
+"""
+
+import contextlib
+import copy
+import filecmp
+import shutil
+from pathlib import Path
+
+import numpy as np
+
+from ..atomic_io import atomic_path, check_not_input
+from ..errors import OutputError
+from ..mls import transform_normals
+from ..normals import _unit, fitted_mesh_normals, minimal_rotation_apply, value_groups
+from ..transforms import maps_to_local, nearest_rotation, to_local
+from .base import Asset, Format, Sample
+from .gltf_document import ARRAY_BUFFER, FLOAT, data_uri, glb_bytes, load_document
+from .gltf_scene import collect_pieces
+
+SUFFIXES = (".gltf", ".glb")
+
+
+class GltfAsset(Asset):
+    """A glTF scene: one piece per mesh primitive under each node (module docstring)."""
+
+    def __init__(self, path, options):
+        super().__init__(path=str(path))
+        self.doc = load_document(path)
+        self.parts, self.skipped = collect_pieces(self.doc, options.prims)
+        self.pieces = [p.name for p in self.parts]
+        self.points = (np.concatenate([p.world() for p in self.parts]) if self.parts
+                       else np.zeros((0, 3)))
+        if not self.parts:
+            self.empty_reason = (f"{path}: no mesh primitive "
+                                 + ("matches the --prim patterns" if options.prims
+                                    else "with POSITION in the scene"))
+        self.duplicated = []
+
+    def triangles(self):
+        tris = [p.faces + p.offset for p in self.parts if p.faces is not None]
+        return np.concatenate(tris) if tris else np.zeros((0, 3), dtype=np.int64)
+
+    def inputs(self):
+        files = [self.path] + [str(p) for p in self.doc.buffer_files.values()]
+        return files + [str(p) for p in self.doc.image_files() if p.is_file()]
+
+    def samples(self, time=None):
+        for part in self.parts:
+            world = part.world()
+            normals = None
+            if part.faces is None and part.normals is not None:
+                normals = part.normals @ np.linalg.inv(part.matrix[:3, :3].T)
+
+            def accept(moved, maps, part=part):
+                local_maps = maps_to_local(maps, part.matrix)
+                part.result = (to_local(moved, part.matrix), local_maps)
+            yield Sample(part.name, None, world, accept, normals=normals)
+
+    # ------------------------------------------------------------------ writing
+    def write(self, output, info):
+        output = Path(output)
+        writer = _Writer(self.doc)
+        refitted = 0
+        for part in self.parts:
+            if part.result is None:
+                continue
+            moved, maps = part.result
+            normals = _deformed_normals(part, moved, maps)
+            writer.put(part, "POSITION", part.position, moved)
+            if normals is not None:
+                writer.put(part, "NORMAL", part.normal, normals)
+                refitted += len(normals)
+            if part.tangents is not None:
+                writer.put(part, "TANGENT", part.tangent, _deformed_tangents(part, maps, normals))
+        meta = {key: info[key] for key in ("rig_sha256", "rig", "temperature", "mode")}
+        asset = writer.raw.setdefault("asset", {})
+        extras = asset.get("extras") if isinstance(asset.get("extras"), dict) else {}
+        asset["extras"] = dict(extras, neuralmls=meta)
+        notes = writer.save(output)
+        self.duplicated = writer.duplicated
+        if refitted:
+            notes.insert(0, f"{refitted} NORMAL value(s) refitted to the deformed surface")
+        if self.duplicated:
+            notes.append(f"{len(self.duplicated)} accessor(s) shared by primitives that deform "
+                         "differently were duplicated (e.g. a mesh used by two nodes)")
+        return notes
+
+    def details(self):
+        return {"glb": self.doc.glb, "duplicated_accessors": list(self.duplicated)}
+
+    def describe(self):
+        return "GLB" if self.doc.glb else "glTF"
+
+
+def _deformed_normals(part, moved, maps):
+    """(n, 3) unit normals of the deformed piece in its mesh space, or None."""
+    if part.normals is None:
+        return None
+    if maps is None:
+        return part.normals
+    rotated = transform_normals(part.normals, maps)
+    if part.faces is None or not len(part.faces):
+        return rotated
+    groups = value_groups(np.column_stack([part.local, part.normals]))
+    faces = part.faces.reshape(-1)
+    return fitted_mesh_normals(part.normals, groups, groups[faces],
+                               np.full(len(part.faces), 3), faces, part.local, moved, rotated)
+
+
+def _deformed_tangents(part, maps, normals):
+    """(n, 4) tangents: xyz turned by the MLS rotation, then by the minimal rotation from
+    the MLS-rotated normal to the refitted one; w kept."""
+    t = part.tangents.copy()
+    if maps is None:
+        return t
+    rot = nearest_rotation(maps)
+    xyz = np.einsum("nij,nj->ni", rot, t[:, :3])
+    if normals is not None:
+        n1 = _unit(np.einsum("nij,nj->ni", rot, part.normals))
+        n2 = _unit(normals)
+        ok = ((np.einsum("ij,ij->i", n1, n2) > -0.999) & (np.abs(n1).sum(1) > 0)
+              & (np.abs(n2).sum(1) > 0))
+        xyz[ok] = minimal_rotation_apply(n1[ok], n2[ok], xyz[ok])
+    unit = _unit(xyz)
+    t[:, :3] = np.where((np.abs(unit).sum(1) > 0)[:, None], unit, t[:, :3])
+    return t
+
+
+class _Writer:
+    """The output's JSON and buffers, built from the document by :meth:`put` calls."""
+
+    def __init__(self, doc):
+        self.doc = doc
+        self.raw = copy.deepcopy(doc.raw)
+        self.data = {}  # buffer index -> bytearray (copied on first change)
+        self.written = {}  # accessor index -> the float32 values written there
+        self.mesh_of = {}  # node index -> its own mesh index (clones)
+        self.duplicated = []
+
+    def _buffer(self, index):
+        if index not in self.data:
+            self.data[index] = bytearray(self.doc.buffers[index])
+        return self.data[index]
+
+    def _primitive(self, part, clone):
+        """The primitive's JSON for this node; ``clone``: the node's own mesh copy."""
+        nodes = self.raw["nodes"]
+        mesh = self.mesh_of.get(part.node, nodes[part.node]["mesh"])
+        users = [i for i, n in enumerate(self.doc.raw["nodes"])
+                 if isinstance(n, dict) and n.get("mesh") == part.mesh]
+        if clone and part.node not in self.mesh_of and len(users) > 1:
+            self.raw["meshes"].append(copy.deepcopy(self.raw["meshes"][part.mesh]))
+            mesh = len(self.raw["meshes"]) - 1
+            self.mesh_of[part.node] = mesh
+            nodes[part.node]["mesh"] = mesh
+        return self.raw["meshes"][mesh]["primitives"][part.primitive]
+
+    def put(self, part, semantic, index, values):
+        """Write ``values`` (n, w) as accessor ``index`` of ``part``'s primitive."""
+        values = np.ascontiguousarray(values, dtype=np.float32)
+        if index in self.written:
+            if np.array_equal(self.written[index], values):
+                return  # the same result for every user: written once
+            new = self._append_accessor(index, values)
+            self._primitive(part, clone=True)["attributes"][semantic] = new
+            self.duplicated.append(f"{part.name} {semantic}")
+            return
+        self.written[index] = values
+        acc, dtype, width, buffer, start, stride = self.doc.accessor_layout(index)
+        out = self.raw["accessors"][index]
+        if buffer is None or "sparse" in acc:
+            self._dense(out, values)
+        else:
+            view = np.ndarray(values.shape, dtype=np.float32, buffer=self._buffer(buffer),
+                              offset=start, strides=(stride, 4))
+            view[:] = values
+        _set_bounds(out, values, semantic == "POSITION")
+
+    def _dense(self, acc, values):
+        """Point accessor JSON ``acc`` at a new tightly packed buffer view of ``values``."""
+        if not self.raw.get("buffers"):
+            self.raw["buffers"] = [{"byteLength": 0}]
+            self.data[0] = bytearray()
+        blob = self._buffer(0)
+        blob.extend(b"\0" * (-len(blob) % 4))
+        view = {"buffer": 0, "byteOffset": len(blob), "byteLength": values.nbytes,
+                "target": ARRAY_BUFFER}
+        blob.extend(values.tobytes())
+        self.raw.setdefault("bufferViews", []).append(view)
+        acc["bufferView"] = len(self.raw["bufferViews"]) - 1
+        acc.pop("byteOffset", None)
+        acc.pop("sparse", None)
+        acc["componentType"] = FLOAT
+
+    def _append_accessor(self, index, values):
+        acc = copy.deepcopy(self.doc.raw["accessors"][index])
+        self._dense(acc, values)
+        _set_bounds(acc, values, "min" in acc)
+        self.raw["accessors"].append(acc)
+        return len(self.raw["accessors"]) - 1
+
+    # ------------------------------------------------------------------ files
+    def save(self, output):
+        """Write the output and its side files atomically; returns notes."""
+        doc, notes = self.doc, []
+        folder = output.resolve().parent
+        same_folder = folder == doc.folder
+        glb = output.suffix.lower() == ".glb"
+        files, copies, blob = {}, {}, None
+        rewritten_files = [i for i in doc.buffer_files if i in self.data]
+        for i, buf in enumerate(self.raw.get("buffers", [])):
+            changed = i in self.data
+            data = self.data[i] if changed else doc.buffers[i]
+            if changed:
+                buf["byteLength"] = len(data)
+            uri = buf.get("uri")
+            if uri is None and glb and i == 0:
+                blob = data
+            elif uri is None or (changed and i in doc.buffer_files):
+                name = (f"{output.stem}.bin" if uri is None or len(rewritten_files) < 2
+                        else f"{output.stem}_{i}.bin")
+                files[folder / name] = bytes(data)
+                buf["uri"] = name
+                notes.append(f"buffer {i} written to {folder / name}")
+            elif changed:  # a data: URI
+                buf["uri"] = data_uri(data)
+            elif not same_folder and i in doc.buffer_files:
+                copies[folder / doc.buffer_files[i].relative_to(doc.folder)] = doc.buffer_files[i]
+        if not same_folder:
+            for source in doc.image_files():
+                if source.is_file():
+                    copies[folder / source.relative_to(doc.folder)] = source
+                else:
+                    notes.append(f"image {source} not found; its uri is kept")
+        copies = {dst: src for dst, src in copies.items()
+                  if not (dst.is_file() and filecmp.cmp(dst, src, shallow=False))}
+        inputs = [str(doc.path)] + [str(p) for p in doc.buffer_files.values()] + [
+            str(p) for p in doc.image_files()]
+        for side in list(files) + list(copies):
+            check_not_input(side, inputs + [str(output)])
+            if side in copies and side.exists():
+                raise OutputError(f"{side}: would replace a different file of that name "
+                                  "(the output names it); write the output to another folder")
+        payload = (glb_bytes(self.raw, blob) if glb
+                   else _json_bytes(self.raw))
+        with contextlib.ExitStack() as stack:  # all files appear together, or none
+            for side, data in files.items():
+                stack.enter_context(atomic_path(side)).write_bytes(data)
+            for side, source in copies.items():
+                side.parent.mkdir(parents=True, exist_ok=True)
+                shutil.copyfile(source, stack.enter_context(atomic_path(side)))
+            stack.enter_context(atomic_path(output)).write_bytes(payload)
+        if copies:
+            notes.append(f"{len(copies)} external file(s) (images, buffers) copied beside the "
+                         f"output under the same relative URIs: "
+                         f"{', '.join(sorted(str(p.relative_to(folder)) for p in copies))}")
+        return notes
+
+
+
+def _json_bytes(raw):
+    import json
+    return json.dumps(raw, indent=1, ensure_ascii=False).encode("utf-8")
+
+
+def _set_bounds(acc, values, required):
+    """Accessor min/max from the float32 values written (required for POSITION)."""
+    if required or "min" in acc or "max" in acc:
+        acc["min"] = [float(v) for v in values.min(axis=0)]
+        acc["max"] = [float(v) for v in values.max(axis=0)]
+
+
+FORMAT = Format("gltf", SUFFIXES, GltfAsset, options=("prims",), space="world")

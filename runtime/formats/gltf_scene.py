@@ -1,0 +1,231 @@
+"""glTF 2.0 scenes: the node hierarchy in world space and the mesh primitives under it.
+
+Nodes form trees (a node has at most one parent; roots are the scene's ``nodes``). The
+scene read is the default one (``scene``), else every scene, else every root node. A
+node's local matrix is its ``matrix`` (column-major, i.e. the row-vector matrix read row
+by row) or T·R·S from ``translation``, ``rotation`` (x, y, z, w) and ``scale``; its world
+matrix is local · parent's world (row-vector convention, :mod:`neuralmls.runtime.transforms`).
+
+Each mesh primitive of each node is one piece, named by the node's path (node names,
+``node<i>`` for unnamed ones) and the primitive: ``/Car/Wheel_FL/primitive0``.
+"""
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..transforms import invertible, to_world
+from .base import check_asset_points, fan_triangulate
+from .gltf_document import FLOAT, WIDTHS
+from .usd_stage import _selected
+
+TRIANGLES, TRIANGLE_STRIP, TRIANGLE_FAN = 4, 5, 6
+GPU_INSTANCING = "EXT_mesh_gpu_instancing"
+
+
+@dataclass
+class Piece:
+    """One mesh primitive under one node.
+
+    name : "/node/path/primitive<j>"; node, mesh, primitive : indices
+    matrix : (4, 4) local-to-world (row-vector)
+    position, normal, tangent : accessor indices (normal, tangent may be None)
+    local : (n, 3) float64 rest points in the mesh's space
+    normals : (n, 3) or None; tangents : (n, 4) or None (w the handedness)
+    faces : (t, 3) int64 triangles for refitting normals, or None (points, lines)
+    offset : first row of the piece in the asset's points
+    result : (moved (n, 3), maps (n, 3, 3)) in the mesh's space once accepted
+    """
+
+    name: str
+    node: int
+    mesh: int
+    primitive: int
+    matrix: np.ndarray
+    position: int
+    normal: int
+    tangent: int
+    local: np.ndarray
+    normals: np.ndarray
+    tangents: np.ndarray
+    faces: np.ndarray
+    offset: int = 0
+    result: tuple = None
+
+    def world(self):
+        return to_world(self.local, self.matrix)
+
+
+def _numbers(doc, value, n, what):
+    if not isinstance(value, list) or len(value) != n or not all(
+            isinstance(v, (int, float)) and not isinstance(v, bool) for v in value):
+        raise doc.error(f"{what} must be {n} numbers")
+    out = np.array(value, dtype=np.float64)
+    if not np.isfinite(out).all():
+        raise doc.error(f"{what} is not finite")
+    return out
+
+
+def node_matrix(doc, index, node):
+    """(4, 4) row-vector local matrix of a node (``matrix`` or TRS)."""
+    where = f"node {index}"
+    if "matrix" in node:
+        return _numbers(doc, node["matrix"], 16, f"{where}: matrix").reshape(4, 4)
+    t = _numbers(doc, node.get("translation", [0, 0, 0]), 3, f"{where}: translation")
+    x, y, z, w = _numbers(doc, node.get("rotation", [0, 0, 0, 1]), 4, f"{where}: rotation")
+    s = _numbers(doc, node.get("scale", [1, 1, 1]), 3, f"{where}: scale")
+    length = np.sqrt(x * x + y * y + z * z + w * w)
+    if length < 1e-12:
+        raise doc.error(f"{where}: rotation is a zero quaternion")
+    x, y, z, w = x / length, y / length, z / length, w / length
+    rot = np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                    [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                    [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+    m = np.eye(4)
+    m[:3, :3] = s[:, None] * rot.T  # x_w = x · diag(s) · Rᵀ + t
+    m[3, :3] = t
+    return m
+
+
+def scene_nodes(doc):
+    """[(node index, path, world matrix (4, 4))] of the scene read, depth first."""
+    nodes = doc.items("nodes")
+    parent = [-1] * len(nodes)
+    for i, node in enumerate(nodes):
+        if not isinstance(node, dict):
+            raise doc.error(f"node {i} is not an object")
+        children = node.get("children", [])
+        if not isinstance(children, list):
+            raise doc.error(f"node {i}: children is not an array")
+        for c in children:
+            doc.item("nodes", c, f"node {i}: child")
+            if parent[c] != -1 or c == i:
+                raise doc.error(f"node {c} has more than one parent (nodes must form trees)")
+            parent[c] = i
+    scenes, scene = doc.items("scenes"), doc.raw.get("scene")
+    if scene is not None:
+        chosen = [doc.item("scenes", scene, "scene")]
+    else:
+        chosen = [doc.item("scenes", i) for i in range(len(scenes))]
+    if chosen:
+        roots = []
+        for s in chosen:
+            for r in s.get("nodes", []) if isinstance(s.get("nodes", []), list) else []:
+                doc.item("nodes", r, "scene node")
+                if parent[r] != -1:
+                    raise doc.error(f"scene root node {r} has a parent")
+                if r not in roots:
+                    roots.append(r)
+    else:
+        roots = [i for i in range(len(nodes)) if parent[i] == -1]
+    out, seen, paths = [], set(), set()
+    stack = [(r, "", np.eye(4)) for r in reversed(roots)]
+    while stack:
+        i, parent_path, parent_world = stack.pop()
+        if i in seen:
+            continue
+        seen.add(i)
+        node = nodes[i]
+        name = node.get("name")
+        segment = (name.replace("/", "_") if isinstance(name, str) and name else f"node{i}")
+        path = f"{parent_path}/{segment}"
+        if path in paths:
+            path = f"{path}#{i}"
+        paths.add(path)
+        world = node_matrix(doc, i, node) @ parent_world
+        out.append((i, path, world))
+        stack.extend((c, path, world) for c in reversed(node.get("children", [])))
+    return out
+
+
+def _float_attribute(doc, index, width, n, what):
+    acc, dtype, w, _, _, _ = doc.accessor_layout(index)
+    if acc.get("componentType") != FLOAT or w != width:
+        kind = f"{acc.get('type')} of componentType {acc.get('componentType')}"
+        raise doc.error(f"accessor {index} ({what}) is {kind}; only float "
+                        f"{[k for k, v in WIDTHS.items() if v == width][0]} is supported "
+                        "(quantized attributes, KHR_mesh_quantization, are not)")
+    values = doc.read_accessor(index).astype(np.float64)
+    if n is not None and len(values) != n:
+        raise doc.error(f"accessor {index} ({what}) has {len(values)} elements for {n} points")
+    if not np.isfinite(values).all():
+        raise doc.error(f"accessor {index} ({what}) holds NaN or infinite values")
+    return values
+
+
+def primitive_faces(doc, prim, n, where):
+    """(t, 3) int64 triangles of a triangle primitive (strips and fans triangulated),
+    None for points and lines."""
+    mode = prim.get("mode", TRIANGLES)
+    if isinstance(mode, bool) or not isinstance(mode, int) or not 0 <= mode <= 6:
+        raise doc.error(f"{where}: unknown mode {mode!r}")
+    if mode < TRIANGLES:
+        return None
+    if "indices" in prim:
+        acc, dtype, width, _, _, _ = doc.accessor_layout(prim["indices"])
+        if width != 1 or dtype.kind != "u":
+            raise doc.error(f"{where}: indices accessor {prim['indices']} is not unsigned "
+                            "integer SCALAR")
+        idx = doc.read_accessor(prim["indices"])[:, 0].astype(np.int64)
+        if idx.size and idx.max() >= n:
+            raise doc.error(f"{where}: index {int(idx.max())} is out of range ({n} points)")
+    else:
+        idx = np.arange(n, dtype=np.int64)
+    if mode == TRIANGLES:
+        return idx[:len(idx) // 3 * 3].reshape(-1, 3)
+    if len(idx) < 3:
+        return np.zeros((0, 3), dtype=np.int64)
+    k = np.arange(len(idx) - 2)
+    if mode == TRIANGLE_FAN:
+        return fan_triangulate([len(idx)], idx)
+    even = (k % 2 == 0)[:, None]  # strips alternate their winding
+    return np.where(even, np.stack([idx[k], idx[k + 1], idx[k + 2]], 1),
+                    np.stack([idx[k + 1], idx[k], idx[k + 2]], 1))
+
+
+def collect_pieces(doc, patterns):
+    """(pieces [Piece], skipped [(name, reason)]) of the scene (see module docstring).
+    Refused in one line (AssetError): morph targets, skinned meshes, GPU instancing."""
+    pieces, skipped, offset = [], [], 0
+    for node_index, path, world in scene_nodes(doc):
+        node = doc.raw["nodes"][node_index]
+        if "mesh" not in node or not _selected(path, patterns):
+            continue
+        mesh_index = node["mesh"]
+        mesh = doc.item("meshes", mesh_index, f"node {node_index}: mesh")
+        prims = mesh.get("primitives")
+        if not isinstance(prims, list) or not prims:
+            raise doc.error(f"mesh {mesh_index} has no primitives")
+        if GPU_INSTANCING in (node.get("extensions") or {}):
+            raise doc.error(f"{path}: {GPU_INSTANCING} instances are not supported")
+        if "skin" in node:
+            raise doc.error(f"{path}: skinned meshes are not supported (glTF displays them "
+                            "through their joints, not their node)")
+        for j, prim in enumerate(prims):
+            name = f"{path}/primitive{j}"
+            where = f"mesh {mesh_index} primitive {j}"
+            if not isinstance(prim, dict) or not isinstance(prim.get("attributes"), dict):
+                raise doc.error(f"{where} has no attributes object")
+            if prim.get("targets"):
+                raise doc.error(f"{where}: morph targets are not supported")
+            attrs = prim["attributes"]
+            if "POSITION" not in attrs:
+                skipped.append((name, "no POSITION attribute"))
+                continue
+            if not invertible(world):
+                skipped.append((name, "non-invertible node transform"))
+                continue
+            local = _float_attribute(doc, attrs["POSITION"], 3, None, f"{where} POSITION")
+            n = len(local)
+            normal, tangent = attrs.get("NORMAL"), attrs.get("TANGENT")
+            normals = (_float_attribute(doc, normal, 3, n, f"{where} NORMAL")
+                       if normal is not None else None)
+            tangents = (_float_attribute(doc, tangent, 4, n, f"{where} TANGENT")
+                        if tangent is not None else None)
+            faces = primitive_faces(doc, prim, n, where)
+            piece = Piece(name, node_index, mesh_index, j, world, attrs["POSITION"], normal,
+                          tangent, local, normals, tangents, faces, offset)
+            check_asset_points(piece.world(), f"{doc.path}: {name}")
+            pieces.append(piece)
+            offset += n
+    return pieces, skipped
