@@ -96,6 +96,7 @@ class GltfAsset(Asset):
     def write(self, output, info):
         output = Path(output)
         writer = _Writer(self.doc)
+        writer.keep(self.parts)
         refitted = 0
         for part in self.parts:
             if part.result is None:
@@ -172,6 +173,22 @@ class _Writer:
         self.written = {}  # accessor index -> the float32 values written there
         self.mesh_of = {}  # node index -> its own mesh index (clones)
         self.duplicated = []
+
+    def keep(self, parts):
+        """Hold the rest values of every accessor a primitive that is not deformed uses
+        (an unselected node, a node outside the scene), so a deformed user of the same
+        accessor gets its own copy."""
+        deformed = {p.node for p in parts}
+        for i, node in enumerate(self.doc.items("nodes")):
+            if not isinstance(node, dict) or "mesh" not in node or i in deformed:
+                continue
+            mesh = self.doc.item("meshes", node["mesh"], f"node {i}: mesh")
+            for prim in mesh.get("primitives") or []:
+                attrs = prim.get("attributes") if isinstance(prim, dict) else None
+                for semantic in ("POSITION", "NORMAL", "TANGENT"):
+                    index = attrs.get(semantic) if isinstance(attrs, dict) else None
+                    if index is not None and index not in self.written:
+                        self.written[index] = self.doc.read_accessor(index).astype(np.float32)
 
     def _buffer(self, index):
         if index not in self.data:

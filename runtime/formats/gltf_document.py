@@ -56,9 +56,9 @@ class Document:
 
     path: Path
     folder: Path
-    gltf: object
-    raw: dict
-    buffers: list = field(default_factory=list)
+    gltf: object = field(repr=False)
+    raw: dict = field(repr=False)
+    buffers: list = field(default_factory=list, repr=False)
     buffer_files: dict = field(default_factory=dict)
     glb: bool = False
 
@@ -107,8 +107,10 @@ class Document:
         view_index = acc["bufferView"]
         view = self.item("bufferViews", view_index, f"{where}: bufferView")
         elem = dtype.itemsize * width
-        stride = view.get("byteStride", elem)
-        stride = _int(stride, self, f"bufferView {view_index}: byteStride", minimum=4)
+        stride = elem
+        if "byteStride" in view:
+            stride = _int(view["byteStride"], self, f"bufferView {view_index}: byteStride",
+                          minimum=4)
         if stride < elem or stride > 252 or stride % dtype.itemsize:
             raise self.error(f"bufferView {view_index}: byteStride {stride} does not fit "
                              f"{where} ({elem} bytes per element)")
