@@ -1,9 +1,10 @@
 """Run by the Blender virtualenv's python (``bpy`` as a module), never by the project's.
 
-    .venv-blender/bin/python tests/blender_client.py INPUT.obj|INPUT.usd* REPORT.json
+    .venv-blender/bin/python tests/blender_client.py INPUT.obj|INPUT.usd*|INPUT.gl* REPORT.json
 
 Imports the file headless as a user would (OBJ with Blender's Z-up axes so nothing is
-rotated; USD with its stage metadata) and writes, per mesh object, what Blender sees:
+rotated; USD with its stage metadata; glTF with Blender's importer, which turns glTF's
+Y-up into Blender's Z-up: Blender (x, y, z) = glTF (x, -z, y)) and writes, per mesh object, what Blender sees:
 world-space vertices, the corner normals it imported, the corner normals it computes
 itself for the same faces (custom normals removed, shaded smooth), its polygon normals,
 and each material's image textures with the file they resolved to.
@@ -65,6 +66,8 @@ def main(path, report):
     bpy.ops.wm.read_factory_settings(use_empty=True)
     if path.lower().endswith(".obj"):
         bpy.ops.wm.obj_import(filepath=path, forward_axis="Y", up_axis="Z")
+    elif path.lower().endswith((".gltf", ".glb")):
+        bpy.ops.import_scene.gltf(filepath=path)
     else:
         bpy.ops.wm.usd_import(filepath=path)
     meshes = [mesh_report(ob) for ob in bpy.context.scene.objects if ob.type == "MESH"]

@@ -4,6 +4,7 @@ and one-line refusals of what is not supported or malformed."""
 
 import base64
 import json
+import os
 import shutil
 import subprocess
 from pathlib import Path
@@ -58,8 +59,8 @@ def scene_json():
     ribbon = np.array([[x, y, 1.2 + 0.1 * x] for x in np.linspace(-1, 1, 8) for y in (-0.2, 0.2)],
                       dtype=np.float32)
     parts = [inter.tobytes(), f.astype(np.uint16).tobytes(), ribbon.tobytes(),
-             np.array([0.0, 1.0], np.float32).tobytes(),
-             np.array([_quat([0, 1, 0], 30), _quat([0, 1, 0], 60)], np.float32).tobytes()]
+             np.array([0.0, 1.0, 2.0], np.float32).tobytes(),  # holds the rest pose a second
+             np.array([_quat([0, 1, 0], a) for a in (30, 30, 60)], np.float32).tobytes()]
     blob, offsets = b"", []
     for p in parts:
         offsets.append(len(blob))
@@ -94,9 +95,9 @@ def scene_json():
             {"bufferView": 1, "componentType": UINT16, "count": f.size, "type": "SCALAR"},
             {"bufferView": 2, "componentType": FLOAT, "count": len(ribbon), "type": "VEC3",
              "min": ribbon.min(0).tolist(), "max": ribbon.max(0).tolist()},
-            {"bufferView": 3, "componentType": FLOAT, "count": 2, "type": "SCALAR",
-             "min": [0.0], "max": [1.0]},
-            {"bufferView": 4, "componentType": FLOAT, "count": 2, "type": "VEC4"}],
+            {"bufferView": 3, "componentType": FLOAT, "count": 3, "type": "SCALAR",
+             "min": [0.0], "max": [2.0]},
+            {"bufferView": 4, "componentType": FLOAT, "count": 3, "type": "VEC4"}],
         "bufferViews": [
             {"buffer": 0, "byteOffset": offsets[0], "byteLength": len(parts[0]),
              "byteStride": 48, "target": 34962},
@@ -417,6 +418,39 @@ def test_sparse_position_is_densified(scene, tmp_path):
     assert errors(validate(out)) == []
 
 
+def test_point_primitive_normals_follow_the_jacobian(scene, tmp_path):
+    """A POINTS primitive with NORMAL (no faces): normals follow the deformation."""
+    _, _, rig, targets = scene
+
+    def edit(gltf, blob):
+        flat = np.array([-0.1, 0.0, 1.0]) / np.linalg.norm([-0.1, 0.0, 1.0])  # the ribbon's
+        normals = np.tile(flat.astype(np.float32), (16, 1)).tobytes()
+        gltf["bufferViews"].append({"buffer": 0, "byteOffset": len(blob),
+                                    "byteLength": len(normals), "target": 34962})
+        gltf["accessors"].append({"bufferView": 5, "componentType": FLOAT, "count": 16,
+                                  "type": "VEC3"})
+        gltf["meshes"][0]["primitives"][1] = {"attributes": {"POSITION": 5, "NORMAL": 8},
+                                              "mode": 0}
+        gltf["buffers"][0]["byteLength"] = len(blob) + len(normals)
+        return blob + normals
+    src = write_scene(tmp_path, "glb", edit)
+    out = tmp_path / "out.glb"
+    deform_file(rig, src, targets, out)
+    (_, n0, _), = [g for g in world_geometry(src)["Body"] if g[2].mode == 0]
+    (w1, n1, _), = [g for g in world_geometry(out)["Body"] if g[2].mode == 0]
+    # the deformed ribbon's own normal (it is a flat strip: rows 2i, 2i+1 across it)
+    along = np.gradient(w1[0::2], axis=0)
+    across = w1[1::2] - w1[0::2]
+    truth = np.cross(along, across)
+    truth /= np.linalg.norm(truth, axis=1, keepdims=True)
+    truth *= np.sign(np.einsum("ij,ij->i", truth, n1[0::2]))[:, None]
+    # (the reference is a coarse difference over the strip's 8 samples)
+    off = np.degrees(np.arccos(np.clip(np.einsum("ij,ij->i", n1[0::2], truth), -1, 1)))
+    assert off.mean() < 5 and off.max() < 10
+    assert np.degrees(np.arccos(np.clip(np.einsum("ij,ij->i", n0, n1), -1, 1))).max() > 3
+    assert errors(validate(out)) == []
+
+
 # ----------------------------------------------------------------------------- refusals
 def _refused(tmp_path, edit, match, kind="gltf"):
     src = write_scene(tmp_path, kind, edit)
@@ -552,3 +586,38 @@ def test_input_scene_is_valid(tmp_path):
     for kind in ("glb", "gltf"):
         assert errors(validate(write_scene(tmp_path / kind, kind))) == []
 
+
+
+# ----------------------------------------------------------------------------- Blender
+def _blender_python():
+    env = os.environ.get("NEURALMLS_BLENDER_PYTHON")
+    python = Path(env) if env else ROOT / ".venv-blender" / "bin" / "python"
+    if not python.exists():
+        pytest.skip(f"{python} missing: `make blender` creates it (or set "
+                    "NEURALMLS_BLENDER_PYTHON)")
+    return python
+
+
+def test_blender_imports_the_deformed_glb(scene, tmp_path):
+    """Blender's glTF importer sees our deformed world-space positions."""
+    _, src, rig, targets = scene
+    out = tmp_path / "out" / "deformed.glb"
+    out.parent.mkdir()
+    deform_file(rig, src, targets, out)
+    report = tmp_path / "blender.json"
+    proc = subprocess.run([str(_blender_python()), str(ROOT / "tests" / "blender_client.py"),
+                           str(out), str(report)], capture_output=True, text=True, timeout=300,
+                          cwd=tmp_path)
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
+    meshes = json.loads(report.read_text())["meshes"]
+    seen = np.concatenate([np.array(m["world_vertices"]) for m in meshes])
+    ours = np.concatenate([w for parts in world_geometry(out).values() for w, _, _ in parts])
+    ours = ours[:, [0, 2, 1]] * [1, -1, 1]  # glTF Y-up -> Blender Z-up
+    rest = np.concatenate([w for parts in world_geometry(src).values() for w, _, _ in parts])
+    diag = np.linalg.norm(np.ptp(ours, axis=0))
+
+    def gap(a, b):  # largest distance from a point of a to the nearest of b
+        return max(np.linalg.norm(a[i:i + 256, None] - b[None], axis=2).min(1).max()
+                   for i in range(0, len(a), 256))
+    assert gap(seen, ours) <= 1e-6 * diag and gap(ours, seen) <= 1e-6 * diag
+    assert gap(seen, rest[:, [0, 2, 1]] * [1, -1, 1]) > 1e-2 * diag  # not the rest pose
