@@ -167,7 +167,8 @@ def accessor(doc, datas, i):
     acc = doc.accessors[i]
     view = doc.bufferViews[acc.bufferView]
     width = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4}[acc.type]
-    dtype = {FLOAT: np.float32, UINT16: np.uint16, UINT32: np.uint32}[acc.componentType]
+    dtype = {FLOAT: np.float32, UINT16: np.uint16, UINT32: np.uint32,
+             5121: np.uint8}[acc.componentType]
     item = np.dtype(dtype).itemsize
     stride = view.byteStride or item * width
     return np.ndarray((acc.count, width), dtype=dtype, buffer=datas[view.buffer],
@@ -474,11 +475,129 @@ def test_morph_targets_refused(tmp_path):
     _refused(tmp_path, edit, "morph targets")
 
 
-def test_skinned_mesh_refused(tmp_path):
+def _column(m):
+    """glTF's column-major list of a column-convention 4x4 matrix."""
+    return np.asarray(m, dtype=np.float64).T.reshape(-1).tolist()
+
+
+def _rot_z(degrees, t):
+    c, s_ = np.cos(np.radians(degrees)), np.sin(np.radians(degrees))
+    m = np.eye(4)
+    m[:2, :2] = [[c, -s_], [s_, c]]
+    m[:3, 3] = t
+    return m
+
+
+def add_character(gltf, blob, weights_as="float"):
+    """Append a skinned column: Hip (node) / Knee (node, bent at rest) joints, their
+    inverse bind matrices from a straight bind pose, and a mesh node Leg with its own
+    translation (which glTF ignores for skinned meshes). Returns the new blob."""
+    ys = np.linspace(0.0, 2.0, 9)
+    ring = np.array([[-.2, 0, -.2], [.2, 0, -.2], [.2, 0, .2], [-.2, 0, .2]])
+    pts = np.concatenate([ring + [0, y, 0] for y in ys]).astype(np.float32)
+    faces = np.array([[4 * i + a, 4 * i + (a + 1) % 4, 4 * (i + 1) + (a + 1) % 4,
+                       4 * i + a, 4 * (i + 1) + (a + 1) % 4, 4 * (i + 1) + a]
+                      for i in range(len(ys) - 1) for a in range(4)], np.uint16).reshape(-1)
+    upper = pts[:, 1] >= 1.0
+    joints = np.where(upper[:, None], [1, 0, 0, 0], [0, 1, 0, 0]).astype(np.uint8)
+    w0 = np.clip(np.abs(pts[:, 1] - 1.0), 0, 1)
+    weights = np.stack([1 - 0.5 * (1 - w0), 0.5 * (1 - w0), 0 * w0, 0 * w0], 1)
+    if weights_as == "ubyte":
+        weights = np.round(weights * 255).astype(np.uint8)
+        weights[:, 0] = 255 - weights[:, 1]
+    else:
+        weights = weights.astype(np.float32)
+    bind_hip, bind_knee = _rot_z(0, [0.5, -2.5, 0.5]), _rot_z(0, [0.5, -1.5, 0.5])
+    ibm = np.stack([np.linalg.inv(bind_hip), np.linalg.inv(bind_knee)])
+    ibm_bytes = np.stack([np.asarray(_column(m)) for m in ibm]).astype(np.float32).tobytes()
+    wtype = {"float": FLOAT, "ubyte": 5121}[weights_as]
+    n_acc, n_view, n_node = len(gltf["accessors"]), len(gltf["bufferViews"]), len(gltf["nodes"])
+    views = []
+    for data in (pts.tobytes(), faces.tobytes(), joints.tobytes(), weights.tobytes(), ibm_bytes):
+        blob += b"\0" * (-len(blob) % 4)
+        views.append({"buffer": 0, "byteOffset": len(blob), "byteLength": len(data)})
+        blob += data
+    gltf["bufferViews"] += views
+    weights_acc = {"bufferView": n_view + 3, "componentType": wtype, "count": len(pts),
+                   "type": "VEC4"}
+    if weights_as != "float":
+        weights_acc["normalized"] = True
+    gltf["accessors"] += [
+        {"bufferView": n_view, "componentType": FLOAT, "count": len(pts), "type": "VEC3",
+         "min": pts.min(0).tolist(), "max": pts.max(0).tolist()},
+        {"bufferView": n_view + 1, "componentType": UINT16, "count": len(faces), "type": "SCALAR"},
+        {"bufferView": n_view + 2, "componentType": 5121, "count": len(pts), "type": "VEC4"},
+        weights_acc,
+        {"bufferView": n_view + 4, "componentType": FLOAT, "count": 2, "type": "MAT4"}]
+    gltf["meshes"].append({"name": "leg", "primitives": [{"attributes": {
+        "POSITION": n_acc, "JOINTS_0": n_acc + 2, "WEIGHTS_0": n_acc + 3}, "indices": n_acc + 1}]})
+    gltf["skins"] = [{"joints": [n_node, n_node + 1], "inverseBindMatrices": n_acc + 4,
+                      "skeleton": n_node}]
+    gltf["nodes"] += [
+        {"name": "Hip", "children": [n_node + 1], "translation": [0.5, -2.5, 0.5]},
+        {"name": "Knee", "translation": [0.0, 1.0, 0.0], "rotation": _quat([0, 0, 1], 25)},
+        {"name": "Leg", "mesh": len(gltf["meshes"]) - 1, "skin": 0, "translation": [9, 9, 9]}]
+    gltf["scenes"][0]["nodes"] += [n_node, n_node + 2]
+    gltf["buffers"][0]["byteLength"] = len(blob)
+    return blob
+
+
+def skinned_world(path):
+    """World points (n, 3) of the Leg as glTF displays it at rest (column convention)."""
+    doc, datas = load(path)
+    names = [n.name for n in doc.nodes]
+    hip, knee, leg = (names.index(k) for k in ("Hip", "Knee", "Leg"))
+    worlds = {hip: _trs(doc.nodes[hip])}
+    worlds[knee] = worlds[hip] @ _trs(doc.nodes[knee])
+    prim = doc.meshes[doc.nodes[leg].mesh].primitives[0]
+    skin = doc.skins[doc.nodes[leg].skin]
+    ibm = accessor_mat4(doc, datas, skin.inverseBindMatrices)
+    x = accessor(doc, datas, prim.attributes.POSITION)
+    j = accessor(doc, datas, prim.attributes.JOINTS_0).astype(int)
+    w = accessor(doc, datas, prim.attributes.WEIGHTS_0)
+    w /= w.sum(1, keepdims=True)
+    mats = np.stack([worlds[skin.joints[i]] @ ibm[i] for i in range(len(skin.joints))])
+    xh = np.c_[x, np.ones(len(x))]
+    return np.einsum("nk,nkij,nj->ni", w, mats[j], xh)[:, :3]
+
+
+def accessor_mat4(doc, datas, i):
+    acc = doc.accessors[i]
+    view = doc.bufferViews[acc.bufferView]
+    flat = np.frombuffer(datas[view.buffer], np.float32, acc.count * 16,
+                         (view.byteOffset or 0) + (acc.byteOffset or 0))
+    return flat.reshape(-1, 4, 4).transpose(0, 2, 1).astype(np.float64)  # column-major
+
+
+@pytest.mark.parametrize("weights_as", ["float", "ubyte"])
+def test_skinned_mesh_deforms_where_it_is_displayed(scene, tmp_path, weights_as):
+    _, _, rig, targets = scene
+    src = write_scene(tmp_path, "glb", lambda g, b: add_character(g, b, weights_as))
+    assert errors(validate(src)) == []
+    asset = open_asset(src)
+    piece = asset.pieces.index("/Leg/primitive0")
+    sizes = [len(w) for parts in world_geometry(src).values() for w, _, _ in parts]
+    rest = skinned_world(src)
+    offset = sum(sizes[:piece])
+    np.testing.assert_allclose(asset.points[offset:offset + len(rest)], rest, atol=1e-5)
+    out = tmp_path / "out.glb"
+    deform_file(rig, src, targets, out)
+    moved = skinned_world(out)
+    np.testing.assert_allclose(moved, rig.deform(rest, targets), atol=3e-5)
+    assert np.abs(moved - rest).max() > 1e-2
+    (a, da), (b, db) = load(out), load(src)
+    assert a.skins == b.skins and [n.name for n in a.nodes] == [n.name for n in b.nodes]
+    np.testing.assert_array_equal(accessor_mat4(a, da, a.skins[0].inverseBindMatrices),
+                                  accessor_mat4(b, db, b.skins[0].inverseBindMatrices))
+    assert errors(validate(out)) == []
+
+
+def test_skin_with_bad_joint_index_refused(tmp_path):
     def edit(gltf, blob):
-        gltf["nodes"][1]["skin"] = 0
-        gltf["skins"] = [{"joints": [0]}]
-    _refused(tmp_path, edit, "skinned meshes are not supported")
+        blob = add_character(gltf, blob)
+        gltf["skins"][0]["joints"] = gltf["skins"][0]["joints"][:1]
+        return blob
+    _refused(tmp_path, edit, "joint index 1 is out of range")
 
 
 def _set(path, value):

@@ -30,8 +30,13 @@ Buffers and files
     external images and unchanged buffers it names are copied beside it under the same
     relative URIs (so the output resolves them, and is itself readable here: URIs may
     not leave a file's folder). All files appear together or none.
+Skinned meshes
+    Deformed where glTF displays them at rest, through their joints (the node's own
+    transform is ignored, as glTF does), and written back through each point's blended
+    skinning matrix; joints, inverse bind matrices, weights and animations are kept
+    (:mod:`.gltf_scene`).
 Refused in one line (exit 3)
-    Draco and meshopt compression, morph targets, skinned meshes, EXT_mesh_gpu_instancing,
+    Draco and meshopt compression, morph targets, EXT_mesh_gpu_instancing,
     quantized (non-float) POSITION/NORMAL/TANGENT, and any malformed container, index,
     offset, count or URI (:mod:`.gltf_document`).
 """
@@ -52,6 +57,7 @@ from ..transforms import maps_to_local, nearest_rotation, to_local
 from .base import Asset, Format, Sample
 from .gltf_document import ARRAY_BUFFER, FLOAT, data_uri, glb_bytes, load_document
 from .gltf_scene import collect_pieces
+from .usd_skel import invertible_rows
 
 SUFFIXES = (".gltf", ".glb")
 
@@ -85,12 +91,22 @@ class GltfAsset(Asset):
             world = part.world()
             normals = None
             if part.faces is None and part.normals is not None:
-                normals = part.normals @ np.linalg.inv(part.matrix[:3, :3].T)
+                normals = _world_normals(part)
+            yield Sample(part.name, None, world, lambda m, lin, part=part: self._accept(
+                part, m, lin), normals=normals)
 
-            def accept(moved, maps, part=part):
-                local_maps = maps_to_local(maps, part.matrix)
-                part.result = (to_local(moved, part.matrix), local_maps)
-            yield Sample(part.name, None, world, accept, normals=normals)
+    def _accept(self, part, moved, maps):
+        """Results back into the mesh's space: through the node's inverse, or each point's
+        blended skinning matrix (points with a singular one stay at rest, with a warning)."""
+        if part.skin is None:
+            part.result = (to_local(moved, part.matrix), maps_to_local(maps, part.matrix))
+            return
+        local, ok = part.skin.to_bind(moved)
+        if not ok.all():
+            local[~ok] = part.local[~ok]
+            self.warnings.append(f"{part.name}: {int((~ok).sum())} point(s) with a singular "
+                                 "skinning matrix kept at rest")
+        part.result = (local, part.skin.maps_to_bind(maps))
 
     # ------------------------------------------------------------------ writing
     def write(self, output, info):
@@ -127,6 +143,17 @@ class GltfAsset(Asset):
 
     def describe(self):
         return "GLB" if self.doc.glb else "glTF"
+
+
+def _world_normals(part):
+    """(n, 3) rest normals of a faceless piece in world space (normals go by A⁻ᵀ)."""
+    if part.skin is None:
+        return part.normals @ np.linalg.inv(part.matrix[:3, :3].T)
+    lin = part.skin.lin  # row-vector: n_w = n · (Lᵀ)⁻¹ per point
+    ok = invertible_rows(lin)
+    out = part.normals.copy()
+    out[ok] = np.linalg.solve(lin[ok], part.normals[ok][:, :, None])[:, :, 0]
+    return out
 
 
 def _deformed_normals(part, moved, maps):

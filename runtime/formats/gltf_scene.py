@@ -8,15 +8,29 @@ matrix is local · parent's world (row-vector convention, :mod:`neuralmls.runtim
 
 Each mesh primitive of each node is one piece, named by the node's path (node names,
 ``node<i>`` for unnamed ones) and the primitive: ``/Car/Wheel_FL/primitive0``.
+
+Skinned meshes (a node with ``skin``) are displayed by linear blend skinning, and glTF
+ignores the mesh node's own transform::
+
+    x_w = x · Σ_k w_k (IBM_{j_k} · J_{j_k})      (row-vector convention)
+
+x the mesh's (bind-space) point, IBM_j joint j's inverse bind matrix, J_j its node's
+world matrix at rest (the nodes' own TRS, no animation), w_k the point's normalised
+weights over every JOINTS_n/WEIGHTS_n set. The rig sees that rest display; results go
+back through each point's blended matrix (:class:`.usd_skel.SkinBinding`, the same math
+as UsdSkel), so the written mesh, skinned at rest, is exactly the deformed one. Joints
+and inverse bind matrices are kept: under an animation the deformation rides on the
+bones.
 """
 
 from dataclasses import dataclass
 
 import numpy as np
 
-from ..transforms import invertible, to_world
+from ..transforms import invertible, is_affine, to_world
 from .base import check_asset_points, fan_triangulate
 from .gltf_document import FLOAT, WIDTHS
+from .usd_skel import SkinBinding
 from .usd_stage import _selected
 
 TRIANGLES, TRIANGLE_STRIP, TRIANGLE_FAN = 4, 5, 6
@@ -35,6 +49,7 @@ class Piece:
     faces : (t, 3) int64 triangles for refitting normals, or None (points, lines)
     offset : first row of the piece in the asset's points
     result : (moved (n, 3), maps (n, 3, 3)) in the mesh's space once accepted
+    skin : SkinBinding (per-point blended matrices) of a skinned mesh, else None
     """
 
     name: str
@@ -51,8 +66,11 @@ class Piece:
     faces: np.ndarray
     offset: int = 0
     result: tuple = None
+    skin: SkinBinding = None
 
     def world(self):
+        if self.skin is not None:
+            return self.skin.to_world(self.local)
         return to_world(self.local, self.matrix)
 
 
@@ -185,9 +203,11 @@ def primitive_faces(doc, prim, n, where):
 
 def collect_pieces(doc, patterns):
     """(pieces [Piece], skipped [(name, reason)]) of the scene (see module docstring).
-    Refused in one line (AssetError): morph targets, skinned meshes, GPU instancing."""
+    Refused in one line (AssetError): morph targets, GPU instancing, malformed skins."""
     pieces, skipped, offset = [], [], 0
-    for node_index, path, world in scene_nodes(doc):
+    nodes = scene_nodes(doc)
+    worlds = {i: world for i, _, world in nodes}
+    for node_index, path, world in nodes:
         node = doc.raw["nodes"][node_index]
         if "mesh" not in node or not _selected(path, patterns):
             continue
@@ -198,9 +218,6 @@ def collect_pieces(doc, patterns):
             raise doc.error(f"mesh {mesh_index} has no primitives")
         if GPU_INSTANCING in (node.get("extensions") or {}):
             raise doc.error(f"{path}: {GPU_INSTANCING} instances are not supported")
-        if "skin" in node:
-            raise doc.error(f"{path}: skinned meshes are not supported (glTF displays them "
-                            "through their joints, not their node)")
         for j, prim in enumerate(prims):
             name = f"{path}/primitive{j}"
             where = f"mesh {mesh_index} primitive {j}"
@@ -212,11 +229,13 @@ def collect_pieces(doc, patterns):
             if "POSITION" not in attrs:
                 skipped.append((name, "no POSITION attribute"))
                 continue
-            if not invertible(world):
+            if "skin" not in node and not invertible(world):
                 skipped.append((name, "non-invertible node transform"))
                 continue
             local = _float_attribute(doc, attrs["POSITION"], 3, None, f"{where} POSITION")
             n = len(local)
+            skin = (skin_binding(doc, node_index, node, attrs, n, worlds, name, where)
+                    if "skin" in node else None)
             normal, tangent = attrs.get("NORMAL"), attrs.get("TANGENT")
             normals = (_float_attribute(doc, normal, 3, n, f"{where} NORMAL")
                        if normal is not None else None)
@@ -224,8 +243,79 @@ def collect_pieces(doc, patterns):
                         if tangent is not None else None)
             faces = primitive_faces(doc, prim, n, where)
             piece = Piece(name, node_index, mesh_index, j, world, attrs["POSITION"], normal,
-                          tangent, local, normals, tangents, faces, offset)
+                          tangent, local, normals, tangents, faces, offset, skin=skin)
             check_asset_points(piece.world(), f"{doc.path}: {name}")
             pieces.append(piece)
             offset += n
     return pieces, skipped
+
+
+def _joint_sets(doc, attrs, n, where):
+    """(joints (n, m) int64, weights (n, m) float64) over every JOINTS_k/WEIGHTS_k pair."""
+    joints, weights, k = [], [], 0
+    while f"JOINTS_{k}" in attrs:
+        if f"WEIGHTS_{k}" not in attrs:
+            raise doc.error(f"{where}: JOINTS_{k} without WEIGHTS_{k}")
+        acc, dtype, width, _, _, _ = doc.accessor_layout(attrs[f"JOINTS_{k}"])
+        if width != 4 or dtype.kind != "u" or dtype.itemsize > 2:
+            raise doc.error(f"{where}: JOINTS_{k} is not unsigned byte/short VEC4")
+        j = doc.read_accessor(attrs[f"JOINTS_{k}"]).astype(np.int64)
+        acc, dtype, width, _, _, _ = doc.accessor_layout(attrs[f"WEIGHTS_{k}"])
+        if width != 4 or not (dtype.kind == "f" or (dtype.kind == "u" and dtype.itemsize <= 2
+                                                    and acc.get("normalized") is True)):
+            raise doc.error(f"{where}: WEIGHTS_{k} is not float or normalized unsigned "
+                            "byte/short VEC4")
+        w = doc.read_accessor(attrs[f"WEIGHTS_{k}"]).astype(np.float64)
+        if dtype.kind == "u":
+            w /= np.iinfo(dtype).max
+        if len(j) != n or len(w) != n:
+            raise doc.error(f"{where}: JOINTS_{k}/WEIGHTS_{k} do not have one value per point")
+        joints.append(j)
+        weights.append(w)
+        k += 1
+    if not joints:
+        raise doc.error(f"{where}: a skinned mesh without JOINTS_0/WEIGHTS_0")
+    return np.concatenate(joints, axis=1), np.concatenate(weights, axis=1)
+
+
+def skin_binding(doc, node_index, node, attrs, n, worlds, name, where):
+    """The per-point blended skinning matrices of a skinned primitive (module docstring)."""
+    skin_index = node["skin"]
+    skin = doc.item("skins", skin_index, f"node {node_index}: skin")
+    joints = skin.get("joints")
+    if not isinstance(joints, list) or not joints:
+        raise doc.error(f"skin {skin_index} has no joints")
+    for j in joints:
+        doc.item("nodes", j, f"skin {skin_index}: joint")
+        if j not in worlds:
+            raise doc.error(f"skin {skin_index}: joint node {j} is not in the scene")
+    if "inverseBindMatrices" in skin:
+        index = skin["inverseBindMatrices"]
+        acc, dtype, width, _, _, _ = doc.accessor_layout(index)
+        if acc.get("componentType") != FLOAT or width != 16:
+            raise doc.error(f"skin {skin_index}: inverseBindMatrices is not float MAT4")
+        ibm = doc.read_accessor(index).astype(np.float64)
+        if len(ibm) < len(joints) or not np.isfinite(ibm).all():
+            raise doc.error(f"skin {skin_index}: inverseBindMatrices holds {len(ibm)} finite "
+                            f"matrices for {len(joints)} joints")
+        ibm = ibm[:len(joints)].reshape(-1, 4, 4)  # column-major = row-vector rows
+    else:
+        ibm = np.broadcast_to(np.eye(4), (len(joints), 4, 4))
+    per_joint = ibm @ np.stack([worlds[j] for j in joints])
+    if not all(is_affine(m) for m in per_joint):
+        raise doc.error(f"skin {skin_index}: a joint matrix is projective")
+    joint, weight = _joint_sets(doc, attrs, n, where)
+    if joint.max(initial=0) >= len(joints):
+        raise doc.error(f"{where}: joint index {int(joint.max())} is out of range "
+                        f"(skin {skin_index} has {len(joints)} joints)")
+    if not np.isfinite(weight).all() or (weight < 0).any():
+        raise doc.error(f"{where}: joint weights must be finite and non-negative")
+    total = weight.sum(axis=1)
+    if (total <= 0).any():
+        raise doc.error(f"{where}: {int((total <= 0).sum())} point(s) have no joint weight")
+    weight = weight / total[:, None]
+    blended = np.zeros((n, 4, 4))
+    for k in range(joint.shape[1]):  # a few influence slots; each a (n, 4, 4) blend step
+        blended += weight[:, k, None, None] * per_joint[joint[:, k]]
+    return SkinBinding(path=name, skeleton=f"skin {skin_index}", lin=blended[:, :3, :3],
+                       offset=blended[:, 3, :3])
