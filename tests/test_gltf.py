@@ -469,10 +469,86 @@ def test_compressed_files_refused(tmp_path, ext, word):
     _refused(tmp_path, edit, word)
 
 
-def test_morph_targets_refused(tmp_path):
-    def edit(gltf, blob):
-        gltf["meshes"][0]["primitives"][1]["targets"] = [{"POSITION": 5}]
-    _refused(tmp_path, edit, "morph targets")
+def add_morph_targets(gltf, blob):
+    """The ball gets an 'inflate' target (sparse POSITION deltas along the normals on
+    the upper half, with NORMAL deltas), the ribbon a dense 'lift' target; default
+    weights on the mesh, an animation of Body's weights."""
+    v, f = smooth_mesh(2)
+    n = vertex_normals(v, f)
+    upper = np.flatnonzero(v[:, 2] > 0).astype(np.uint16)
+    deltas = (0.15 * n[upper]).astype(np.float32)
+    ndeltas = np.zeros((len(v), 3), np.float32)
+    ndeltas[upper] = 0.05 * np.cross(n[upper], [0.0, 0.0, 1.0])
+    lift = np.tile(np.float32([0.0, 0.0, 0.3]), (16, 1)) * np.linspace(0, 1, 16)[:, None]
+    n_acc, n_view = len(gltf["accessors"]), len(gltf["bufferViews"])
+    datas = [upper.tobytes(), deltas.tobytes(), ndeltas.tobytes(), lift.astype(np.float32).tobytes(),
+             np.float32([0, 1]).tobytes(), np.float32([0, 1]).tobytes()]
+    for data in datas:
+        blob += b"\0" * (-len(blob) % 4)
+        gltf["bufferViews"].append({"buffer": 0, "byteOffset": len(blob), "byteLength": len(data)})
+        blob += data
+    full = np.zeros((len(v), 3), np.float32)
+    full[upper] = deltas
+    gltf["accessors"] += [
+        {"componentType": FLOAT, "count": len(v), "type": "VEC3",
+         "min": full.min(0).tolist(), "max": full.max(0).tolist(),
+         "sparse": {"count": len(upper), "indices": {"bufferView": n_view, "componentType": UINT16},
+                    "values": {"bufferView": n_view + 1}}},
+        {"bufferView": n_view + 2, "componentType": FLOAT, "count": len(v), "type": "VEC3"},
+        {"bufferView": n_view + 3, "componentType": FLOAT, "count": 16, "type": "VEC3",
+         "min": lift.min(0).tolist(), "max": lift.max(0).tolist()},
+        {"bufferView": n_view + 4, "componentType": FLOAT, "count": 2, "type": "SCALAR",
+         "min": [0.0], "max": [1.0]},
+        {"bufferView": n_view + 5, "componentType": FLOAT, "count": 2, "type": "SCALAR"}]
+    prims = gltf["meshes"][0]["primitives"]
+    prims[0]["targets"] = [{"POSITION": n_acc, "NORMAL": n_acc + 1}]
+    prims[1]["targets"] = [{"POSITION": n_acc + 2}]
+    gltf["meshes"][0]["weights"] = [0.0]
+    gltf["animations"].append({"samplers": [{"input": n_acc + 3, "output": n_acc + 4}],
+                               "channels": [{"sampler": 0, "target": {"node": 1,
+                                                                      "path": "weights"}}]})
+    gltf["buffers"][0]["byteLength"] = len(blob)
+    return blob
+
+
+def _dense(doc, datas, i):
+    """An accessor's values with sparse substitution (pygltflib objects)."""
+    acc = doc.accessors[i]
+    out = (accessor(doc, datas, i) if acc.bufferView is not None
+           else np.zeros((acc.count, 3)))
+    if acc.sparse:
+        sp = acc.sparse
+        iv, vv = doc.bufferViews[sp.indices.bufferView], doc.bufferViews[sp.values.bufferView]
+        idx = np.frombuffer(datas[iv.buffer], np.uint16, sp.count, iv.byteOffset or 0)
+        out[idx] = np.frombuffer(datas[vv.buffer], np.float32, sp.count * 3,
+                                 vv.byteOffset or 0).reshape(-1, 3)
+    return out
+
+
+def test_morph_targets_deform_their_full_shapes(scene, tmp_path):
+    _, _, rig, targets = scene
+    src = write_scene(tmp_path, "gltf", add_morph_targets)
+    assert errors(validate(src)) == []
+    out = tmp_path / "out.glb"
+    report = deform_file(rig, src, targets, out)
+    assert any("morph target" in note for note in report.notes)
+    (a, da), (b, db) = load(out), load(src)
+    def to_world(x, m):
+        return (np.c_[x, np.ones(len(x))] @ m.T)[:, :3]
+    for node in (1, 2):  # Body, and Twin with its own copy of the mesh
+        m = _trs(b.nodes[0]) @ _trs(b.nodes[node])
+        for pa, pb in zip(a.meshes[a.nodes[node].mesh].primitives, b.meshes[0].primitives,
+                          strict=True):
+            base0 = accessor(b, db, pb.attributes.POSITION)
+            base1 = accessor(a, da, pa.attributes.POSITION)
+            full0 = base0 + _dense(b, db, pb.targets[0]["POSITION"])
+            full1 = base1 + _dense(a, da, pa.targets[0]["POSITION"])
+            np.testing.assert_allclose(to_world(full1, m),
+                                       rig.deform(to_world(full0, m), targets), atol=5e-5)
+            np.testing.assert_allclose(to_world(base1, m),
+                                       rig.deform(to_world(base0, m), targets), atol=3e-5)
+    assert a.meshes[0].weights == [0.0] and len(a.animations) == 2
+    assert errors(validate(out)) == []
 
 
 def _column(m):

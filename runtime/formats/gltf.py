@@ -35,8 +35,13 @@ Skinned meshes
     transform is ignored, as glTF does), and written back through each point's blended
     skinning matrix; joints, inverse bind matrices, weights and animations are kept
     (:mod:`.gltf_scene`).
+Morph targets
+    Each target's fully morphed shape (base + its POSITION deltas) is deformed too, and
+    its deltas become (deformed morphed shape - deformed base), its NORMAL/TANGENT deltas
+    likewise from the refitted normals and turned tangents: exact at weights 0 and 1, and
+    linear between, as glTF blends. The rig sees the base shape (weights 0).
 Refused in one line (exit 3)
-    Draco and meshopt compression, morph targets, EXT_mesh_gpu_instancing,
+    Draco and meshopt compression, EXT_mesh_gpu_instancing,
     quantized (non-float) POSITION/NORMAL/TANGENT, and any malformed container, index,
     offset, count or URI (:mod:`.gltf_document`).
 """
@@ -93,38 +98,53 @@ class GltfAsset(Asset):
             if part.faces is None and part.normals is not None:
                 normals = _world_normals(part)
             yield Sample(part.name, None, world, lambda m, lin, part=part: self._accept(
-                part, m, lin), normals=normals)
+                part, part, part.local, m, lin), normals=normals)
+            for t, target in enumerate(part.targets):
+                if "POSITION" not in target.deltas:
+                    continue  # the target moves no point: the base result serves
+                morphed = part.local + target.deltas["POSITION"][1]
+                yield Sample(f"{part.name}/target{t}", None, part.world(morphed),
+                             lambda m, lin, part=part, target=target, morphed=morphed:
+                             self._accept(part, target, morphed, m, lin))
 
-    def _accept(self, part, moved, maps):
-        """Results back into the mesh's space: through the node's inverse, or each point's
-        blended skinning matrix (points with a singular one stay at rest, with a warning)."""
+    def _accept(self, part, into, rest, moved, maps):
+        """Results back into the mesh's space, set as ``into.result``: through the node's
+        inverse, or each point's blended skinning matrix (points with a singular one stay
+        at ``rest``, with a warning)."""
         if part.skin is None:
-            part.result = (to_local(moved, part.matrix), maps_to_local(maps, part.matrix))
+            into.result = (to_local(moved, part.matrix), maps_to_local(maps, part.matrix))
             return
         local, ok = part.skin.to_bind(moved)
         if not ok.all():
-            local[~ok] = part.local[~ok]
+            local[~ok] = rest[~ok]
             self.warnings.append(f"{part.name}: {int((~ok).sum())} point(s) with a singular "
                                  "skinning matrix kept at rest")
-        part.result = (local, part.skin.maps_to_bind(maps))
+        into.result = (local, part.skin.maps_to_bind(maps))
 
     # ------------------------------------------------------------------ writing
     def write(self, output, info):
         output = Path(output)
         writer = _Writer(self.doc)
         writer.keep(self.parts)
-        refitted = 0
+        refitted = morphed = 0
         for part in self.parts:
             if part.result is None:
                 continue
             moved, maps = part.result
-            normals = _deformed_normals(part, moved, maps)
-            writer.put(part, "POSITION", part.position, moved)
+            normals = _deformed_normals(part, part.local, part.normals, moved, maps)
+            writer.put(part, ("attributes", "POSITION"), part.position, moved)
             if normals is not None:
-                writer.put(part, "NORMAL", part.normal, normals)
+                writer.put(part, ("attributes", "NORMAL"), part.normal, normals)
                 refitted += len(normals)
+            tangents = None
             if part.tangents is not None:
-                writer.put(part, "TANGENT", part.tangent, _deformed_tangents(part, maps, normals))
+                tangents = _deformed_tangents(part.tangents, part.normals, maps, normals)
+                writer.put(part, ("attributes", "TANGENT"), part.tangent, tangents)
+            for t, target in enumerate(part.targets):
+                for sem, (index, values) in _target_deltas(part, target, moved, normals,
+                                                           tangents).items():
+                    writer.put(part, ("targets", t, sem), index, values)
+                morphed += 1
         meta = {key: info[key] for key in ("rig_sha256", "rig", "temperature", "mode")}
         asset = writer.raw.setdefault("asset", {})
         extras = asset.get("extras") if isinstance(asset.get("extras"), dict) else {}
@@ -133,6 +153,9 @@ class GltfAsset(Asset):
         self.duplicated = writer.duplicated
         if refitted:
             notes.insert(0, f"{refitted} NORMAL value(s) refitted to the deformed surface")
+        if morphed:
+            notes.append(f"{morphed} morph target(s) deformed: each fully morphed shape "
+                         "through the deformation (exact at weights 0 and 1)")
         if self.duplicated:
             notes.append(f"{len(self.duplicated)} accessor(s) shared by primitives that deform "
                          "differently were duplicated (e.g. a mesh used by two nodes)")
@@ -156,31 +179,55 @@ def _world_normals(part):
     return out
 
 
-def _deformed_normals(part, moved, maps):
-    """(n, 3) unit normals of the deformed piece in its mesh space, or None."""
-    if part.normals is None:
+def _deformed_normals(part, rest, rest_normals, moved, maps):
+    """(n, 3) unit normals of the deformed piece (points ``rest`` -> ``moved``, in its
+    mesh space), or None without normals."""
+    if rest_normals is None:
         return None
     if maps is None:
-        return part.normals
-    rotated = transform_normals(part.normals, maps)
+        return rest_normals
+    rotated = transform_normals(rest_normals, maps)
     if part.faces is None or not len(part.faces):
         return rotated
-    groups = value_groups(np.column_stack([part.local, part.normals]))
+    groups = value_groups(np.column_stack([rest, rest_normals]))
     faces = part.faces.reshape(-1)
-    return fitted_mesh_normals(part.normals, groups, groups[faces],
-                               np.full(len(part.faces), 3), faces, part.local, moved, rotated)
+    return fitted_mesh_normals(rest_normals, groups, groups[faces],
+                               np.full(len(part.faces), 3), faces, rest, moved, rotated)
 
 
-def _deformed_tangents(part, maps, normals):
+def _target_deltas(part, target, moved, normals, tangents):
+    """{semantic: (accessor, (n, 3) deltas)} of a deformed morph target: the fully morphed
+    shape deformed, minus the deformed base (positions, refitted normals, tangents)."""
+    t_moved, t_maps = target.result if target.result is not None else part.result
+    rest = part.local + (target.deltas["POSITION"][1] if "POSITION" in target.deltas else 0)
+    out = {}
+    if "POSITION" in target.deltas:
+        out["POSITION"] = (target.deltas["POSITION"][0], t_moved - moved)
+    t_normals = morphed_normals = None
+    if part.normals is not None:
+        morphed_normals = part.normals + (target.deltas["NORMAL"][1]
+                                          if "NORMAL" in target.deltas else 0)
+        t_normals = _deformed_normals(part, rest, morphed_normals, t_moved, t_maps)
+        if "NORMAL" in target.deltas:
+            out["NORMAL"] = (target.deltas["NORMAL"][0], t_normals - normals)
+    if "TANGENT" in target.deltas and tangents is not None:
+        morphed = part.tangents.copy()
+        morphed[:, :3] += target.deltas["TANGENT"][1]
+        t_tangents = _deformed_tangents(morphed, morphed_normals, t_maps, t_normals)
+        out["TANGENT"] = (target.deltas["TANGENT"][0], t_tangents[:, :3] - tangents[:, :3])
+    return out
+
+
+def _deformed_tangents(tangents, rest_normals, maps, normals):
     """(n, 4) tangents: xyz turned by the MLS rotation, then by the minimal rotation from
     the MLS-rotated normal to the refitted one; w kept."""
-    t = part.tangents.copy()
+    t = tangents.copy()
     if maps is None:
         return t
     rot = nearest_rotation(maps)
     xyz = np.einsum("nij,nj->ni", rot, t[:, :3])
     if normals is not None:
-        n1 = _unit(np.einsum("nij,nj->ni", rot, part.normals))
+        n1 = _unit(np.einsum("nij,nj->ni", rot, rest_normals))
         n2 = _unit(normals)
         ok = ((np.einsum("ij,ij->i", n1, n2) > -0.999) & (np.abs(n1).sum(1) > 0)
               & (np.abs(n2).sum(1) > 0))
@@ -212,15 +259,26 @@ class _Writer:
             mesh = self.doc.item("meshes", node["mesh"], f"node {i}: mesh")
             for prim in mesh.get("primitives") or []:
                 attrs = prim.get("attributes") if isinstance(prim, dict) else None
-                for semantic in ("POSITION", "NORMAL", "TANGENT"):
-                    index = attrs.get(semantic) if isinstance(attrs, dict) else None
-                    if index is not None and index not in self.written:
-                        self.written[index] = self.doc.read_accessor(index).astype(np.float32)
+                targets = prim.get("targets") if isinstance(prim, dict) else None
+                for slots in [attrs] + (targets if isinstance(targets, list) else []):
+                    for semantic in ("POSITION", "NORMAL", "TANGENT"):
+                        index = slots.get(semantic) if isinstance(slots, dict) else None
+                        if index is not None and index not in self.written:
+                            self.written[index] = self.doc.read_accessor(index).astype(
+                                np.float32)
 
     def _buffer(self, index):
         if index not in self.data:
             self.data[index] = bytearray(self.doc.buffers[index])
         return self.data[index]
+
+    def _slot(self, part, where, index):
+        """Point ``where`` (("attributes", semantic) or ("targets", t, semantic)) of the
+        node's own copy of the primitive at accessor ``index``."""
+        obj = self._primitive(part, clone=True)
+        for key in where[:-1]:
+            obj = obj[key]
+        obj[where[-1]] = index
 
     def _primitive(self, part, clone):
         """The primitive's JSON for this node; ``clone``: the node's own mesh copy."""
@@ -235,15 +293,16 @@ class _Writer:
             nodes[part.node]["mesh"] = mesh
         return self.raw["meshes"][mesh]["primitives"][part.primitive]
 
-    def put(self, part, semantic, index, values):
-        """Write ``values`` (n, w) as accessor ``index`` of ``part``'s primitive."""
+    def put(self, part, where, index, values):
+        """Write ``values`` (n, w) as accessor ``index``, found at ``where`` in ``part``'s
+        primitive (("attributes", semantic) or ("targets", t, semantic))."""
+        semantic = where[-1]
         values = np.ascontiguousarray(values, dtype=np.float32)
         if index in self.written:
             if np.array_equal(self.written[index], values):
                 return  # the same result for every user: written once
-            new = self._append_accessor(index, values)
-            self._primitive(part, clone=True)["attributes"][semantic] = new
-            self.duplicated.append(f"{part.name} {semantic}")
+            self._slot(part, where, self._append_accessor(index, values))
+            self.duplicated.append(f"{part.name} {' '.join(map(str, where[1:]))}")
             return
         self.written[index] = values
         acc, dtype, width, buffer, start, stride = self.doc.accessor_layout(index)

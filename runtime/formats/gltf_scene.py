@@ -23,7 +23,7 @@ and inverse bind matrices are kept: under an animation the deformation rides on 
 bones.
 """
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -35,6 +35,16 @@ from .usd_stage import _selected
 
 TRIANGLES, TRIANGLE_STRIP, TRIANGLE_FAN = 4, 5, 6
 GPU_INSTANCING = "EXT_mesh_gpu_instancing"
+
+
+@dataclass
+class MorphTarget:
+    """One morph target of a primitive: {semantic: (accessor index, (n, 3) deltas)} for
+    POSITION, NORMAL, TANGENT (others are kept as they are), and once deformed the
+    target's fully morphed points (moved (n, 3), maps (n, 3, 3)) in the mesh's space."""
+
+    deltas: dict
+    result: tuple = None
 
 
 @dataclass
@@ -50,6 +60,7 @@ class Piece:
     offset : first row of the piece in the asset's points
     result : (moved (n, 3), maps (n, 3, 3)) in the mesh's space once accepted
     skin : SkinBinding (per-point blended matrices) of a skinned mesh, else None
+    targets : [MorphTarget] the primitive's morph targets
     """
 
     name: str
@@ -67,11 +78,14 @@ class Piece:
     offset: int = 0
     result: tuple = None
     skin: SkinBinding = None
+    targets: list = field(default_factory=list)
 
-    def world(self):
+    def world(self, local=None):
+        """World points (n, 3) of ``local`` (default: the rest points)."""
+        local = self.local if local is None else local
         if self.skin is not None:
-            return self.skin.to_world(self.local)
-        return to_world(self.local, self.matrix)
+            return self.skin.to_world(local)
+        return to_world(local, self.matrix)
 
 
 def _numbers(doc, value, n, what):
@@ -203,7 +217,7 @@ def primitive_faces(doc, prim, n, where):
 
 def collect_pieces(doc, patterns):
     """(pieces [Piece], skipped [(name, reason)]) of the scene (see module docstring).
-    Refused in one line (AssetError): morph targets, GPU instancing, malformed skins."""
+    Refused in one line (AssetError): GPU instancing, malformed skins or targets."""
     pieces, skipped, offset = [], [], 0
     nodes = scene_nodes(doc)
     worlds = {i: world for i, _, world in nodes}
@@ -223,8 +237,6 @@ def collect_pieces(doc, patterns):
             where = f"mesh {mesh_index} primitive {j}"
             if not isinstance(prim, dict) or not isinstance(prim.get("attributes"), dict):
                 raise doc.error(f"{where} has no attributes object")
-            if prim.get("targets"):
-                raise doc.error(f"{where}: morph targets are not supported")
             attrs = prim["attributes"]
             if "POSITION" not in attrs:
                 skipped.append((name, "no POSITION attribute"))
@@ -243,7 +255,8 @@ def collect_pieces(doc, patterns):
                         if tangent is not None else None)
             faces = primitive_faces(doc, prim, n, where)
             piece = Piece(name, node_index, mesh_index, j, world, attrs["POSITION"], normal,
-                          tangent, local, normals, tangents, faces, offset, skin=skin)
+                          tangent, local, normals, tangents, faces, offset, skin=skin,
+                          targets=morph_targets(doc, prim, n, where))
             check_asset_points(piece.world(), f"{doc.path}: {name}")
             pieces.append(piece)
             offset += n
@@ -319,3 +332,18 @@ def skin_binding(doc, node_index, node, attrs, n, worlds, name, where):
         blended += weight[:, k, None, None] * per_joint[joint[:, k]]
     return SkinBinding(path=name, skeleton=f"skin {skin_index}", lin=blended[:, :3, :3],
                        offset=blended[:, 3, :3])
+
+
+def morph_targets(doc, prim, n, where):
+    """[MorphTarget] of a primitive (float VEC3 deltas, sparse ones densified)."""
+    targets = prim.get("targets", [])
+    if not isinstance(targets, list):
+        raise doc.error(f"{where}: targets is not an array")
+    out = []
+    for t, target in enumerate(targets):
+        if not isinstance(target, dict):
+            raise doc.error(f"{where}: target {t} is not an object")
+        out.append(MorphTarget({sem: (target[sem], _float_attribute(
+            doc, target[sem], 3, n, f"{where} target {t} {sem}"))
+            for sem in ("POSITION", "NORMAL", "TANGENT") if sem in target}))
+    return out
