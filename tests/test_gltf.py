@@ -816,3 +816,72 @@ def test_blender_imports_the_deformed_glb(scene, tmp_path):
                    for i in range(0, len(a), 256))
     assert gap(seen, ours) <= 1e-6 * diag and gap(ours, seen) <= 1e-6 * diag
     assert gap(seen, rest[:, [0, 2, 1]] * [1, -1, 1]) > 1e-2 * diag  # not the rest pose
+
+
+# ----------------------------------------------------------------------------- CLI, batch
+def _control_points(path, out):
+    """Six control points on the scene's extremes and a 'pull' deformation (JSON)."""
+    pts = open_asset(path).points
+    picks = [np.argmax(pts[:, 1]), np.argmin(pts[:, 1]), np.argmax(pts[:, 0]),
+             np.argmin(pts[:, 0]), np.argmax(pts[:, 2]), np.argmin(pts[:, 2])]
+    out.write_text(json.dumps({
+        "control_points": [{"name": f"c{i}", "position": pts[j].tolist()}
+                           for i, j in enumerate(picks)],
+        "deformations": [{"name": "pull", "offsets": {"c0": [0.3, 0.8, 0.0],
+                                                      "c2": [0.5, 0.0, 0.2]}}]}))
+    return out
+
+
+def test_cli_train_deform_preview(tmp_path, capsys):
+    pytest.importorskip("torch")
+    from neuralmls.cli import main
+    src = write_scene(tmp_path / "src", "glb")
+    cp = _control_points(src, tmp_path / "cp.json")
+    rig = tmp_path / "r.rig"
+    assert main(["train", str(src), "-c", str(cp), "-o", str(rig), "--steps", "40", "-q"]) == 0
+    assert Rig.load(rig).manifest.get("space") == "world"
+    out = tmp_path / "out" / "deformed.glb"
+    out.parent.mkdir()
+    assert main(["deform", str(rig), str(src), "-d", f"{cp}:pull", "-o", str(out),
+                 "--prim", "/Root/Body"]) == 0
+    text = capsys.readouterr().out
+    assert "2 pieces" in text and "NORMAL value(s) refitted" in text
+    assert errors(validate(out)) == []
+    png = tmp_path / "p.png"
+    assert main(["preview", str(rig), str(src), "-d", f"{cp}:pull", "-o", str(png), "-q"]) == 0
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # a malformed scene: one line, exit 3, nothing written
+    bad = tmp_path / "bad.glb"
+    bad.write_bytes(src.read_bytes()[:100])
+    capsys.readouterr()
+    assert main(["deform", str(rig), str(bad), "-d", f"{cp}:pull", "-o",
+                 str(tmp_path / "never.glb")]) == 3
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("neuralmls: error:") and "\n" not in err and "Traceback" not in err
+    assert not (tmp_path / "never.glb").exists()
+    # a USD-only option is refused for glTF
+    assert main(["deform", str(rig), str(src), "-d", f"{cp}:pull", "-o",
+                 str(tmp_path / "never.glb"), "--flatten"]) == 2
+
+
+def test_batch_manifest_trains_and_deforms_a_scene(tmp_path, capsys):
+    pytest.importorskip("torch")
+    yaml = pytest.importorskip("yaml")
+    pytest.importorskip("distributed")
+    from neuralmls.cli import main
+    src = write_scene(tmp_path / "scenes", "gltf")
+    _control_points(src, tmp_path / "cp.json")
+    (tmp_path / "jobs.yaml").write_text(yaml.safe_dump({"jobs": [
+        {"train": {"asset": "scenes/scene.gltf", "control_points": "cp.json",
+                   "output": "scene.rig", "steps": 40}},
+        {"deform": {"rig": "scene.rig", "asset": "scenes/scene.gltf",
+                    "deformation": "cp.json:pull", "temperature": [0.5, 1.0],
+                    "output": "out/scene_T{temperature}.glb"}}]}))
+    rc = main(["batch", str(tmp_path / "jobs.yaml"), "--workers", "1", "--json"])
+    summary = json.loads(capsys.readouterr().out)
+    assert rc == 0 and summary["succeeded"] == 3 and summary["failed"] == 0
+    written = sorted((tmp_path / "out").glob("*.glb"))
+    assert len(written) == 2
+    for path in written:
+        assert errors(validate(path)) == []
+        assert np.abs(open_asset(path).points - open_asset(src).points).max() > 1e-2
