@@ -246,6 +246,10 @@ class _Writer:
         self.data = {}  # buffer index -> bytearray (copied on first change)
         self.written = {}  # accessor index -> the float32 values written there
         self.mesh_of = {}  # node index -> its own mesh index (clones)
+        self.users = {}  # mesh index -> how many nodes use it
+        for node in doc.items("nodes"):
+            if isinstance(node, dict) and isinstance(node.get("mesh"), int):
+                self.users[node["mesh"]] = self.users.get(node["mesh"], 0) + 1
         self.duplicated = []
 
     def keep(self, parts):
@@ -284,9 +288,7 @@ class _Writer:
         """The primitive's JSON for this node; ``clone``: the node's own mesh copy."""
         nodes = self.raw["nodes"]
         mesh = self.mesh_of.get(part.node, nodes[part.node]["mesh"])
-        users = [i for i, n in enumerate(self.doc.raw["nodes"])
-                 if isinstance(n, dict) and n.get("mesh") == part.mesh]
-        if clone and part.node not in self.mesh_of and len(users) > 1:
+        if clone and part.node not in self.mesh_of and self.users.get(part.mesh, 0) > 1:
             self.raw["meshes"].append(copy.deepcopy(self.raw["meshes"][part.mesh]))
             mesh = len(self.raw["meshes"]) - 1
             self.mesh_of[part.node] = mesh
