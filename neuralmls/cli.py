@@ -323,8 +323,8 @@ def _lazy(module, name):
 
 def _usd_filters(p):
     p.add_argument("--prim", action="append", default=None, metavar="PATTERN",
-                   help="scenes (USD) only: use only prims whose path (or an ancestor's) matches this "
-                        "fnmatch pattern (repeatable)")
+                   help="scenes (USD, glTF) only: use only prims (glTF: nodes) whose path (or "
+                        "an ancestor's) matches this fnmatch pattern (repeatable)")
     p.add_argument("--purpose", action="append", default=None,
                    choices=("default", "render", "proxy", "guide"),
                    help="scenes (USD) only: use only prims of this purpose (repeatable)")
@@ -340,7 +340,7 @@ def _expect_sha256(p):
 def build_parser():
     parser = _Parser(prog="neuralmls",
                      description="NeuralMLS: train a learned weight field on a shape's control "
-                                 "points, export it to ONNX, deform OBJ/PLY/XYZ/USD assets with "
+                                 "points, export it to ONNX, deform OBJ/PLY/XYZ/USD/glTF assets with "
                                  "rigid MLS.")
     parser.add_argument("--version", action="version", version=f"neuralmls {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
@@ -355,7 +355,7 @@ def build_parser():
                        description="Train the weight network on the control points (the asset "
                                    "gives the normalisation box and the fingerprint) and write a "
                                    "rig package: ONNX model + metadata. Needs the 'train' extra.")
-    p.add_argument("asset", help="OBJ, PLY, XYZ or USD asset")
+    p.add_argument("asset", help="OBJ, PLY, XYZ, USD or glTF asset")
     p.add_argument("--control-points", "-c", required=True, metavar="JSON",
                    help="control-point JSON (see README: file formats)")
     p.add_argument("--output", "-o", required=True, metavar="RIG", help="rig file to write")
@@ -393,7 +393,7 @@ def build_parser():
                                    "targets of a deformation. The output has the input's format "
                                    "and topology; only positions (and normals) change.")
     p.add_argument("rig", help="rig file written by 'neuralmls train'")
-    p.add_argument("asset", help="OBJ, PLY, XYZ or USD asset (rest pose)")
+    p.add_argument("asset", help="OBJ, PLY, XYZ, USD or glTF asset (rest pose)")
     p.add_argument("--deformation", "-d", required=True, metavar="JSON[:NAME]",
                    help="deformation file; ':NAME' picks one of its deformations")
     p.add_argument("--output", "-o", required=True, help="file to write (same format as input)")
@@ -439,7 +439,8 @@ def build_parser():
                                    "(--deformation), one control point's weight heat map "
                                    "(--weights NAME), or a temperature strip (--temperatures).")
     p.add_argument("rig")
-    p.add_argument("asset", help="asset of any format (OBJ, PLY, XYZ, USD: its world space)")
+    p.add_argument("asset", help="asset of any format (OBJ, PLY, XYZ, USD, glTF: their world "
+                                 "space)")
     p.add_argument("--deformation", "-d", metavar="JSON[:NAME]")
     p.add_argument("--weights", metavar="NAME", help="heat map of this control point's weight")
     p.add_argument("--log", action="store_true", help="log-scale heat map")

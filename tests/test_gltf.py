@@ -706,6 +706,8 @@ def _set(path, value):
     (_set(("meshes", 0, "primitives", 0, "mode"), 9), "unknown mode"),
     (_set(("accessors", 1, "componentType"), 5122), "only float VEC3"),
     (_set(("asset", "version"), "1.0"), "not a glTF 2.0 file"),
+    (_set(("nodes", 1, "extensions"), {"EXT_mesh_gpu_instancing": {"attributes": {}}}),
+     "EXT_mesh_gpu_instancing instances are not supported"),
 ])
 def test_malformed_files_one_line(tmp_path, edit, match):
     _refused(tmp_path, edit, match)
