@@ -887,3 +887,28 @@ def test_batch_manifest_trains_and_deforms_a_scene(tmp_path, capsys):
     for path in written:
         assert errors(validate(path)) == []
         assert np.abs(open_asset(path).points - open_asset(src).points).max() > 1e-2
+
+
+def test_shared_textured_chair_converted_by_trimesh(scene, tmp_path):
+    """A shared asset (chair_a: 4 materials, 2 JPEG textures) exported by trimesh's glTF
+    exporter: deformed in world space, textures embedded and kept, validator-clean."""
+    trimesh = pytest.importorskip("trimesh")
+    from conftest import shape_dir
+    _, _, rig, targets = scene
+    obj = shape_dir("chair_a") / "model.obj"
+    src = tmp_path / "chair.glb"
+    trimesh.load(obj).export(src)
+    assert errors(validate(src)) == []
+    out = tmp_path / "out" / "chair.glb"
+    out.parent.mkdir()
+    report = deform_file(rig, src, targets, out)
+    assert report.pieces == 4
+    rest = open_asset(src).points
+    np.testing.assert_allclose(open_asset(out).points, rig.deform(rest, targets), atol=2e-5)
+    (a, da), (b, db) = load(out), load(src)
+    assert len(a.images) == len(b.images) == 2
+    for ia, ib in zip(a.images, b.images, strict=True):
+        va, vb = a.bufferViews[ia.bufferView], b.bufferViews[ib.bufferView]
+        assert (da[0][va.byteOffset:va.byteOffset + va.byteLength]
+                == db[0][vb.byteOffset:vb.byteOffset + vb.byteLength])
+    assert errors(validate(out)) == []
