@@ -263,12 +263,13 @@ def test_pieces_are_primitives_in_world_space(tmp_path):
     assert open_asset(path).points.shape == asset.points.shape and n_ball == 162
 
 
-@pytest.mark.parametrize("kind", ["glb", "gltf"])
-def test_deform_world_space_valid_and_everything_else_kept(scene, tmp_path, kind):
+@pytest.mark.parametrize("kind, out_kind", [("glb", "glb"), ("gltf", "gltf"),
+                                            ("gltf", "glb"), ("glb", "gltf")])
+def test_deform_world_space_valid_and_everything_else_kept(scene, tmp_path, kind, out_kind):
     folder, _, rig, targets = scene
     src = write_scene(tmp_path / "in", kind)
     before = tree_hashes(src.parent)
-    out = tmp_path / "out" / f"deformed.{kind}"
+    out = tmp_path / "out" / f"deformed.{out_kind}"
     out.parent.mkdir()
     report = deform_file(rig, src, targets, out)
     assert tree_hashes(src.parent) == before  # inputs never modified
@@ -295,7 +296,7 @@ def test_deform_world_space_valid_and_everything_else_kept(scene, tmp_path, kind
                                           accessor(b, db, prim_b.attributes.TEXCOORD_0))
         assert prim_a.indices == prim_b.indices and prim_a.material == prim_b.material
     np.testing.assert_array_equal(accessor(a, da, 6), accessor(b, db, 6))  # animation keys
-    raw = json.loads(out.read_text()) if kind == "gltf" else json.loads(a.gltf_to_json())
+    raw = json.loads(out.read_text()) if out_kind == "gltf" else json.loads(a.gltf_to_json())
     assert raw["asset"]["extras"]["neuralmls"]["rig_sha256"] == rig.sha256
     assert raw["extras"] == {"scene_note": [1, 2, 3]}
     assert raw["materials"][0]["extras"] == {"keep": "me"}
@@ -339,6 +340,18 @@ def test_position_bounds_updated(scene, tmp_path):
             p = accessor(doc, datas, prim.attributes.POSITION).astype(np.float32)
             acc = doc.accessors[prim.attributes.POSITION]
             assert acc.min == p.min(0).tolist() and acc.max == p.max(0).tolist()
+
+
+def test_copy_never_replaces_a_different_file(scene, tmp_path):
+    from neuralmls.runtime.errors import OutputError
+    _, _, rig, targets = scene
+    src = write_scene(tmp_path / "in", "gltf")
+    (tmp_path / "out").mkdir()
+    (tmp_path / "out" / "tex.png").write_bytes(b"someone else's texture")
+    with pytest.raises(OutputError, match="would replace a different file"):
+        deform_file(rig, src, targets, tmp_path / "out" / "deformed.gltf")
+    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["tex.png"]
+    assert (tmp_path / "out" / "tex.png").read_bytes() == b"someone else's texture"
 
 
 def test_same_folder_gltf_writes_its_own_buffer(scene, tmp_path):
