@@ -81,6 +81,8 @@ class GltfAsset(Asset):
             self.empty_reason = (f"{path}: no mesh primitive "
                                  + ("matches the --prim patterns" if options.prims
                                     else "with POSITION in the scene"))
+            self.warnings.append(self.empty_reason.split(": ", 1)[1]
+                                 + "; the output is the input with nothing deformed")
         self.duplicated = []
 
     def triangles(self):
