@@ -99,29 +99,31 @@ class GltfAsset(Asset):
             normals = None
             if part.faces is None and part.normals is not None:
                 normals = _world_normals(part)
+            wants = part.normals is not None or part.tangents is not None
             yield Sample(part.name, None, world, lambda m, lin, part=part: self._accept(
-                part, part, part.local, m, lin), normals=normals)
+                part, part, part.local, m, lin), normals=normals, wants_maps=wants)
             for t, target in enumerate(part.targets):
                 if "POSITION" not in target.deltas:
                     continue  # the target moves no point: the base result serves
                 morphed = part.local + target.deltas["POSITION"][1]
                 yield Sample(f"{part.name}/target{t}", None, part.world(morphed),
                              lambda m, lin, part=part, target=target, morphed=morphed:
-                             self._accept(part, target, morphed, m, lin))
+                             self._accept(part, target, morphed, m, lin), wants_maps=wants)
 
     def _accept(self, part, into, rest, moved, maps):
         """Results back into the mesh's space, set as ``into.result``: through the node's
         inverse, or each point's blended skinning matrix (points with a singular one stay
-        at ``rest``, with a warning)."""
+        at ``rest``, with a warning). ``maps`` is None for pieces without normals."""
         if part.skin is None:
-            into.result = (to_local(moved, part.matrix), maps_to_local(maps, part.matrix))
+            into.result = (to_local(moved, part.matrix),
+                           None if maps is None else maps_to_local(maps, part.matrix))
             return
         local, ok = part.skin.to_bind(moved)
         if not ok.all():
             local[~ok] = rest[~ok]
             self.warnings.append(f"{part.name}: {int((~ok).sum())} point(s) with a singular "
                                  "skinning matrix kept at rest")
-        into.result = (local, part.skin.maps_to_bind(maps))
+        into.result = (local, None if maps is None else part.skin.maps_to_bind(maps))
 
     # ------------------------------------------------------------------ writing
     def write(self, output, info):
