@@ -158,3 +158,55 @@ def test_compiled_normal_sums_are_numpys_bit_for_bit(monkeypatch):
     slow = normals.corner_weighted_normals(pts, sizes, corners, group, n)
     for a, b in zip(fast, slow, strict=True):
         assert np.array_equal(a, b)
+
+
+def _write_random_xyz(path, rng, normals, extra, crlf, last_newline):
+    lines = ["# a cloud", "", "   "]
+    for _ in range(60):
+        cols = list(rng.normal(scale=5, size=3))
+        row = [rng.choice(["%.6f", "%.17g", "%g", "%d"]) % c for c in cols]
+        if normals:
+            n = rng.normal(size=3)
+            row += ["%.6f" % c for c in n / np.linalg.norm(n)]
+        if extra:
+            row += [str(int(rng.integers(0, 255))) for _ in range(int(rng.integers(1, 4)))]
+        sep = rng.choice([" ", "  ", "\t", " \t "])
+        lines.append(rng.choice(["", " ", "\t"]) + sep.join(row) + rng.choice(["", " ", "\t"]))
+        if rng.random() < 0.1:
+            lines.append("# comment " + str(rng.random()))
+    eol = "\r\n" if crlf else "\n"
+    path.write_bytes((eol.join(lines) + (eol if last_newline else "")).encode())
+    return path
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_xyz_reading_and_writing_match_the_python_path(tmp_path, monkeypatch, seed):
+    from neuralmls.runtime.formats import point_cloud
+    rng = np.random.default_rng(100 + seed)
+    path = _write_random_xyz(tmp_path / "c.xyz", rng, normals=seed % 2 == 0,
+                             extra=seed % 4 < 2, crlf=seed % 3 == 0, last_newline=seed % 5 != 0)
+    monkeypatch.setattr(text_kernel, "MIN_BYTES", 0)
+    fast = point_cloud.parse_xyz(path)
+    monkeypatch.setattr(text_kernel, "MIN_BYTES", 1 << 62)
+    slow = point_cloud.parse_xyz(path)
+    assert fast.raw is not None and slow.raw is None
+    assert np.array_equal(fast.positions, slow.positions)
+    assert np.array_equal(fast.point_line, slow.point_line)
+    assert (fast.normals is None) == (slow.normals is None) == (seed % 2 == 1)
+    if slow.normals is not None:
+        assert np.array_equal(fast.normals, slow.normals)
+    moved = slow.positions * 1.5 + 0.25
+    turned = None if slow.normals is None else slow.normals[:, [1, 2, 0]]
+    assert bytes(fast.render_bytes(moved, turned)) == slow.render_bytes(moved, turned)
+
+
+def test_xyz_outside_the_fast_path_is_read_by_python(tmp_path, monkeypatch):
+    from neuralmls.runtime.formats import point_cloud
+    monkeypatch.setattr(text_kernel, "MIN_BYTES", 0)
+    for text in ("1,2,3\n4,5,6\n", "1 2 3 label\n", "1 2 3\x0b\n", "1 2 3 é\n", "1 2 nan\n"):
+        (tmp_path / "c.xyz").write_bytes(text.encode())
+        doc = point_cloud.parse_xyz(tmp_path / "c.xyz")
+        assert doc.raw is None
+    (tmp_path / "c.xyz").write_text("1 2 x\n")
+    with pytest.raises(AssetError, match="expected 'x y z"):
+        point_cloud.parse_xyz(tmp_path / "c.xyz")

@@ -16,6 +16,7 @@ import numpy as np
 
 from ..bounded_read import read_regular_file
 from ..errors import AssetError
+from . import text_kernel
 
 PLY_HEADER_MAX = 65536  # bytes searched for 'end_header'
 _PLY_SIZES = {"char": 1, "int8": 1, "uchar": 1, "uint8": 1, "short": 2, "int16": 2,
@@ -34,8 +35,19 @@ class XyzDocument:
     lines: list
     positions: np.ndarray  # (n, 3) float64
     point_line: np.ndarray  # (n,) int
-    tails: list  # n str: the columns after x y z
+    tails: list  # n str: the columns after x y z (None when read by the compiled scanner)
     normals: np.ndarray = None  # (n, 3) float64 when columns 4-6 are unit normals
+    raw: bytes = None  # the file's bytes when the compiled scanner read it (lines None)
+    scan: dict = None  # the compiled scanner's line spans and column offsets
+
+    def render_bytes(self, positions, normals=None):
+        """:meth:`render` as UTF-8 bytes; files read by the compiled scanner are rebuilt
+        by it (:mod:`.text_kernel`: the same bytes, without Python strings)."""
+        if self.raw is None:
+            return self.render(positions, normals).encode("utf-8")
+        use = normals is not None and self.normals is not None
+        return text_kernel.render_xyz(self.raw, self.scan, positions,
+                                      normals if use else None, use)
 
     def render(self, positions, normals=None):
         """The file's text with ``positions`` (n, 3) and, if given, ``normals`` (n, 3)
@@ -59,6 +71,15 @@ def parse_xyz(path):
     raw = _read_bytes(path, "point-cloud")
     if b"\x00" in raw[:65536]:
         raise AssetError(f"{path}: not a text .xyz file (binary data)")
+    if text_kernel.worth_it(len(raw)) and text_kernel.xyz_fast_path(raw):
+        scan = text_kernel.scan_xyz(raw)
+        if scan is not None and np.isfinite(scan["positions"]).all():
+            doc = XyzDocument(path=str(path), lines=None, positions=scan["positions"],
+                              point_line=scan["point_line"], tails=None, raw=raw, scan=scan)
+            normals = scan["column_normals"]
+            if normals is not None and _unit_normals(normals):
+                doc.normals = normals
+            return doc
     lines = raw.decode("utf-8", errors="replace").splitlines(keepends=True)
     pts, idx, tails = [], [], []
     for lineno, line in enumerate(lines):
@@ -89,10 +110,14 @@ def _take_normal_columns(doc):
         normals = np.array(heads, dtype=np.float64)
     except ValueError:
         return
+    if _unit_normals(normals):
+        doc.normals = normals
+
+
+def _unit_normals(normals):
+    """Columns 4-6 read as normals: finite unit vectors (within 1 %) on every line."""
     length = np.linalg.norm(normals, axis=1)
-    if not (np.isfinite(normals).all() and np.all(np.abs(length - 1.0) < 1e-2)):
-        return
-    doc.normals = normals
+    return bool(np.isfinite(normals).all() and np.all(np.abs(length - 1.0) < 1e-2))
 
 
 def ply_normals(geom):

@@ -1,7 +1,7 @@
 """``.xyz`` point clouds as a one-piece asset: ``x y z`` then any columns, kept verbatim
 (:mod:`.point_cloud`); unit normals in columns 4-6 follow the deformation's Jacobian."""
 
-from ..atomic_io import atomic_write_text
+from ..atomic_io import atomic_write_bytes
 from ..mls import transform_normals
 from .base import Format, OnePieceAsset, check_asset_points
 from .point_cloud import parse_xyz
@@ -24,7 +24,7 @@ class XyzAsset(OnePieceAsset):
         normals = None
         if maps is not None and self.doc.normals is not None:
             normals = transform_normals(self.doc.normals, maps)
-        atomic_write_text(output, self.doc.render(moved, normals))
+        atomic_write_bytes(output, self.doc.render_bytes(moved, normals))
         return [] if normals is None else [
             f"{len(normals)} point normal(s) turned by the deformation's Jacobian"]
 

@@ -418,7 +418,8 @@ def test_fifo_as_rig_does_not_block(ws, capsys, monkeypatch):
         worker.join(5)
         pytest.fail("reading a FIFO as a rig blocked")
     err = capsys.readouterr().err
-    assert result["rc"] == 5 and "is a FIFO (named pipe), not a regular file" in err and len(err.splitlines()) == 1
+    assert result["rc"] == 5 and len(err.splitlines()) == 1
+    assert "is a FIFO (named pipe), not a regular file" in err
 
 
 # --------------------------------------------------------------------------- checksums
