@@ -1,12 +1,6 @@
 """The ONNX weighting graph, built node by node from a trained WeightNet.
 
-Inputs and outputs (N is dynamic)::
-
-    points       float32 [N, 3]  asset-space positions
-    temperature  float32 []      softmax temperature T > 0
-    weights      float32 [N, k]  softmax(logits / T), rows sum to 1
-    logits       float32 [N, k]  raw network output (lets a runtime cache the MLP work
-                                 and apply any temperature with a softmax)
+Its inputs and outputs are :mod:`neuralmls.runtime.signature`'s.
 
 Writing the graph explicitly (rather than tracing) keeps it small, pinned to one
 opset, and identical for identical parameters.
@@ -16,11 +10,10 @@ import numpy as np
 import onnx
 from onnx import TensorProto, helper, numpy_helper
 
+from neuralmls.runtime.signature import (INPUT_POINTS, INPUT_TEMPERATURE, INPUTS, OUTPUT_LOGITS,
+                                         OUTPUT_WEIGHTS, OUTPUTS, shape)
+
 OPSET = 17
-INPUT_POINTS = "points"
-INPUT_TEMPERATURE = "temperature"
-OUTPUT_WEIGHTS = "weights"
-OUTPUT_LOGITS = "logits"
 
 
 def _init(name, array):
@@ -59,10 +52,10 @@ def build_weight_graph(model, producer_version="0"):
               helper.make_node("Softmax", ["scaled"], [OUTPUT_WEIGHTS], axis=1)]
     graph = helper.make_graph(
         nodes, "neuralmls_weights",
-        inputs=[helper.make_tensor_value_info(INPUT_POINTS, TensorProto.FLOAT, ["N", 3]),
-                helper.make_tensor_value_info(INPUT_TEMPERATURE, TensorProto.FLOAT, [])],
-        outputs=[helper.make_tensor_value_info(OUTPUT_WEIGHTS, TensorProto.FLOAT, ["N", k]),
-                 helper.make_tensor_value_info(OUTPUT_LOGITS, TensorProto.FLOAT, ["N", k])],
+        inputs=[helper.make_tensor_value_info(name, TensorProto.FLOAT, shape(dims, k))
+                for name, dims in INPUTS],
+        outputs=[helper.make_tensor_value_info(name, TensorProto.FLOAT, shape(dims, k))
+                 for name, dims in OUTPUTS],
         initializer=inits)
     proto = helper.make_model(graph, producer_name="neuralmls", producer_version=producer_version,
                               opset_imports=[helper.make_opsetid("", OPSET)])

@@ -10,14 +10,10 @@ from neuralmls import __version__
 from neuralmls.runtime.errors import TrainingError
 from neuralmls.runtime.rig_format import MLS_MODES, points_fingerprint, write_rig
 
-from .onnx_graph import (
-    INPUT_POINTS,
-    INPUT_TEMPERATURE,
-    OPSET,
-    OUTPUT_LOGITS,
-    OUTPUT_WEIGHTS,
-    build_weight_graph,
-)
+from neuralmls.runtime.signature import (INPUT_POINTS, INPUT_TEMPERATURE, INPUTS, OUTPUT_LOGITS,
+                                         OUTPUT_WEIGHTS, OUTPUTS, shape)
+
+from .onnx_graph import OPSET, build_weight_graph
 
 PARITY_TOLERANCE = 1e-5  # relative: see check_parity
 PARITY_ASSET_POINTS = 8192  # asset points the check samples (all of them when fewer)
@@ -160,8 +156,8 @@ def export_rig(result, path, names, control_points, rest_points, asset_path=None
                           "frequencies": cfg.fourier_frequencies}
                          if cfg.fourier_frequencies else {"type": "none"}),
             "opset": OPSET,
-            "inputs": {INPUT_POINTS: ["N", 3], INPUT_TEMPERATURE: []},
-            "outputs": {OUTPUT_WEIGHTS: ["N", model.k], OUTPUT_LOGITS: ["N", model.k]},
+            "inputs": {name: shape(dims, model.k) for name, dims in INPUTS},
+            "outputs": {name: shape(dims, model.k) for name, dims in OUTPUTS},
             "parity_error": parity.error,
             "parity_max_abs": parity.max_abs,
             "parity_points": len(pts),

@@ -144,12 +144,13 @@ def bench_weights(rig, points, repeat, console):
     sgemm = flops_per_point * rows / t_np
     chunks = {}
     sample = points[: min(len(points), 200_000)]
+    ort_engine = rig.engine_named("onnxruntime")
     for chunk in (512, 1024, 2048, 4096, 8192):
-        rig.chunk_size = chunk
-        t, _ = _best(lambda: rig._run(sample, 1.0), repeat)
+        ort_engine.chunk_size = chunk
+        t, _ = _best(lambda: rig.logits(sample, engine="onnxruntime"), repeat)
         chunks[chunk] = flops_per_point * len(sample) / t
     best_chunk = max(chunks, key=chunks.get)
-    rig.chunk_size = best_chunk
+    ort_engine.chunk_size = best_chunk
     result = {
         "points": len(sample), "k": k, "flops_per_point": flops_per_point,
         "numpy_sgemm_gflops": sgemm / 1e9,
@@ -161,11 +162,12 @@ def bench_weights(rig, points, repeat, console):
     line = (f"1. weights: onnxruntime {chunks[best_chunk] / 1e9:.0f} GFLOP/s "
             f"({result['onnxruntime_points_per_s']:,.0f} points/s, chunk {best_chunk}) vs "
             f"numpy sgemm {sgemm / 1e9:.0f} GFLOP/s -> {result['ratio_to_sgemm']:.2f}x")
-    pw = rig._piecewise
-    if pw is not None:
-        ref = rig._run(sample, 1.0)
+    pw_engine = rig.engine_named("piecewise")
+    if pw_engine is not None:
+        pw = pw_engine.mlp
+        ref = rig.logits(sample, engine="onnxruntime")
         pw.stats = dict.fromkeys(pw.stats, 0)
-        t_pw, got = _best(lambda: pw.logits(sample), repeat)
+        t_pw, got = _best(lambda: rig.logits(sample, engine="piecewise"), repeat)
         boxes = max(1, pw.stats["boxes"])
         result["piecewise"] = {
             "points_per_s": len(sample) / t_pw,
@@ -243,11 +245,12 @@ def bench_end_to_end(rig, torch, points, faces, tmp, repeat, console, manifest, 
         rig.cache.clear()
         return r.deform(points, rig.control_points + offsets[0], temperature=t)
 
-    if rig._piecewise is not None:
-        rig._piecewise.stats = dict.fromkeys(rig._piecewise.stats, 0)
+    pw_engine = rig.engine_named("piecewise")
+    if pw_engine is not None:
+        pw_engine.mlp.stats = dict.fromkeys(pw_engine.mlp.stats, 0)
     t_cold, out_cold = _best(cold, 1)
     engine = rig.engine
-    pw_stats = dict(rig._piecewise.stats) if rig._piecewise is not None else None
+    pw_stats = dict(pw_engine.mlp.stats) if pw_engine is not None else None
     t_cold_ort = None
     if engine != "onnxruntime":
         ort_rig = Rig(manifest, model_bytes, path=rig.path, cache=rig.cache, engine="onnxruntime")

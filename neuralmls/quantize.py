@@ -70,7 +70,8 @@ def quantize_rig(src, dst, n_points=20_000, seed=0, expect_sha256=None):
     diagonal = 2.0 * scale * np.sqrt(3.0)
     figures = {
         "type": "int8-dynamic (onnxruntime.quantization.quantize_dynamic, QInt8 weights, reduced range)",
-        "speedup": _best_time(lambda: ref._run(x, t)) / _best_time(lambda: quant._run(x, t)),
+        "speedup": _best_time(lambda: ref.logits(x, engine="onnxruntime"))
+        / _best_time(lambda: quant.logits(x, engine="onnxruntime")),
         "max_abs_weight_difference": float(np.abs(w_ref - w_q).max()),
         "max_deformation_difference_over_bbox_diagonal":
             float(np.linalg.norm(d_ref - d_q, axis=1).max() / diagonal),

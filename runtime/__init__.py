@@ -7,15 +7,35 @@
     out = mls.rigid(points, weights, sources, targets)
     asset = open_asset("stage.usda")                # any format: .points, .triangles()
     report = deform_file(rig, "stage.usda", targets, "out.usda")
+
+The names below are imported on first access, so ``import neuralmls.runtime`` (and a
+DCC plug-in that needs only ``Rig`` and ``mls``) does not pay for the file formats, the
+weight cache's folders or onnxruntime before it uses them.
 """
 
-from . import mls
-from .cpu import tune_allocator
-from .deform import DeformReport, deform_asset, deform_file, deform_obj, deform_points, deform_usd
-from .formats import AssetOptions, format_for, open_asset
-from .rig import Rig, softmax
-from .weight_cache import DEFAULT_CACHE, WeightCache
+import importlib
 
-__all__ = ["DEFAULT_CACHE", "AssetOptions", "DeformReport", "Rig", "WeightCache",
-           "deform_asset", "deform_file", "deform_obj", "deform_points", "deform_usd",
-           "format_for", "mls", "open_asset", "softmax", "tune_allocator"]
+_WHERE = {  # public name -> the submodule that defines it
+    "DEFAULT_CACHE": "weight_cache", "WeightCache": "weight_cache",
+    "DeformReport": "deform", "deform_asset": "deform", "deform_file": "deform",
+    "deform_obj": "deform", "deform_points": "deform", "deform_usd": "deform",
+    "AssetOptions": "formats", "format_for": "formats", "open_asset": "formats",
+    "Rig": "rig", "softmax": "rig",
+    "tune_allocator": "cpu",
+}
+__all__ = sorted([*_WHERE, "mls"])
+
+
+def __getattr__(name):
+    if name == "mls":
+        return importlib.import_module(".mls", __name__)
+    module = _WHERE.get(name)
+    if module is None:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(f".{module}", __name__), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__():
+    return __all__

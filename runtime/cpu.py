@@ -10,8 +10,6 @@ import os
 import sys
 from concurrent.futures import ThreadPoolExecutor
 
-from threadpoolctl import ThreadpoolController
-
 
 def default_threads():
     """Cores this process may use (at most 8)."""
@@ -28,6 +26,7 @@ def _one_blas_thread():
     """Context holding BLAS to one thread (the library scan is done once per process)."""
     global _controller
     if _controller is None:
+        from threadpoolctl import ThreadpoolController  # ~15 ms to import: only when needed
         _controller = ThreadpoolController()
     return _controller.limit(limits=1, user_api="blas")
 

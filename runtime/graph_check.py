@@ -23,6 +23,7 @@ The check reads structure only: nothing is evaluated and no initializer is copie
 from dataclasses import dataclass
 
 from .onnx_reader import OnnxReadError, read_model
+from .signature import INPUT_NAMES, INPUT_POINTS, INPUT_TEMPERATURE, OUTPUT_LOGITS, OUTPUT_WEIGHTS
 
 N = "N"  # the symbolic batch dimension
 FLOAT, UINT8, INT8, INT32 = 1, 2, 3, 6
@@ -213,17 +214,17 @@ def check_graph(model_bytes, k):
         _fail(f"imports operator domain {other[0]!r}")
     if len(model.nodes) > MAX_NODES:
         _fail(f"{len(model.nodes)} nodes (at most {MAX_NODES})")
-    if [i.name for i in model.inputs] != ["points", "temperature"]:
+    if tuple(i.name for i in model.inputs) != INPUT_NAMES:
         _fail(f"inputs are ({', '.join(i.name for i in model.inputs)}), expected "
-              "(points, temperature)")
+              f"({', '.join(INPUT_NAMES)})")
     _check_declared(model.inputs[0], (N, 3), "input")
     _check_declared(model.inputs[1], (), "input")
     values = {name: Value(t.data_type, t.dims, True) for name, t in model.initializers.items()}
-    for name in ("points", "temperature"):
+    for name in INPUT_NAMES:
         if name in values:
             _fail(f"an initializer shadows the input {name!r}")
-    values["points"] = Value(FLOAT, (N, 3), False)
-    values["temperature"] = Value(FLOAT, (), False)
+    values[INPUT_POINTS] = Value(FLOAT, (N, 3), False)
+    values[INPUT_TEMPERATURE] = Value(FLOAT, (), False)
     ops, macs, acts = {}, 0, 0
     for node in model.nodes:
         op = node.op_type
@@ -260,8 +261,9 @@ def check_graph(model_bytes, k):
     if macs > MAX_MACS_PER_POINT:
         _fail(f"{macs} multiply-adds per point (at most {MAX_MACS_PER_POINT})")
     names = tuple(o.name for o in model.outputs)
-    if names not in (("weights",), ("weights", "logits"), ("logits", "weights")):
-        _fail(f"outputs are ({', '.join(names)}), expected (weights, logits)")
+    if names not in ((OUTPUT_WEIGHTS,), (OUTPUT_WEIGHTS, OUTPUT_LOGITS),
+                     (OUTPUT_LOGITS, OUTPUT_WEIGHTS)):
+        _fail(f"outputs are ({', '.join(names)}), expected ({OUTPUT_WEIGHTS}, {OUTPUT_LOGITS})")
     for info in model.outputs:
         value = values.get(info.name)
         if value is None:

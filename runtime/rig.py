@@ -15,38 +15,28 @@ Before onnxruntime sees the model, :mod:`neuralmls.runtime.graph_check` accepts 
 graphs the exporters write; every network output is checked for shape (n, k) and
 finiteness. Failures are :class:`RigError`.
 
-Two engines evaluate the network, with the same results up to float32 rounding:
-``onnxruntime`` runs the ONNX graph in chunks; ``piecewise`` (see
-:mod:`neuralmls.runtime.piecewise`) reads the same graph's parameters and skips the
-first hidden layer's provably linear work, ~5-8x faster on large assets. The default
-``auto`` uses ``piecewise`` for queries of at least PIECEWISE_MIN_POINTS points when
-the graph qualifies (not for Fourier-feature or quantised rigs) and after a one-time
-self-check against onnxruntime passes; otherwise onnxruntime.
+The network is evaluated by the rig's weight engines (:mod:`neuralmls.runtime.engines`):
+``onnxruntime`` runs the ONNX graph; ``piecewise`` reads the same graph's parameters and
+skips provably linear work, ~5-8x faster on large assets. ``auto`` (the default) prefers
+piecewise for queries of at least PIECEWISE_MIN_POINTS points when the graph qualifies
+(not Fourier-feature or quantised rigs) and a one-time self-check against onnxruntime
+passes, and measures both engines on the first large query; otherwise onnxruntime.
 """
 
 import math
 
 import numpy as np
-import onnxruntime as ort
 
 from .errors import RigError, UsageError
 from .rig_format import MLS_MODES, package_digest, points_fingerprint, read_rig
 
 from . import mls
+from .engines import DEFAULT_CHUNK, ENGINES, PIECEWISE_MIN_POINTS, WeightEngines  # noqa: F401
 from .graph_check import GraphRejected, check_graph
-from .piecewise import NotPiecewise, PiecewiseMLP
+from .signature import OUTPUT_LOGITS
 from .weight_cache import DEFAULT_CACHE, entry_binding
 
-ORT_SILENT = 4  # onnxruntime's own log lines (coloured, multi-line) never reach stderr
-ort.set_default_logger_severity(ORT_SILENT)
-
-DEFAULT_CHUNK = 512  # measured: onnxruntime was fastest on blocks of 512 points in every bench run
-INPUTS = ("points", "temperature")
 CACHE_MIN_POINTS = 256  # tiny queries (the control points themselves) are not worth a cache entry
-ENGINES = ("auto", "onnxruntime", "piecewise")
-PIECEWISE_MIN_POINTS = 4096  # below this onnxruntime is as fast (measured)
-SELF_CHECK_POINTS = 2048
-SELF_CHECK_TOLERANCE = 1e-4  # max |logit difference| relative to max(1, max |logit|)
 SPOT_CHECK_ROWS = 64  # rows of a cache entry read from disk recomputed before it is used
 SPOT_CHECK_TOLERANCE = 1e-3  # relative, like SELF_CHECK_TOLERANCE (engines differ by ~1e-6)
 SPOT_CHECK_QUANTISED = 0.1   # int8 graphs quantise activations per chunk: measured <= 0.009 relative
@@ -93,7 +83,7 @@ def check_points(points, what="points"):
 
 
 class Rig:
-    """A verified rig package with an onnxruntime session."""
+    """A verified rig package and its weight engines (``rig.engines``)."""
 
     def __init__(self, manifest, model_bytes, path=None, threads=0, chunk_size=DEFAULT_CHUNK,
                  cache=DEFAULT_CACHE, engine="auto"):
@@ -108,7 +98,6 @@ class Rig:
         self.default_temperature = float(manifest["defaults"]["temperature"])
         self.default_mode = manifest["defaults"]["mode"]
         self.space = manifest.get("space", "asset")
-        self.chunk_size = int(chunk_size)
         self.cache = cache if cache is not False else None
         self.threads = int(threads)
         try:  # before onnxruntime sees the graph: only what the exporters write
@@ -116,10 +105,9 @@ class Rig:
         except GraphRejected as exc:
             raise RigError(f"{self.path or '<rig>'}: the model is not a graph this project "
                            f"exports ({exc})") from None
-        self._session = self._make_session(model_bytes, threads)
-        self._piecewise, self.engine_note = self._make_piecewise(model_bytes, engine)
+        self.engines = WeightEngines(model_bytes, self.k, engine, self.path or "<rig>",
+                                     threads, chunk_size)
         self.requested_engine = engine
-        self._checked = False
         self._memo = None  # (cache key, temperature, logits, weights) of the last query
 
     @classmethod
@@ -137,146 +125,59 @@ class Rig:
         return cls(manifest, model_bytes, path=path, threads=threads, chunk_size=chunk_size,
                    cache=cache, engine=engine)
 
-    def _make_piecewise(self, model_bytes, engine):
-        if engine not in ENGINES:
-            raise UsageError(f"unknown engine {engine!r} (one of {', '.join(ENGINES)})")
-        if engine == "onnxruntime":
-            return None, "onnxruntime (requested)"
-        if self._output != "logits":
-            if engine == "piecewise":
-                raise RigError(f"{self.path or '<rig>'}: the piecewise engine needs a model "
-                               "with a 'logits' output")
-            return None, "onnxruntime (the model has no logits output)"
-        try:
-            engine_ = PiecewiseMLP.from_model(model_bytes)
-        except NotPiecewise as exc:
-            if engine == "piecewise":
-                raise RigError(f"{self.path or '<rig>'}: the piecewise engine cannot evaluate "
-                               f"this model: {exc}") from None
-            return None, f"onnxruntime (piecewise not applicable: {exc})"
-        if engine_.k != self.k:
-            raise RigError(f"{self.path or '<rig>'}: the model has {engine_.k} outputs but the "
-                           f"rig has {self.k} control points")
-        return engine_, "piecewise"
-
     @property
     def engine(self):
         """The engine large queries use now: "piecewise" or "onnxruntime"."""
-        return "piecewise" if self._piecewise is not None else "onnxruntime"
+        return self.engines.order[0].name
 
-    def _self_check(self):
-        """Compare the piecewise engine with onnxruntime once, on probe points; disable on mismatch.
+    @property
+    def engine_note(self):
+        """Which engine large queries use, and why (str)."""
+        return self.engines.note
 
-        The probes are the control points plus points spread over (and a little beyond)
-        the normalised box, cut into small boxes so the sparse path is exercised.
-        """
-        self._checked = True
-        pw = self._piecewise
-        rng = np.random.default_rng(0)
-        probe = rng.uniform(-1.2, 1.2, (SELF_CHECK_POINTS, 3)) / float(pw.inv_scale) + pw.center
-        probe = np.concatenate([self.control_points, probe])
-        ref = self._run(probe, 1.0)
-        got = pw.logits(probe, threads=1, leaf=128)
-        err = float(np.abs(got - ref).max())
-        limit = SELF_CHECK_TOLERANCE * max(1.0, float(np.abs(ref).max()))
-        if not err <= limit:
-            self._piecewise = None
-            self.engine_note = (f"onnxruntime (piecewise self-check failed: max |logit "
-                                f"difference| {err:.3g} > {limit:.3g})")
-            if self.requested_engine == "piecewise":
-                raise RigError(f"{self.path or '<rig>'}: {self.engine_note}")
+    def engine_named(self, name):
+        """The weight engine ``name`` ("onnxruntime" or "piecewise") if this rig uses it,
+        else None; its ``logits(points)`` evaluates the network directly (no cache)."""
+        return self.engines.named(name)
 
-    def _make_session(self, model_bytes, threads):
-        where = self.path or "<rig>"
-        opts = ort.SessionOptions()
-        opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-        opts.intra_op_num_threads = int(threads)
-        opts.log_severity_level = ORT_SILENT
-        try:
-            session = ort.InferenceSession(model_bytes, sess_options=opts,
-                                           providers=["CPUExecutionProvider"])
-        except Exception as exc:  # onnxruntime raises its own exception types
-            first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-            raise RigError(f"{where}: the model is not a valid ONNX graph ({first[:200]})") from None
-        inputs = {i.name: i for i in session.get_inputs()}
-        outputs = {o.name: o for o in session.get_outputs()}
-        if set(inputs) != set(INPUTS) or "weights" not in outputs:
-            raise RigError(f"{where}: model signature is ({', '.join(inputs)}) -> "
-                           f"({', '.join(outputs)}); expected (points, temperature) -> weights")
-        shape = inputs["points"].shape
-        if len(shape) != 2 or shape[1] != 3 or inputs["points"].type != "tensor(float)":
-            raise RigError(f"{where}: model input 'points' is {inputs['points'].type} {shape}, "
-                           "expected float32 [N, 3]")
-        for name in ("weights", "logits"):
-            if name in outputs:
-                oshape = outputs[name].shape
-                if len(oshape) != 2 or oshape[1] != self.k:
-                    raise RigError(f"{where}: model output '{name}' has shape {oshape} but the "
-                                   f"rig has {self.k} control points")
-        self._output = "logits" if "logits" in outputs else "weights"
-        return session
+    @property
+    def _output(self):
+        return self.engines.reference.output
 
     @property
     def k(self):
         return len(self.names)
 
     # ------------------------------------------------------------------ weights
-    def _run(self, points, temperature):
-        """Network output for (n, 3) points, in chunks -> (n, k) float32."""
-        n = len(points)
-        out = np.empty((n, self.k), dtype=np.float32)
-        t = np.array(temperature, dtype=np.float32)
-        for lo in range(0, n, self.chunk_size):
-            chunk = np.ascontiguousarray(points[lo:lo + self.chunk_size], dtype=np.float32)
-            try:
-                res = self._session.run([self._output], {"points": chunk, "temperature": t})[0]
-            except Exception as exc:  # onnxruntime raises its own exception types
-                first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
-                raise RigError(f"{self.path or '<rig>'}: the model failed to evaluate "
-                               f"({first[:200]})") from None
-            out[lo:lo + len(chunk)] = self._checked_output(res, len(chunk))
-        return out
+    def logits(self, points, engine=None):
+        """Network logits (n, k) float32 for points in the rig's space.
 
-    def _checked_output(self, res, n):
-        """The network's (n, k) output, or RigError naming what is wrong with it."""
-        where = self.path or "<rig>"
-        if not isinstance(res, np.ndarray) or res.shape != (n, self.k):
-            shape = getattr(res, "shape", type(res).__name__)
-            raise RigError(f"{where}: the model returned shape {shape} for {n} points, "
-                           f"expected ({n}, {self.k})")
-        bad = ~np.isfinite(res).all(axis=1)
-        if bad.any():
-            raise RigError(f"{where}: the model returned NaN or infinite {self._output} for "
-                           f"{int(bad.sum())} of {n} points (first at index {int(np.argmax(bad))})")
-        return res
-
-    def logits(self, points, progress=None):
-        """Network logits (n, k) float32 for asset-space points (cached).
-
+        engine : None = the rig's engines (cached, see the module docstring); a name
+            ("onnxruntime", "piecewise") = that engine, evaluated now, uncached (UsageError
+            when this rig does not use it)
         Raises RigError for a model without a ``logits`` output.
         """
-        return self._logits(check_points(points))[1]
+        pts = check_points(points)
+        if engine is None:
+            return self._logits(pts)[1]
+        named = self.engines.named(engine)
+        if named is None:
+            raise UsageError(f"{self.path or '<rig>'}: the {engine!r} engine is not in use for "
+                             f"this rig (engines: {', '.join(self.engines.names)}; "
+                             f"{self.engine_note})")
+        return named.logits(pts)
 
     def _logits(self, pts):
         """(cache key or None, logits) for checked points."""
-        if self._output != "logits":
-            raise RigError(f"{self.path or '<rig>'}: model has no 'logits' output")
+        if self._output != OUTPUT_LOGITS:
+            raise RigError(f"{self.path or '<rig>'}: model has no '{OUTPUT_LOGITS}' output")
         key = binding = None
         if self.cache is not None and len(pts) >= CACHE_MIN_POINTS:
             key, binding = entry_binding(self.sha256, pts, self.k)
             hit = self.cache.get(key, binding, check=lambda cached: self._spot_check(pts, cached))
             if hit is not None:
                 return key, hit
-        result = None
-        if self._piecewise is not None and (len(pts) >= PIECEWISE_MIN_POINTS
-                                            or self.requested_engine == "piecewise"):
-            if not self._checked:
-                self._self_check()
-            if self._piecewise is not None:
-                result = self._checked_output(
-                    self._piecewise.logits(pts, threads=self.threads or None), len(pts))
-        if result is None:
-            result = self._run(pts, 1.0)
+        result = self.engines.logits(pts)
         if key is not None:
             result = self.cache.put(key, result, binding)
         return key, result
@@ -290,7 +191,7 @@ class Rig:
         """
         rows = np.sort(np.random.default_rng().choice(len(pts), min(SPOT_CHECK_ROWS, len(pts)),
                                                       replace=False))
-        ref = self._run(pts[rows], 1.0)
+        ref = self.engines.reference.logits(pts[rows])
         err = float(np.abs(cached[rows] - ref).max())
         quantised = "DynamicQuantizeLinear" in self.graph.ops
         limit = (SPOT_CHECK_QUANTISED if quantised else SPOT_CHECK_TOLERANCE) * max(
@@ -306,8 +207,8 @@ class Rig:
         The last (points, temperature) result is kept while its logits stay in the cache,
         so re-deforming an asset with new targets skips the softmax too.
         """
-        if self._output != "logits":
-            return self._run(pts, t)
+        if self._output != OUTPUT_LOGITS:
+            return self.engines.reference.run(pts, t)
         key, logits = self._logits(pts)
         memo = self._memo
         if key is not None and memo is not None and memo[0] == key and memo[1] == t \

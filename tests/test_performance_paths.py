@@ -16,13 +16,14 @@ def counted(teapot_rig):
     """A rig with its own cache whose network runs are counted."""
     rig = Rig.load(teapot_rig, cache=WeightCache())
     calls = []
-    run = rig._run
+    engine = rig.engine_named("onnxruntime")  # the engine of these (< 4096-point) queries
+    run = engine.logits
 
-    def counting(points, temperature):
+    def counting(points):
         calls.append(len(points))
-        return run(points, temperature)
+        return run(points)
 
-    rig._run = counting
+    engine.logits = counting
     return rig, calls
 
 
@@ -107,8 +108,9 @@ def test_disk_cache_survives_processes_and_rejects_tampering(teapot_rig, tmp_pat
     files = sorted((tmp_path / "c").glob("*.npy"))
     assert len(files) == 1 and json.loads(files[0].with_suffix(".json").read_text())["data_sha256"]
     fresh = Rig.load(teapot_rig, cache=WeightCache(directory=tmp_path / "c"))
-    calls, run = [], fresh._run
-    fresh._run = lambda pts, t: calls.append(len(pts)) or run(pts, t)
+    engine = fresh.engine_named("onnxruntime")
+    calls, run = [], engine.logits
+    engine.logits = lambda pts: calls.append(len(pts)) or run(pts)
     np.testing.assert_array_equal(fresh.weights(x), w)
     assert calls == [SPOT_CHECK_ROWS] and fresh.cache.hits == 1  # only the spot check ran
     data = bytearray(files[0].read_bytes())

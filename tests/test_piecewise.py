@@ -104,7 +104,7 @@ def test_rig_engines(teapot, rng):
     auto = Rig(manifest, model, cache=None)
     assert auto.engine == "piecewise" and auto.engine_note == "piecewise"
     x = rng.uniform(-0.4, 0.4, size=(5000, 3))  # above PIECEWISE_MIN_POINTS
-    assert close(auto.logits(x), ort_rig.logits(x)) and auto._checked
+    assert close(auto.logits(x), ort_rig.logits(x)) and auto.engines.verified
     assert auto.engine == "piecewise"  # the self-check passed
     w_auto, w_ort = auto.weights(x, 0.3), ort_rig.weights(x, 0.3)
     assert float(np.abs(w_auto - w_ort).max()) < 1e-4
@@ -119,12 +119,14 @@ def test_rig_engines(teapot, rng):
 def test_self_check_failure_falls_back(teapot, rng):
     manifest, model, ort_rig = teapot
     rig = Rig(manifest, model, cache=None)
-    rig._piecewise.w1_t = rig._piecewise.w1_t * 1.01  # a wrongly read parameter
+    mlp = rig.engine_named("piecewise").mlp
+    mlp.w1_t = mlp.w1_t * 1.01  # a wrongly read parameter
     x = rng.uniform(-0.4, 0.4, size=(5000, 3))
     assert close(rig.logits(x), ort_rig.logits(x))  # onnxruntime answered
     assert rig.engine == "onnxruntime" and "self-check failed" in rig.engine_note
     strict = Rig(manifest, model, cache=None, engine="piecewise")
-    strict._piecewise.b1 = strict._piecewise.b1 + 0.5
+    strict_mlp = strict.engine_named("piecewise").mlp
+    strict_mlp.b1 = strict_mlp.b1 + 0.5
     with pytest.raises(RigError, match="self-check failed"):
         strict.logits(x[:10])
 

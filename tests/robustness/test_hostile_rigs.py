@@ -233,7 +233,7 @@ def test_engine_output_shape_is_checked(ws, rows):
         def run(self, names, feeds):
             return [np.zeros((len(feeds["points"]) + rows, rig.k), np.float32)]
 
-    rig._session = Session()
+    rig.engine_named("onnxruntime").session = Session()
     with pytest.raises(RigError, match=r"returned shape \(\d+, 8\) for \d+ points"):
         rig.weights(rig.control_points)
 
