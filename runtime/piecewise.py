@@ -11,8 +11,13 @@ such a box the next layer's pre-activation is therefore
 with ``[M | c] = W1[:, S] [W0[S] | b0[S]]`` (+ b1) summing the units S that are on
 throughout the box, and J the units whose plane crosses it. A k-d tree cuts the points
 into boxes of ~2k points; there |J| is a few dozen of the 1024 units, so the H×H
-product - 99 % of the network's work - shrinks about twentyfold. Nothing is
-approximated: every unit is either summed exactly or evaluated, and the result equals
+product - 99 % of the network's work - shrinks about twentyfold. The same reasoning
+bounds the second layer: over a box, each z unit lies in an interval (the affine part's
+range over the box plus each crossing unit's range, relu(·) in [0, max]); a unit whose
+interval is below zero is off throughout and is dropped, and for the last hidden layer a
+unit above zero throughout is linear in [u, 1, relu(J)] and is folded into the output
+layer (a (4+|J|)×k matrix per box), so only the units whose sign changes inside the box
+are evaluated. Nothing is approximated: every unit is either summed exactly or evaluated, and the result equals
 the dense network's up to float32 rounding (tests and the rig's load-time self-check
 compare it with onnxruntime). Boxes that too many planes cross are evaluated densely.
 
@@ -152,9 +157,13 @@ class PiecewiseMLP:
         self.b1 = np.ascontiguousarray(b1, dtype=np.float32)
         self.rest = [(np.ascontiguousarray(w.T, dtype=np.float32), np.asarray(b, np.float32))
                      for w, b in layers[2:]]
+        self.w1_t_pos = np.maximum(self.w1_t, 0.0)                     # (H0, H1) for the bounds
+        self.w1_t_neg = np.minimum(self.w1_t, 0.0)
+        self.fold = len(self.rest) == 1  # the last hidden layer feeds the output directly
         self.leaf, self.block = int(leaf), int(block)
         self.dense_limit = float(dense_fraction) * w0.shape[0]
-        self.stats = {"points": 0, "boxes": 0, "dense_boxes": 0, "crossing_units": 0}
+        self.stats = {"points": 0, "boxes": 0, "dense_boxes": 0, "crossing_units": 0,
+                      "second_layer_units": 0}
 
     @classmethod
     def from_model(cls, model_bytes, **kwargs):
@@ -202,11 +211,13 @@ class PiecewiseMLP:
         self.stats["boxes"] += m
         self.stats["dense_boxes"] += int(counts[0])
         self.stats["crossing_units"] += int(counts[1])
+        self.stats["second_layer_units"] += int(counts[2])
 
     def _boxes(self, rows, result, starts, ends, box_lo, box_hi):
         """Evaluate a group of boxes: plane tests, the boxes' affine parts, then each box.
 
-        returns : (boxes evaluated densely, crossing units summed over the boxes)
+        returns : (boxes evaluated densely, crossing units summed over the boxes, second-layer
+            units evaluated, summed over the sparse boxes)
         """
         w0 = self.w0_64
         lo_part = box_lo[:, None, :] * w0[None]      # (g, H0, 3)
@@ -221,23 +232,49 @@ class PiecewiseMLP:
         affine = self.w1 @ stacked.transpose(1, 0, 2).reshape(h0, 4 * g)       # (H1, 4g)
         affine = affine.reshape(-1, g, 4).transpose(1, 2, 0).copy()            # (g, 4, H1)
         affine[:, 3] += self.b1
-        dense = 0
+        dense = second = 0
         for i in range(g):
             units = np.flatnonzero(crossing[i])
             if 4 + len(units) > self.dense_limit:
                 dense += 1
                 self._dense(rows, result, starts[i], ends[i])
             else:
-                self._sparse(rows, result, starts[i], ends[i], units, affine[i])
-        return dense, int(crossing.sum())
+                live, on = self._second_layer(affine[i], units, a_max[i, units], box_lo[i], box_hi[i])
+                second += len(live)
+                self._sparse(rows, result, starts[i], ends[i], units, affine[i], live, on)
+        return dense, int(crossing.sum()), second
 
-    def _sparse(self, rows, result, start, end, units, affine):
+    def _second_layer(self, affine, units, a_max, lo, hi):
+        """Second-layer units to evaluate in a box, and those on throughout it.
+
+        z = [u, 1] [M | c] + Σ_J relu(a_j(u)) W1[:, j] with 0 <= relu(a_j) <= a_max_j over
+        the box [lo, hi] (u space): interval bounds on every unit of z (float64).
+        returns : (live: units not provably off, on: units provably on; index arrays);
+            with ``fold`` the on units are taken out of ``live`` (they are folded)
+        """
+        a = affine.astype(np.float64)                          # (4, H1)
+        mid, half = 0.5 * (lo + hi), 0.5 * (hi - lo)
+        centre = mid @ a[:3] + a[3]
+        radius = half @ np.abs(a[:3])
+        a_max = np.maximum(a_max, 0.0)
+        z_hi = centre + radius + a_max @ self.w1_t_pos[units]
+        z_lo = centre - radius + a_max @ self.w1_t_neg[units]
+        if not self.fold:
+            return np.flatnonzero(z_hi > 0), np.zeros(0, dtype=np.int64)
+        return np.flatnonzero((z_hi > 0) & (z_lo < 0)), np.flatnonzero(z_lo >= 0)
+
+    def _sparse(self, rows, result, start, end, units, affine, live, on):
         n_units = len(units)
         rhs = np.empty((4 + n_units, self.hidden), dtype=np.float32)
         rhs[:4] = affine
         rhs[4:] = self.w1_t[units]
         w0_units = np.ascontiguousarray(self.w0[units].T)       # (3, |J|)
         b0_units = self.b0[units]
+        if self.fold:  # logits = relu(lhs R_live) W2[live] + lhs (R_on W2[on]) + b2
+            w2_t, b2 = self.rest[0]
+            folded = rhs[:, on] @ w2_t[on]                       # (4 + |J|, k)
+            w2_live = w2_t[live]
+        rhs = np.ascontiguousarray(rhs[:, live])
         for lo in range(start, end, self.block):
             u = rows[lo:min(lo + self.block, end)]
             lhs = np.empty((len(u), 4 + n_units), dtype=np.float32)
@@ -247,7 +284,15 @@ class PiecewiseMLP:
             np.matmul(u, w0_units, out=act)
             act += b0_units
             np.maximum(act, 0.0, out=act)
-            result[lo:lo + len(u)] = self._tail(lhs @ rhs)
+            z = lhs @ rhs
+            if self.fold:
+                np.maximum(z, 0.0, out=z)
+                out = z @ w2_live
+                out += lhs @ folded
+                out += b2
+                result[lo:lo + len(u)] = out
+            else:
+                result[lo:lo + len(u)] = self._tail(z, live)
 
     def _dense(self, rows, result, start, end):
         for lo in range(start, end, self.block):
@@ -259,10 +304,13 @@ class PiecewiseMLP:
             z += self.b1
             result[lo:lo + len(u)] = self._tail(z)
 
-    def _tail(self, z):
-        """ReLU, then the remaining dense layers (ReLU between them) -> logits."""
-        for w_t, b in self.rest:
+    def _tail(self, z, live=None):
+        """ReLU, then the remaining dense layers (ReLU between them) -> logits.
+
+        live : the second-layer units ``z`` holds (its columns), None = all of them
+        """
+        for i, (w_t, b) in enumerate(self.rest):
             np.maximum(z, 0.0, out=z)
-            z = z @ w_t
+            z = z @ (w_t if i or live is None else w_t[live])
             z += b
         return z

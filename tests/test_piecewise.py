@@ -75,6 +75,17 @@ def test_same_logits_as_onnxruntime_on_assets(teapot, teapot_paths, rng):
             assert close(pw.logits(x), ref)
 
 
+def test_second_layer_units_are_dropped_or_folded_exactly(teapot, teapot_paths, rng):
+    """On a surface, most second-layer units keep one sign over a box: only the others run."""
+    _, model, ort_rig = teapot
+    from neuralmls.runtime.obj import parse_obj
+    pts = parse_obj(teapot_paths[0]).positions
+    x = np.concatenate([pts] * 32) + rng.normal(scale=1e-3, size=(32 * len(pts), 3))  # dense
+    pw = PiecewiseMLP.from_model(model, leaf=256)
+    assert close(pw.logits(x), ort_rig.logits(x))
+    assert pw.fold and 0 < pw.stats["second_layer_units"] < 0.3 * 1024 * pw.stats["boxes"]
+
+
 def test_sparse_and_dense_boxes_agree(teapot, rng):
     _, model, ort_rig = teapot
     x = rng.uniform(-0.3, 0.3, size=(6000, 3))
