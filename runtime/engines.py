@@ -179,6 +179,7 @@ class WeightEngines:
     order : the engines in use, first preferred; ``reference`` (onnxruntime) is always one
     note : which engine large queries use, and why
     measured : {engine name: points/s on the probe, "leaf": box size} once measured
+    last : the name of the engine that answered the last query
     """
 
     def __init__(self, model_bytes, k, requested="auto", where="<rig>", threads=0,
@@ -190,6 +191,7 @@ class WeightEngines:
         self.order = [self.reference]
         self.verified = False
         self.measured = None
+        self.last = None  # the name of the engine that answered the last query
         piecewise, self.note = self._piecewise(model_bytes, threads)
         if piecewise is not None:
             self.order.insert(0, piecewise)
@@ -239,7 +241,9 @@ class WeightEngines:
 
     def logits(self, points):
         """(n, 3) float points -> (n, k) float32 logits from the chosen engine."""
-        return self.choose(points).logits(points)
+        engine = self.choose(points)
+        self.last = engine.name
+        return engine.logits(points)
 
     def self_check(self):
         """Compare piecewise with onnxruntime once, on probe points; drop it on mismatch.

@@ -365,11 +365,11 @@ def _linear_part_soa(s, a, spread, mode, rotation, tiny):
     return lin
 
 
-def _moment_table(p, q, mode):
-    """Rows of per-control-point quantities whose weighted sums are the raw moments:
-    p (3), q (3), vec(p qᵀ) (9), then vec(p pᵀ) (9, affine) or |p|² (1, similarity), and
-    last a row of ones (the weights' sum)."""
-    rows = [p.T, q.T, _outer_rows(p, q).T]
+def _rest_table(p, mode):
+    """Rows of per-control-point quantities of the sources alone whose weighted sums are
+    raw moments: p (3), then vec(p pᵀ) (9, affine) or |p|² (1, similarity), and last a
+    row of ones (the weights' sum)."""
+    rows = [p.T]
     if mode == "affine":
         rows.append(_outer_rows(p, p).T)
     elif mode == "similarity":
@@ -378,14 +378,27 @@ def _moment_table(p, q, mode):
     return np.ascontiguousarray(np.vstack(rows))
 
 
+def _pose_table(p, q):
+    """Rows whose weighted sums are the target moments: q (3), vec(p qᵀ) (9)."""
+    return np.ascontiguousarray(np.vstack([q.T, _outer_rows(p, q).T]))
+
+
 def _outer_soa(a, b):
     """Per-point outer products of (3, n) arrays -> (9, n) row-major."""
     return (a[:, None, :] * b[None, :, :]).reshape(9, -1)
 
 
-def _solve_block(x, w, p, q, table, mode, rotation, extent2):
-    """MLS for one block: x (m, 3), w (m, k) -> moved (m, 3), linear maps (9, m).
+class _RestBlock:
+    """The target-independent part of MLS for one block of points (see _rest_block)."""
 
+    __slots__ = ("weights_t", "inv_total", "dominant", "c", "e", "pr", "wp", "epr", "a",
+                 "spread", "rel")
+
+
+def _rest_block(x, w, p, mode):
+    """Everything of one block that depends on the points, weights and sources only.
+
+    x : (m, 3) centred points; w : (m, k) weights; p : (k, 3) centred sources.
     Moments are taken relative to each point's dominant control point r: with W' the
     weights without w_r and c = Σ W' = 1 - ŵ_r (summed, so exact even when ŵ_r is
     1 - 1e-30), Σ ŵ (p - p_r)(q - q_r)ᵀ = W'·vec(pqᵀ) - p_r (W'q)ᵀ - (W'p) q_rᵀ + c p_r q_rᵀ.
@@ -400,34 +413,62 @@ def _solve_block(x, w, p, q, table, mode, rotation, extent2):
     rows = np.arange(m)
     w_dom = wc[rows, dominant]
     wc[rows, dominant] = 0.0
-    mom = table @ wc.T  # raw moments of the non-dominant weights; last row: their sum
+    r = _RestBlock()
+    r.weights_t = np.ascontiguousarray(wc.T)  # (k, m) the non-dominant weights
+    mom = _rest_table(p, mode) @ r.weights_t  # raw moments of the sources; last row: Σ W'
     total = mom[-1] + w_dom
     if not np.all(total > 0):
         raise ValueError("weights must be >= 0 with a positive total at every point")
-    mom *= 1.0 / total
-    c = mom[-1]
-    pr, qr = np.take(p.T, dominant, axis=1), np.take(q.T, dominant, axis=1)  # (3, m)
-    wp, wq = mom[0:3], mom[3:6]
-    dp, dq = wp - c * pr, wq - c * qr  # p* - p_r, q* - q_r
+    r.inv_total = 1.0 / total
+    mom *= r.inv_total
+    r.dominant, r.c = dominant, mom[-1]
+    r.pr = np.take(p.T, dominant, axis=1)  # (3, m)
+    r.wp = mom[0:3]
+    dp = r.wp - r.c * r.pr  # p* - p_r
+    r.e = 1.0 - r.c
+    r.epr = r.e * r.pr
+    r.a = r.spread = None
+    if mode == "affine":
+        r.a = mom[3:12] - _outer_soa(r.wp, r.wp + r.epr) - _outer_soa(r.epr, dp)
+    elif mode == "similarity":
+        r.spread = (mom[3] - 2.0 * np.einsum("in,in->n", r.pr, r.wp)
+                    + r.c * np.einsum("in,in->n", r.pr, r.pr) - np.einsum("in,in->n", dp, dp))
+    r.rel = x.T - r.pr - dp  # x - p*
+    return r
+
+
+def _pose_block(r, pose_table, q, mode, rotation, extent2):
+    """MLS of one prepared block for centred targets q (k, 3) -> moved (m, 3), maps (9, m).
+
+    pose_table : _pose_table(p, q)
+    """
+    mom = pose_table @ r.weights_t
+    mom *= r.inv_total
+    qr = np.take(q.T, r.dominant, axis=1)  # (3, m)
+    wq = mom[0:3]
+    dq = wq - r.c * qr  # q* - q_r
     # Σ ŵ (p - p_r)(q - q_r)ᵀ - dp dqᵀ, expanded and regrouped (e = ŵ_r = 1 - c):
     # = W'·vec(pqᵀ) - (W'p)(W'q + e q_r)ᵀ - (e p_r) dqᵀ
-    e = 1.0 - c
-    epr = e * pr
-    s = mom[6:15] - _outer_soa(wp, wq + e * qr) - _outer_soa(epr, dq)
-    a = spread = None
-    if mode == "affine":
-        a = mom[15:24] - _outer_soa(wp, wp + epr) - _outer_soa(epr, dp)
-    elif mode == "similarity":
-        spread = (mom[15] - 2.0 * np.einsum("in,in->n", pr, wp) + c * np.einsum("in,in->n", pr, pr)
-                  - np.einsum("in,in->n", dp, dp))
+    s = mom[3:12] - _outer_soa(r.wp, wq + r.e * qr) - _outer_soa(r.epr, dq)
     # Round-off in these moments is ~1e-16 of c·extent² (every term is O(c)); anything
     # below 1e-12 of it is treated as zero rather than as geometry.
-    tiny = 1e-12 * c * extent2
-    lin = _linear_part_soa(s, a, spread, mode, rotation, tiny)
-    rel = x.T - pr - dp  # x - p*
+    tiny = 1e-12 * r.c * extent2
+    lin = _linear_part_soa(s, r.a, r.spread, mode, rotation, tiny)
+    rel = r.rel
     moved = np.stack([lin[3 * i] * rel[0] + lin[3 * i + 1] * rel[1] + lin[3 * i + 2] * rel[2]
                       for i in range(3)]) + qr + dq
     return moved.T, lin
+
+
+def _solve_block(x, w, p, q, mode, rotation, extent2):
+    """MLS for one block: x (m, 3), w (m, k) -> moved (m, 3), linear maps (9, m)."""
+    return _pose_block(_rest_block(x, w, p, mode), _pose_table(p, q), q, mode, rotation, extent2)
+
+
+def _extent2(p, q):
+    """Squared radius of the centred control points at rest and posed (the round-off scale)."""
+    return max(float(np.einsum("ij,ij->i", p, p).max()), float(np.einsum("ij,ij->i", q, q).max()),
+               1e-300)
 
 
 def _solve(points, weights, sources, targets, mode, return_transforms, chunk_size, rotation,
@@ -437,9 +478,7 @@ def _solve(points, weights, sources, targets, mode, return_transforms, chunk_siz
     # arithmetic well conditioned for assets far from the origin.
     cp, cq = p.mean(axis=0), q.mean(axis=0)
     p, q = p - cp, q - cq
-    table = _moment_table(p, q, mode)
-    extent2 = max(float(np.einsum("ij,ij->i", p, p).max()), float(np.einsum("ij,ij->i", q, q).max()),
-                  1e-300)
+    extent2 = _extent2(p, q)
     out = np.empty((len(x), 3))
     maps = np.empty((len(x), 3, 3)) if return_transforms else None
     starts = range(0, len(x), chunk_size)
@@ -454,13 +493,13 @@ def _solve(points, weights, sources, targets, mode, return_transforms, chunk_siz
             flagged = mls_kernel.solve_block(x[lo:hi], cp, cq, w[lo:hi], p, q,
                                              mode == "similarity", extent2, out[lo:hi], lin9)
             if len(flagged):  # ill-conditioned or degenerate points: the general numpy path
-                m2, l2 = _solve_block(x[lo:hi][flagged] - cp, w[lo:hi][flagged], p, q, table,
+                m2, l2 = _solve_block(x[lo:hi][flagged] - cp, w[lo:hi][flagged], p, q,
                                       mode, rotation, extent2)
                 out[lo + flagged] = m2 + cq
                 if maps is not None:
                     maps[lo + flagged] = _soa_to_matrices(l2)
             return
-        moved, lin = _solve_block(x[lo:hi] - cp, w[lo:hi], p, q, table, mode, rotation, extent2)
+        moved, lin = _solve_block(x[lo:hi] - cp, w[lo:hi], p, q, mode, rotation, extent2)
         out[lo:hi] = moved + cq
         if maps is not None:
             maps[lo:hi] = _soa_to_matrices(lin)
@@ -527,6 +566,63 @@ def deform(points, weights, sources, targets, mode="rigid", return_transforms=Fa
     fn = rigid if mode == "rigid" else similarity
     return fn(points, weights, sources, targets, return_transforms=return_transforms,
               chunk_size=chunk_size, threads=threads, solver=solver)
+
+
+class PreparedMLS:
+    """MLS of fixed points and weights, posed many times: the work that depends on the
+    points, weights and sources alone (each point's dominant control point, the source
+    moments, x - p*) is done once here; ``deform(targets)`` solves only what the targets
+    change (the target moments and the per-point 3×3 algebra). Same results as
+    :func:`deform` up to float rounding: both run the same block code.
+
+    points : (n, 3); weights : (n, k) >= 0; sources : (k, 3); mode : see :func:`deform`
+    With the compiled kernel in use for n points, ``deform`` calls :func:`deform` instead
+    (the kernel does the whole solve in one pass). Memory: ~(k + 25)·n float64.
+    """
+
+    def __init__(self, points, weights, sources, mode="rigid", chunk_size=CHUNK, threads=None):
+        if mode not in MODES:
+            raise ValueError(f"unknown MLS mode {mode!r} (one of {', '.join(MODES)})")
+        x, w, p, _ = _check(points, weights, sources, sources)
+        self.mode, self.n = mode, len(x)
+        self.threads = default_threads() if threads is None else max(1, int(threads))
+        self._args = (x, w, p, chunk_size)
+        self._compiled = mode != "affine" and _kernel_for(len(x))
+        self.cp = p.mean(axis=0)
+        self.p = p - self.cp
+        if self.threads > 1 and len(x) > 4096:  # equal blocks, a multiple of the threads
+            blocks = self.threads * -(-len(x) // (self.threads * chunk_size))
+            chunk_size = max(4096, -(-len(x) // blocks))
+        self.starts = list(range(0, len(x), chunk_size))
+        self.chunk = chunk_size
+        self.blocks = [] if self._compiled else run_blocks(
+            lambda lo: _rest_block(x[lo:lo + chunk_size] - self.cp, w[lo:lo + chunk_size],
+                                   self.p, mode),
+            self.starts, self.threads)
+
+    def deform(self, targets, out=None):
+        """Deformed points (n, 3) float64 for targets (k, 3); written into ``out`` if given."""
+        x, w, p0, _ = self._args
+        q = np.asarray(targets, dtype=np.float64).reshape(-1, 3)
+        if q.shape != p0.shape:
+            raise ValueError(f"targets {q.shape} must match sources {p0.shape}")
+        out = np.empty((self.n, 3)) if out is None else out
+        if self._compiled:
+            out[:] = deform(x, w, p0, q, mode=self.mode, threads=self.threads)
+            return out
+        cq = q.mean(axis=0)
+        q = q - cq
+        table = _pose_table(self.p, q)
+        extent2 = _extent2(self.p, q)
+        rotation = None if self.mode == "affine" else best_rotation
+
+        def run(i):
+            lo = self.starts[i]
+            moved, _ = _pose_block(self.blocks[i], table, q, self.mode, rotation, extent2)
+            np.add(moved, cq, out=out[lo:lo + len(moved)])
+
+        run_blocks(run, range(len(self.starts)), self.threads)
+        return out
 
 
 def transform_normals(normals, linear_maps):

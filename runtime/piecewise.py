@@ -17,9 +17,10 @@ range over the box plus each crossing unit's range, relu(·) in [0, max]); a uni
 interval is below zero is off throughout and is dropped, and for the last hidden layer a
 unit above zero throughout is linear in [u, 1, relu(J)] and is folded into the output
 layer (a (4+|J|)×k matrix per box), so only the units whose sign changes inside the box
-are evaluated. Nothing is approximated: every unit is either summed exactly or evaluated, and the result equals
-the dense network's up to float32 rounding (tests and the rig's load-time self-check
-compare it with onnxruntime). Boxes that too many planes cross are evaluated densely.
+are evaluated. Nothing is approximated: every unit is either summed exactly or
+evaluated, and the result equals the dense network's up to float32 rounding (tests and
+the rig's load-time self-check compare it with onnxruntime). Boxes that too many planes
+cross are evaluated densely.
 
 It applies to the graphs this project exports (optionally with more hidden layers);
 Fourier-feature and quantised models are evaluated by onnxruntime instead.
