@@ -21,6 +21,7 @@ import numpy as np
 from bpy.props import (BoolProperty, EnumProperty, FloatProperty, IntProperty, PointerProperty,
                        StringProperty)
 from bpy_extras.io_utils import ExportHelper, ImportHelper
+from mathutils import Matrix
 
 from .binding import (Binding, apply_matrix, stage_conversion, stage_warnings,
                       write_obj)
@@ -429,7 +430,7 @@ def bind_rig(context, rig_path, active, selected, report):
                                 for ob, r in zip(meshes, rests, strict=True)])
         bounds = (rig.manifest.get("asset") or {}).get("bounds") or [world.min(0), world.max(0)]
         conversion, _ = stage_conversion(world, bounds)
-        holder.matrix_world = [list(row) for row in conversion]
+        holder.matrix_world = Matrix(conversion.tolist())  # rows (a plain list would be columns)
         to_rig = np.linalg.inv(conversion)
         for ob in meshes:
             ob[MATRIX_PROP] = (to_rig @ np.array(ob.matrix_world)).ravel().tolist()

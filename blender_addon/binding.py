@@ -90,14 +90,19 @@ def apply_matrix(matrix, points):
     return points @ m[:3, :3].T + m[:3, 3]
 
 
-def _signed_permutations():
-    """The 24 proper rotations that map axes to axes (3×3 int matrices)."""
-    out = []
+Y_UP_TO_Z_UP = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])  # (x, -z, y)
+
+
+def _axis_rotations():
+    """The 24 proper rotations that map axes to axes (3×3), the importer's own first: the
+    identity (Z-up stages) and the Y-up to Z-up turn, so a symmetric shape whose bounds
+    several rotations fit gets the one Blender applies."""
+    out = [np.eye(3), Y_UP_TO_Z_UP]
     for perm in itertools.permutations(range(3)):
         for signs in itertools.product((1, -1), repeat=3):
             r = np.zeros((3, 3))
             r[range(3), perm] = signs
-            if np.linalg.det(r) > 0:
+            if np.linalg.det(r) > 0 and not any(np.array_equal(r, o) for o in out):
                 out.append(r)
     return out
 
@@ -116,7 +121,7 @@ def stage_conversion(world_points, bounds):
     diag = float(np.linalg.norm(w_hi - w_lo)) or 1.0
     src_diag = float(np.linalg.norm(hi - lo)) or 1.0
     best = None
-    for r in _signed_permutations():
+    for r in _axis_rotations():
         for scale in (1.0, diag / src_diag):
             corners = np.stack([lo, hi]) @ (scale * r).T
             err = (np.abs(corners.min(axis=0) - w_lo).max() + np.abs(corners.max(axis=0) - w_hi).max())

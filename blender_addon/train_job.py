@@ -90,6 +90,8 @@ class TrainJob:
             errors = [ln for ln in self._lines if ln.startswith(ERROR_PREFIX)]
             if rc == 0:
                 self.state = "done"
+                if self.total:  # the bar is cleared at the end (and may stop early): complete
+                    self.step = self.total
                 self.message = next((ln for ln in reversed(self._stdout + self._lines)
                                      if ln.startswith("trained")), f"wrote {self.output}")
             else:

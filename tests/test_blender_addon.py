@@ -15,10 +15,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from conftest import USD
+
 ROOT = Path(__file__).resolve().parents[1]
 BLENDER_PYTHON = Path(os.environ.get("NEURALMLS_BLENDER_PYTHON",
                                      ROOT / ".venv-blender" / "bin" / "python"))
 DRIVER = ROOT / "tests" / "blender" / "drive_addon.py"
+NEURALMLS = Path(sys.executable).parent / "neuralmls"  # the project's CLI, for Train
+SEDAN = USD / "mini_car_kit" / "assets" / "vehicles" / "sedan" / "asset" / "sedanFullAsset.usda"
+SEDAN_CPS = ROOT / "tests" / "data" / "sedan_control_points.json"
 TOL = 1e-6  # relative to the bounding-box diagonal
 
 pytestmark = pytest.mark.skipif(
@@ -28,7 +33,18 @@ pytestmark = pytest.mark.skipif(
 
 
 @pytest.fixture(scope="module")
-def blender(tmp_path_factory, teapot_rig, teapot_paths):
+def stage_rig(tmp_path_factory):
+    """A rig trained on the sedan USD stage (space "world", 5 meshes)."""
+    from conftest import _train
+    if not SEDAN.exists():
+        pytest.skip(f"shared USD data not found at {SEDAN} (set NEURALMLS_SHARED_DATA)")
+    out = tmp_path_factory.mktemp("stage") / "sedan.rig"
+    _train(SEDAN, SEDAN_CPS, out, max_steps=60)
+    return out
+
+
+@pytest.fixture(scope="module")
+def blender(tmp_path_factory, teapot_rig, teapot_paths, stage_rig):
     """(result dict, arrays, output folder, Blender's stdout) of one driven session."""
     sys.path.insert(0, str(ROOT / "blender_addon"))
     try:
@@ -45,7 +61,8 @@ def blender(tmp_path_factory, teapot_rig, teapot_paths):
     env = dict(os.environ, BLENDER_USER_RESOURCES=str(tmp / "blender_home"))
     env.pop("PYTHONPATH", None)
     proc = subprocess.run([str(BLENDER_PYTHON), str(DRIVER), "--", str(zip_path), str(teapot_rig),
-                           str(teapot_paths[0]), str(out)],
+                           str(teapot_paths[0]), str(out), str(teapot_paths[1]), str(NEURALMLS),
+                           str(SEDAN), str(stage_rig)],
                           capture_output=True, text=True, env=env, timeout=900, cwd=tmp)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     result = json.loads((out / "result.json").read_text())
@@ -159,4 +176,82 @@ def test_mesh_that_is_not_the_rigs_asset_gets_a_warning(blender):
 def test_disabling_the_addon_leaves_no_handlers(blender):
     result, _, _, _ = blender
     assert result["handlers_after_disable"] == []
+    assert result["timer_after_disable"] is False
     assert result["object_property_after_disable"] is False
+
+
+def _stage_world_points(path):
+    from pxr import Usd, UsdGeom
+
+    stage = Usd.Stage.Open(str(path))
+    out = []
+    for prim in stage.Traverse():
+        if prim.IsA(UsdGeom.Mesh):
+            m = np.array(UsdGeom.Xformable(prim).ComputeLocalToWorldTransform(0), dtype=np.float64)
+            pts = np.array(UsdGeom.Mesh(prim).GetPointsAttr().Get(), dtype=np.float64)
+            out.append(pts @ m[:3, :3] + m[3, :3])  # USD: row vectors
+    return np.concatenate(out)
+
+
+def _match(a, b, ref):
+    """Index i per row of ``a`` with b[i] the same point (within 1e-6 of the diagonal);
+    a deformation is a function of the rest position, so coincident points are alike."""
+    d = np.linalg.norm(a[:, None, :] - b[None, :, :], axis=2)
+    idx = d.argmin(axis=1)
+    assert d[np.arange(len(a)), idx].max() <= 1e-6 * _diag(ref)
+    return idx
+
+
+def test_a_stage_rig_deforms_every_mesh_of_the_stage_in_world_space(blender, stage_rig, tmp_path):
+    """The sedan stage imported into Blender (Y-up turned Z-up by the importer): its five
+    meshes are bound together; moving empties deforms them as the rig deforms the stage's
+    world-space points, and the saved pose is reproduced by `neuralmls deform` on the USD."""
+    pytest.importorskip("pxr")
+    from neuralmls.runtime import Rig
+
+    result, arrays, out, _ = blender
+    rig = Rig.load(stage_rig)
+    assert result["stage_bind"] == ["FINISHED"] and len(result["stage_meshes"]) == 5
+    assert result["stage_members"] == sorted(result["stage_meshes"])
+    assert result["stage_empties"] == sorted(rig.names)
+    to_stage = np.linalg.inv(arrays["stage_conversion"])
+    rest = arrays["stage_rest_world"] @ to_stage[:3, :3].T + to_stage[:3, 3]
+    moved = arrays["stage_moved_world"] @ to_stage[:3, :3].T + to_stage[:3, 3]
+    stage_rest = _stage_world_points(SEDAN)
+    assert len(rest) == len(stage_rest)
+    order = _match(rest, stage_rest, stage_rest)  # the rig's space is the stage's world
+    _match(stage_rest, rest, stage_rest)  # (both ways: the stage has coincident points)
+    _close(arrays["stage_bound_world"], arrays["stage_rest_world"], rest)
+    doc = json.loads((out / "stage_pose.json").read_text())
+    targets = doc["deformations"][0]["targets"]
+    np.testing.assert_allclose(targets["roof"], np.add(rig.control_points[rig.names.index("roof")],
+                                                       (0, 40, 0)), atol=1e-4)
+    assert np.abs(moved - rest).max() > 1.0
+    _close(moved, rig.deform(rest, targets), rest)
+    cli_out = tmp_path / "sedan_posed.usda"
+    proc = subprocess.run([sys.executable, "-m", "neuralmls.cli", "deform", str(stage_rig),
+                           str(SEDAN), "-d", str(out / "stage_pose.json"), "-o", str(cli_out), "-q"],
+                          capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    _close(_stage_world_points(cli_out)[order], moved, rest)
+    assert result["stage_shape_keys"] == ["Basis", "NeuralMLS frame 12"]
+
+
+def test_train_runs_the_cli_in_the_background_and_binds_its_rig(blender, teapot_paths):
+    from neuralmls.runtime import Rig
+
+    result, _, out, _ = blender
+    assert "no neuralmls executable set" in result["train_without_executable"]
+    assert result["train"] == ["FINISHED"] and result["train_timer_registered"]
+    assert result["train_state_after_operator"] == "running"
+    steps = [p for p in result["train_progress"] if p[1] == 25]
+    assert steps and steps[-1] == [25, 25] and len({s for s, _ in steps}) > 1
+    assert result["train_final_state"] == "done"
+    assert result["train_message"] == f"trained and bound {out / 'trained.rig'}"
+    assert result["train_bound"] == [True, str(out / "trained.rig")]
+    assert result["train_empties"] == sorted(Rig.load(out / "trained.rig").names)
+    assert result["train_cancel"] == ["FINISHED"]
+    assert result["train_cancel_message"] == "training cancelled"
+    assert result["train_cancelled_output_exists"] is False
+    msg = result["train_error_message"]
+    assert msg.startswith("neuralmls: error: ") and "missing.json" in msg and "\n" not in msg

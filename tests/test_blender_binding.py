@@ -97,3 +97,12 @@ def test_write_obj_round_trips_float32_positions_and_faces(binding_module, tmp_p
     np.testing.assert_array_equal(doc.positions, pts.astype(np.float64))
     assert sorted(map(tuple, doc.triangles().tolist())) == sorted(
         [(0, 1, 2), (3, 4, 5), (1, 2, 3), (1, 3, 4)])
+
+
+def test_symmetric_stage_gets_the_importers_own_turn(binding_module):
+    """A car symmetric in x and z fits two turns by its bounds: Blender's Y-up -> Z-up wins."""
+    bounds = [[-113.0, -55.0, -233.0], [113.0, 171.0, 233.0]]
+    corners = np.array(bounds)
+    world = corners @ binding_module.Y_UP_TO_Z_UP.T
+    c, _ = binding_module.stage_conversion(world, bounds)
+    np.testing.assert_array_equal(c[:3, :3], binding_module.Y_UP_TO_Z_UP)

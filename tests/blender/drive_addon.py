@@ -1,6 +1,6 @@
 """Run inside Blender's Python (bpy): install the built extension and drive the add-on.
 
-    python drive_addon.py -- EXTENSION_ZIP RIG OBJ OUT_DIR
+    python drive_addon.py -- EXTENSION_ZIP RIG OBJ OUT_DIR CONTROL_POINTS NEURALMLS STAGE STAGE_RIG
 
 Writes OUT_DIR/result.json and OUT_DIR/arrays.npz for tests/test_blender_addon.py to check
 against the runtime and the CLI in the project's own environment.
@@ -14,8 +14,9 @@ from pathlib import Path
 import bpy
 import numpy as np
 
-ZIP, RIG, OBJ, OUT = sys.argv[sys.argv.index("--") + 1:]
+ZIP, RIG, OBJ, OUT, CPS, NEURALMLS, STAGE, STAGE_RIG = sys.argv[sys.argv.index("--") + 1:]
 OUT = Path(OUT)
+ADDON = "bl_ext.user_default.neuralmls_blender"
 result, arrays = {}, {}
 
 
@@ -23,6 +24,11 @@ def points(obj):
     co = np.empty(len(obj.data.vertices) * 3, dtype=np.float32)
     obj.data.vertices.foreach_get("co", co)
     return co.reshape(-1, 3).astype(np.float64)
+
+
+def world_points(obj):
+    m = np.array(obj.matrix_world, dtype=np.float64)
+    return points(obj) @ m[:3, :3].T + m[:3, 3]
 
 
 def our_handlers():
@@ -122,8 +128,84 @@ bpy.ops.mesh.primitive_uv_sphere_add(radius=0.2)
 sphere = bpy.context.active_object
 result["sphere_bind"] = sorted(bpy.ops.neuralmls.bind(filepath=RIG))
 
-bpy.ops.preferences.addon_disable(module="bl_ext.user_default.neuralmls_blender")
+# a rig trained on a USD stage: bound to the stage's imported meshes, in world space
+stage_names_before = {o.name for o in bpy.data.objects}
+bpy.ops.wm.usd_import(filepath=STAGE)
+stage_meshes = sorted((o for o in bpy.data.objects
+                       if o.name not in stage_names_before and o.type == "MESH"), key=lambda o: o.name)
+bpy.ops.object.select_all(action="DESELECT")
+for o in stage_meshes:
+    o.select_set(True)
+bpy.context.view_layer.objects.active = stage_meshes[0]
+arrays["stage_rest_world"] = np.concatenate([world_points(o) for o in stage_meshes])
+result["stage_bind"] = sorted(bpy.ops.neuralmls.bind(filepath=STAGE_RIG))
+holder = stage_meshes[0].neuralmls.holder
+result["stage_holder"] = holder.name if holder else None
+result["stage_members"] = sorted(o.name for o in stage_meshes if o.neuralmls.holder == holder)
+result["stage_meshes"] = [o.name for o in stage_meshes]
+arrays["stage_conversion"] = np.array(holder.matrix_world)
+stage_empties = {c["neuralmls_cp"]: c for c in holder.children if "neuralmls_cp" in c}
+result["stage_empties"] = sorted(stage_empties)
+arrays["stage_bound_world"] = np.concatenate([world_points(o) for o in stage_meshes])
+stage_empties["roof"].location = tuple(np.add(stage_empties["roof"].location, (0.0, 40.0, 0.0)))
+stage_empties["wheel_fl"].location = tuple(np.add(stage_empties["wheel_fl"].location, (25.0, 0, 0)))
+bpy.context.view_layer.update()
+arrays["stage_moved_world"] = np.concatenate([world_points(o) for o in stage_meshes])
+bpy.context.view_layer.objects.active = holder
+bpy.ops.neuralmls.save_deformation(filepath=str(OUT / "stage_pose.json"))
+bpy.context.view_layer.objects.active = stage_empties["roof"]  # a control empty selects its rig
+bpy.ops.neuralmls.apply()
+result["stage_shape_keys"] = sorted({k.name for o in stage_meshes for k in o.data.shape_keys.key_blocks})
+
+# Train: the configured neuralmls executable in a subprocess, polled by a timer; then bound
+import importlib  # noqa: E402
+addon = importlib.import_module(ADDON)
+bpy.ops.wm.obj_import(filepath=OBJ, forward_axis="Y", up_axis="Z")
+fresh = bpy.context.selected_objects[0]
+bpy.context.view_layer.objects.active = fresh
+fresh.neuralmls.train_control_points = CPS
+fresh.neuralmls.train_output = str(OUT / "trained.rig")
+fresh.neuralmls.train_steps = 25
+try:  # an operator's ERROR report is an exception in background mode
+    bpy.ops.neuralmls.train()
+    result["train_without_executable"] = "ran"
+except RuntimeError as exc:
+    result["train_without_executable"] = str(exc)
+bpy.context.preferences.addons[ADDON].preferences.executable = NEURALMLS
+result["train"] = sorted(bpy.ops.neuralmls.train())
+result["train_state_after_operator"] = addon._TRAIN["job"].state  # the UI is not blocked
+result["train_timer_registered"] = bpy.app.timers.is_registered(addon.train_tick)
+progress, job = [], addon._TRAIN["job"]
+while True:  # bpy as a module runs no event loop: call the timer as Blender would
+    if job.step is not None:
+        progress.append([job.step, job.total])
+    if addon.train_tick() is None:
+        break
+    time.sleep(0.1)
+result["train_progress"] = progress + [[job.step, job.total]]
+result["train_final_state"] = job.state
+result["train_message"] = addon._TRAIN["last"]
+result["train_bound"] = [fresh.neuralmls.bound, bpy.path.abspath(fresh.neuralmls.rig_path)]
+result["train_empties"] = sorted(c["neuralmls_cp"] for c in fresh.children if "neuralmls_cp" in c)
+fresh.neuralmls.train_output = str(OUT / "cancelled.rig")
+fresh.neuralmls.train_steps = 100000
+bpy.ops.neuralmls.train()
+while addon._TRAIN["job"] is not None and addon._TRAIN["job"].step is None:
+    addon._TRAIN["job"].poll()
+    time.sleep(0.05)
+result["train_cancel"] = sorted(bpy.ops.neuralmls.train_cancel())
+result["train_cancel_message"] = addon._TRAIN["last"]
+result["train_cancelled_output_exists"] = (OUT / "cancelled.rig").exists()
+fresh.neuralmls.train_control_points = str(OUT / "missing.json")
+fresh.neuralmls.train_steps = 5
+bpy.ops.neuralmls.train()
+while addon.train_tick() is not None:
+    time.sleep(0.1)
+result["train_error_message"] = addon._TRAIN["last"]
+
+bpy.ops.preferences.addon_disable(module=ADDON)
 result["handlers_after_disable"] = our_handlers()
+result["timer_after_disable"] = bpy.app.timers.is_registered(addon.train_tick)
 result["object_property_after_disable"] = hasattr(bpy.types.Object, "neuralmls")
 np.savez(OUT / "arrays.npz", **arrays)
 (OUT / "result.json").write_text(json.dumps(result, indent=1))
