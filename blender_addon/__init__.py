@@ -406,10 +406,13 @@ def bind_rig(context, rig_path, active, selected, report):
     report : callable(level, text), level "INFO", "WARNING" or "ERROR"
     returns : the holder object, or None (the error was reported)
     """
-    from neuralmls.runtime import Rig
+    from neuralmls.runtime import Rig, tune_allocator
     from neuralmls.runtime.errors import NeuralMLSError
 
     t0 = time.perf_counter()
+    # numpy's per-block temporaries stay in the malloc heap instead of fresh mmap pages
+    # (measured in Blender: first weights of a 124k-vertex mesh 1.6 -> 1.1 s, as the CLI does)
+    tune_allocator()
     try:
         rig = Rig.load(rig_path, cache=False)
     except NeuralMLSError as exc:

@@ -25,7 +25,7 @@ import time
 import numpy as np
 
 from .errors import RigError, UsageError
-from .piecewise import LEAF, NotPiecewise, PiecewiseMLP
+from .piecewise import NotPiecewise, PiecewiseMLP
 from .signature import (INPUT_NAMES, INPUT_POINTS, INPUT_TEMPERATURE, OUTPUT_LOGITS,
                         OUTPUT_WEIGHTS)
 
@@ -34,7 +34,7 @@ DEFAULT_CHUNK = 512  # measured: onnxruntime was fastest on blocks of 512 points
 PIECEWISE_MIN_POINTS = 4096  # below this onnxruntime is as fast (measured)
 MEASURE_MIN_POINTS = 32768  # auto measures both engines on queries this big (the probe is < ~10 %)
 PROBE_POINTS = 2048  # points of the dense patch the engines are timed on
-LEAF_CANDIDATES = (256, 512, 1024, LEAF)  # piecewise box sizes tried on the probe
+LEAF_CANDIDATES = (256, 512, 1024, 2048)  # piecewise box sizes tried on the probe
 SELF_CHECK_POINTS = 2048
 SELF_CHECK_TOLERANCE = 1e-4  # max |logit difference| relative to max(1, max |logit|)
 ORT_SILENT = 4  # onnxruntime's own log lines (coloured, multi-line) never reach stderr

@@ -10,8 +10,9 @@ such a box the next layer's pre-activation is therefore
 
 with ``[M | c] = W1[:, S] [W0[S] | b0[S]]`` (+ b1) summing the units S that are on
 throughout the box, and J the units whose plane crosses it. A k-d tree cuts the points
-into boxes of ~2k points; there |J| is a few dozen of the 1024 units, so the H×H
-product - 99 % of the network's work - shrinks about twentyfold. The same reasoning
+into boxes of ~512 points (LEAF; the rig's engines may pick another size by measuring);
+on a surface |J| is then about a hundred of the 1024 units, so the H×H product - 99 % of
+the network's work - shrinks about tenfold. The same reasoning
 bounds the second layer: over a box, each z unit lies in an interval (the affine part's
 range over the box plus each crossing unit's range, relu(·) in [0, max]); a unit whose
 interval is below zero is off throughout and is dropped, and for the last hidden layer a
@@ -31,7 +32,7 @@ import numpy as np
 from .onnx_reader import OnnxReadError, read_graph
 from .cpu import default_threads, run_blocks
 
-LEAF = 2048          # points per k-d box (measured: 1024-4096 are within ~10 %)
+LEAF = 512  # points per k-d box (measured, 124k-vertex teapot: 256-1024 within 15 %, 2048 2.4x slower)
 BLOCK = 1024         # rows per product inside a box (keeps the H-wide activations in cache)
 DENSE_FRACTION = 0.6  # a box crossed by more planes than this share of H is evaluated densely
 SPAN = 1 << 21       # points per k-d tree (bounded memory for any input size)
