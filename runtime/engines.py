@@ -34,8 +34,9 @@ DEFAULT_CHUNK = 512  # measured: onnxruntime was fastest on blocks of 512 points
 PIECEWISE_MIN_POINTS = 4096  # below this onnxruntime is as fast (measured)
 MEASURE_MIN_POINTS = 32768  # auto measures both engines on queries this big (the probe is < ~10 %)
 PROBE_POINTS = 2048  # points of the dense patch the engines are timed on
-LEAF_CANDIDATES = (256, 512, 1024, 2048)  # piecewise box sizes tried on the probe
-SELF_CHECK_POINTS = 2048
+LEAF_CANDIDATES = (256, 512, 1024)  # piecewise box sizes tried on the probe (2048: 2.4x slower)
+MEASURE_ROUNDS = 2  # each candidate timed this many times (interleaved), the best kept
+SELF_CHECK_POINTS = 512  # plus the control points; a misread parameter shows on every point
 SELF_CHECK_TOLERANCE = 1e-4  # max |logit difference| relative to max(1, max |logit|)
 ORT_SILENT = 4  # onnxruntime's own log lines (coloured, multi-line) never reach stderr
 
@@ -277,11 +278,14 @@ class WeightEngines:
         pw = self.named("piecewise")
         patch = dense_patch(points)
         m = len(patch)
-        ort_s = _seconds(lambda: self.reference.logits(patch[:m // 2]))  # warm after the check
-        ort_rate = (m // 2) / max(ort_s, 1e-9)
+        ort_points = patch[:max(1, m // 4)]  # its cost per point does not depend on the points
+        ort_s = min(_seconds(lambda: self.reference.logits(ort_points)) for _ in range(MEASURE_ROUNDS))
+        ort_rate = len(ort_points) / max(ort_s, 1e-9)
         pw.logits(patch[:64])  # first-call costs out of the timings
-        by_leaf = {leaf: _seconds(lambda leaf=leaf: pw.logits(patch, leaf=leaf))
-                   for leaf in LEAF_CANDIDATES}
+        by_leaf = dict.fromkeys(LEAF_CANDIDATES, float("inf"))
+        for _ in range(MEASURE_ROUNDS):  # interleaved rounds, best of each: robust to load
+            for leaf in LEAF_CANDIDATES:
+                by_leaf[leaf] = min(by_leaf[leaf], _seconds(lambda leaf=leaf: pw.logits(patch, leaf=leaf)))
         leaf = min(by_leaf, key=by_leaf.get)
         pw.mlp.leaf = leaf
         pw_rate = m / max(by_leaf[leaf], 1e-9)

@@ -78,7 +78,7 @@ def test_same_logits_as_onnxruntime_on_assets(teapot, teapot_paths, rng):
 def test_second_layer_units_are_dropped_or_folded_exactly(teapot, teapot_paths, rng):
     """On a surface, most second-layer units keep one sign over a box: only the others run."""
     _, model, ort_rig = teapot
-    from neuralmls.runtime.obj import parse_obj
+    from neuralmls.runtime.formats.obj_document import parse_obj
     pts = parse_obj(teapot_paths[0]).positions
     x = np.concatenate([pts] * 32) + rng.normal(scale=1e-3, size=(32 * len(pts), 3))  # dense
     pw = PiecewiseMLP.from_model(model, leaf=256)
