@@ -177,6 +177,7 @@ class WeightEngines:
     """A rig's engines in order of preference, with fallback (see the module docstring).
 
     requested : "auto", "onnxruntime" or "piecewise"
+    anchors : optional (m, 3) points the self-check always includes (the control points)
     order : the engines in use, first preferred; ``reference`` (onnxruntime) is always one
     note : which engine large queries use, and why
     measured : {engine name: points/s on the probe, "leaf": box size} once measured
@@ -184,10 +185,11 @@ class WeightEngines:
     """
 
     def __init__(self, model_bytes, k, requested="auto", where="<rig>", threads=0,
-                 chunk_size=DEFAULT_CHUNK):
+                 chunk_size=DEFAULT_CHUNK, anchors=None):
         if requested not in ENGINES:
             raise UsageError(f"unknown engine {requested!r} (one of {', '.join(ENGINES)})")
         self.requested, self.where, self.k = requested, where, int(k)
+        self.anchors = None if anchors is None else np.asarray(anchors, dtype=np.float64)
         self.reference = OnnxRuntimeEngine(model_bytes, k, where, threads, chunk_size)
         self.order = [self.reference]
         self.verified = False
@@ -249,14 +251,16 @@ class WeightEngines:
     def self_check(self):
         """Compare piecewise with onnxruntime once, on probe points; drop it on mismatch.
 
-        The probes are points spread over (and a little beyond) the normalised box, cut
-        into small boxes so the sparse path is exercised.
+        The probes are the anchors plus points spread over (and a little beyond) the
+        normalised box, cut into small boxes so the sparse path is exercised.
         """
         self.verified = True
         pw = self.named("piecewise")
         mlp = pw.mlp
         rng = np.random.default_rng(0)
         probe = rng.uniform(-1.2, 1.2, (SELF_CHECK_POINTS, 3)) / float(mlp.inv_scale) + mlp.center
+        if self.anchors is not None:
+            probe = np.concatenate([self.anchors, probe])
         ref = self.reference.logits(probe)
         got = checked_output(mlp.logits(probe, threads=1, leaf=128), len(probe), self.k,
                              OUTPUT_LOGITS, self.where)

@@ -106,7 +106,7 @@ class Rig:
             raise RigError(f"{self.path or '<rig>'}: the model is not a graph this project "
                            f"exports ({exc})") from None
         self.engines = WeightEngines(model_bytes, self.k, engine, self.path or "<rig>",
-                                     threads, chunk_size)
+                                     threads, chunk_size, anchors=self.control_points)
         self.requested_engine = engine
         self._memo = None  # (cache key, temperature, logits, weights) of the last query
 
