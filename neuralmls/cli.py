@@ -14,6 +14,7 @@ import time
 from pathlib import Path
 
 from neuralmls.runtime.errors import DependencyError, NeuralMLSError, UsageError
+from neuralmls.runtime.engines import ENGINES
 from neuralmls.runtime.rig_format import MLS_MODES
 
 from . import __version__, service
@@ -418,7 +419,7 @@ def build_parser():
     p.add_argument("--cache-dir", default=None, metavar="DIR",
                    help="keep the network's logits for this asset in DIR (checksummed); later "
                         "deformations of the same asset with the same rig skip the network")
-    p.add_argument("--engine", choices=("auto", "onnxruntime", "piecewise"), default="auto",
+    p.add_argument("--engine", choices=ENGINES, default="auto",
                    help="how the weight network is evaluated: 'piecewise' skips its provably "
                         "linear work (same results, ~5-8x faster on large assets), "
                         "'onnxruntime' runs the ONNX graph; 'auto' (default) picks piecewise "
