@@ -8,9 +8,10 @@ confidence >= ``target_confidence`` (at temperature 1).
 
 ``objective="surface"`` (the default) - the same cross-entropy at the control points,
 plus, on area-weighted samples of the asset's surface (:mod:`.surface`), the KL
-divergence from target weights t_i(x) ∝ 1 / (d_i(x)² + h²), d_i the shortest-path
-distance from control point i along a k-NN graph of the samples and h = ``softening`` ×
-the normalisation scale; optionally the Dirichlet energy of the weights along the graph's
+divergence from target weights t_i(x) ∝ exp(-d_i(x) / h) (``kernel="exponential"``, the
+default; ``"inverse"``: t_i ∝ 1 / (d_i² + h²)), d_i the shortest-path distance from
+control point i along a k-NN graph of the samples and h = ``softening`` × the
+normalisation scale; optionally the Dirichlet energy of the weights along the graph's
 edges (``smooth_weight``). It runs a fixed number of steps on minibatches of samples, then
 chooses the rig's default temperature: the largest T in [0.1, 10] at which every control
 point keeps weight >= ``target_confidence`` on itself.
@@ -24,7 +25,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from .surface import graph_distances, knn_graph, sample_surface, target_weights
+from .surface import TARGET_KERNELS, graph_distances, knn_graph, sample_surface, target_weights
 from .weightnet import HIDDEN, WeightNet, bbox_normalization
 
 
@@ -84,7 +85,8 @@ class TrainConfig:
     neighbours: int = 8  # k-NN graph of the samples
     fit_weight: float = 1.0  # KL(graph-distance target || weights) on the samples
     smooth_weight: float = 0.0  # Dirichlet energy of the weights over k-NN edges
-    softening: float = 0.3  # target 1/(d² + h²): h as a fraction of the normalisation scale
+    softening: float = 0.3  # target width h as a fraction of the normalisation scale
+    kernel: str = "exponential"  # target exp(-d/h) ("exponential") or 1/(d² + h²) ("inverse")
 
     def __post_init__(self):
         if self.max_steps is None:
@@ -96,6 +98,9 @@ class TrainConfig:
         if self.objective not in OBJECTIVES:
             raise ConfigError(f"--objective must be one of {', '.join(OBJECTIVES)}, "
                              f"got {self.objective!r}")
+        if self.kernel not in TARGET_KERNELS:
+            raise UsageError(f"kernel must be one of {', '.join(TARGET_KERNELS)}, "
+                             f"got {self.kernel!r}")
         for name, (kind, lo, hi, flag) in TRAIN_LIMITS.items():
             value = getattr(self, name)
             ok_type = (isinstance(value, int) if kind is int
@@ -163,7 +168,7 @@ class SurfaceTerms:
     """The surface objective's data: samples, their k-NN graph and target weights.
 
     samples : (m, 3) float32 tensor; index, length : (m, K) k-NN graph
-    target : (m, k) float32 graph-distance inverse-distance weights (rows sum to 1)
+    target : (m, k) float32 target weights of the graph distances (rows sum to 1)
     """
 
     def __init__(self, cps, rest_points, triangles, config, scale=1.0):
@@ -173,7 +178,8 @@ class SurfaceTerms:
         sources = torch.as_tensor(cps, dtype=torch.float32)
         dist = graph_distances(self.samples, self.index, self.length, sources)
         spacing = float(self.length[:, 0].median()) if self.length.numel() else 1.0
-        self.target = target_weights(dist, max(spacing, config.softening * scale))
+        self.target = target_weights(dist, max(spacing, config.softening * scale),
+                                     config.kernel)
 
     def loss(self, model, rows, config):
         """fit_weight · KL(target || w) + smooth_weight · Dirichlet over the rows' edges."""
