@@ -117,6 +117,25 @@ def test_the_fit_term_falls_during_training():
     assert after < 0.5 * before
 
 
+def test_one_forward_pass_gives_the_control_point_and_surface_terms():
+    """The training step's loss: cross-entropy at the control points plus the surface
+    terms, all from one batch through the network."""
+    v, tris = _box()
+    cps = np.array([[0, 0, 0], [1, 1, 1], [1, 0, 0.5]], dtype=np.float64)
+    for smooth in (0.0, 2.0):
+        cfg = TrainConfig(seed=0, smooth_weight=smooth, **SMALL)
+        terms = SurfaceTerms(cps, v, tris, cfg)
+        model = train_weightnet(cps, v, TrainConfig(seed=0, max_steps=5, **SMALL),
+                                triangles=tris).model
+        x = torch.as_tensor(cps, dtype=torch.float32)
+        rows = torch.arange(0, len(terms.samples), 3)
+        with torch.no_grad():
+            both = float(terms.loss(model, rows, cfg, control_points=x))
+            ce = float(torch.nn.functional.cross_entropy(model(x), torch.arange(3)))
+            alone = float(terms.loss(model, rows, cfg))
+        assert both == pytest.approx(ce + alone, rel=1e-5)
+
+
 def test_the_smoothness_term_falls_when_it_is_trained():
     v, tris = _box()
     cps = np.array([[0, 0, 0], [1, 1, 1]], dtype=np.float64)

@@ -181,25 +181,32 @@ class SurfaceTerms:
         self.target = target_weights(dist, max(spacing, config.softening * scale),
                                      config.kernel)
 
-    def loss(self, model, rows, config):
-        """fit_weight · KL(target || w) + smooth_weight · Dirichlet over the rows' edges."""
-        x = self.samples[rows]
-        total = 0.0
-        if self.index.shape[1] and config.smooth_weight:
+    def loss(self, model, rows, config, control_points=None):
+        """fit_weight · KL(target || w) + smooth_weight · Dirichlet over the rows' edges,
+        plus, given ``control_points`` (k, 3) tensor, the cross-entropy of control point i
+        as class i; one forward pass over all of them."""
+        n = len(rows)
+        parts = [self.samples[rows]]
+        smooth = bool(self.index.shape[1] and config.smooth_weight)
+        if smooth:
             col = rows % self.index.shape[1]
-            nb = self.index[rows, col]
-            logits = model(torch.cat([x, self.samples[nb]]))
-            w = torch.softmax(logits, dim=1)
-            wa, wb = w[:len(rows)], w[len(rows):]
+            parts.append(self.samples[self.index[rows, col]])
+        if control_points is not None:
+            parts.append(control_points)
+        logits = model(torch.cat(parts))
+        total = 0.0
+        if control_points is not None:
+            k = len(control_points)
+            total = nn.functional.cross_entropy(logits[-k:], torch.arange(k))
+        if smooth:
+            w = torch.softmax(logits[:2 * n], dim=1)
+            wa, wb = w[:n], w[n:]
             total = total + config.smooth_weight * (
                 ((wa - wb) ** 2).sum(dim=1) / (self.length[rows, col] ** 2 + 1e-12)).mean() \
                 * float(self.length.median()) ** 2
-            logits = logits[:len(rows)]
-        else:
-            logits = model(x)
         if config.fit_weight:
             t = self.target[rows]
-            logp = torch.log_softmax(logits, dim=1)
+            logp = torch.log_softmax(logits[:n], dim=1)
             total = total + config.fit_weight * (t * (torch.log(t + 1e-12) - logp)).sum(dim=1).mean()
         return total
 
@@ -234,7 +241,11 @@ def train_weightnet(control_points, rest_points, config=None, progress=False, tr
     batch_gen = torch.Generator().manual_seed(config.seed + 1)
     x = torch.as_tensor(cps, dtype=torch.float32)
     labels = torch.arange(k)
-    optimizer = torch.optim.Adam(model.parameters(), lr=config.lr)
+    # the surface objective's fixed step count makes the optimiser step a large share of
+    # its time: the fused (single-kernel) Adam, ~2x faster on CPU; the paper objective keeps
+    # the plain one (its results stay those of the reference loop)
+    optimizer = torch.optim.Adam(model.parameters(), lr=config.lr,
+                                 **({} if surface is None else {"fused": True}))
     loss_fn = nn.CrossEntropyLoss()
 
     bar = None
@@ -251,23 +262,25 @@ def train_weightnet(control_points, rest_points, config=None, progress=False, tr
             if surface is None and float(conf.min()) >= config.target_confidence:
                 stopped_early = True
                 break
-            logits = model(x)
-            loss = loss_fn(logits, labels)
-            if surface is not None:
+            if surface is None:
+                loss = loss_fn(model(x), labels)
+            else:
                 rows = torch.randint(len(surface.samples), (min(config.batch, len(surface.samples)),),
                                      generator=batch_gen)
-                loss = loss + surface.loss(model, rows, config)
+                loss = surface.loss(model, rows, config, control_points=x)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()
             steps += 1
-            with torch.no_grad():
-                conf = torch.softmax(model(x), dim=1).diagonal()
+            shown = bar is not None and steps % 10 == 0
+            if surface is None or shown:  # early stop (paper), or the bar's min_conf
+                with torch.no_grad():
+                    conf = torch.softmax(model(x), dim=1).diagonal()
             if steps % every == 0 or steps == 1:
                 curve.append([steps, loss.item()])
             if bar is not None:
                 bar.update(1)
-                if steps % 10 == 0:
+                if shown:
                     bar.set_postfix(loss=f"{loss.item():.4f}", min_conf=f"{float(conf.min()):.3f}")
     finally:
         if bar is not None:
