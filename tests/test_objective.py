@@ -89,8 +89,8 @@ def test_the_default_objective_fits_exponential_targets():
 
 
 def test_an_unknown_target_kernel_is_a_usage_error():
-    from neuralmls.runtime.errors import UsageError
-    with pytest.raises(UsageError, match="kernel"):
+    from neuralmls.training import ConfigError
+    with pytest.raises(ConfigError, match="kernel"):
         TrainConfig(kernel="gaussian").validate()
 
 

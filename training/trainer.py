@@ -99,8 +99,8 @@ class TrainConfig:
             raise ConfigError(f"--objective must be one of {', '.join(OBJECTIVES)}, "
                              f"got {self.objective!r}")
         if self.kernel not in TARGET_KERNELS:
-            raise UsageError(f"kernel must be one of {', '.join(TARGET_KERNELS)}, "
-                             f"got {self.kernel!r}")
+            raise ConfigError(f"kernel must be one of {', '.join(TARGET_KERNELS)}, "
+                              f"got {self.kernel!r}")
         for name, (kind, lo, hi, flag) in TRAIN_LIMITS.items():
             value = getattr(self, name)
             ok_type = (isinstance(value, int) if kind is int
