@@ -62,30 +62,33 @@ def test_graph_distance_goes_around_a_gap_not_across_it():
 
 
 def test_exponential_targets_are_a_softmax_of_the_graph_distance():
-    """The default target: w_i ∝ exp(-d_i / h), rows summing to 1, so the log-ratio of two
+    """kernel="exponential": w_i ∝ exp(-d_i / h), rows summing to 1, so the log-ratio of two
     control points' targets is linear in their distance difference (the logits the network
-    fits); the previous inverse-distance kernel stays available as kernel="inverse"."""
+    fits); the inverse-distance kernel stays the default."""
     d = torch.tensor([[0.0, 1.0, 3.0], [2.0, 2.0, 0.5], [10.0, 0.0, 10.0]])
-    w = target_weights(d, 0.5)
+    w = target_weights(d, 0.5, kernel="exponential")
     np.testing.assert_allclose(w.sum(dim=1).numpy(), 1.0, rtol=1e-6)
     np.testing.assert_allclose(torch.log(w[:, 0] / w[:, 1]).numpy(),
                                ((d[:, 1] - d[:, 0]) / 0.5).numpy(), rtol=1e-5, atol=1e-5)
-    inverse = target_weights(d, 0.5, kernel="inverse")
+    inverse = target_weights(d, 0.5)
     expected = 1.0 / (d ** 2 + 0.25)
     torch.testing.assert_close(inverse, expected / expected.sum(dim=1, keepdim=True))
     with pytest.raises(ValueError, match="kernel"):
         target_weights(d, 0.5, kernel="gaussian")
 
 
-def test_the_default_objective_fits_exponential_targets():
+def test_the_kernel_setting_chooses_the_fitted_targets():
     v, tris = _box()
     cps = np.array([[0, 0, 0], [1, 1, 1], [1, 0, 0.5]], dtype=np.float64)
-    cfg = TrainConfig(seed=0, **SMALL)
-    assert cfg.kernel == "exponential"
+    assert TrainConfig().kernel == "inverse"
+    cfg = TrainConfig(seed=0, kernel="exponential", **SMALL)
     terms = SurfaceTerms(cps, v, tris, cfg, scale=0.5)
     dist = graph_distances(terms.samples, terms.index, terms.length,
                            torch.as_tensor(cps, dtype=torch.float32))
     torch.testing.assert_close(terms.target, torch.softmax(-dist / (0.3 * 0.5), dim=1))
+    inverse = SurfaceTerms(cps, v, tris, TrainConfig(seed=0, **SMALL), scale=0.5).target
+    expected = 1.0 / (dist ** 2 + 0.15 ** 2)
+    torch.testing.assert_close(inverse, expected / expected.sum(dim=1, keepdim=True))
 
 
 def test_an_unknown_target_kernel_is_a_usage_error():
@@ -231,7 +234,7 @@ def test_a_surface_rig_loads_and_records_its_objective(tmp_path, teapot_paths):
     record = rig.manifest["training"]
     assert record["objective"] == "surface"
     assert {"samples", "batch", "neighbours", "fit_weight", "smooth_weight"} <= set(record)
-    assert record["kernel"] == "exponential" and record["softening"] == 0.3
+    assert record["kernel"] == "inverse" and record["softening"] == 0.3
     assert record["steps"] == 20
     assert rig.default_temperature == record["temperature"]
     from neuralmls.runtime.rig_format import manifest_summary

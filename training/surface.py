@@ -6,8 +6,8 @@ geodesic-like distances from each control point over that graph.
 - :func:`knn_graph` - each sample's nearest neighbours among the samples;
 - :func:`graph_distances` - shortest-path length from each control point to every sample
   over the symmetric k-NN graph (Bellman-Ford sweeps, vectorised over all sources);
-- :func:`target_weights` - target weights from those graph distances: exponential,
-  w_i(x) ∝ exp(-d_i(x) / h) (the default), or inverse-distance, w_i ∝ 1 / (d_i² + h²).
+- :func:`target_weights` - target weights from those graph distances: inverse-distance,
+  w_i(x) ∝ 1 / (d_i(x)² + h²) (the default), or exponential, w_i ∝ exp(-d_i / h).
 
 Everything is deterministic for a seed and bounded in memory by the sample count, not
 by the asset's size (an asset of millions of points costs one pass over its triangles).
@@ -97,12 +97,12 @@ def graph_distances(samples, index, length, sources, seeds=4):
 TARGET_KERNELS = ("exponential", "inverse")
 
 
-def target_weights(distances, width, kernel="exponential"):
+def target_weights(distances, width, kernel="inverse"):
     """Target weights from distances (m, k), rows summing to 1.
 
-    kernel "exponential": w_i ∝ exp(-d_i / width), a softmax of -d / width, so the
-    logits the network fits are linear in the graph distance (their sharpness is left to
-    the temperature); "inverse": w_i ∝ 1 / (d_i² + width²).
+    kernel "inverse": w_i ∝ 1 / (d_i² + width²); "exponential": w_i ∝ exp(-d_i / width),
+    a softmax of -d / width, so the logits the network fits are linear in the graph
+    distance (their sharpness is left to the temperature).
     """
     if kernel == "exponential":
         return torch.softmax(-distances / width, dim=1)

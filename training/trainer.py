@@ -8,8 +8,8 @@ confidence >= ``target_confidence`` (at temperature 1).
 
 ``objective="surface"`` (the default) - the same cross-entropy at the control points,
 plus, on area-weighted samples of the asset's surface (:mod:`.surface`), the KL
-divergence from target weights t_i(x) ∝ exp(-d_i(x) / h) (``kernel="exponential"``, the
-default; ``"inverse"``: t_i ∝ 1 / (d_i² + h²)), d_i the shortest-path distance from
+divergence from target weights t_i(x) ∝ 1 / (d_i(x)² + h²) (``kernel="inverse"``, the
+default; ``"exponential"``: t_i ∝ exp(-d_i / h)), d_i the shortest-path distance from
 control point i along a k-NN graph of the samples and h = ``softening`` × the
 normalisation scale; optionally the Dirichlet energy of the weights along the graph's
 edges (``smooth_weight``). It runs a fixed number of steps on minibatches of samples, then
@@ -86,7 +86,7 @@ class TrainConfig:
     fit_weight: float = 1.0  # KL(graph-distance target || weights) on the samples
     smooth_weight: float = 0.0  # Dirichlet energy of the weights over k-NN edges
     softening: float = 0.3  # target width h as a fraction of the normalisation scale
-    kernel: str = "exponential"  # target exp(-d/h) ("exponential") or 1/(d² + h²) ("inverse")
+    kernel: str = "inverse"  # target 1/(d² + h²) ("inverse") or exp(-d/h) ("exponential")
 
     def __post_init__(self):
         if self.max_steps is None:
