@@ -138,6 +138,7 @@ def _options(args):
 
 
 def cmd_deform(args, console):
+    service.prefetch(args.asset)  # compiled readers load while the rig does
     rig = _load_rig(args, console)
     name, report = service.deform(rig, args.asset, args.deformation, args.output,
                                   temperature=args.temperature, mode=args.mode,

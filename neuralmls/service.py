@@ -86,6 +86,19 @@ def check_train_config(config):
         raise UsageError(str(exc)) from None
 
 
+def prefetch(asset):
+    """Start, in the background, what reading ``asset`` will need (compiled kernels for
+    a large file), so it overlaps loading the rig; unknown formats are left to the read."""
+    from neuralmls.runtime.errors import NeuralMLSError
+    from neuralmls.runtime.formats import format_for
+    try:
+        fmt = format_for(asset)
+    except NeuralMLSError:
+        return
+    if fmt.prefetch is not None:
+        fmt.prefetch(asset)
+
+
 def load_rig(path, cache_dir=None, engine="auto", expect_sha256=None, cache=None, warn=None):
     """Rig.load with a weight cache folder (default: the per-user one; ``cache=False``
     none), an engine and a trusted digest; format notes go to ``warn(text)``."""
@@ -130,5 +143,5 @@ def demo_paths():
     return Path(str(root / "model.obj")), Path(str(root / "control_points.json"))
 
 
-__all__ = ["asset_options", "check_train_config", "deform", "demo_paths",
+__all__ = ["asset_options", "check_train_config", "deform", "demo_paths", "prefetch",
            "load_rig", "load_surface", "require_training", "targets_of", "train_rig"]

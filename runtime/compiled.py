@@ -8,6 +8,7 @@ callers use kernels only for inputs large enough to repay it.
 """
 
 import os
+import threading
 
 
 class Kernels:
@@ -21,8 +22,18 @@ class Kernels:
         self._self_test = self_test
         self._compiled = None
         self.error = None
+        self._lock = threading.Lock()  # a prefetching thread and the caller load once
 
     def get(self):
+        with self._lock:
+            return self._load()
+
+    def prefetch(self):
+        """Load in a background thread (numba's import and the cached code overlap other
+        start-up work, e.g. loading the rig); :meth:`get` then waits for it."""
+        threading.Thread(target=self.get, name="neuralmls-kernels", daemon=True).start()
+
+    def _load(self):
         if self._compiled is None and self.error is None:
             if os.environ.get("NEURALMLS_NO_NUMBA"):
                 self.error = "numba disabled by NEURALMLS_NO_NUMBA"

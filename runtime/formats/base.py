@@ -166,6 +166,8 @@ class Format:
     options : AssetOptions fields it understands
     animates : whether it can hold several frames of targets (``--animate``)
     space : "asset" (the file's coordinates) or "world" (a scene's world space)
+    prefetch : optional callable(path): start loading what reading ``path`` will need
+        (compiled kernels for a large file) in the background
     """
 
     name: str
@@ -175,6 +177,7 @@ class Format:
     options: tuple = ()
     animates: bool = False
     space: str = "asset"
+    prefetch: object = None
 
     def open(self, path, options=None):
         options = options or AssetOptions()

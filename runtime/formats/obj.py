@@ -15,6 +15,7 @@ from ..mls import transform_normals
 from ..normals import fitted_mesh_normals
 from .base import Format, OnePieceAsset, check_asset_points
 from .mtl import material_libraries
+from . import text_kernel
 from .obj_document import parse_obj
 
 
@@ -60,4 +61,4 @@ class ObjAsset(OnePieceAsset):
         return notes
 
 
-FORMAT = Format("obj", (".obj",), ObjAsset)
+FORMAT = Format("obj", (".obj",), ObjAsset, prefetch=text_kernel.prefetch)

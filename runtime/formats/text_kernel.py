@@ -19,6 +19,7 @@ large files (``worth_it``). Compiled code is cached on disk after the first use.
 """
 
 import math
+import os
 
 import numpy as np
 
@@ -37,6 +38,17 @@ _HELPERS = ("_number", "_index", "_digits", "_put_g", "_tokens_into")
 def worth_it(size):
     """Whether a file of ``size`` bytes should take the compiled path (and numba is there)."""
     return size >= MIN_BYTES and kernels() is not None
+
+
+def prefetch(path):
+    """Start loading the kernels in the background when ``path`` is large enough to use
+    them (see :meth:`neuralmls.runtime.compiled.Kernels.prefetch`)."""
+    try:
+        size = os.stat(path).st_size
+    except OSError:
+        return
+    if size >= MIN_BYTES:
+        _KERNELS.prefetch()
 
 
 def kernels():

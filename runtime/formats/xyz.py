@@ -4,6 +4,7 @@
 from ..atomic_io import atomic_write_bytes
 from ..mls import transform_normals
 from .base import Format, OnePieceAsset, check_asset_points
+from . import text_kernel
 from .point_cloud import parse_xyz
 
 
@@ -29,4 +30,4 @@ class XyzAsset(OnePieceAsset):
             f"{len(normals)} point normal(s) turned by the deformation's Jacobian"]
 
 
-FORMAT = Format("xyz", (".xyz",), XyzAsset)
+FORMAT = Format("xyz", (".xyz",), XyzAsset, prefetch=text_kernel.prefetch)
