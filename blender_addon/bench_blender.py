@@ -43,8 +43,10 @@ def import_times(repeat=5):
     env = dict(os.environ, PYTHONPATH=site)
     runs = []
     for _ in range(repeat):
-        out = subprocess.run([sys.executable, "-c", IMPORT_CODE], env=env, capture_output=True,
-                             text=True, check=True).stdout.split()
+        # "-P": the working folder is not put on sys.path (run from a checkout, its own
+        # neuralmls/ folder would shadow the bundled wheel's package)
+        out = subprocess.run([sys.executable, "-P", "-c", IMPORT_CODE], env=env,
+                             capture_output=True, text=True, check=True).stdout.split()
         runs.append([float(v) for v in out[-3:]])
     return np.min(runs, axis=0)
 
