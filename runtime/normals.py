@@ -30,7 +30,7 @@ import numpy as np
 from .compiled import Kernels
 
 CHUNK_CORNERS = 1 << 19  # face corners per block: bounds the temporaries (~150 MB)
-COMPILED_MIN_CORNERS = 1 << 18  # fewer: numpy is as fast as numba's first use
+COMPILED_MIN_CORNERS = 1 << 20  # fewer: numpy is about as fast as loading numba
 
 
 def _unit(v, eps=1e-300):

@@ -25,7 +25,7 @@ import numpy as np
 
 from ..compiled import Kernels
 
-MIN_BYTES = 8 << 20  # below this the numpy/Python path is as fast (numba's import dominates)
+MIN_BYTES = 16 << 20  # measured break-even ~12 MiB: below it numba's import and loading dominate
 
 OK, IRREGULAR = 0, 1
 V, VN, VT, ELEMENT, MTLLIB, OTHER = 1, 2, 3, 4, 6, 0  # line kinds, as obj_document's
