@@ -85,6 +85,12 @@ def _cross(a, b):
 
 def _accumulate(out, sets, sizes, corners, group):
     """Add one block of whole faces' corner contributions into each ``out`` (g, 3)."""
+    keep = sizes >= 3  # points and edges (and empty 'f' lines) have no normal to give
+    if not keep.all():
+        corner_keep = np.repeat(keep, sizes)
+        sizes, corners, group = sizes[keep], corners[corner_keep], group[corner_keep]
+        if not len(sizes):
+            return
     starts = np.cumsum(sizes) - sizes  # each face's first corner within the block
     n_c = len(corners)
     nxt = np.arange(1, n_c + 1)

@@ -1,5 +1,6 @@
 """OBJ in, OBJ out: only positions (and normals) change; real shapes deform as asked."""
 
+import os
 import shutil
 
 import numpy as np
@@ -156,3 +157,82 @@ def test_bulk_writer_equals_line_by_line_writer(layout, tmp_path, rng):
     np.testing.assert_array_equal(again.v_line, doc.v_line)
     np.testing.assert_allclose(again.positions, pos, rtol=1e-8, atol=1e-12)
     assert again.v_tail == doc.v_tail
+
+
+def _reader_paths(monkeypatch):
+    """Run a test on the numpy/Python reader whatever the file size (and numba)."""
+    from neuralmls.runtime.formats import text_kernel
+    monkeypatch.setattr(text_kernel, "MIN_BYTES", 1 << 62)
+
+
+def test_eight_bit_names_and_comments_come_back_byte_for_byte(teapot_rig, tmp_path, monkeypatch):
+    """A Latin-1 OBJ: its comment and mtllib name are written as read, and its material
+    library (a Latin-1 file name) is found and copied beside an output elsewhere."""
+    from neuralmls.cli import main
+    _reader_paths(monkeypatch)
+    src = tmp_path / "src"
+    src.mkdir()
+    mtl = b"caf\xe9.mtl"
+    (src / "a.obj").write_bytes(b"mtllib " + mtl + b"\n# caf\xe9\nv 0 0 0\nv 1 0 0\nv 0 1 0\n"
+                                b"f 1 2 3\n")
+    (src.joinpath(os.fsdecode(mtl))).write_bytes(b"newmtl m\nKd 1 0 0\n")
+    cp = tmp_path / "cp.json"
+    cp.write_text('{"deformations": [{"name": "up", "offsets": {}}]}')
+    out = tmp_path / "out" / "a.obj"
+    out.parent.mkdir()
+    assert main(["deform", str(teapot_rig), str(src / "a.obj"), "-d", f"{cp}:up", "-o", str(out),
+                 "-q"]) == 0
+    data = out.read_bytes()
+    assert data.startswith(b"mtllib a.mtl\n# caf\xe9\n") and (out.parent / "a.mtl").is_file()
+
+
+def test_faces_mixing_corner_formats_are_read_corner_by_corner(tmp_path, monkeypatch):
+    _reader_paths(monkeypatch)
+    path = tmp_path / "m.obj"
+    path.write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nvt 0 0\nvt 1 0\nvn 0 0 1\nf 1/1/1 2 3/1\n")
+    doc = parse_obj(path)
+    assert doc.face_vertices.tolist() == [0, 1, 2]
+    assert doc.face_normal_index.tolist() == [0, -1, -1]
+
+
+def test_a_short_vertex_line_is_an_error_not_a_shift(tmp_path, monkeypatch):
+    from neuralmls.runtime.errors import AssetError
+    _reader_paths(monkeypatch)
+    path = tmp_path / "s.obj"
+    path.write_text("v 0 0 0 1\nv 1 0\nv 0 1 0\nf 1 2 3\n")
+    with pytest.raises(AssetError, match=r"s.obj:2: malformed vertex"):
+        parse_obj(path)
+
+
+def test_empty_face_lines_leave_the_normals_refit_alone(teapot_rig, tmp_path, monkeypatch):
+    """'f' lines without corners (legal, no face) between and after faces: the normal sums
+    are those of the file without them (the numpy path crashed or mixed faces up)."""
+    from neuralmls.runtime import normals
+    monkeypatch.setattr(normals, "COMPILED_MIN_CORNERS", 1 << 62)
+    body = ("v 0 0 0\nv 1 0 0\nv 0 1 0\nv 0 0 1\nvn 0 0 1\nvn 1 0 0\n"
+            "f 1//1 2//1 3//1\n{gap}f 1//2 3//2 4//2\n{gap}")
+    docs = []
+    for name, gap in (("plain.obj", ""), ("gaps.obj", "f \n")):
+        (tmp_path / name).write_text(body.format(gap=gap))
+        docs.append(parse_obj(tmp_path / name))
+    sums = [normals.corner_weighted_normals([d.positions], d.face_sizes, d.face_vertices,
+                                            d.face_normal_index, 2)[0] for d in docs]
+    assert np.array_equal(sums[0], sums[1])
+    rig = Rig.load(teapot_rig)
+    report = deform_obj(rig, tmp_path / "gaps.obj", rig.control_points, tmp_path / "o.obj")
+    assert report.points == 4
+
+
+def test_a_missing_output_folder_names_the_output(trained_rig, tmp_path, capsys):
+    """chair_a has a material library, copied beside an output elsewhere: the error for a
+    missing folder names the output, not the copy."""
+    from neuralmls.cli import main
+    asset = shape_dir("chair_a") / "model.obj"
+    if not asset.exists():
+        pytest.skip("shared data not found")
+    cp = shape_dir("chair_a") / "control_points.json"
+    out = tmp_path / "nodir" / "a.obj"
+    assert main(["deform", str(trained_rig("chair_a")), str(asset), "-d", f"{cp}:paper",
+                 "-o", str(out)]) == 6
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "a.obj" in err[0] and "a.mtl" not in err[0]

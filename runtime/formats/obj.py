@@ -49,10 +49,10 @@ class ObjAsset(OnePieceAsset):
         for copy, (source_mtl, _) in copies.items():
             check_not_input(copy, [self.path, source_mtl])
         with contextlib.ExitStack() as stack:  # all files appear together, or none
+            target = stack.enter_context(atomic_path(output))  # its folder's errors first
             for copy, (_, data) in copies.items():
                 stack.enter_context(atomic_path(copy)).write_bytes(data)
-            stack.enter_context(atomic_path(output)).write_bytes(
-                doc.render_bytes(moved, normals, replaced))
+            target.write_bytes(doc.render_bytes(moved, normals, replaced))
         notes = [f"material library {source} copied to {copy} (file references re-anchored "
                  "to the output's folder; mtllib names the copy)"
                  for copy, (source, _) in copies.items()]

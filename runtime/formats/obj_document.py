@@ -76,7 +76,7 @@ class ObjDocument:
         text (:mod:`.text_kernel`; then a uint8 array, bytes-like); the result is the
         same."""
         if self.raw is None:
-            return self.render(positions, normals, replaced).encode("utf-8")
+            return self.render(positions, normals, replaced).encode("utf-8", "surrogateescape")
         parts = [(self.v_line, *text_kernel.format_lines(positions, b"v ", 9))]
         if normals is not None and len(self.vn_line):
             parts.append((self.vn_line, *text_kernel.format_lines(normals, b"vn ", 7)))
@@ -234,10 +234,9 @@ def _read_bytes(path):
 
 
 def _decode(raw):
-    try:
-        return raw.decode("utf-8")
-    except UnicodeDecodeError:
-        return raw.decode("latin-1")
+    """Text whose bytes come back exactly (``surrogateescape``): names and comments in
+    any 8-bit encoding are written as they were read, and file names match the disk's."""
+    return raw.decode("utf-8", "surrogateescape")
 
 
 def _vectors(path, lines, index, what, keep_tail):
@@ -320,6 +319,15 @@ def _select_bytes(buf, starts, line_mask, tag):
 def _bulk_vectors(buf, starts, line_mask, tag):
     """(n, 3) floats of lines holding exactly three numbers, or None (use the slow path)."""
     data, sel = _select_bytes(buf, starts, line_mask, tag)
+    if len(sel):  # exactly three tokens on every line (a total of 3n could hide a shift)
+        b = np.frombuffer(data, dtype=np.uint8)
+        space = (b == 32) | (b == 9) | (b == 10) | (b == 13) | (b == 11) | (b == 12)
+        token_start = ~space & np.concatenate([[True], space[:-1]])
+        line_start = np.concatenate([[0], np.flatnonzero(b == 10) + 1])
+        line_start = line_start[line_start < len(b)]
+        per_line = np.add.reduceat(token_start.view(np.uint8), line_start, dtype=np.int32)
+        if len(per_line) != len(sel) or (per_line != 3).any():
+            return None
     try:
         values = np.fromstring(data, dtype=np.float64, sep=" ")
     except ValueError:
@@ -348,6 +356,10 @@ def _bulk_corners(buf, starts, ends, line_mask):
     per = int(slashes.sum()) // corners
     if per not in (0, 1, 2) or not np.array_equal(slashes, sizes * per):
         return None
+    if per:  # every corner, not only every line, has ``per`` slashes (f 1/1/1 2 3/1 mixes)
+        token = np.cumsum(token_start) - 1
+        if not (np.bincount(token[b == 47], minlength=corners) == per).all():
+            return None
     if per:
         data = data.replace(b"//", b"/0/").replace(b"/", b" ")
     try:
