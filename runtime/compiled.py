@@ -60,7 +60,3 @@ class Kernels:
                 self._compiled, self.error = found, None
                 break
         return self._compiled
-
-    def reset(self):
-        """Forget the compiled kernels (tests)."""
-        self._compiled, self.error = None, None
