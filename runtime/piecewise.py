@@ -9,10 +9,12 @@ such a box the next layer's pre-activation is therefore
     z = W1 h0 + b1 = M u + c + W1[:, J] relu(W0[J] u + b0[J])
 
 with ``[M | c] = W1[:, S] [W0[S] | b0[S]]`` (+ b1) summing the units S that are on
-throughout the box, and J the units whose plane crosses it. A k-d tree cuts the points
-into boxes of ~512 points (LEAF; the rig's engines may pick another size by measuring);
-on a surface |J| is then about a hundred of the 1024 units, so the H×H product - 99 % of
-the network's work - shrinks about tenfold. The same reasoning
+throughout the box, and J the units whose plane crosses it. Sorted along a Z-order curve,
+the points are cut into compact boxes of <= 512 points (LEAF; the rig's engines may pick
+another size by measuring); on a surface |J| is then a few dozen of the 1024 units, so
+the H×H product - 99 % of the network's work - shrinks to a few per cent. Neighbouring
+boxes' on-sets S differ in few units, so each box's [M | c] is a group's shared sum plus
+its own differences. The same reasoning
 bounds the second layer: over a box, each z unit lies in an interval (the affine part's
 range over the box plus each crossing unit's range, relu(·) in [0, max]); a unit whose
 interval is below zero is off throughout and is dropped, and for the last hidden layer a
@@ -32,10 +34,10 @@ import numpy as np
 from .onnx_reader import OnnxReadError, read_graph
 from .cpu import default_threads, run_blocks
 
-LEAF = 512  # points per k-d box (measured, 124k-vertex teapot: 256-1024 within 15 %, 2048 2.4x slower)
+LEAF = 512  # points per box (measured, 124k-vertex teapot: 256-1024 within 15 %; 1.27M: 2048 best)
 BLOCK = 1024         # rows per product inside a box (keeps the H-wide activations in cache)
 DENSE_FRACTION = 0.6  # a box crossed by more planes than this share of H is evaluated densely
-SPAN = 1 << 21       # points per k-d tree (bounded memory for any input size)
+SPAN = 1 << 21       # points sorted into boxes at a time (bounded memory for any input size)
 GROUP = 32           # boxes whose plane tests and affine parts are computed together
 
 
@@ -106,34 +108,55 @@ def parse_mlp(model_bytes, output="logits"):
     return center.reshape(3), inv_scale.reshape(()), layers
 
 
-def kd_boxes(u, leaf):
-    """Order points into k-d tree leaves of <= ``leaf`` points (median splits on the widest side).
+MORTON_BITS = 10  # grid cells per axis: 2**10 (a 30-bit Z-order code)
+
+
+def _spread_bits(q):
+    """(n,) ints < 2**MORTON_BITS -> uint64 with bit b of q moved to bit 3b."""
+    x = q.astype(np.uint64)
+    for shift, mask in ((16, 0x30000FF), (8, 0x300F00F), (4, 0x30C30C3), (2, 0x9249249)):
+        x = (x | (x << np.uint64(shift))) & np.uint64(mask)
+    return x
+
+
+def z_order_boxes(u, leaf):
+    """Order points into compact boxes of <= ``leaf`` points, along a Z-order curve.
+
+    The points are sorted by their Morton code on a 2**MORTON_BITS grid over their bounding
+    cube; the octree cells of the coarsest level with at least n / leaf occupied cells
+    (and those of every coarser level) are never straddled by a box, and each cell's run
+    is cut into equal boxes of <= ``leaf`` points. One sort instead of a tree's passes;
+    any partition gives the same logits (the boxes only decide which work is skipped).
 
     u : (n, 3) float32
-    returns : (order (n,) int64, columns (3, n) float32 = u[order].T, leaf starts (m,))
+    returns : (order (n,) int64, rows (n, 3) float32 = u[order], box starts (m,))
     """
     n = len(u)
-    order = np.arange(n)
-    cols = np.ascontiguousarray(u.T)
-    segments = [(0, n, u.min(axis=0).astype(np.float64), u.max(axis=0).astype(np.float64))]
-    starts = []
-    while segments:
-        split = []
-        for lo, hi, box_lo, box_hi in segments:
-            if hi - lo <= leaf:
-                starts.append(lo)
-                continue
-            axis = int(np.argmax(box_hi - box_lo))
-            half = (hi - lo) // 2
-            perm = np.argpartition(cols[axis, lo:hi], half)
-            cols[:, lo:hi] = cols[:, lo:hi][:, perm]
-            order[lo:hi] = order[lo:hi][perm]
-            mid = float(cols[axis, lo + half])
-            upper, lower = box_hi.copy(), box_lo.copy()
-            upper[axis] = lower[axis] = mid
-            split += [(lo, lo + half, box_lo, upper), (lo + half, hi, lower, box_hi)]
-        segments = split
-    return order, cols, np.array(sorted(starts), dtype=np.int64)
+    cells = (1 << MORTON_BITS) - 1
+    lo = u.min(axis=0)
+    extent = float((u.max(axis=0) - lo).max())
+    q = np.clip((u - lo) * np.float32(cells / extent if extent > 0 else 0.0), 0, cells)
+    q = q.astype(np.int64)
+    code = _spread_bits(q[:, 0]) | _spread_bits(q[:, 1]) << np.uint64(1) \
+        | _spread_bits(q[:, 2]) << np.uint64(2)
+    order = np.argsort(code)
+    code = code[order]
+    bounds = [np.zeros(1, dtype=np.int64)]
+    for level in range(1, MORTON_BITS + 1):
+        shifted = code >> np.uint64(3 * (MORTON_BITS - level))
+        cut = np.flatnonzero(shifted[1:] != shifted[:-1]) + 1
+        if len(cut) + 1 >= n / leaf:
+            break
+        bounds.append(cut)
+    edges = np.unique(np.concatenate(bounds + [np.array([n], dtype=np.int64)]))
+    sizes = np.diff(edges)
+    parts = -(-sizes // leaf)                      # boxes per cell
+    first = np.repeat(edges[:-1], parts)
+    size = np.repeat(sizes, parts)
+    count = np.repeat(parts, parts)
+    j = np.arange(len(first)) - np.repeat(np.cumsum(parts) - parts, parts)
+    starts = first + (size * j) // count
+    return order, np.ascontiguousarray(u[order]), starts.astype(np.int64)
 
 
 class PiecewiseMLP:
@@ -156,11 +179,11 @@ class PiecewiseMLP:
                                         dtype=np.float32)              # (H0, 4)
         self.w1 = np.ascontiguousarray(w1, dtype=np.float32)           # (H1, H0)
         self.w1_t = np.ascontiguousarray(w1.T, dtype=np.float32)       # (H0, H1)
+        self.w1_t_64 = self.w1_t.astype(np.float64)                    # for the boxes' affine parts
+        self.w0b_64 = self.w0b.astype(np.float64)
         self.b1 = np.ascontiguousarray(b1, dtype=np.float32)
         self.rest = [(np.ascontiguousarray(w.T, dtype=np.float32), np.asarray(b, np.float32))
                      for w, b in layers[2:]]
-        self.w1_t_pos = np.maximum(self.w1_t, 0.0)                     # (H0, H1) for the bounds
-        self.w1_t_neg = np.minimum(self.w1_t, 0.0)
         self.fold = len(self.rest) == 1  # the last hidden layer feeds the output directly
         self.leaf, self.block = int(leaf), int(block)
         self.dense_limit = float(dense_fraction) * w0.shape[0]
@@ -193,11 +216,10 @@ class PiecewiseMLP:
     def _span(self, u, out, threads, leaf):
         if len(u) == 0:
             return
-        order, cols, starts = kd_boxes(u, leaf)
+        order, rows, starts = z_order_boxes(u, leaf)
         ends = np.append(starts[1:], len(u))
-        box_lo = np.minimum.reduceat(cols, starts, axis=1).T.astype(np.float64)  # (m, 3)
-        box_hi = np.maximum.reduceat(cols, starts, axis=1).T.astype(np.float64)
-        rows = np.ascontiguousarray(cols.T)
+        box_lo = np.minimum.reduceat(rows, starts, axis=0).astype(np.float64)  # (m, 3)
+        box_hi = np.maximum.reduceat(rows, starts, axis=0).astype(np.float64)
         result = np.empty_like(out)
         m = len(starts)
         group = GROUP  # fixed, so the result does not depend on the thread count
@@ -228,55 +250,80 @@ class PiecewiseMLP:
         a_max = self.b0_64 + np.maximum(lo_part, hi_part).sum(axis=2)
         on = a_min >= 0
         crossing = (a_min < 0) & (a_max > 0)
-        g, h0 = on.shape
-        # [M | c] for every box of the group in one product: W1 @ (on * [W0 | b0]).
-        stacked = (on[:, :, None] * self.w0b[None]).astype(np.float32)        # (g, H0, 4)
-        affine = self.w1 @ stacked.transpose(1, 0, 2).reshape(h0, 4 * g)       # (H1, 4g)
-        affine = affine.reshape(-1, g, 4).transpose(1, 2, 0).copy()            # (g, 4, H1)
-        affine[:, 3] += self.b1
+        affine = self._affine_parts(on)
+        # the affine part's range over each box (u space): centre ± radius, float64 (g, H1)
+        a64 = affine.astype(np.float64)
+        mid, half = 0.5 * (box_lo + box_hi), 0.5 * (box_hi - box_lo)
+        centre = np.einsum("gi,gih->gh", mid, a64[:, :3]) + a64[:, 3]
+        radius = np.einsum("gi,gih->gh", half, np.abs(a64[:, :3]))
         dense = second = 0
-        for i in range(g):
+        for i in range(len(on)):
             units = np.flatnonzero(crossing[i])
             if 4 + len(units) > self.dense_limit:
                 dense += 1
                 self._dense(rows, result, starts[i], ends[i])
             else:
-                live, on = self._second_layer(affine[i], units, a_max[i, units], box_lo[i], box_hi[i])
+                w1_units = self.w1_t[units]                                   # (|J|, H1)
+                live, always = self._second_layer(centre[i], radius[i], w1_units, a_max[i, units])
                 second += len(live)
-                self._sparse(rows, result, starts[i], ends[i], units, affine[i], live, on)
+                self._sparse(rows, result, starts[i], ends[i], units, w1_units, affine[i],
+                             live, always)
         return dense, int(crossing.sum()), second
 
-    def _second_layer(self, affine, units, a_max, lo, hi):
+    def _affine_parts(self, on):
+        """[M | c] of each box of a group: W1 @ (on * [W0 | b0]) + [0 | b1], shape (g, 4, H1).
+
+        Neighbouring boxes agree on most units, so the group's majority on-set R is summed
+        once (float64) and each box adds or removes only the units where it differs from R:
+        work |R| + sum of the differences instead of g x H0 rows of W1.
+        """
+        ref = 2 * on.sum(axis=0) >= len(on)                                  # (H0,)
+        base = self.w0b_64[ref].T @ self.w1_t_64[ref]                        # (4, H1)
+        base[3] += self.b1
+        affine = np.empty((len(on), 4, self.hidden), dtype=np.float32)
+        differs = on != ref
+        for i in range(len(on)):
+            units = np.flatnonzero(differs[i])
+            if len(units):
+                sign = np.where(on[i, units], 1.0, -1.0)
+                affine[i] = base + (self.w0b_64[units] * sign[:, None]).T @ self.w1_t_64[units]
+            else:
+                affine[i] = base
+        return affine
+
+    def _second_layer(self, centre, radius, w1_units, a_max):
         """Second-layer units to evaluate in a box, and those on throughout it.
 
         z = [u, 1] [M | c] + Σ_J relu(a_j(u)) W1[:, j] with 0 <= relu(a_j) <= a_max_j over
-        the box [lo, hi] (u space): interval bounds on every unit of z (float64).
-        returns : (live: units not provably off, on: units provably on; index arrays);
-            with ``fold`` the on units are taken out of ``live`` (they are folded)
+        the box: interval bounds on every unit of z (float64).
+        centre, radius : (H1,) the range of [u, 1] [M | c] over the box
+        w1_units : (|J|, H1) the rows of W1ᵀ of the crossing units J; a_max : (|J|,)
+        returns : (live: indices of the units not provably off, on: (H1,) bool mask of the
+            units provably on); with ``fold`` the on units are taken out of ``live``
         """
-        a = affine.astype(np.float64)                          # (4, H1)
-        mid, half = 0.5 * (lo + hi), 0.5 * (hi - lo)
-        centre = mid @ a[:3] + a[3]
-        radius = half @ np.abs(a[:3])
         a_max = np.maximum(a_max, 0.0)
-        z_hi = centre + radius + a_max @ self.w1_t_pos[units]
-        z_lo = centre - radius + a_max @ self.w1_t_neg[units]
+        z_hi = centre + radius + a_max @ np.maximum(w1_units, 0.0)
         if not self.fold:
-            return np.flatnonzero(z_hi > 0), np.zeros(0, dtype=np.int64)
-        return np.flatnonzero((z_hi > 0) & (z_lo < 0)), np.flatnonzero(z_lo >= 0)
+            return np.flatnonzero(z_hi > 0), np.zeros(len(centre), dtype=bool)
+        z_lo = centre - radius + a_max @ np.minimum(w1_units, 0.0)
+        on = z_lo >= 0
+        return np.flatnonzero((z_hi > 0) & ~on), on
 
-    def _sparse(self, rows, result, start, end, units, affine, live, on):
+    def _sparse(self, rows, result, start, end, units, w1_units, affine, live, on):
         n_units = len(units)
-        rhs = np.empty((4 + n_units, self.hidden), dtype=np.float32)
-        rhs[:4] = affine
-        rhs[4:] = self.w1_t[units]
+        rhs = np.empty((4 + n_units, len(live)), dtype=np.float32)  # [M | c ; W1[:, J]ᵀ] at live
+        rhs[:4] = affine[:, live]
+        rhs[4:] = w1_units[:, live]
         w0_units = np.ascontiguousarray(self.w0[units].T)       # (3, |J|)
         b0_units = self.b0[units]
         if self.fold:  # logits = relu(lhs R_live) W2[live] + lhs (R_on W2[on]) + b2
             w2_t, b2 = self.rest[0]
-            folded = rhs[:, on] @ w2_t[on]                       # (4 + |J|, k)
+            w2_on = w2_t * on[:, None]                           # (H1, k), zero where not on
+            folded = np.empty((4 + n_units, self.k), dtype=np.float32)   # (4 + |J|, k)
+            np.matmul(affine, w2_on, out=folded[:4])
+            np.matmul(w1_units, w2_on, out=folded[4:])
+            folded[3] += b2                                      # lhs[:, 3] is 1
             w2_live = w2_t[live]
-        rhs = np.ascontiguousarray(rhs[:, live])
         for lo in range(start, end, self.block):
             u = rows[lo:min(lo + self.block, end)]
             lhs = np.empty((len(u), 4 + n_units), dtype=np.float32)
@@ -291,7 +338,6 @@ class PiecewiseMLP:
                 np.maximum(z, 0.0, out=z)
                 out = z @ w2_live
                 out += lhs @ folded
-                out += b2
                 result[lo:lo + len(u)] = out
             else:
                 result[lo:lo + len(u)] = self._tail(z, live)

@@ -7,7 +7,7 @@ from neuralmls.runtime.errors import RigError, UsageError
 from neuralmls.runtime.rig_format import read_rig
 from neuralmls.runtime import Rig
 from neuralmls.runtime.onnx_reader import OnnxReadError, read_graph
-from neuralmls.runtime.piecewise import NotPiecewise, PiecewiseMLP, kd_boxes, parse_mlp
+from neuralmls.runtime.piecewise import NotPiecewise, PiecewiseMLP, parse_mlp, z_order_boxes
 
 onnx = pytest.importorskip("onnx")
 from onnx import TensorProto, helper, numpy_helper  # noqa: E402
@@ -52,13 +52,31 @@ def test_reader_rejects_garbage():
         read_graph(b"")  # no graph
 
 
-def test_kd_boxes_partition(rng):
-    u = rng.normal(size=(10_000, 3)).astype(np.float32)
-    order, cols, starts = kd_boxes(u, 300)
+@pytest.mark.parametrize("n, leaf", [(10_000, 300), (1, 300), (5, 2), (1000, 1), (4096, 4096)])
+def test_z_order_boxes_partition(rng, n, leaf):
+    u = rng.normal(size=(n, 3)).astype(np.float32)
+    order, rows, starts = z_order_boxes(u, leaf)
     assert np.array_equal(np.sort(order), np.arange(len(u)))
-    assert np.array_equal(cols.T, u[order])
+    assert np.array_equal(rows, u[order])
     sizes = np.diff(np.append(starts, len(u)))
-    assert sizes.max() <= 300 and sizes.min() > 0 and starts[0] == 0
+    assert sizes.max() <= leaf and sizes.min() > 0 and starts[0] == 0
+
+
+def test_z_order_boxes_are_compact(rng):
+    """Boxes follow space: on a sphere's surface each box spans a small part of it, and
+    coincident points (one grid cell) still split into boxes of <= leaf."""
+    v = rng.normal(size=(200_000, 3))
+    u = (v / np.linalg.norm(v, axis=1, keepdims=True)).astype(np.float32)
+    order, rows, starts = z_order_boxes(u, 512)
+    lo = np.minimum.reduceat(rows, starts, axis=0)
+    hi = np.maximum.reduceat(rows, starts, axis=0)
+    diag = np.linalg.norm(hi - lo, axis=1)
+    assert len(starts) < 2 * len(u) / 512
+    # a square patch of 512 of the points has a diagonal of ~0.27 (the sphere's is 2)
+    assert np.median(diag) < 0.35 and np.quantile(diag, 0.99) < 0.5
+    same = np.zeros((1000, 3), dtype=np.float32)
+    _, _, starts = z_order_boxes(same, 64)
+    assert np.diff(np.append(starts, 1000)).max() <= 64
 
 
 def test_same_logits_as_onnxruntime_on_assets(teapot, teapot_paths, rng):
