@@ -236,3 +236,36 @@ def test_a_missing_output_folder_names_the_output(trained_rig, tmp_path, capsys)
                  "-o", str(out)]) == 6
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "a.obj" in err[0] and "a.mtl" not in err[0]
+
+
+@pytest.mark.parametrize("compiled", [False, True])
+@pytest.mark.parametrize("suffix", [".obj", ".xyz"])
+def test_a_byte_order_mark_keeps_the_first_vertex(teapot_rig, tmp_path, monkeypatch, compiled,
+                                                  suffix):
+    """A UTF-8 BOM (Windows tools) before the first ``v`` line: that vertex is read (faces
+    keep their meaning), and the output starts with the BOM, every other byte as read."""
+    from neuralmls.cli import main
+    from neuralmls.runtime.formats import open_asset, text_kernel
+    monkeypatch.setattr(text_kernel, "MIN_BYTES", 0 if compiled else 1 << 62)
+    bom = b"\xef\xbb\xbf"
+    if suffix == ".obj":
+        body = b"v 0 0 0\nv 1 0 0\nv 0 1 0\nv 0 0 1\nf 1 2 3\nf 1 3 4\n"
+    else:
+        body = b"0 0 0 0 0 1\n1 0 0 0 0 1\n0 1 0 0 0 1\n0 0 1 0 0 1\n"
+    src = tmp_path / f"a{suffix}"
+    src.write_bytes(bom + body)
+    asset = open_asset(src)
+    assert len(asset.points) == 4 and asset.points[0].tolist() == [0.0, 0.0, 0.0]
+    if suffix == ".obj":
+        assert asset.triangles().tolist() == [[0, 1, 2], [0, 2, 3]]
+    cp = tmp_path / "cp.json"
+    cp.write_text('{"deformations": [{"name": "up", "offsets": {}}]}')
+    out = tmp_path / f"out{suffix}"
+    assert main(["deform", str(teapot_rig), str(src), "-d", f"{cp}:up", "-o", str(out),
+                 "-q"]) == 0
+    data = out.read_bytes()
+    assert data.startswith(bom) and not data[3:].startswith(bom)
+    assert data.count(b"\n") == body.count(b"\n")
+    if suffix == ".obj":
+        assert data.endswith(b"f 1 2 3\nf 1 3 4\n")
+    assert src.read_bytes() == bom + body

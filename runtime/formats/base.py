@@ -204,6 +204,15 @@ class Format:
                              f"'{suffix or '(none)'}'")
 
 
+UTF8_BOM = b"\xef\xbb\xbf"
+
+
+def split_bom(raw):
+    """(prefix, body) of a text file's bytes: a leading UTF-8 byte-order mark (written by
+    some Windows tools) is not part of the first line; writers put it back in front."""
+    return (UTF8_BOM, raw[len(UTF8_BOM):]) if raw.startswith(UTF8_BOM) else (b"", raw)
+
+
 def check_asset_points(points, path):
     """AssetError unless ``points`` is a non-empty finite array of sane magnitude."""
     pts = np.asarray(points, dtype=np.float64)

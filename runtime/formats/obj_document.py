@@ -18,7 +18,7 @@ import numpy as np
 from ..bounded_read import read_regular_file
 from ..errors import AssetError
 from . import text_kernel
-from .base import fan_triangulate
+from .base import fan_triangulate, split_bom
 
 
 @dataclass
@@ -57,6 +57,7 @@ class ObjDocument:
     raw: bytes = None  # the file's bytes, kept when read by the compiled scanner (lines None)
     line_starts: np.ndarray = None  # (lines,) byte offset of each line in ``raw``
     line_ends: np.ndarray = None  # (lines,) byte offset of each line's newline
+    bom: bytes = b""  # a UTF-8 byte-order mark before the first line, written back as read
 
     def line(self, i):
         """The text of line ``i`` with its line ending."""
@@ -76,7 +77,8 @@ class ObjDocument:
         text (:mod:`.text_kernel`; then a uint8 array, bytes-like); the result is the
         same."""
         if self.raw is None:
-            return self.render(positions, normals, replaced).encode("utf-8", "surrogateescape")
+            return self.bom + self.render(positions, normals, replaced).encode(
+                "utf-8", "surrogateescape")
         parts = [(self.v_line, *text_kernel.format_lines(positions, b"v ", 9))]
         if normals is not None and len(self.vn_line):
             parts.append((self.vn_line, *text_kernel.format_lines(normals, b"vn ", 7)))
@@ -86,11 +88,12 @@ class ObjDocument:
                      for i in idx.tolist()]
             offsets = np.concatenate([[0], np.cumsum([len(t) for t in texts])]).astype(np.int64)
             parts.append((idx, np.frombuffer(b"".join(texts), np.uint8), offsets))
-        return text_kernel.splice_lines(self.raw, self.line_starts, self.line_ends, parts)
+        out = text_kernel.splice_lines(self.raw, self.line_starts, self.line_ends, parts)
+        return self.bom + out.tobytes() if self.bom else out
 
     def render(self, positions, normals=None, replaced=None):
         """The file's text with ``positions`` (n, 3), optionally ``normals`` (m, 3) and
-        ``replaced`` lines ({line index: new line})."""
+        ``replaced`` lines ({line index: new line}); without ``bom``."""
         lines = list(self.lines)
         for li, text in (replaced or {}).items():
             lines[li] = text
@@ -374,7 +377,13 @@ def _bulk_corners(buf, starts, ends, line_mask):
 
 
 def _parse_obj(path):
-    raw = _read_bytes(path)
+    bom, raw = split_bom(_read_bytes(path))
+    doc = _parse_body(path, raw)
+    doc.bom = bom
+    return doc
+
+
+def _parse_body(path, raw):
     if text_kernel.worth_it(len(raw)):
         doc = _parse_compiled(path, raw)
         if doc is not None:

@@ -17,6 +17,7 @@ import numpy as np
 from ..bounded_read import read_regular_file
 from ..errors import AssetError
 from . import text_kernel
+from .base import split_bom
 
 PLY_HEADER_MAX = 65536  # bytes searched for 'end_header'
 _PLY_SIZES = {"char": 1, "int8": 1, "uchar": 1, "uint8": 1, "short": 2, "int16": 2,
@@ -39,19 +40,21 @@ class XyzDocument:
     normals: np.ndarray = None  # (n, 3) float64 when columns 4-6 are unit normals
     raw: bytes = None  # the file's bytes when the compiled scanner read it (lines None)
     scan: dict = None  # the compiled scanner's line spans and column offsets
+    bom: bytes = b""  # a UTF-8 byte-order mark before the first line, written back as read
 
     def render_bytes(self, positions, normals=None):
         """:meth:`render` as UTF-8 bytes; files read by the compiled scanner are rebuilt
         by it (:mod:`.text_kernel`: the same bytes, without Python strings)."""
         if self.raw is None:
-            return self.render(positions, normals).encode("utf-8")
+            return self.bom + self.render(positions, normals).encode("utf-8")
         use = normals is not None and self.normals is not None
-        return text_kernel.render_xyz(self.raw, self.scan, positions,
-                                      normals if use else None, use)
+        out = text_kernel.render_xyz(self.raw, self.scan, positions,
+                                     normals if use else None, use)
+        return self.bom + out.tobytes() if self.bom else out
 
     def render(self, positions, normals=None):
         """The file's text with ``positions`` (n, 3) and, if given, ``normals`` (n, 3)
-        in columns 4-6 (only when the file has normals)."""
+        in columns 4-6 (only when the file has normals); without ``bom``."""
         lines = list(self.lines)
         rows = np.asarray(positions, dtype=np.float64)
         tails = self.tails
@@ -68,7 +71,13 @@ class XyzDocument:
 
 
 def parse_xyz(path):
-    raw = _read_bytes(path, "point-cloud")
+    bom, raw = split_bom(_read_bytes(path, "point-cloud"))
+    doc = _parse_xyz_body(path, raw)
+    doc.bom = bom
+    return doc
+
+
+def _parse_xyz_body(path, raw):
     if b"\x00" in raw[:65536]:
         raise AssetError(f"{path}: not a text .xyz file (binary data)")
     if text_kernel.worth_it(len(raw)) and text_kernel.xyz_fast_path(raw):
