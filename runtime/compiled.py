@@ -10,6 +10,27 @@ callers use kernels only for inputs large enough to repay it.
 import os
 import threading
 
+_background = []  # threads loading kernels in the background (see start_background)
+_background_lock = threading.Lock()
+
+
+def start_background(target, name):
+    """Run ``target()`` in a daemon thread, registered so :func:`wait_for_background` can
+    wait for it."""
+    thread = threading.Thread(target=target, name=name, daemon=True)
+    with _background_lock:
+        _background[:] = [t for t in _background if t.is_alive()] + [thread]
+    thread.start()
+
+
+def wait_for_background():
+    """Wait until no background load is running (timings taken meanwhile would measure
+    the loading thread's share of the cores and of the GIL, not the work)."""
+    with _background_lock:
+        threads = list(_background)
+    for thread in threads:
+        thread.join()
+
 
 class Kernels:
     """kernels = Kernels(globals(), {"scan": _scan}, helpers=("_number",), self_test=fn)
@@ -31,7 +52,7 @@ class Kernels:
     def prefetch(self):
         """Load in a background thread (numba's import and the cached code overlap other
         start-up work, e.g. loading the rig); :meth:`get` then waits for it."""
-        threading.Thread(target=self.get, name="neuralmls-kernels", daemon=True).start()
+        start_background(self.get, "neuralmls-kernels")
 
     def _load(self):
         if self._compiled is None and self.error is None:

@@ -24,6 +24,7 @@ import time
 
 import numpy as np
 
+from .compiled import wait_for_background
 from .errors import RigError, UsageError
 from .piecewise import NotPiecewise, PiecewiseMLP
 from .signature import (INPUT_NAMES, INPUT_POINTS, INPUT_TEMPERATURE, OUTPUT_LOGITS,
@@ -279,6 +280,7 @@ class WeightEngines:
         Piecewise is timed with each box size of LEAF_CANDIDATES and keeps the best.
         returns : self.measured
         """
+        wait_for_background()  # a kernel still loading would skew the timings
         pw = self.named("piecewise")
         patch = dense_patch(points)
         m = len(patch)

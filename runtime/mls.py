@@ -61,6 +61,14 @@ def backend(n=None):
 SOLVERS = ("auto", "numpy", "compiled")
 
 
+def prefetch(n=None):
+    """Start loading the compiled kernel in the background when a coming call of n points
+    (None: a large one) will use it (by ``use_kernel``), so numba's start-up overlaps
+    other work."""
+    if use_kernel is True or (use_kernel == "auto" and (n is None or n >= KERNEL_MIN_POINTS)):
+        mls_kernel.prefetch()
+
+
 def _kernel_for(n, solver=None):
     """Whether the compiled kernel solves n points: ``solver`` "numpy"/"compiled" decides
     for one call; None follows the process default ``use_kernel``."""

@@ -16,8 +16,11 @@ the first use in an environment.
 
 import math
 import os
+import threading
 
 import numpy as np
+
+from .compiled import start_background
 
 numba = None
 
@@ -235,6 +238,7 @@ def _kernel(x, cp, cq, w, p, q, scaled, extent2, moved, lin, flagged):
 
 _compiled = None
 _compile_error = None
+_lock = threading.Lock()  # a prefetching thread and the caller load once
 
 
 def kernel():
@@ -243,6 +247,18 @@ def kernel():
     numba is imported and the kernel loaded (from its on-disk cache after the first
     compilation) on the first call: ~0.5-1 s once per process.
     """
+    with _lock:
+        return _load()
+
+
+def prefetch():
+    """Load the kernel in a background thread (numba's import and the cached code overlap
+    other work, e.g. evaluating the weights); :func:`kernel` then waits for it."""
+    if _compiled is None and _compile_error is None:
+        start_background(kernel, "neuralmls-mls-kernel")
+
+
+def _load():
     global _compiled, _compile_error, numba
     if _compiled is None and _compile_error is None:
         if os.environ.get("NEURALMLS_NO_NUMBA"):

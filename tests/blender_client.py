@@ -1,6 +1,7 @@
 """Run by the Blender virtualenv's python (``bpy`` as a module), never by the project's.
 
-    .venv-blender/bin/python tests/blender_client.py INPUT.obj|INPUT.usd*|INPUT.gl* REPORT.json
+    .venv-blender/bin/python tests/blender_client.py INPUT.obj|INPUT.usd*|INPUT.gl*|INPUT.ply REPORT.json
+    .venv-blender/bin/python tests/blender_client.py --to-ply INPUT.obj OUTPUT.ply
 
 Imports the file headless as a user would (OBJ with Blender's Z-up axes so nothing is
 rotated; USD with its stage metadata; glTF with Blender's importer, which turns glTF's
@@ -68,6 +69,8 @@ def main(path, report):
         bpy.ops.wm.obj_import(filepath=path, forward_axis="Y", up_axis="Z")
     elif path.lower().endswith((".gltf", ".glb")):
         bpy.ops.import_scene.gltf(filepath=path)
+    elif path.lower().endswith(".ply"):
+        bpy.ops.wm.ply_import(filepath=path, forward_axis="Y", up_axis="Z")
     else:
         bpy.ops.wm.usd_import(filepath=path)
     meshes = [mesh_report(ob) for ob in bpy.context.scene.objects if ob.type == "MESH"]
@@ -75,5 +78,24 @@ def main(path, report):
         json.dump({"blender": bpy.app.version_string, "meshes": meshes}, fh)
 
 
+def to_ply(path, output):
+    """Import an OBJ, join its triangles into quads where Blender can (a mesh of quads and
+    triangles, as modelled meshes are), and export it as Blender writes PLY: binary, with
+    vertex normals."""
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    bpy.ops.wm.obj_import(filepath=path, forward_axis="Y", up_axis="Z")
+    ob = next(o for o in bpy.context.scene.objects if o.type == "MESH")
+    bpy.context.view_layer.objects.active = ob
+    bpy.ops.object.mode_set(mode="EDIT")
+    bpy.ops.mesh.select_all(action="SELECT")
+    bpy.ops.mesh.tris_convert_to_quads()
+    bpy.ops.object.mode_set(mode="OBJECT")
+    bpy.ops.wm.ply_export(filepath=output, ascii_format=False, export_normals=True,
+                          forward_axis="Y", up_axis="Z")
+
+
 if __name__ == "__main__":
-    main(sys.argv[1], sys.argv[2])
+    if sys.argv[1] == "--to-ply":
+        to_ply(sys.argv[2], sys.argv[3])
+    else:
+        main(sys.argv[1], sys.argv[2])

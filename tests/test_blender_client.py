@@ -80,6 +80,34 @@ def _check_normals(mesh):
     assert err.mean() <= 0.5 and np.percentile(err, 99) <= 2.0, (err.mean(), err.max())
 
 
+def test_blenders_ply_of_quads_and_triangles_deforms_and_opens_in_blender(ball, blender,
+                                                                          tmp_path):
+    """Blender writes binary PLY with mixed polygon sizes (which trimesh cannot read): it
+    is read from its bytes, deformed, written in its own layout, and Blender opens it."""
+    from neuralmls.runtime import deform_file
+    from neuralmls.runtime.formats.ply_document import read_ply
+    _, rig, obj, *_ = ball
+    src, out = tmp_path / "ball.ply", tmp_path / "out.ply"
+    proc = subprocess.run([str(_blender_python()), str(CLIENT), "--to-ply", str(obj), str(src)],
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
+    doc = read_ply(src)
+    assert doc.layout == "binary" and doc.normals is not None
+    deform_file(rig, src, lift_targets(rig), out)
+    moved = read_ply(out)
+    assert len(out.read_bytes()) == len(src.read_bytes())
+    np.testing.assert_allclose(moved.positions, rig.deform(doc.positions, lift_targets(rig)),
+                               atol=1e-6)
+    data = blender(out)
+    (mesh,) = data["meshes"]
+    diag = np.linalg.norm(np.ptp(moved.positions, axis=0))
+    assert np.abs(np.array(mesh["world_vertices"]) - moved.positions).max() <= 1e-6 * diag
+    sizes = np.bincount(mesh["corner_faces"])
+    assert {3, 4} <= set(sizes.tolist())  # quads and triangles, as exported
+    assert len(doc.triangles) == int((sizes - 2).sum())
+    _check_normals(mesh)
+
+
 def test_blender_opens_the_deformed_obj_from_another_folder(ball, blender, tmp_path):
     _, rig, *_ = ball
     src = _textured_ball(ball, tmp_path / "src")

@@ -1,6 +1,8 @@
 """Fast paths equal the straightforward ones; the weight cache is correct and invalidates."""
 
 import json
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -189,3 +191,44 @@ def test_bench_command_runs_end_to_end(teapot_rig, tmp_path, capsys):
     assert e2e["engine"] == "piecewise" and e2e["warm_s"] > 0 and e2e["cold_s"] > 0  # no timing asserts
     assert e2e["max_abs_difference_to_reference"] < 1e-4
     assert report["memory"]["peak_rss_mb"] > 0
+
+
+def test_a_large_asset_starts_loading_the_mls_kernel(tmp_path):
+    """The CLI's prefetch of a large asset (any format) starts the compiled MLS kernel in
+    the background; a small one starts nothing."""
+    pytest.importorskip("numba")
+    big = tmp_path / "big.ply"
+    with open(big, "wb") as fh:
+        fh.truncate(8 << 20)  # sparse: only the size matters to the prefetch
+    code = (
+        "import sys, threading\n"
+        "from neuralmls import service\n"
+        "from neuralmls.runtime import compiled, mls_kernel\n"
+        f"service.prefetch({str(tmp_path / 'small.ply')!r})\n"
+        "assert mls_kernel._compiled is None and threading.active_count() == 1\n"
+        "service.prefetch(sys.argv[1])\n"
+        "loading = [t.name for t in threading.enumerate() if t.name.startswith('neuralmls')]\n"
+        "compiled.wait_for_background()\n"
+        "print(loading, mls_kernel._compiled is not None)\n")
+    (tmp_path / "small.ply").write_bytes(b"ply\n")
+    proc = subprocess.run([sys.executable, "-c", code, str(big)], capture_output=True,
+                          text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert proc.stdout.strip() == "['neuralmls-mls-kernel'] True"
+
+
+def test_engine_timing_waits_for_background_loads(teapot_rig, monkeypatch):
+    """A loading thread would skew which engine (and box size) is measured fastest."""
+    import threading
+    import time
+    from neuralmls.runtime import compiled, engines
+    rig = Rig.load(teapot_rig, cache=False)
+    if rig.engines.named("piecewise") is None:
+        pytest.skip("piecewise engine not in use")
+    done, seen = threading.Event(), []
+    compiled.start_background(lambda: (time.sleep(0.3), done.set()), "neuralmls-test-load")
+    patch = engines.dense_patch
+    monkeypatch.setattr(engines, "dense_patch", lambda pts: (seen.append(done.is_set()),
+                                                             patch(pts))[1])
+    rig.engines.measure(np.random.default_rng(0).uniform(-0.3, 0.3, (40_000, 3)))
+    assert seen == [True]

@@ -1,6 +1,7 @@
-"""PLY meshes and point clouds as a one-piece asset, written in the input's encoding
-(:mod:`.point_cloud`). Vertex normals are refitted to the deformed faces, or follow the
-deformation's Jacobian on a cloud without faces."""
+"""PLY meshes and point clouds as a one-piece asset (:mod:`.ply_document`): binary files
+are written back in their own layout with only positions and normals changed, others in
+the input's encoding by trimesh. Vertex normals are refitted to the deformed faces, or
+follow the deformation's Jacobian on a cloud without faces."""
 
 import numpy as np
 
@@ -8,19 +9,18 @@ from ..atomic_io import atomic_write_bytes
 from ..mls import transform_normals
 from ..normals import fitted_mesh_normals
 from .base import Format, OnePieceAsset, check_asset_points
-from .point_cloud import export_ply, load_ply, ply_normals
+from .ply_document import read_ply
 
 
 class PlyAsset(OnePieceAsset):
     def __init__(self, path, options=None):
         super().__init__(path)
-        self.geom, points, self.encoding = load_ply(path)
-        self.points = check_asset_points(points, path)
-        self.normals = ply_normals(self.geom)
+        self.doc = read_ply(path)
+        self.points = check_asset_points(self.doc.positions, path)
+        self.normals = self.doc.normals
 
     def triangles(self):
-        faces = getattr(self.geom, "faces", None)
-        return np.zeros((0, 3), dtype=np.int64) if faces is None else np.asarray(faces, np.int64)
+        return self.doc.triangles
 
     def point_normals(self):
         return self.normals if not len(self.triangles()) else None
@@ -38,7 +38,7 @@ class PlyAsset(OnePieceAsset):
                 normals = fitted_mesh_normals(self.normals, np.arange(len(normals)),
                                               faces.ravel(), np.full(len(faces), 3),
                                               faces.ravel(), self.points, moved, normals)
-        atomic_write_bytes(output, export_ply(self.geom, moved, self.encoding, normals))
+        atomic_write_bytes(output, self.doc.render_bytes(moved, normals))
         if maps is None or self.normals is None:
             return []
         how = "refitted to the deformed faces" if len(faces) else \

@@ -20,9 +20,30 @@ from . import text_kernel
 from .base import split_bom
 
 PLY_HEADER_MAX = 65536  # bytes searched for 'end_header'
-_PLY_SIZES = {"char": 1, "int8": 1, "uchar": 1, "uint8": 1, "short": 2, "int16": 2,
-              "ushort": 2, "uint16": 2, "int": 4, "int32": 4, "uint": 4, "uint32": 4,
-              "float": 4, "float32": 4, "double": 8, "float64": 8}
+PLY_TYPES = {"char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "i2",
+             "int16": "i2", "ushort": "u2", "uint16": "u2", "int": "i4", "int32": "i4",
+             "uint": "u4", "uint32": "u4", "float": "f4", "float32": "f4", "double": "f8",
+             "float64": "f8"}  # PLY property types as numpy type codes
+
+
+@dataclass
+class PlyElement:
+    """name, count, properties [(name, "scalar", type) | (name, "list", (count type,
+    item type))]; a type is a key of PLY_TYPES."""
+
+    name: str
+    count: int
+    properties: list
+
+
+@dataclass
+class PlyHeader:
+    """encoding 'ascii' | 'binary', byte_order 'little' | 'big', elements, body offset."""
+
+    encoding: str
+    byte_order: str
+    elements: list
+    body: int
 
 
 def _read_bytes(path, what):
@@ -142,14 +163,17 @@ def ply_normals(geom):
     return normals if len(normals) == len(geom.vertices) and np.isfinite(normals).all() else None
 
 
-def load_ply(path):
-    """(trimesh geometry, (n, 3) float64 vertices, encoding 'ascii' | 'binary')."""
+def load_ply(path, raw=None, header=None):
+    """(trimesh geometry, (n, 3) float64 vertices, encoding 'ascii' | 'binary').
+
+    raw, header : the file's bytes and :func:`ply_header`, when the caller has them."""
     import trimesh
 
-    raw = _read_bytes(path, "PLY")
-    if not raw.startswith(b"ply"):
-        raise AssetError(f"{path}: not a PLY file (no 'ply' header)")
-    encoding, declared = _ply_header(raw, path)
+    if raw is None:
+        raw = _read_bytes(path, "PLY")
+        if not raw.startswith(b"ply"):
+            raise AssetError(f"{path}: not a PLY file (no 'ply' header)")
+    header = header or ply_header(raw, path)
     try:
         geom = trimesh.load(path, file_type="ply", process=False, force=None)
     except Exception as exc:  # trimesh raises many types for malformed files
@@ -158,41 +182,56 @@ def load_ply(path):
     vertices = getattr(geom, "vertices", None)
     if vertices is None or len(vertices) == 0:
         raise AssetError(f"{path}: PLY has no vertices")
-    _check_ply_contents(path, geom, declared)
-    return geom, np.array(vertices, dtype=np.float64), encoding
+    _check_ply_contents(path, geom, {e.name: e.count for e in header.elements})
+    return geom, np.array(vertices, dtype=np.float64), header.encoding
 
 
-def _ply_header(raw, path):
-    """Encoding ('ascii' | 'binary') and {element: count} of a PLY header, after checking
-    that the body can hold what the header declares (so a header declaring 1e9 vertices
-    over a small body is refused before any reader allocates for it)."""
+def ply_header(raw, path):
+    """The :class:`PlyHeader` of a PLY file's bytes, after checking that the body can hold
+    what the header declares (so a header declaring 1e9 vertices over a small body is
+    refused before any reader allocates for it). AssetError naming the file otherwise."""
     end = re.search(rb"end_header\r?\n", raw[:PLY_HEADER_MAX])
     if end is None:
         raise AssetError(f"{path}: malformed PLY (no 'end_header' in the first "
                          f"{PLY_HEADER_MAX} bytes)")
     lines = raw[:end.start()].decode("ascii", errors="replace").splitlines()
-    encoding = "ascii" if any(ln.split()[:2] == ["format", "ascii"] for ln in lines if ln.strip()) \
-        else "binary"
-    elements = []  # [name, count, minimum bytes per row]
+    formats = [ln.split()[1] for ln in lines if ln.split()[:1] == ["format"] and len(ln.split()) > 1]
+    encoding = "ascii" if formats[:1] == ["ascii"] else "binary"
+    byte_order = "big" if formats[:1] == ["binary_big_endian"] else "little"
+    elements, minimum = [], []  # minimum: bytes per row at least
     for ln in lines:
         words = ln.split()
         if words[:1] == ["element"]:
             if len(words) != 3 or not words[2].isdigit():
                 raise AssetError(f"{path}: malformed PLY header line {ln.strip()[:60]!r}")
-            elements.append([words[1], int(words[2]), 0])
+            elements.append(PlyElement(words[1], int(words[2]), []))
+            minimum.append(0)
         elif words[:1] == ["property"] and elements:
             if words[1:2] == ["list"]:
-                size = _PLY_SIZES.get(words[2] if len(words) > 2 else "", 1)
+                types = tuple(words[2:4])
+                size = _type_size(types[0])
+                if len(words) == 5 and all(t in PLY_TYPES for t in types):
+                    elements[-1].properties.append((words[4], "list", types))
+                else:
+                    elements[-1].properties.append((" ".join(words[2:]), "unknown", None))
             else:
-                size = _PLY_SIZES.get(words[1] if len(words) > 1 else "", 1)
-            elements[-1][2] += size if encoding == "binary" else 2
+                size = _type_size(words[1] if len(words) > 1 else "")
+                kind = "scalar" if len(words) == 3 and words[1] in PLY_TYPES else "unknown"
+                elements[-1].properties.append((words[-1], kind, words[1] if kind == "scalar" else None))
+            minimum[-1] += size if encoding == "binary" else 2
     body = len(raw) - end.end()
-    needed = sum(count * row for _, count, row in elements) - (1 if encoding == "ascii" else 0)
+    needed = sum(e.count * row for e, row in zip(elements, minimum, strict=True)) \
+        - (1 if encoding == "ascii" else 0)
     if needed > body:
-        counts = ", ".join(f"{name}: {count:,}" for name, count, _ in elements)
+        counts = ", ".join(f"{e.name}: {e.count:,}" for e in elements)
         raise AssetError(f"{path}: the PLY header declares {counts} but the body holds only "
                          f"{body:,} bytes (truncated or forged header)")
-    return encoding, {name: count for name, count, _ in elements}
+    return PlyHeader(encoding, byte_order, elements, end.end())
+
+
+def _type_size(name):
+    """Bytes of a PLY property type (1 for a name this reader does not know)."""
+    return np.dtype(PLY_TYPES[name]).itemsize if name in PLY_TYPES else 1
 
 
 def _check_ply_contents(path, geom, declared):

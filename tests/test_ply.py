@@ -1,0 +1,146 @@
+"""Binary PLY read from its bytes and written back in its own layout: only x y z (and
+nx ny nz) change; everything else - other properties, elements, comments - as read.
+Other PLY layouts go through trimesh, with the same interface."""
+
+import numpy as np
+import pytest
+from neuralmls.cli import main
+from neuralmls.runtime import Rig
+from neuralmls.runtime.formats import open_asset
+from neuralmls.runtime.formats.ply_document import read_ply
+
+VERTEX = [("x", "f4"), ("y", "f4"), ("z", "f4"), ("nx", "f4"), ("ny", "f4"), ("nz", "f4"),
+          ("red", "u1"), ("green", "u1"), ("blue", "u1"), ("quality", "f8")]
+PLY_NAMES = {"f4": "float", "f8": "double", "u1": "uchar", "i4": "int"}
+
+
+def _mesh(rng, n=300, corners=3):
+    pts = rng.uniform(-0.3, 0.3, (n, 3))
+    normals = rng.normal(size=(n, 3))
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    faces = np.stack([rng.choice(n, corners, replace=False) for _ in range(2 * n)])
+    return pts, normals, faces
+
+
+def _binary_ply(pts, normals, faces, order="<", face_counts=None, flags=True):
+    """A binary PLY: the VERTEX properties, faces (uchar count, int indices, uchar flags)
+    and a trailing scalar element; comments in the header."""
+    fmt = "binary_little_endian" if order == "<" else "binary_big_endian"
+    head = ["ply", f"format {fmt} 1.0", "comment made by a test", f"element vertex {len(pts)}"]
+    head += [f"property {PLY_NAMES[t]} {name}" for name, t in VERTEX]
+    head += [f"element face {len(faces)}", "property list uchar int vertex_indices"]
+    head += ["property uchar flags"] * flags + ["element material 2", "property float shine",
+                                                "end_header"]
+    rows = np.zeros(len(pts), dtype=[(name, order + t) for name, t in VERTEX])
+    for axis, name in enumerate("xyz"):
+        rows[name] = pts[:, axis]
+        rows["n" + name] = normals[:, axis]
+    rows["red"], rows["quality"] = np.arange(len(pts)) % 256, np.arange(len(pts)) * 0.5
+    body = [rows.tobytes()]
+    for i, face in enumerate(faces):
+        count = len(face) if face_counts is None else face_counts[i]
+        body.append(np.array([count], "u1").tobytes()
+                    + np.asarray(face[:count], order + "i4").tobytes()
+                    + np.array([i % 7], "u1").tobytes() * flags)
+    body.append(np.array([0.25, 0.75], order + "f4").tobytes())
+    return ("\n".join(head) + "\n").encode() + b"".join(body), rows
+
+
+@pytest.mark.parametrize("order", ["<", ">"])
+def test_binary_ply_is_read_from_its_bytes_like_trimesh_reads_it(tmp_path, rng, order):
+    trimesh = pytest.importorskip("trimesh")
+    pts, normals, faces = _mesh(rng)
+    data, rows = _binary_ply(pts, normals, faces, order)
+    path = tmp_path / "m.ply"
+    path.write_bytes(data)
+    doc = read_ply(path)
+    assert doc.layout == "binary"
+    np.testing.assert_array_equal(doc.positions, pts.astype(np.float32))
+    np.testing.assert_array_equal(doc.normals, normals.astype(np.float32))
+    assert doc.triangles.tolist() == faces.tolist()
+    ref = trimesh.load(path, process=False)
+    np.testing.assert_array_equal(doc.positions, np.asarray(ref.vertices))
+    assert doc.triangles.tolist() == np.asarray(ref.faces).tolist()
+
+
+@pytest.mark.parametrize("order", ["<", ">"])
+def test_deformed_binary_ply_keeps_its_layout_byte_for_byte(teapot_rig, tmp_path, rng, order):
+    trimesh = pytest.importorskip("trimesh")
+    pts, normals, faces = _mesh(rng)
+    data, rows = _binary_ply(pts, normals, faces, order)
+    src, out = tmp_path / "m.ply", tmp_path / "out.ply"
+    src.write_bytes(data)
+    cp = tmp_path / "cp.json"
+    cp.write_text('{"deformations": [{"name": "lift", "targets": {"spout_tip": [0, 0.25, -0.3]}}]}')
+    assert main(["deform", str(teapot_rig), str(src), "-d", f"{cp}:lift", "-o", str(out),
+                 "-q"]) == 0
+    assert src.read_bytes() == data
+    got = out.read_bytes()
+    assert len(got) == len(data)
+    body = data.index(b"end_header\n") + len(b"end_header\n")
+    assert got[:body] == data[:body]  # the header, comments included
+    end = body + rows.nbytes
+    assert got[end:] == data[end:]  # faces, their flags and the trailing element
+    new = np.frombuffer(got, dtype=rows.dtype, count=len(rows), offset=body)
+    for name in ("red", "green", "blue", "quality"):
+        np.testing.assert_array_equal(new[name], rows[name])
+    rig = Rig.load(teapot_rig)
+    want = rig.deform(pts.astype(np.float32).astype(np.float64),
+                      {"spout_tip": (0.0, 0.25, -0.3)})
+    moved = np.stack([new[a].astype(np.float64) for a in "xyz"], axis=1)
+    np.testing.assert_allclose(moved, want, atol=1e-6)
+    turned = np.stack([new["n" + a].astype(np.float64) for a in "xyz"], axis=1)
+    assert not np.allclose(turned, normals, atol=1e-4)  # refitted to the deformed faces
+    np.testing.assert_allclose(np.linalg.norm(turned, axis=1), 1.0, atol=1e-5)
+    back = trimesh.load(out, process=False)  # a real reader takes it
+    np.testing.assert_allclose(np.asarray(back.vertices), moved)
+
+
+def test_quads_are_fanned_and_mixed_polygons_are_read(tmp_path, rng):
+    """Uniform quads as one view; mixed triangles and quads (as Blender writes them, and
+    trimesh cannot read) by a pass over the counts."""
+    pts, normals, quads = _mesh(rng, corners=4)
+    path = tmp_path / "q.ply"
+    path.write_bytes(_binary_ply(pts, normals, quads)[0])
+    doc = read_ply(path)
+    assert doc.layout == "binary" and len(doc.triangles) == 2 * len(quads)
+    assert doc.triangles[:2].tolist() == [quads[0][[0, 1, 2]].tolist(),
+                                          quads[0][[0, 2, 3]].tolist()]
+    counts = [3 if i % 2 else 4 for i in range(len(quads))]
+    for flags in (False, True):
+        path.write_bytes(_binary_ply(pts, normals, quads, face_counts=counts, flags=flags)[0])
+        doc = read_ply(path)
+        assert doc.layout == "binary"
+        assert len(doc.triangles) == sum(c - 2 for c in counts)
+        assert doc.triangles[:3].tolist() == [quads[0][[0, 1, 2]].tolist(),
+                                              quads[0][[0, 2, 3]].tolist(),
+                                              quads[1][[0, 1, 2]].tolist()]
+    asset = open_asset(path)
+    assert len(asset.points) == len(pts)
+
+
+def test_ascii_ply_goes_through_trimesh(tmp_path):
+    pytest.importorskip("trimesh")
+    path = tmp_path / "a.ply"
+    path.write_text("ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\n"
+                    "property float y\nproperty float z\nelement face 1\n"
+                    "property list uchar int vertex_indices\nend_header\n"
+                    "0 0 0\n1 0 0\n0 1 0\n3 0 1 2\n")
+    doc = read_ply(path)
+    assert doc.layout == "trimesh" and doc.triangles.tolist() == [[0, 1, 2]]
+
+
+@pytest.mark.parametrize("bad, needle", [(7, "face 2 refers to vertex 7"),
+                                         (-1, "face 2 refers to vertex -1")])
+def test_binary_face_naming_a_missing_vertex_is_one_line(teapot_rig, tmp_path, capsys, bad,
+                                                        needle):
+    pts = np.eye(3)
+    faces = np.array([[0, 1, 2], [0, 1, bad]])
+    path = tmp_path / "b.ply"
+    path.write_bytes(_binary_ply(pts, np.eye(3), faces)[0])
+    cp = tmp_path / "cp.json"
+    cp.write_text('{"deformations": [{"name": "up", "offsets": {}}]}')
+    out = tmp_path / "o.ply"
+    assert main(["deform", str(teapot_rig), str(path), "-d", f"{cp}:up", "-o", str(out)]) == 3
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and needle in err[0] and not out.exists()
