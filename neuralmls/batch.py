@@ -8,7 +8,10 @@ processes by default, or an existing scheduler (``tcp://host:8786``). A task who
 dies is retried on another worker (bounded); its jobs always end in the report, as
 succeeded or failed. A report line (JSON) is appended per job as it finishes; a rerun
 skips every job whose output exists and whose input and output hashes match its last
-successful report line. Exit code: 0 all succeeded, 1 some failed, 2 invalid manifest.
+successful report line. A cluster that has had no worker for ``worker_wait`` seconds
+(an existing scheduler nobody attached workers to, or workers that all died) fails the
+jobs still to run with a message saying so, instead of waiting forever. Exit code: 0 all
+succeeded, 1 some failed, 2 invalid manifest.
 """
 
 import hashlib
@@ -25,6 +28,8 @@ from .manifest import check_report_path, load_jobs, train_config
 
 RETRIES = 2
 MAX_WORKERS = 1024  # local worker processes
+WORKER_WAIT = 120.0  # seconds a cluster may have no worker before the jobs left fail
+POLL = 1.0  # seconds between checks on the cluster's workers while nothing finishes
 
 
 # --------------------------------------------------------------------------- running
@@ -159,12 +164,20 @@ def _client(scheduler, workers):
 
 
 def run_batch(manifest, report=None, workers=None, scheduler=None, output_root=None,
-              allow_outside=False, client=None, progress=False, on_result=None):
-    """Validate, then run a manifest. Returns BatchSummary (raises ManifestError when invalid)."""
+              allow_outside=False, client=None, progress=False, on_result=None,
+              worker_wait=WORKER_WAIT):
+    """Validate, then run a manifest. Returns BatchSummary (raises ManifestError when invalid).
+
+    worker_wait : seconds the cluster may have no worker before the jobs left fail
+    """
     if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int)
                                 or not 1 <= workers <= MAX_WORKERS):
         raise UsageError(f"workers must be a whole number between 1 and {MAX_WORKERS}, "
                          f"got {workers!r}")
+    if isinstance(worker_wait, bool) or not isinstance(worker_wait, (int, float)) or \
+            not 0 < worker_wait <= 86400:
+        raise UsageError(f"the wait for workers must be a number of seconds in (0, 86400], "
+                         f"got {worker_wait!r}")
     jobs = load_jobs(manifest, output_root=output_root, allow_outside=allow_outside)
     report = Path(report) if report else Path(manifest).with_suffix(".report.jsonl")
     check_report_path(report, manifest, jobs)
@@ -204,7 +217,7 @@ def run_batch(manifest, report=None, workers=None, scheduler=None, output_root=N
         if own:
             client, cluster = _client(scheduler, workers or os.cpu_count() or 1)
         try:
-            _execute(client, todo, done_ids, record)
+            _execute(client, todo, done_ids, record, worker_wait)
         finally:
             if own:
                 client.close()
@@ -232,13 +245,54 @@ def _payload(job):
             "index": job.index, "inputs": job.inputs()}
 
 
-def _execute(client, todo, done_ids, record):
+class NoWorkers(Exception):
+    """The cluster has had no worker for the allowed time (message: for the report)."""
+
+
+def _failed(job, error):
+    return {"job": job.id, "kind": job.kind, "output": job.output, "index": job.index,
+            "status": "failed", "error": error, "seconds": 0}
+
+
+def _task_error(exc):
+    """A report's error for a task that did not return: its worker died, or the task could
+    not run there (e.g. the worker cannot import neuralmls)."""
+    if type(exc).__name__ == "KilledWorker":
+        return f"worker lost after {RETRIES} retries (KilledWorker)"
+    detail = (str(exc).strip().splitlines() or [""])[0][:200]
+    return f"the task failed on its worker: {type(exc).__name__}" + (f": {detail}" if detail else "")
+
+
+def _next_done(client, ac, running, worker_wait):
+    """The next finished future of ``ac``; NoWorkers once the cluster has had no worker
+    for ``worker_wait`` seconds while ``running`` futures wait."""
+    from distributed import wait
+    idle_since = None
+    while not ac.has_ready():
+        try:
+            wait(running, timeout=POLL, return_when="FIRST_COMPLETED")
+            break
+        except TimeoutError:
+            pass
+        if client.scheduler_info().get("workers"):
+            idle_since = None
+            continue
+        now = time.monotonic()
+        idle_since = now if idle_since is None else idle_since
+        if now - idle_since >= worker_wait:
+            raise NoWorkers(f"no Dask worker for {worker_wait:g} s: the cluster has none "
+                            "(start workers, e.g. `dask worker ADDRESS`, or run without "
+                            "--scheduler)")
+    return next(ac)
+
+
+def _execute(client, todo, done_ids, record, worker_wait=WORKER_WAIT):
     """Submit tasks in dependency order; record every job exactly once."""
     from distributed import as_completed
     tasks = group_tasks(todo)
     failed_ids = set()
     pending = set(range(len(tasks)))
-    futures = {}
+    futures = {}  # key -> (task index, future)
 
     def ready(t):
         return all(d in done_ids or d in failed_ids for j in tasks[t] for d in j.needs)
@@ -251,13 +305,11 @@ def _execute(client, todo, done_ids, record):
                 if blocked:
                     for j in tasks[t]:
                         failed_ids.add(j.id)
-                        record({"job": j.id, "kind": j.kind, "output": j.output, "index": j.index,
-                                "status": "failed", "error": "a job it depends on failed",
-                                "seconds": 0})
+                        record(_failed(j, "a job it depends on failed"))
                     continue
                 fut = client.submit(run_task, [_payload(j) for j in tasks[t]], retries=RETRIES,
                                     pure=False, key=f"neuralmls-task-{t}-{tasks[t][0].id}")
-                futures[fut.key] = t
+                futures[fut.key] = (t, fut)
                 ac.add(fut)
 
     ac = as_completed([])
@@ -266,19 +318,22 @@ def _execute(client, todo, done_ids, record):
         if not futures:
             for t in sorted(pending):  # unreachable after validation; never lose a job
                 for j in tasks[t]:
-                    record({"job": j.id, "kind": j.kind, "output": j.output, "index": j.index,
-                            "status": "failed", "error": "dependencies never finished",
-                            "seconds": 0})
+                    record(_failed(j, "dependencies never finished"))
             break
-        fut = next(ac)
-        t = futures.pop(fut.key)
+        try:
+            fut = _next_done(client, ac, [f for _, f in futures.values()], worker_wait)
+        except NoWorkers as exc:
+            for t in sorted({t for t, _ in futures.values()} | pending):
+                for j in tasks[t]:
+                    record(_failed(j, str(exc)))
+            for _, f in futures.values():
+                f.cancel()
+            break
+        t, _ = futures.pop(fut.key)
         try:
             results = fut.result()
         except Exception as exc:  # KilledWorker after the retries, or a lost scheduler
-            results = [{"job": j.id, "kind": j.kind, "output": j.output, "index": j.index,
-                        "status": "failed", "seconds": 0,
-                        "error": f"worker lost after {RETRIES} retries: {type(exc).__name__}"}
-                       for j in tasks[t]]
+            results = [_failed(j, _task_error(exc)) for j in tasks[t]]
         for res in results:
             (done_ids if res["status"] == "succeeded" else failed_ids).add(res["job"])
             record(res)
@@ -287,7 +342,8 @@ def _execute(client, todo, done_ids, record):
 def cmd_batch(args, console):
     summary = run_batch(args.manifest, report=args.report, workers=args.workers,
                         scheduler=args.scheduler, output_root=args.output_root,
-                        allow_outside=args.allow_outside, progress=not console.quiet)
+                        allow_outside=args.allow_outside, progress=not console.quiet,
+                        worker_wait=args.worker_wait)
     console.result({"succeeded": summary.succeeded, "failed": summary.failed,
                     "skipped": summary.skipped, "seconds": summary.seconds,
                     "report": summary.report},

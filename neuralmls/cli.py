@@ -71,6 +71,16 @@ def _workers(text):
     return value
 
 
+def _seconds(text):
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number of seconds: {text!r}") from None
+    if not 0 < value <= 86400:
+        raise argparse.ArgumentTypeError(f"must be in (0, 86400] seconds, got {text}")
+    return value
+
+
 class Console:
     """Human output on stdout, warnings on stderr, or one JSON document with --json."""
 
@@ -476,6 +486,9 @@ def build_parser():
                    help="local worker processes (default: one per core)")
     p.add_argument("--scheduler", default=None, metavar="ADDRESS",
                    help="an existing Dask scheduler, e.g. tcp://host:8786")
+    p.add_argument("--worker-wait", type=_seconds, default=120.0, metavar="S",
+                   help="seconds the cluster may have no worker before the jobs left fail "
+                        "(default 120)")
     p.add_argument("--report", default=None, metavar="JSONL",
                    help="report file (default: <manifest>.report.jsonl); reruns skip jobs it "
                         "records as done with unchanged inputs")

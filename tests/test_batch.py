@@ -259,3 +259,57 @@ def test_unreachable_scheduler_is_a_clear_error(tmp_path, capsys):
     rc = main(["batch", str(manifest), "--scheduler", "tcp://127.0.0.1:9"])
     err = capsys.readouterr().err
     assert rc == 2 and "cannot reach the Dask scheduler" in err
+
+
+def _dask_scheduler(tmp_path):
+    """(process, address) of a real ``dask scheduler`` with no workers."""
+    dask = Path(sys.executable).parent / "dask"
+    if not dask.exists():
+        pytest.skip("dask CLI not installed")
+    sched_file = tmp_path / "scheduler.json"
+    env = dict(os.environ, DASK_DISTRIBUTED__LOGGING__DISTRIBUTED="error")
+    proc = subprocess.Popen([str(dask), "scheduler", "--host", "127.0.0.1", "--port", "0",
+                             "--no-dashboard", "--scheduler-file", str(sched_file)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
+    deadline = time.time() + 60
+    while not sched_file.exists() and time.time() < deadline:
+        time.sleep(0.2)
+    if not sched_file.exists():
+        proc.kill()
+        pytest.fail("scheduler did not start")
+    return proc, json.loads(sched_file.read_text())["address"]
+
+
+def test_a_scheduler_without_workers_fails_the_jobs_instead_of_waiting(tmp_path, capsys):
+    """Nobody attached workers to the scheduler: after --worker-wait seconds every job
+    left is reported failed, saying why, and the batch exits 1 (it used to wait forever)."""
+    ws = _workspace(tmp_path, shapes=("teapot",))
+    manifest = _manifest(ws)
+    data = __import__("yaml").safe_load(manifest.read_text())
+    data["jobs"] = [j for j in data["jobs"] if "teapot" in json.dumps(j)]
+    _write(manifest, data)
+    proc, address = _dask_scheduler(tmp_path)
+    try:
+        start = time.time()
+        rc = main(["batch", str(manifest), "--scheduler", address, "--worker-wait", "3",
+                   "--json"])
+        elapsed = time.time() - start
+    finally:
+        proc.terminate()
+        proc.wait(timeout=20)
+    captured = capsys.readouterr()
+    assert captured.out, (rc, captured.err[-2000:])
+    out = json.loads(captured.out)
+    lines = _report(Path(out["report"]))
+    assert rc == 1 and out["succeeded"] == 0 and out["failed"] == len(lines) > 0
+    assert all("no Dask worker for 3 s" in ln["error"] for ln in lines)
+    assert elapsed < 60
+
+
+@pytest.mark.parametrize("value", ["0", "-1", "abc", "1e9"])
+def test_worker_wait_must_be_a_sane_number_of_seconds(tmp_path, capsys, value):
+    manifest = tmp_path / "jobs.yaml"
+    manifest.write_text("jobs: []\n")
+    assert main(["batch", str(manifest), "--worker-wait", value]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--worker-wait" in err[0]
