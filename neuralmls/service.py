@@ -86,25 +86,18 @@ def check_train_config(config):
         raise UsageError(str(exc)) from None
 
 
-LARGE_ASSET_BYTES = 8 << 20  # an asset file this big has >= ~100k points in any format
-
-
 def prefetch(asset):
     """Start, in the background, what deforming ``asset`` will need (compiled readers and
-    the MLS kernel for a large file), so it overlaps loading the rig; unknown formats are
-    left to the read."""
-    from neuralmls.runtime import mls
+    the MLS kernel for a large file: each format's ``prefetch``), so it overlaps loading
+    the rig; unknown formats are left to the read."""
     from neuralmls.runtime.errors import NeuralMLSError
     from neuralmls.runtime.formats import format_for
     try:
         fmt = format_for(asset)
-        size = os.stat(asset).st_size
-    except (NeuralMLSError, OSError, ValueError):
+    except NeuralMLSError:
         return
     if fmt.prefetch is not None:
         fmt.prefetch(asset)
-    if size >= LARGE_ASSET_BYTES:
-        mls.prefetch()
 
 
 def load_rig(path, cache_dir=None, engine="auto", expect_sha256=None, cache=None, warn=None):

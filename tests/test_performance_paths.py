@@ -194,7 +194,7 @@ def test_bench_command_runs_end_to_end(teapot_rig, tmp_path, capsys):
 
 
 def test_a_large_asset_starts_loading_the_mls_kernel(tmp_path):
-    """The CLI's prefetch of a large asset (any format) starts the compiled MLS kernel in
+    """The CLI's prefetch of a large OBJ/.xyz/PLY file starts the compiled MLS kernel in
     the background; a small one starts nothing."""
     pytest.importorskip("numba")
     big = tmp_path / "big.ply"

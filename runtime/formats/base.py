@@ -22,6 +22,7 @@ Formats register in :mod:`neuralmls.runtime.formats`; callers never branch on th
 deform loop is :func:`neuralmls.runtime.deform.deform_asset`.
 """
 
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -205,6 +206,20 @@ class Format:
 
 
 UTF8_BOM = b"\xef\xbb\xbf"
+LARGE_ASSET_BYTES = 8 << 20  # an OBJ, .xyz or PLY file this big holds >= ~100k points
+
+
+def prefetch_mls(path):
+    """Start loading the compiled MLS kernel in the background when ``path`` is a large
+    OBJ/.xyz/PLY file (a Format's ``prefetch`` for readers without extension modules of
+    their own: numba's loading beside pxr's can deadlock, so USD does its own)."""
+    try:
+        size = os.stat(path).st_size
+    except (OSError, ValueError):
+        return
+    if size >= LARGE_ASSET_BYTES:
+        from .. import mls
+        mls.prefetch()
 
 
 def split_bom(raw):

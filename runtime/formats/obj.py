@@ -13,7 +13,7 @@ import numpy as np
 from ..atomic_io import atomic_path, check_not_input
 from ..mls import transform_normals
 from ..normals import fitted_mesh_normals
-from .base import Format, OnePieceAsset, check_asset_points
+from .base import Format, OnePieceAsset, check_asset_points, prefetch_mls
 from .mtl import material_libraries
 from . import text_kernel
 from .obj_document import parse_obj
@@ -61,4 +61,10 @@ class ObjAsset(OnePieceAsset):
         return notes
 
 
-FORMAT = Format("obj", (".obj",), ObjAsset, prefetch=text_kernel.prefetch)
+def prefetch(path):
+    """The compiled reader (a large file) and MLS kernel, in the background."""
+    text_kernel.prefetch(path)
+    prefetch_mls(path)
+
+
+FORMAT = Format("obj", (".obj",), ObjAsset, prefetch=prefetch)

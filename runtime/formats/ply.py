@@ -8,7 +8,7 @@ import numpy as np
 from ..atomic_io import atomic_write_bytes
 from ..mls import transform_normals
 from ..normals import fitted_mesh_normals
-from .base import Format, OnePieceAsset, check_asset_points
+from .base import Format, OnePieceAsset, check_asset_points, prefetch_mls
 from .ply_document import read_ply
 
 
@@ -46,4 +46,4 @@ class PlyAsset(OnePieceAsset):
         return [f"{len(normals)} vertex normal(s) {how}"]
 
 
-FORMAT = Format("ply", (".ply",), PlyAsset)
+FORMAT = Format("ply", (".ply",), PlyAsset, prefetch=prefetch_mls)

@@ -3,7 +3,7 @@
 
 from ..atomic_io import atomic_write_bytes
 from ..mls import transform_normals
-from .base import Format, OnePieceAsset, check_asset_points
+from .base import Format, OnePieceAsset, check_asset_points, prefetch_mls
 from . import text_kernel
 from .point_cloud import parse_xyz
 
@@ -30,4 +30,10 @@ class XyzAsset(OnePieceAsset):
             f"{len(normals)} point normal(s) turned by the deformation's Jacobian"]
 
 
-FORMAT = Format("xyz", (".xyz",), XyzAsset, prefetch=text_kernel.prefetch)
+def prefetch(path):
+    """The compiled reader (a large file) and MLS kernel, in the background."""
+    text_kernel.prefetch(path)
+    prefetch_mls(path)
+
+
+FORMAT = Format("xyz", (".xyz",), XyzAsset, prefetch=prefetch)
