@@ -22,6 +22,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from neuralmls.runtime.atomic_io import remove_stale_temporaries
+from neuralmls.runtime.bounded_read import read_regular_file
 from neuralmls.runtime.errors import NeuralMLSError, OutputError, UsageError
 
 from .manifest import check_report_path, load_jobs, train_config
@@ -115,27 +116,38 @@ def group_tasks(jobs):
     return tasks
 
 
+REPORT_LIMIT = 1 << 30  # bytes of an existing report read back (~1M job lines)
+
+
 def read_report(path):
-    """Last line per job id of an existing JSON-lines report."""
+    """Last line per job id of an existing JSON-lines report (untrusted: lines that are not
+    a JSON object with a string ``job`` are ignored; a report that is not a regular file
+    of at most REPORT_LIMIT bytes is refused with OutputError)."""
     last = {}
-    if path and Path(path).is_file():
-        for line in Path(path).read_text(encoding="utf-8", errors="replace").splitlines():
-            try:
-                rec = json.loads(line)
-            except json.JSONDecodeError:
-                continue
-            if isinstance(rec, dict) and "job" in rec:
-                last[rec["job"]] = rec
+    if not path or not os.path.lexists(path):
+        return last
+    raw = read_regular_file(path, REPORT_LIMIT, OutputError, "batch report")
+    for line in raw.decode("utf-8", errors="replace").splitlines():
+        try:
+            rec = json.loads(line)
+        except (ValueError, RecursionError):
+            continue
+        if isinstance(rec, dict) and isinstance(rec.get("job"), str):
+            last[rec["job"]] = rec
     return last
 
 
 def is_up_to_date(job, record):
+    """Whether ``record`` (a report line) shows ``job`` done with its current inputs and
+    output; any field of the wrong kind means no."""
     if not record or record.get("status") != "succeeded" or not Path(job.output).is_file():
         return False
     if record.get("output_sha256") != file_hash(job.output):
         return False
-    current = input_hashes(job)
-    return all(record.get("inputs", {}).get(p) == h for p, h in current.items())
+    recorded = record.get("inputs")
+    if not isinstance(recorded, dict):
+        return False
+    return all(recorded.get(p) == h for p, h in input_hashes(job).items())
 
 
 @dataclass

@@ -313,3 +313,29 @@ def test_worker_wait_must_be_a_sane_number_of_seconds(tmp_path, capsys, value):
     assert main(["batch", str(manifest), "--worker-wait", value]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "--worker-wait" in err[0]
+
+
+def test_a_hostile_report_is_read_as_untrusted(tmp_path, cluster):
+    """Report lines are untrusted: an unhashable job id, nesting deep enough to overflow a
+    parser, inputs of the wrong kind - ignored or read as 'not done', never a crash; a
+    report that is a FIFO is refused in one line before anything runs."""
+    from neuralmls.runtime.errors import OutputError
+    ws = _workspace(tmp_path, shapes=("teapot",))
+    manifest = _manifest(ws)
+    data = __import__("yaml").safe_load(manifest.read_text())
+    data["jobs"] = [j for j in data["jobs"] if "teapot" in json.dumps(j)]
+    _write(manifest, data)
+    first = run_batch(manifest, client=cluster)
+    assert first.failed == 0 and first.succeeded == 3
+    report = Path(first.report)
+    lines = _report(report)
+    for rec in lines:
+        rec["inputs"] = [1, 2]  # wrong kind: the job is not up to date
+    hostile = ['{"job": ["a"], "status": "succeeded"}', "[" * 100_000, "\ufeff{", "null"]
+    report.write_text("\n".join(hostile + [json.dumps(r) for r in lines]) + "\n")
+    again = run_batch(manifest, client=cluster)
+    assert again.failed == 0 and again.succeeded == 3 and again.skipped == 0
+    report.unlink()
+    os.mkfifo(report)
+    with pytest.raises(OutputError, match="not a regular file"):
+        run_batch(manifest, client=cluster)
