@@ -92,7 +92,7 @@ def test_blenders_ply_of_quads_and_triangles_deforms_and_opens_in_blender(ball, 
                           capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
     doc = read_ply(src)
-    assert doc.layout == "binary" and doc.normals is not None
+    assert doc.encoding == "binary" and doc.normals is not None
     deform_file(rig, src, lift_targets(rig), out)
     moved = read_ply(out)
     assert len(out.read_bytes()) == len(src.read_bytes())

@@ -115,10 +115,10 @@ def test_point_cloud_normals_follow_the_jacobian(ball, tmp_path):
     ply.write_text(header + "".join("%.9g %.9g %.9g %.7g %.7g %.7g\n" % tuple(r)
                                     for r in np.hstack([v, vn])))
     deform_file(rig, ply, q, tmp_path / "cloud_out.ply")
-    from neuralmls.runtime.formats.point_cloud import load_ply, ply_normals
-    geom, pts, _ = load_ply(tmp_path / "cloud_out.ply")
+    from neuralmls.runtime.formats.ply_document import read_ply
+    back = read_ply(tmp_path / "cloud_out.ply")
+    pts, got = back.positions, back.normals
     np.testing.assert_allclose(pts, expected_points, atol=1e-5)
-    got = ply_normals(geom)
     assert got is not None, "the PLY's normals were dropped"
     err = degrees(got, truth)
     assert err.mean() <= 0.5 and np.percentile(err, 99) <= 2.0, (err.mean(), err.max())
@@ -131,9 +131,9 @@ def test_ply_mesh_vertex_normals_kept_and_refitted(ball, tmp_path):
     src.write_bytes(trimesh.Trimesh(v, f, vertex_normals=vn, process=False)
                     .export(file_type="ply", encoding="binary", vertex_normal=True))
     deform_file(rig, src, q, tmp_path / "ball_out.ply")
-    from neuralmls.runtime.formats.point_cloud import load_ply, ply_normals
-    geom, pts, _ = load_ply(tmp_path / "ball_out.ply")
-    got = ply_normals(geom)
+    from neuralmls.runtime.formats.ply_document import read_ply
+    back = read_ply(tmp_path / "ball_out.ply")
+    pts, got = back.positions, back.normals
     assert got is not None, "the PLY's normals were dropped"
     err = degrees(got, vertex_normals(pts, f))
     assert err.mean() <= 0.5 and np.percentile(err, 99) <= 2.0

@@ -1,6 +1,6 @@
 """PLY meshes and point clouds as a one-piece asset (:mod:`.ply_document`): binary files
-are written back in their own layout with only positions and normals changed, others in
-the input's encoding by trimesh. Vertex normals are refitted to the deformed faces, or
+are written back in their own layout with only positions and normals changed, ASCII ones
+by trimesh. Vertex normals are refitted to the deformed faces, or
 follow the deformation's Jacobian on a cloud without faces."""
 
 import numpy as np
@@ -18,6 +18,7 @@ class PlyAsset(OnePieceAsset):
         self.doc = read_ply(path)
         self.points = check_asset_points(self.doc.positions, path)
         self.normals = self.doc.normals
+        self.warnings.extend(self.doc.warnings)
 
     def triangles(self):
         return self.doc.triangles

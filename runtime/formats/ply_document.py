@@ -1,13 +1,15 @@
 """PLY files as a document: positions, normals and faces read, the file written back.
 
-Binary PLY (either byte order) whose vertex element holds only scalar properties, and
-whose faces, if any, all have the same corner count, is read with numpy views of the
-bytes - no trimesh - and written back in its own layout: a copy of the input bytes with
-the ``x y z`` (and ``nx ny nz``) fields replaced in their own types, every other
-property, element, comment and byte as read. Anything else (ASCII, mixed polygon sizes,
-list properties on vertices, integer coordinates, elements with lists before the faces)
-is read and written by trimesh (:func:`.point_cloud.load_ply`). Both kinds answer the
-same :class:`PlyDocument` interface.
+The header is read strictly (:mod:`.ply_header`). A binary body (either byte order) is
+read here, with numpy views of the bytes: every element is walked, so a body that ends
+early, holds bytes after its last element, or names a corner count that does not fit is
+refused; faces may mix polygon sizes (Blender writes them so). It is written back in its
+own layout: a copy of the input bytes with the ``x y z`` (and ``nx ny nz``) fields
+replaced in their own types, every other property, element, comment and byte as read.
+The vertex element must hold scalar properties only, with float ``x y z`` (integer
+coordinates cannot hold deformed positions); face corner lists must hold integers.
+ASCII PLY is read and written by trimesh (:mod:`.ply_ascii`). Both answer the same
+:class:`PlyDocument` interface.
 """
 
 from dataclasses import dataclass
@@ -17,7 +19,8 @@ import numpy as np
 from ..bounded_read import read_regular_file
 from ..errors import AssetError
 from .base import fan_triangulate
-from .point_cloud import PLY_TYPES, export_ply, load_ply, ply_header, ply_normals
+from .ply_ascii import ascii_normals, ascii_triangles, export_ascii_ply, load_ascii_ply
+from .ply_header import PLY_TYPES, parse_ply_header
 
 FACE_LISTS = ("vertex_indices", "vertex_index")  # the face element's corner list, by name
 
@@ -25,37 +28,38 @@ FACE_LISTS = ("vertex_indices", "vertex_index")  # the face element's corner lis
 @dataclass
 class PlyDocument:
     """positions : (n, 3) float64; normals : (n, 3) float64 or None (the nx ny nz
-    properties); triangles : (t, 3) int64 (empty for a cloud); encoding : 'ascii' |
-    'binary'; layout : 'binary' when read from the bytes, 'trimesh' otherwise."""
+    properties, when every one is finite); triangles : (t, 3) int64 (empty for a cloud);
+    encoding : 'ascii' | 'binary'; warnings : what was read but not used."""
 
     path: str
     positions: np.ndarray
-    normals: np.ndarray
+    normals: object  # np.ndarray or None
     triangles: np.ndarray
     encoding: str
-    layout: str
-    raw: bytes = None  # the file (binary layout)
+    warnings: list
+    raw: object = None  # the file's bytes (binary)
     vertex_offset: int = 0  # where the vertex element starts in ``raw``
-    vertex_dtype: np.dtype = None  # one vertex row, as the header declares it
-    geom: object = None  # the trimesh geometry (trimesh layout)
+    vertex_dtype: object = None  # np.dtype of one vertex row (binary)
+    geom: object = None  # the trimesh geometry (ASCII)
 
     def render_bytes(self, positions, normals=None):
-        """The file with ``positions`` (n, 3) and, when the file has normals and they are
-        given, ``normals`` (n, 3)."""
-        if self.layout != "binary":
-            return export_ply(self.geom, positions, self.encoding,
-                              None if normals is None or self.normals is None else normals)
+        """The file (bytes) with ``positions`` (n, 3) and, when the file has normals and
+        they are given, ``normals`` (n, 3)."""
+        if normals is not None and self.normals is None:
+            normals = None
+        if self.encoding == "ascii":
+            return export_ascii_ply(self.geom, positions, normals)
         out = bytearray(self.raw)
         rows = np.frombuffer(out, dtype=self.vertex_dtype, count=len(self.positions),
                              offset=self.vertex_offset)
         columns = [("x", "y", "z", positions)]
-        if normals is not None and self.normals is not None:
+        if normals is not None:
             columns.append(("nx", "ny", "nz", normals))
         for *names, values in columns:
             values = np.asarray(values, dtype=np.float64)
             for axis, name in enumerate(names):
                 rows[name] = values[:, axis]
-        return out
+        return bytes(out)
 
 
 def read_ply(path):
@@ -63,170 +67,223 @@ def read_ply(path):
     raw = read_regular_file(path, None, AssetError, "asset")
     if not raw.startswith(b"ply"):
         raise AssetError(f"{path}: not a PLY file (no 'ply' header)")
-    header = ply_header(raw, path)
-    doc = _binary_document(path, raw, header)
-    if doc is not None:
-        return doc
-    geom, points, encoding = load_ply(path, raw=raw, header=header)
-    faces = getattr(geom, "faces", None)
-    triangles = np.zeros((0, 3), np.int64) if faces is None else np.asarray(faces, np.int64)
-    return PlyDocument(path=str(path), positions=points, normals=ply_normals(geom),
-                       triangles=triangles, encoding=encoding, layout="trimesh", geom=geom)
+    header = parse_ply_header(raw, path)
+    if header.encoding == "binary":
+        return _read_binary(path, raw, header)
+    geom, points = load_ascii_ply(path, raw, header)
+    normals, warnings = _finite_normals(path, ascii_normals(geom))
+    return PlyDocument(path=str(path), positions=points, normals=normals,
+                       triangles=ascii_triangles(geom), encoding="ascii", warnings=warnings,
+                       geom=geom)
 
 
-def _scalar_dtype(properties, order):
-    """numpy dtype of a row of scalar properties, or None when one is a list."""
-    if any(kind != "scalar" for _, kind, _ in properties):
-        return None
-    return np.dtype([(name, order + PLY_TYPES[ty]) for name, _, ty in properties])
+def _finite_normals(path, normals):
+    """(normals or None, warnings): normals with a NaN/inf entry are left as read."""
+    if normals is None or np.isfinite(normals).all():
+        return normals, []
+    bad = int((~np.isfinite(normals)).any(axis=1).sum())
+    return None, [f"{path}: {bad} vertex normal(s) are NaN/inf: the normals are left as read"]
 
 
-def _binary_document(path, raw, header):
-    """The document read from numpy views of the bytes, or None (see the module
-    docstring for when)."""
-    if header.encoding != "binary":
-        return None
+def _read_binary(path, raw, header):
     order = "<" if header.byte_order == "little" else ">"
-    names = [e.name for e in header.elements]
-    if names.count("vertex") != 1 or names.count("face") > 1:
-        return None
-    try:
-        found = _element_layout(raw, header, order, "face" in names)
-    except (ValueError, TypeError):  # property names numpy will not take (duplicates...)
-        return None
-    if found is None:
-        return None
-    vertex, faces, offset = found
-    if vertex is None or offset > len(raw):
-        return None
-    voff, vdtype, count = vertex
-    rows = np.frombuffer(raw, dtype=vdtype, count=count, offset=voff)
-    positions = np.stack([rows[n].astype(np.float64) for n in ("x", "y", "z")], axis=1)
+    vertex = header.element("vertex")
+    if vertex is None or vertex.count == 0:
+        raise AssetError(f"{path}: PLY has no vertices")
+    vdtype = _vertex_dtype(path, vertex, order)
+    offset, vertex_offset, faces = header.body, None, None
+    for element in header.elements:
+        if element is vertex:
+            vertex_offset = offset
+            offset += vdtype.itemsize * element.count
+            if offset > len(raw):
+                raise AssetError(f"{path}: the PLY body ends inside its vertices (truncated)")
+        else:
+            rows = _walk(path, raw, offset, element, order)
+            if element.name == "face":
+                faces = _face_corners(path, raw, element, rows, order, vertex.count)
+            offset = rows.end
+    if offset != len(raw):
+        raise AssetError(f"{path}: {len(raw) - offset:,} byte(s) after the PLY's last element "
+                         "(the header does not describe the body)")
+    vrows = np.frombuffer(raw, dtype=vdtype, count=vertex.count, offset=vertex_offset)
+    positions = np.stack([vrows[n].astype(np.float64) for n in "xyz"], axis=1)
     normals = None
-    if all(n in vdtype.names for n in ("nx", "ny", "nz")) and \
-            all(vdtype[n].kind == "f" for n in ("nx", "ny", "nz")):
-        normals = np.stack([rows[n].astype(np.float64) for n in ("nx", "ny", "nz")], axis=1)
-        if not np.isfinite(normals).all():
-            normals = None
+    if all(n in vdtype.names and vdtype[n].kind == "f" for n in ("nx", "ny", "nz")):
+        normals = np.stack([vrows[n].astype(np.float64) for n in ("nx", "ny", "nz")], axis=1)
+    normals, warnings = _finite_normals(path, normals)
     if faces is None:
         triangles = np.zeros((0, 3), np.int64)
     else:
         sizes, corners = faces
-        bad = np.flatnonzero((corners < 0) | (corners >= count))
-        if len(bad):
-            row = int(np.searchsorted(np.cumsum(sizes), bad[0], side="right"))
-            raise AssetError(f"{path}: face {row + 1} refers to vertex {int(corners[bad[0]])} "
-                             f"but the PLY has {count} vertices (0-based)")
+        short = int((sizes < 3).sum())
+        if short:
+            warnings.append(f"{path}: {short} face(s) with fewer than 3 corners (kept in the "
+                            "file, not used)")
         triangles = fan_triangulate(sizes, corners)
-    if count == 0:
-        raise AssetError(f"{path}: PLY has no vertices")
     return PlyDocument(path=str(path), positions=positions, normals=normals,
-                       triangles=triangles, encoding="binary", layout="binary", raw=raw,
-                       vertex_offset=voff, vertex_dtype=vdtype)
+                       triangles=triangles, encoding="binary", warnings=warnings, raw=raw,
+                       vertex_offset=vertex_offset, vertex_dtype=vdtype)
 
 
-def _element_layout(raw, header, order, has_faces):
-    """((vertex offset, row dtype, count), (f, c) faces or None, end offset) or None."""
-    offset, vertex, faces = header.body, None, None
-    for element in header.elements:
-        if vertex is not None and (faces is not None or not has_faces):
-            break  # what follows is kept as read, not parsed
-        if element.name == "vertex":
-            dtype = _scalar_dtype(element.properties, order)
-            if dtype is None or any(n not in dtype.names or dtype[n].kind != "f"
-                                    for n in ("x", "y", "z")):
-                return None
-            vertex = (offset, dtype, element.count)
-            offset += dtype.itemsize * element.count
-        elif element.name == "face":
-            if vertex is None:
-                return None
-            found = _faces(raw, offset, element, order)
-            if found is None:
-                return None
-            *faces, size = found
-            offset += size
-        else:  # an element before those read: it must have a fixed size to step over
-            dtype = _scalar_dtype(element.properties, order)
-            if dtype is None:
-                return None
-            offset += dtype.itemsize * element.count
-    return vertex, faces, offset
+def _vertex_dtype(path, vertex, order):
+    """numpy dtype of a vertex row: scalar properties only, float x y z."""
+    if any(kind != "scalar" for _, kind, _ in vertex.properties):
+        raise AssetError(f"{path}: PLY vertices with list properties are not supported")
+    dtype = np.dtype([(name, order + PLY_TYPES[ty]) for name, _, ty in vertex.properties])
+    missing = [n for n in "xyz" if n not in dtype.names]
+    if missing:
+        raise AssetError(f"{path}: PLY vertices have no {'/'.join(missing)} property")
+    ints = [n for n in "xyz" if dtype[n].kind != "f"]
+    if ints:
+        raise AssetError(f"{path}: PLY vertex coordinates {'/'.join(ints)} are integers, which "
+                         "cannot hold deformed positions (convert them to float)")
+    return dtype
 
 
-def _faces(raw, offset, element, order):
-    """(sizes (f,) int64, corners (sum(sizes),) int64, bytes the element takes) of a face
-    element with one corner list, or None (no corner list, two lists, past the end).
+@dataclass
+class _Rows:
+    """Where the rows of an element are: starts (count,) int64 byte offsets, and per list
+    property its counts (count,) and first item's offset (count,); end: the element's end."""
 
-    Faces that all have the same corner count are read as one numpy view; otherwise
-    each face's start is found by one pass over the counts (the only sequential step),
-    and the corners are gathered in bulk."""
-    lists = [p for p in element.properties if p[1] == "list"]
-    if len(lists) != 1 or lists[0][0] not in FACE_LISTS or \
-            any(kind not in ("scalar", "list") for _, kind, _ in element.properties):
-        return None
-    if element.count == 0:
-        return np.zeros(0, np.int64), np.zeros(0, np.int64), 0
-    before = after = 0  # bytes of the scalar properties before and after the list
-    count_type = item_type = None
-    for _, kind, ty in element.properties:
+    starts: np.ndarray
+    lists: dict
+    end: int
+
+
+def _layout(element, order):
+    """[(name, kind, dtype)] with kind 'scalar' or 'list' (dtype: the count's; the item's
+    dtype in ``items``)."""
+    props, items = [], {}
+    for name, kind, ty in element.properties:
+        if kind == "scalar":
+            props.append((name, "scalar", np.dtype(order + PLY_TYPES[ty])))
+        else:
+            props.append((name, "list", np.dtype(order + PLY_TYPES[ty[0]])))
+            items[name] = np.dtype(order + PLY_TYPES[ty[1]])
+    return props, items
+
+
+def _walk(path, raw, offset, element, order):
+    """:class:`_Rows` of ``element`` starting at ``offset``; AssetError when its rows do not
+    fit in the file (a count that runs past the end, or a negative one)."""
+    props, items = _layout(element, order)
+    n = element.count
+    if not any(kind == "list" for _, kind, _ in props):
+        size = sum(dt.itemsize for _, _, dt in props) * n
+        if offset + size > len(raw):
+            raise AssetError(f"{path}: the PLY body ends inside element {element.name!r} "
+                             "(truncated)")
+        row = sum(dt.itemsize for _, _, dt in props)
+        return _Rows(offset + np.arange(n, dtype=np.int64) * row, {}, offset + size)
+    if n == 0:
+        return _Rows(np.zeros(0, np.int64), {p[0]: (np.zeros(0, np.int64),) * 2
+                                             for p in props if p[1] == "list"}, offset)
+    uniform = _uniform_rows(raw, offset, n, props, items)
+    if uniform is not None:
+        return uniform
+    return _rows_one_by_one(path, raw, offset, element, props, items,
+                            "little" if order == "<" else "big")
+
+
+def _first_row(raw, at, props, items):
+    """{list name: (count, item offset within the row)} and the row's size, or None
+    when the row does not fit."""
+    lists, pos = {}, 0
+    for name, kind, dt in props:
+        if at + pos + dt.itemsize > len(raw):
+            return None
         if kind == "list":
-            count_type, item_type = ty
-        elif count_type is None:
-            before += np.dtype(PLY_TYPES[ty]).itemsize
+            count = int(np.frombuffer(raw, dt, 1, at + pos)[0])
+            if count < 0:
+                return None
+            lists[name] = (count, pos + dt.itemsize)
+            pos += dt.itemsize + count * items[name].itemsize
         else:
-            after += np.dtype(PLY_TYPES[ty]).itemsize
-    count_dtype = np.dtype(order + PLY_TYPES[count_type])
-    item_dtype = np.dtype(order + PLY_TYPES[item_type])
-    if count_dtype.kind not in "iu" or item_dtype.kind not in "iu":
-        return None
-    fixed = before + count_dtype.itemsize + after
-    end = len(raw)
-    if offset + before + count_dtype.itemsize > end:
-        return None
-    first = int(np.frombuffer(raw, count_dtype, 1, offset + before)[0])
-    row = fixed + first * item_dtype.itemsize
-    if first >= 0 and offset + row * element.count <= end:
-        counts = np.ndarray((element.count,), count_dtype, raw, offset + before, (row,))
-        if (counts == first).all():
-            starts = offset + np.arange(element.count, dtype=np.int64) * row
-            return (*_gather_corners(raw, starts, np.full(element.count, first, np.int64),
-                                     before + count_dtype.itemsize, item_dtype),
-                    row * element.count)
-    starts = np.empty(element.count, np.int64)
-    sizes = np.empty(element.count, np.int64)
-    at, width = offset, count_dtype.itemsize
-    signed = count_dtype.kind == "i"
-    big = order == ">"
-    for i in range(element.count):  # each face's start depends on the counts before it
-        if at + before + width > end:
-            return None
-        if width == 1:
-            c = raw[at + before]
-            c = c - 256 if signed and c > 127 else c
-        else:
-            c = int.from_bytes(raw[at + before:at + before + width], "big" if big else "little",
-                               signed=signed)
-        if c < 0:
-            return None
-        starts[i], sizes[i] = at, c
-        at += fixed + c * item_dtype.itemsize
-    if at > end:
-        return None
-    return (*_gather_corners(raw, starts, sizes, before + width, item_dtype), at - offset)
+            pos += dt.itemsize
+    return lists, pos
 
 
-def _gather_corners(raw, starts, sizes, lead, item_dtype):
-    """(sizes, corners) with corners read at starts + lead + j * itemsize, j < size
-    (unaligned reads: one view of the bytes per alignment, no per-byte index arrays)."""
+def _uniform_rows(raw, offset, n, props, items):
+    """:class:`_Rows` when every row has the first row's counts (one strided view per
+    list checks it), else None."""
+    first = _first_row(raw, offset, props, items)
+    if first is None:
+        return None
+    lists, row = first
+    if row <= 0 or offset + row * n > len(raw):
+        return None
+    starts = offset + np.arange(n, dtype=np.int64) * row
+    out = {}
+    pos = 0
+    for name, kind, dt in props:
+        if kind == "list":
+            count, item_at = lists[name]
+            seen = np.ndarray((n,), dt, raw, offset + pos, (row,))
+            if (seen != count).any():
+                return None
+            out[name] = (np.full(n, count, np.int64), starts + item_at)
+            pos += dt.itemsize + count * items[name].itemsize
+        else:
+            pos += dt.itemsize
+    return _Rows(starts, out, offset + row * n)
+
+
+def _rows_one_by_one(path, raw, offset, element, props, items, byteorder):
+    """Each row's start found from the counts before it (the one sequential step)."""
+    n, end = element.count, len(raw)
+    starts = np.empty(n, np.int64)
+    counts = {name: np.empty(n, np.int64) for name, kind, _ in props if kind == "list"}
+    item_at = {name: np.empty(n, np.int64) for name in counts}
+    steps = []  # per property: (list name or None, width, signed, item size)
+    for name, kind, dt in props:
+        steps.append((name if kind == "list" else None, dt.itemsize, dt.kind == "i",
+                      items[name].itemsize if kind == "list" else 0))
+    at = offset
+    for i in range(n):
+        starts[i] = at
+        for name, width, signed, item in steps:
+            if at + width > end:
+                raise AssetError(f"{path}: the PLY body ends inside {element.name} {i + 1} "
+                                 "(truncated)")
+            if name is None:
+                at += width
+                continue
+            c = raw[at] if width == 1 else int.from_bytes(raw[at:at + width], byteorder,
+                                                          signed=signed)
+            if width == 1 and signed and c > 127:
+                c -= 256
+            if c < 0 or at + width + c * item > end:
+                raise AssetError(f"{path}: {element.name} {i + 1}: a {name} count of {c} "
+                                 + ("(negative)" if c < 0 else "runs past the end of the file"))
+            counts[name][i], item_at[name][i] = c, at + width
+            at += width + c * item
+    return _Rows(starts, {k: (counts[k], item_at[k]) for k in counts}, at)
+
+
+def _face_corners(path, raw, element, rows, order, vertex_count):
+    """(sizes (f,), corners (sum,)) int64 of the face element; every corner names a vertex."""
+    names = [p[0] for p in element.properties if p[1] == "list" and p[0] in FACE_LISTS]
+    if len(names) != 1:
+        raise AssetError(f"{path}: the PLY face element has no vertex_indices list")
+    name = names[0]
+    item = np.dtype(order + PLY_TYPES[dict((p[0], p[2]) for p in element.properties)[name][1]])
+    if item.kind not in "iu":
+        raise AssetError(f"{path}: PLY face corners ({name}) must be integers, not {item.name}")
+    sizes, first = rows.lists[name]
     total = int(sizes.sum())
     j = np.arange(total, dtype=np.int64) - np.repeat(np.cumsum(sizes) - sizes, sizes)
-    byte = np.repeat(starts + lead, sizes) + j * item_dtype.itemsize
-    width = item_dtype.itemsize
+    byte = np.repeat(first, sizes) + j * item.itemsize
     corners = np.empty(total, np.int64)
-    for align in range(width):
+    width = item.itemsize
+    for align in range(width):  # unaligned reads: one view of the bytes per alignment
         pick = np.flatnonzero(byte % width == align)
         if len(pick):
-            view = np.frombuffer(raw, item_dtype, (len(raw) - align) // width, align)
+            view = np.frombuffer(raw, item, (len(raw) - align) // width, align)
             corners[pick] = view[(byte[pick] - align) // width]
+    bad = np.flatnonzero((corners < 0) | (corners >= vertex_count))
+    if len(bad):
+        face = int(np.searchsorted(np.cumsum(sizes), bad[0], side="right"))
+        raise AssetError(f"{path}: face {face + 1} refers to vertex {int(corners[bad[0]])} but "
+                         f"the PLY has {vertex_count} vertices (0-based)")
     return sizes, corners
