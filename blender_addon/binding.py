@@ -50,12 +50,14 @@ class Binding:
         return cls(Rig.load(rig_path, cache=False), rest)
 
     def weights(self, temperature):
-        """(n, k) float32 softmax(logits / T); a temperature change costs a softmax only."""
-        from neuralmls.runtime.rig import check_temperature, softmax
+        """(n, k) float32 rig weights (softmax(logits / T) with the rig's lock); a
+        temperature change costs a softmax only."""
+        from neuralmls.runtime.rig import check_temperature
 
         t = check_temperature(temperature)
         if self._weights is None or self._weights[0] != t:
-            self._weights = (t, softmax(self.logits, t))  # one temperature: (n, k) floats
+            weights = self.rig.weights_from_logits(self.rest, self.logits, t)
+            self._weights = (t, weights)  # one temperature: (n, k) floats
         return self._weights[1]
 
     def prepared(self, temperature, mode):

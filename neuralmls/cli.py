@@ -389,9 +389,10 @@ def build_parser():
                    help="Adam steps: surface runs exactly this many (default 200); paper "
                         "stops at --confidence or after this many (default 2000)")
     p.add_argument("--lr", type=float, default=3e-4, help="Adam learning rate (default 3e-4)")
-    p.add_argument("--confidence", type=float, default=0.99,
+    p.add_argument("--confidence", type=float, default=None,
                    help="paper objective: stop once every control point has this softmax "
-                        "confidence (default 0.99)")
+                        "confidence (default 0.99); surface objective: the temperature rule's "
+                        "confidence (default 0.9, see --temperature)")
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     p.add_argument("--fourier-frequencies", type=int, default=0, metavar="M",
                    help="random Fourier feature encoding with M frequencies (default 0 = off)")
@@ -400,7 +401,8 @@ def build_parser():
     p.add_argument("--temperature", "-t", type=_temperature, default=None,
                    help="default temperature stored in the rig (default: surface objective, "
                         "the largest T at which every control point keeps --confidence on "
-                        "itself; paper objective, 1)")
+                        "itself, before the lock that makes it reach its target exactly; "
+                        "paper objective, 1)")
     p.add_argument("--mode", choices=MLS_MODES, default="rigid",
                    help="default MLS mode stored in the rig (default rigid)")
     p.add_argument("--threads", type=_positive_int, default=0, metavar="N",

@@ -198,8 +198,10 @@ def evaluate_shape(asset_path, cp_path, deformations=None, rig=None, temperature
 
         from neuralmls.training import TrainConfig
         config = train_config or TrainConfig()
-        paper = replace(config, objective="paper",
-                        max_steps=None if config.objective != "paper" else config.max_steps)
+        own = config.objective == "paper"  # else the paper objective's own defaults
+        paper = replace(config, objective="paper", max_steps=config.max_steps if own else None,
+                        target_confidence=config.target_confidence if own else None,
+                        lock=config.lock if own else None)
         with tempfile.TemporaryDirectory() as tmp:
             rig = Rig.load(train_rig(asset_path, cp_path, Path(tmp) / "r.rig", config).path)
             if paper_rig is None:

@@ -28,11 +28,13 @@ import math
 import numpy as np
 
 from .errors import RigError, UsageError
-from .rig_format import MLS_MODES, package_digest, points_fingerprint, read_rig
+from .rig_format import (MLS_MODES, manifest_lock_radius, package_digest, points_fingerprint,
+                         read_rig)
 
 from . import mls
 from .engines import DEFAULT_CHUNK, ENGINES, PIECEWISE_MIN_POINTS, WeightEngines  # noqa: F401
 from .graph_check import GraphRejected, check_graph
+from .lock import lock_terms
 from .signature import OUTPUT_LOGITS
 from .weight_cache import DEFAULT_CACHE, entry_binding
 
@@ -42,12 +44,22 @@ SPOT_CHECK_TOLERANCE = 1e-3  # relative, like SELF_CHECK_TOLERANCE (engines diff
 SPOT_CHECK_QUANTISED = 0.1   # int8 graphs quantise activations per chunk: measured <= 0.009 relative
 
 
-def softmax(logits, temperature):
-    """softmax(logits / temperature) along the last axis, float32, numerically stable."""
+def softmax(logits, temperature, lock=None):
+    """softmax(logits / temperature) along the last axis, float32, numerically stable.
+
+    lock : None, or the singular lock's terms for these rows
+        (:func:`neuralmls.runtime.lock.lock_terms`), added after the division
+    """
     z = np.asarray(logits, dtype=np.float32) * np.float32(1.0 / temperature)
+    if lock is not None:
+        rows, cols, values, exact_rows, exact_cols = lock
+        z[rows, cols] += values  # each (row, control point) pair once
     z -= z.max(axis=1, keepdims=True)
     np.exp(z, out=z)
     z /= z.sum(axis=1, keepdims=True)
+    if lock is not None and len(exact_rows):
+        z[exact_rows] = 0.0
+        z[exact_rows, exact_cols] = 1.0
     return z
 
 
@@ -97,6 +109,8 @@ class Rig:
         self.control_points.setflags(write=False)
         self.default_temperature = float(manifest["defaults"]["temperature"])
         self.default_mode = manifest["defaults"]["mode"]
+        # (k,) radii of the singular lock (:mod:`neuralmls.runtime.lock`), None: no lock
+        self.lock_radius = manifest_lock_radius(manifest, self.path or "<rig>")
         self.space = manifest.get("space", "asset")
         self.cache = cache if cache is not False else None
         self.threads = int(threads)
@@ -201,6 +215,19 @@ class Rig:
                     f"(> {limit:.3g})")
         return None
 
+    def lock(self, points):
+        """The singular lock's terms for (n, 3) rig-space points (for :func:`softmax`), or
+        None when the rig has no lock (rigs written before it, paper-objective rigs)."""
+        if self.lock_radius is None:
+            return None
+        return lock_terms(points, self.control_points, self.lock_radius)
+
+    def weights_from_logits(self, points, logits, temperature):
+        """The rig's weights (n, k) float32 from its network's ``logits`` (n, k) at
+        ``points`` (n, 3): softmax(logits / T) with the rig's lock. The one place the lock
+        is applied (every engine, the cache, the add-on's binding go through it)."""
+        return softmax(logits, temperature, self.lock(points))
+
     def _weights(self, pts, t):
         """Weights for checked points and temperature; may be a read-only shared array.
 
@@ -208,20 +235,24 @@ class Rig:
         so re-deforming an asset with new targets skips the softmax too.
         """
         if self._output != OUTPUT_LOGITS:
-            return self.engines.reference.run(pts, t)
+            w = self.engines.reference.run(pts, t)
+            if self.lock_radius is None:
+                return w
+            with np.errstate(divide="ignore"):
+                return self.weights_from_logits(pts, np.log(w), 1.0)  # same as (logits, t)
         key, logits = self._logits(pts)
         memo = self._memo
         if key is not None and memo is not None and memo[0] == key and memo[1] == t \
                 and memo[2] is logits:
             return memo[3]
-        w = softmax(logits, t)
+        w = self.weights_from_logits(pts, logits, t)
         if key is not None:
             w.setflags(write=False)
             self._memo = (key, t, logits, w)
         return w
 
     def weights(self, points, temperature=None):
-        """Weights softmax(logits / T) (n, k) float32, rows sum to 1 (a new array).
+        """Weights softmax(logits / T + lock) (n, k) float32, rows sum to 1 (a new array).
 
         points : (n, 3) asset-space positions
         temperature : > 0; None = the rig's default. Low T -> nearly one-hot

@@ -35,6 +35,7 @@ import numpy as np
 from .atomic_io import atomic_path
 from .bounded_read import read_regular_file
 from .errors import RigError, UsageError
+from .lock import MAX_LOCK_RADIUS, check_lock_radius
 
 FORMAT_NAME = "neuralmls-rig"
 FORMAT_VERSION = 2
@@ -169,6 +170,7 @@ def validate_manifest(manifest, path):
              "defaults.temperature must be a positive number")
     _require(defaults.get("mode") in MLS_MODES, path,
              f"defaults.mode must be one of {', '.join(MLS_MODES)}")
+    manifest_lock_radius(manifest, path)
     model = manifest.get("model", {})
     _require(isinstance(model, dict) and isinstance(model.get("sha256"), str), path,
              "rig.json has no model sha256")
@@ -176,6 +178,21 @@ def validate_manifest(manifest, path):
         digest = manifest.get(DIGEST_FIELD)
         _require(isinstance(digest, str) and len(digest) == 64, path,
                  f"rig.json has no {DIGEST_FIELD} (format version {version} records one)")
+
+
+def manifest_lock_radius(manifest, path):
+    """The manifest's lock radii (``defaults.lock_radius``) as a read-only (k,) float64
+    array, None when it records none (rigs written before the lock); RigError unless they
+    are k numbers in [0, 1e15], one per control point."""
+    value = manifest.get("defaults", {}).get("lock_radius")
+    if value is None:
+        return None
+    k = len(manifest["control_points"]["names"])
+    radii = check_lock_radius(value, k)
+    _require(radii is not None, path, f"defaults.lock_radius must be {k} numbers in "
+             f"[0, {MAX_LOCK_RADIUS:g}], one per control point")
+    radii.setflags(write=False)
+    return radii
 
 
 def _no_constants(token):
@@ -311,7 +328,7 @@ def manifest_summary(manifest, digest=None):
         f"written by {manifest.get('created_by', '?')})",
         f"  space          {manifest.get('space', 'asset')}",
         f"  defaults       temperature {manifest['defaults']['temperature']:g}, "
-        f"mode {manifest['defaults']['mode']}",
+        f"mode {manifest['defaults']['mode']}{_lock_text(manifest['defaults'])}",
         f"  normalisation  center {_fmt(manifest['normalization']['center'])}, "
         f"scale {manifest['normalization']['scale']:.6g}",
     ]
@@ -351,6 +368,13 @@ def manifest_summary(manifest, digest=None):
         extra = f"  confidence {conf[i]:.3f}" if conf and i < len(conf) else ""
         lines.append(f"    {i:3d} {n:<{width}}  {_fmt(pos)}{extra}")
     return "\n".join(lines)
+
+
+def _lock_text(defaults):
+    radii = [r for r in defaults.get("lock_radius") or [] if r > 0]
+    if not radii:
+        return ""
+    return f", lock radius {min(radii):.4g}" + (f"-{max(radii):.4g}" if max(radii) > min(radii) else "")
 
 
 def _fmt(v):

@@ -14,7 +14,11 @@ control point i along a k-NN graph of the samples and h = ``softening`` × the
 normalisation scale; optionally the Dirichlet energy of the weights along the graph's
 edges (``smooth_weight``). It runs a fixed number of steps on minibatches of samples, then
 chooses the rig's default temperature: the largest T in [0.1, 10] at which every control
-point keeps weight >= ``target_confidence`` on itself.
+point keeps weight >= ``target_confidence`` (0.9 for this objective) on itself, and a
+singular lock radius for each control point, ``lock`` (0.05) × its distance to the
+nearest other control point. The runtime's lock (:mod:`neuralmls.runtime.lock`) makes
+each control point's weight exactly 1 at its own position at any temperature, so the
+temperature rule can aim at a smooth field rather than at reaching the control points.
 """
 
 import math
@@ -37,8 +41,25 @@ SURFACE_STEPS = 200
 TEMPERATURE_RULE = {
     "paper": "1",
     "surface": "largest T in [0.1, 10] with every control point's weight on itself >= "
-               "target_confidence",
+               "target_confidence (the network's logits, before the lock)",
 }
+LOCK_RULE = "lock x the distance from each control point to its nearest other one"
+DEFAULT_CONFIDENCE = {"paper": 0.99, "surface": 0.9}  # paper: early stop; surface: T rule
+DEFAULT_LOCK = {"paper": 0.0, "surface": 0.05}
+
+
+def lock_radii(control_points, fraction):
+    """The rig's lock radii: ``fraction`` × each control point's distance to its nearest
+    other control point (0 for a single control point, or where two coincide).
+
+    control_points : (k, 3) float; returns : (k,) float64
+    """
+    cps = np.asarray(control_points, dtype=np.float64).reshape(-1, 3)
+    if len(cps) < 2 or not fraction:
+        return np.zeros(len(cps))
+    d = np.sqrt(((cps[:, None, :] - cps[None, :, :]) ** 2).sum(axis=2))
+    np.fill_diagonal(d, np.inf)
+    return float(fraction) * d.min(axis=1)
 
 
 def choose_temperature(logits, confidence, lo=0.1, hi=10.0, iterations=40):
@@ -73,7 +94,7 @@ class TrainConfig:
 
     max_steps: int = None  # None: 2000 for "paper" (it stops early), 200 for "surface"
     lr: float = 3e-4
-    target_confidence: float = 0.99
+    target_confidence: float = None  # None: 0.99 for "paper" (early stop), 0.9 for "surface" (T rule)
     seed: int = 0
     fourier_frequencies: int = 0  # 0 = no Fourier encoding (the paper's default)
     fourier_sigma: float = 1.0
@@ -87,10 +108,15 @@ class TrainConfig:
     smooth_weight: float = 0.0  # Dirichlet energy of the weights over k-NN edges
     softening: float = 0.3  # target width h as a fraction of the normalisation scale
     kernel: str = "inverse"  # target 1/(d² + h²) ("inverse") or exp(-d/h) ("exponential")
+    lock: float = None  # lock radius / nearest other control point; None: 0 "paper", 0.05 "surface"
 
     def __post_init__(self):
         if self.max_steps is None:
             self.max_steps = PAPER_MAX_STEPS if self.objective == "paper" else SURFACE_STEPS
+        if self.target_confidence is None:
+            self.target_confidence = DEFAULT_CONFIDENCE.get(self.objective, 0.99)
+        if self.lock is None:
+            self.lock = DEFAULT_LOCK.get(self.objective, 0.0)
 
     def validate(self):
         """ConfigError unless every setting is in its range (TRAIN_LIMITS): bounded time
@@ -133,6 +159,7 @@ TRAIN_LIMITS = {
     "fit_weight": (float, 0.0, 1e6, "fit_weight"),
     "smooth_weight": (float, 0.0, 1e6, "smooth_weight"),
     "softening": (float, 1e-6, 100.0, "softening"),
+    "lock": (float, 0.0, 0.5, "lock"),  # <= 0.5: no two locks overlap
 }
 
 
@@ -147,6 +174,7 @@ class TrainResult:
     stopped_early: bool = False
     seconds: float = 0.0
     temperature: float = 1.0  # the default temperature this training chose for the rig
+    lock_radius: list = field(default_factory=list)  # (k,) lock radii (LOCK_RULE), asset space
 
     def record(self):
         """JSON-ready training record for the rig manifest."""
@@ -159,6 +187,7 @@ class TrainResult:
             "stopped_early": self.stopped_early,
             "temperature": self.temperature,
             "temperature_rule": TEMPERATURE_RULE[self.config.objective],
+            **({"lock_rule": LOCK_RULE} if any(self.lock_radius) else {}),
             "seconds": round(self.seconds, 3),
             "torch_version": torch.__version__,
         }
@@ -298,4 +327,5 @@ def train_weightnet(control_points, rest_points, config=None, progress=False, tr
     return TrainResult(model=model, config=config, steps=steps, final_loss=final_loss,
                        loss_curve=curve, confidence=[float(c) for c in conf],
                        stopped_early=stopped_early, seconds=time.perf_counter() - start,
-                       temperature=temperature)
+                       temperature=temperature,
+                       lock_radius=[float(r) for r in lock_radii(cps, config.lock)])

@@ -1,0 +1,178 @@
+"""The singular lock (runtime/lock.py): control points reach their targets exactly at any
+temperature, nothing changes beyond the lock radius, malformed locks are refused, rigs
+without a lock behave as before."""
+
+import json
+import sys
+import zipfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from neuralmls.cli import main
+from neuralmls.runtime import Rig
+from neuralmls.runtime.engines import PIECEWISE_MIN_POINTS
+from neuralmls.runtime.lock import lock_terms
+from neuralmls.runtime.rig import softmax
+from neuralmls.runtime.rig_format import MANIFEST_NAME, MODEL_NAME, package_digest
+from neuralmls.runtime.weight_cache import WeightCache
+
+ROOT = Path(__file__).resolve().parents[1]
+TEMPERATURES = (0.05, 0.5, 1.0, 4.0, 50.0)
+
+
+@pytest.fixture(scope="module")
+def locked_rig(tmp_path_factory, teapot_paths):
+    """A short surface-objective training of the teapot (the default objective: a lock)."""
+    pytest.importorskip("torch")
+    from neuralmls.service import train_rig
+    from neuralmls.training import TrainConfig
+    out = tmp_path_factory.mktemp("lock") / "t.rig"
+    train_rig(teapot_paths[0], teapot_paths[1], out, TrainConfig(max_steps=30))
+    return out
+
+
+def _rewrite(src, dst, manifest):
+    """The rig at ``src`` with its manifest edited, digest recomputed (a careful author)."""
+    with zipfile.ZipFile(src) as zf:
+        m, b = json.loads(zf.read(MANIFEST_NAME)), zf.read(MODEL_NAME)
+    m = manifest(m)
+    m = dict(m, package_sha256=package_digest(m, b))
+    with zipfile.ZipFile(dst, "w") as zf:
+        zf.writestr(MANIFEST_NAME, json.dumps(m))
+        zf.writestr(MODEL_NAME, b)
+    return dst
+
+
+def _without_lock(src, dst):
+    def drop(m):
+        m["defaults"].pop("lock_radius")
+        return m
+    return _rewrite(src, dst, drop)
+
+
+def _probe(rig, n, seed=0):
+    """n points: the control points, points inside their locks, and points around them."""
+    rng = np.random.default_rng(seed)
+    inner = rig.control_points[rng.integers(0, rig.k, n // 2)] + rng.normal(
+        0, 1, (n // 2, 3)) * (0.5 * rig.lock_radius.min() / np.sqrt(3))
+    lo, hi = rig.control_points.min(axis=0), rig.control_points.max(axis=0)
+    outer = rng.uniform(lo, hi, (n - n // 2 - rig.k, 3))
+    return np.concatenate([rig.control_points, inner, outer])
+
+
+def test_surface_rigs_record_a_lock_and_paper_rigs_none(locked_rig, tmp_path, teapot_paths):
+    from neuralmls.service import train_rig
+    from neuralmls.training import TrainConfig
+    from neuralmls.training.trainer import lock_radii
+    rig = Rig.load(locked_rig)
+    cps = rig.control_points
+    d = np.linalg.norm(cps[:, None] - cps[None], axis=2)
+    np.fill_diagonal(d, np.inf)
+    np.testing.assert_allclose(rig.lock_radius, 0.05 * d.min(axis=1))
+    assert rig.manifest["training"]["lock"] == 0.05
+    assert rig.manifest["training"]["target_confidence"] == 0.9
+    assert lock_radii(cps[:1], 0.05).tolist() == [0.0]
+    paper = Rig.load(train_rig(teapot_paths[0], teapot_paths[1], tmp_path / "p.rig",
+                               TrainConfig(objective="paper", max_steps=5)).path)
+    assert "lock_radius" not in paper.manifest["defaults"] and paper.lock_radius is None
+    assert paper.manifest["training"]["target_confidence"] == 0.99
+
+
+def test_each_control_point_has_weight_one_at_its_position_at_every_temperature(locked_rig):
+    rig = Rig.load(locked_rig, cache=False)
+    for t in TEMPERATURES:
+        w = rig.weights(rig.control_points, temperature=t)
+        np.testing.assert_array_equal(w, np.eye(rig.k, dtype=np.float32))
+        targets = rig.control_points + np.random.default_rng(1).normal(0, 0.05, (rig.k, 3))
+        moved = rig.deform(rig.control_points, targets, temperature=t)
+        assert np.abs(moved - targets).max() <= 1e-12
+
+
+@pytest.mark.parametrize("engine", ["onnxruntime", "piecewise"])
+def test_every_engine_and_the_weight_cache_apply_the_lock(locked_rig, tmp_path, engine):
+    cache = WeightCache(directory=tmp_path / "cache")
+    for attempt in range(2):  # the second load reads the logits from the cache on disk
+        rig = Rig.load(locked_rig, cache=cache, engine=engine)
+        pts = _probe(rig, PIECEWISE_MIN_POINTS + 100)
+        w = rig.weights(pts, temperature=4.0)
+        assert rig.engines.last == (engine if attempt == 0 else None)  # None: from the cache
+        assert cache.hits == attempt
+        np.testing.assert_array_equal(w[:rig.k], np.eye(rig.k, dtype=np.float32))
+
+
+def test_nothing_changes_beyond_the_lock_radius(locked_rig, tmp_path):
+    rig = Rig.load(locked_rig, cache=False)
+    plain = Rig.load(_without_lock(locked_rig, tmp_path / "plain.rig"), cache=False)
+    pts = _probe(rig, 3000)
+    d = np.linalg.norm(pts[:, None] - rig.control_points[None], axis=2)
+    outside = (d >= rig.lock_radius[None]).all(axis=1)
+    assert outside.sum() > 1000 and (~outside).sum() > 1000
+    for t in (0.3, 1.0, 3.0):
+        w, w0 = rig.weights(pts, t), plain.weights(pts, t)
+        np.testing.assert_array_equal(w[outside], w0[outside])
+        # inside: the network's unnormalised weight times 1 + rho, rho = (r/d - d/r)^2
+        inside = np.flatnonzero(~outside & (d > 0).all(axis=1))
+        i = np.argmin(d[inside] / rig.lock_radius[None], axis=1)
+        di, r = d[inside, i], rig.lock_radius[i]
+        factor = np.ones((len(inside), rig.k))
+        factor[np.arange(len(inside)), i] = 1 + (r / di - di / r) ** 2
+        want = w0[inside] * factor
+        np.testing.assert_allclose(w[inside], want / want.sum(axis=1, keepdims=True),
+                                   rtol=2e-4, atol=1e-6)
+
+
+def test_lock_terms_are_zero_at_the_radius_and_one_hot_at_the_centre():
+    cps = np.array([[0.0, 0, 0], [1.0, 0, 0]])
+    pts = np.array([[0.1, 0, 0], [0.05, 0, 0], [1.0, 0, 0], [0, 0.0999, 0], [0.5, 0, 0]])
+    rows, cols, values, exact_rows, exact_cols = lock_terms(pts, cps, np.array([0.1, 0.0]))
+    assert exact_rows.tolist() == [] and exact_cols.tolist() == []  # [1, 0, 0]: no lock there
+    assert rows.tolist() == [1, 3] and cols.tolist() == [0, 0]
+    np.testing.assert_allclose(values[0], np.log1p((2 - 0.5) ** 2), rtol=1e-6)
+    rows, cols, values, exact_rows, exact_cols = lock_terms(pts, cps, np.array([0.1, 0.2]))
+    assert exact_rows.tolist() == [2] and exact_cols.tolist() == [1]
+    logits = np.zeros((len(pts), 2), np.float32)
+    w = softmax(logits, 1.0, (rows, cols, values, exact_rows, exact_cols))
+    assert w[2].tolist() == [0.0, 1.0] and w[0].tolist() == [0.5, 0.5]
+
+
+@pytest.mark.parametrize("radius", [
+    "short", "negative", "string", "bool", "huge", "nested"])
+def test_a_malformed_lock_is_refused_in_one_line(locked_rig, tmp_path, capsys, radius):
+    def edit(m):
+        k = len(m["control_points"]["names"])
+        m["defaults"]["lock_radius"] = {
+            "short": [0.01] * (k - 1), "negative": [0.01] * (k - 1) + [-0.01],
+            "string": ["0.01"] * k, "bool": [True] * k, "huge": [1e300] * k,
+            "nested": [[0.01]] * k}[radius]
+        return m
+    bad = _rewrite(locked_rig, tmp_path / "bad.rig", edit)
+    code = main(["inspect", str(bad)])
+    out, err = capsys.readouterr()
+    assert code == 5
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"neuralmls: error: {bad}: defaults.lock_radius")
+
+
+def test_rigs_without_a_lock_give_the_plain_softmax(locked_rig, tmp_path):
+    plain = Rig.load(_without_lock(locked_rig, tmp_path / "old.rig"), cache=False)
+    assert plain.lock_radius is None
+    pts = _probe(Rig.load(locked_rig, cache=False), 2000)
+    logits = plain.logits(pts)
+    for t in (0.1, 1.0, 7.0):
+        np.testing.assert_array_equal(plain.weights(pts, t), softmax(logits, t))
+
+
+def test_the_blender_binding_gets_the_lock(locked_rig):
+    sys.path.insert(0, str(ROOT / "blender_addon"))
+    try:
+        import binding
+    finally:
+        sys.path.pop(0)
+    rig = Rig.load(locked_rig, cache=False)
+    pts = _probe(rig, 1500)
+    b = binding.Binding(rig, pts)
+    for t in (0.2, 5.0):
+        np.testing.assert_array_equal(b.weights(t), rig.weights(pts, t))
+        np.testing.assert_array_equal(b.weights(t)[:rig.k], np.eye(rig.k, dtype=np.float32))
