@@ -110,6 +110,8 @@ def test_manifest_is_self_describing(trained_rig):
     assert manifest["format_version"] == FORMAT_VERSION
     assert len(manifest["control_points"]["names"]) == 10
     tr = manifest["training"]
+    radii = manifest["defaults"].pop("lock_radius")
+    assert len(radii) == 10 and min(radii) > 0 and tr["lock_rule"]
     assert manifest["defaults"] == {"temperature": tr["temperature"], "mode": "rigid"}
     assert tr["objective"] == "surface" and 0.1 <= tr["temperature"] <= 10
     assert tr["lr"] == 3e-4 and len(tr["confidence"]) == 10 and tr["loss_curve"]
@@ -190,7 +192,8 @@ def _large_logit_result(k=52, max_logit=157.0, seed=5):
     rng = np.random.default_rng(seed)
     cps = rng.uniform(-30, 30, (k, 3))
     rest = rng.uniform(-30, 30, (20_000, 3))
-    result = train_weightnet(cps, rest, TrainConfig(max_steps=0))
+    # no lock: the rig's weights at the control points are then the graph's own softmax
+    result = train_weightnet(cps, rest, TrainConfig(max_steps=0, lock=0.0))
     with torch.no_grad():
         logits = result.model(torch.as_tensor(parity_points(rest, cps))).numpy()
         f = max_logit / np.abs(logits).max()
