@@ -70,6 +70,23 @@ def trained_rig(tmp_path_factory):
     return get
 
 
+def rewrite_rig(src, dst, manifest=None, model=None):
+    """The rig at ``src`` written to ``dst`` with its manifest and/or model bytes edited
+    (callables) and the package digest recomputed: an author who fixes the checksum."""
+    import zipfile
+
+    from neuralmls.runtime.rig_format import MANIFEST_NAME, MODEL_NAME, package_digest
+    with zipfile.ZipFile(src) as zf:
+        m = json.loads(zf.read(MANIFEST_NAME))
+        b = zf.read(MODEL_NAME)
+    m, b = (manifest(m) if manifest else m), (model(b) if model else b)
+    m = dict(m, package_sha256=package_digest(m, b))
+    with zipfile.ZipFile(dst, "w") as zf:
+        zf.writestr(MANIFEST_NAME, json.dumps(m))
+        zf.writestr(MODEL_NAME, b)
+    return dst
+
+
 def write_json(path, data):
     Path(path).write_text(json.dumps(data))
     return path

@@ -2,20 +2,18 @@
 temperature, nothing changes beyond the lock radius, malformed locks are refused, rigs
 without a lock behave as before."""
 
-import json
 import sys
-import zipfile
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from conftest import rewrite_rig
 from neuralmls.cli import main
 from neuralmls.runtime import Rig
 from neuralmls.runtime.engines import PIECEWISE_MIN_POINTS
 from neuralmls.runtime.lock import lock_terms
 from neuralmls.runtime.rig import softmax
-from neuralmls.runtime.rig_format import MANIFEST_NAME, MODEL_NAME, package_digest
 from neuralmls.runtime.weight_cache import WeightCache
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -33,23 +31,11 @@ def locked_rig(tmp_path_factory, teapot_paths):
     return out
 
 
-def _rewrite(src, dst, manifest):
-    """The rig at ``src`` with its manifest edited, digest recomputed (a careful author)."""
-    with zipfile.ZipFile(src) as zf:
-        m, b = json.loads(zf.read(MANIFEST_NAME)), zf.read(MODEL_NAME)
-    m = manifest(m)
-    m = dict(m, package_sha256=package_digest(m, b))
-    with zipfile.ZipFile(dst, "w") as zf:
-        zf.writestr(MANIFEST_NAME, json.dumps(m))
-        zf.writestr(MODEL_NAME, b)
-    return dst
-
-
 def _without_lock(src, dst):
     def drop(m):
         m["defaults"].pop("lock_radius")
         return m
-    return _rewrite(src, dst, drop)
+    return rewrite_rig(src, dst, drop)
 
 
 def _probe(rig, n, seed=0):
@@ -147,7 +133,7 @@ def test_a_malformed_lock_is_refused_in_one_line(locked_rig, tmp_path, capsys, r
             "string": ["0.01"] * k, "bool": [True] * k, "huge": [1e300] * k,
             "nested": [[0.01]] * k}[radius]
         return m
-    bad = _rewrite(locked_rig, tmp_path / "bad.rig", edit)
+    bad = rewrite_rig(locked_rig, tmp_path / "bad.rig", edit)
     code = main(["inspect", str(bad)])
     out, err = capsys.readouterr()
     assert code == 5

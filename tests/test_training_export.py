@@ -1,7 +1,5 @@
 """Training follows the paper; the ONNX export matches torch; rigs are verified on load."""
 
-import json
-import zipfile
 
 import numpy as np
 import pytest
@@ -9,7 +7,7 @@ import pytest
 torch = pytest.importorskip("torch")
 onnx = pytest.importorskip("onnx")
 
-from conftest import shape_dir
+from conftest import rewrite_rig, shape_dir
 from neuralmls.exporters import OPSET, build_weight_graph, export_rig
 from neuralmls.exporters.rig_export import check_parity, parity_points
 from neuralmls.runtime import Rig
@@ -18,7 +16,7 @@ from neuralmls.training import TrainConfig, train_weightnet
 
 from neuralmls.runtime.control_points import load_control_points
 from neuralmls.runtime.errors import RigError
-from neuralmls.runtime.rig_format import FORMAT_VERSION, MANIFEST_NAME, MODEL_NAME, package_digest, read_rig
+from neuralmls.runtime.rig_format import FORMAT_VERSION, read_rig
 
 
 @pytest.fixture(scope="module")
@@ -119,30 +117,18 @@ def test_manifest_is_self_describing(trained_rig):
     assert manifest["model"]["parity_max_abs"] <= 1e-5
 
 
-def _rewrite(src, dst, manifest=None, model=None):
-    with zipfile.ZipFile(src) as zf:
-        m = json.loads(zf.read(MANIFEST_NAME))
-        b = zf.read(MODEL_NAME)
-    m, b = (manifest(m) if manifest else m), (model(b) if model else b)
-    m = dict(m, package_sha256=package_digest(m, b))  # an author who recomputes the checksum
-    with zipfile.ZipFile(dst, "w") as zf:
-        zf.writestr(MANIFEST_NAME, json.dumps(m))
-        zf.writestr(MODEL_NAME, b)
-    return dst
-
-
 def test_tampered_model_bytes_rejected(teapot_rig, tmp_path):
     def flip(b):
         b = bytearray(b)
         b[len(b) // 2] ^= 0x01
         return bytes(b)
-    bad = _rewrite(teapot_rig, tmp_path / "bad.rig", model=flip)
+    bad = rewrite_rig(teapot_rig, tmp_path / "bad.rig", model=flip)
     with pytest.raises(RigError, match="checksum mismatch"):
         Rig.load(bad)
 
 
 def test_future_format_version_rejected(teapot_rig, tmp_path):
-    bad = _rewrite(teapot_rig, tmp_path / "future.rig",
+    bad = rewrite_rig(teapot_rig, tmp_path / "future.rig",
                    manifest=lambda m: {**m, "format_version": FORMAT_VERSION + 1})
     with pytest.raises(RigError, match="newer than this runtime"):
         Rig.load(bad)
@@ -164,7 +150,7 @@ def test_wrong_signature_rejected(teapot_rig, tmp_path):
     other.ir_version = 8
     import hashlib
     raw = other.SerializeToString()
-    bad = _rewrite(teapot_rig, tmp_path / "sig.rig", model=lambda b: raw,
+    bad = rewrite_rig(teapot_rig, tmp_path / "sig.rig", model=lambda b: raw,
                    manifest=lambda m: {**m, "model": {**m["model"],
                                                       "sha256": hashlib.sha256(raw).hexdigest()}})
     with pytest.raises(RigError, match="not a graph this project exports"):
