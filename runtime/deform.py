@@ -136,10 +136,14 @@ def deform_asset(rig, asset, output, targets=None, frames=None, temperature=None
                 break
             w = rig.weights(sample.points, t)
             t2 = clock()
-            maps_wanted = sample.wants_maps or sample.normals is not None
+            lazy = sample.wants_maps and sample.lazy_maps and sample.normals is None
+            maps_wanted = (sample.wants_maps or sample.normals is not None) and not lazy
             result = mls.deform(sample.points, w, rig.control_points, q, mode=mode,
                                 return_transforms=maps_wanted, threads=rig.threads or None)
             moved, maps = result if maps_wanted else (result, None)
+            if lazy:  # solved in accept, for the points it asks for (the weights stay)
+                maps = mls.PointMaps(sample.points, w, rig.control_points, q, mode=mode,
+                                     threads=rig.threads or None)
             del w
             if sample.normals is not None:  # no faces to refit from: follow the Jacobian
                 maps = jacobian_maps(sample.points, sample.normals,
@@ -149,6 +153,7 @@ def deform_asset(rig, asset, output, targets=None, frames=None, temperature=None
             sample.accept(moved, maps)
             if len(moved):
                 max_disp = max(max_disp, float(np.linalg.norm(moved - sample.points, axis=1).max()))
+            del moved, maps  # (the lazy maps hold the weights) before the next sample's
             stages["weights"] += t2 - t1
             stages["mls"] += t3 - t2
             stages["write"] += clock() - t3

@@ -576,6 +576,42 @@ def deform(points, weights, sources, targets, mode="rigid", return_transforms=Fa
               chunk_size=chunk_size, threads=threads, solver=solver)
 
 
+class PointMaps:
+    """The per-point linear maps of one MLS solve, solved only for the points asked for.
+
+    ``maps(index)`` -> (m, 3, 3): for each point ``index`` names, the map that
+    :func:`deform` with ``return_transforms`` gives it (the solver is fixed to the one such
+    a call uses for all n points; each point's solve depends on that point alone). A mesh
+    whose normals are refitted from its faces needs the maps only where the refit is
+    undefined (a few points, often none), so its solve skips them: 72 bytes a point.
+
+    points : (n, 3); weights : (n, k) (kept, not copied); sources, targets : (k, 3)
+    mode, threads, solver : as for :func:`deform`
+    """
+
+    def __init__(self, points, weights, sources, targets, mode="rigid", threads=None,
+                 solver=None):
+        if mode not in MODES:
+            raise ValueError(f"unknown MLS mode {mode!r} (one of {', '.join(MODES)})")
+        self.points, self.weights, _, _ = _check(points, weights, sources, targets)
+        self.sources, self.targets = sources, targets
+        self.mode, self.threads = mode, threads
+        compiled = mode != "affine" and _kernel_for(len(self.points), solver)
+        self.solver = "compiled" if compiled else "numpy"
+
+    def __len__(self):
+        return len(self.points)
+
+    def __call__(self, index):
+        index = np.asarray(index, dtype=np.int64).reshape(-1)
+        if not len(index):
+            return np.zeros((0, 3, 3))
+        _, maps = deform(self.points[index], self.weights[index], self.sources, self.targets,
+                         mode=self.mode, return_transforms=True, threads=self.threads,
+                         solver=self.solver)
+        return maps
+
+
 class PreparedMLS:
     """MLS of fixed points and weights, posed many times: the work that depends on the
     points, weights and sources alone (each point's dominant control point, the source

@@ -31,6 +31,7 @@ from .compiled import Kernels
 
 CHUNK_CORNERS = 1 << 19  # face corners per block: bounds the temporaries (~150 MB)
 COMPILED_MIN_CORNERS = 1 << 20  # fewer: numpy is about as fast as loading numba
+CHUNK_ELEMENTS = 1 << 18  # normal elements turned per block (~50 MB of temporaries)
 
 
 def _unit(v, eps=1e-300):
@@ -201,7 +202,10 @@ def fitted_mesh_normals(normals, element_group, corner_group, face_sizes, face_v
     corner_group : (c,) int, the group of each face corner (-1: none)
     face_sizes, face_vertices : the polygons (f,), (c,)
     rest, deformed : (n, 3) points before and after deformation (same space as normals)
-    fallback : (e, 3) normals to use where a group is undefined (e.g. linear-map result)
+    fallback : what an element whose group is undefined gets (e.g. the linear-map result):
+        (e, 3) normals, or a callable elements (m,) int -> (m, 3) normals, called once
+        with just those elements (non-zero authored normals in an undefined group; often
+        none), so a costly fallback is computed only where it is used
     returns : (e, 3) float64 unit normals (zero authored normals stay zero)
     """
     normals = np.asarray(normals, dtype=np.float64)
@@ -211,13 +215,23 @@ def fitted_mesh_normals(normals, element_group, corner_group, face_sizes, face_v
                                      n_groups)
     scale = max(float(np.abs(n0).max(initial=0.0)), 1e-300)
     ok = (np.linalg.norm(n0, axis=1) > 1e-9 * scale) & (np.linalg.norm(n1, axis=1) > 1e-9 * scale)
-    u0, u1 = _unit(n0), _unit(n1)
+    u0 = _unit(n0)
+    del n0
+    u1 = _unit(n1)
+    del n1
     ok &= np.einsum("ij,ij->i", u0, u1) > -0.999
     g = element_group
-    turned = minimal_rotation_apply(u0[g], u1[g], normals)
-    use = ok[g] & (g >= 0)
-    out = np.where(use[:, None], _unit(turned), np.asarray(fallback, dtype=np.float64))
-    return np.where((np.abs(normals).sum(axis=1) > 0)[:, None], out, 0.0)
+    out = np.empty_like(normals)
+    for lo in range(0, len(g), CHUNK_ELEMENTS):  # bounded temporaries, row by row the same
+        gb, hi = g[lo:lo + CHUNK_ELEMENTS], lo + CHUNK_ELEMENTS
+        out[lo:hi] = _unit(minimal_rotation_apply(u0[gb], u1[gb], normals[lo:hi]))
+    nonzero = np.abs(normals).sum(axis=1) > 0
+    need = np.flatnonzero(~(ok[g] & (g >= 0)) & nonzero)
+    if len(need):
+        out[need] = (fallback(need) if callable(fallback)
+                     else np.asarray(fallback, dtype=np.float64)[need])
+    out[~nonzero] = 0.0
+    return out
 
 
 def value_groups(keys):

@@ -21,8 +21,20 @@ def is_affine(m):
     return np.allclose(m[:, 3], [0.0, 0.0, 0.0, 1.0], atol=1e-12)
 
 
+def is_translation(m):
+    """The 4×4 matrix only translates: its 3×3 part is exactly the identity (affine)."""
+    return bool(np.array_equal(m[:3, :3], _EYE3)) and is_affine(m)
+
+
+_EYE3 = np.eye(3)
+
+
 def to_world(local, m):
-    """Row-vector points (n, 3) through a USD 4×4 matrix (homogeneous divide if projective)."""
+    """Row-vector points (n, 3) through a USD 4×4 matrix (homogeneous divide if projective).
+    A pure translation (most prims of a stage) is one addition: the same floats as the
+    product with the identity, without its pass over the points."""
+    if is_translation(m):
+        return local + m[3, :3]
     h = local @ m[:3, :3] + m[3, :3]
     if is_affine(m):
         return h
@@ -44,13 +56,22 @@ def invertible(m):
     return abs(np.linalg.det(part)) > 1e-12 * scale ** len(part)
 
 
+def linear_invertible(m):
+    """The 3×3 linear part of a 4×4 matrix is far from singular (linear maps and normals
+    can go to the local space)."""
+    a = m[:3, :3]
+    scale = max(float(np.abs(a).max()), 1e-300)
+    return abs(np.linalg.det(a)) > 1e-12 * scale ** 3
+
+
 def maps_to_local(maps, m):
     """World-space column-vector linear maps (n, 3, 3) -> the prim's local space, or None
     when the transform's linear part is singular (possible for projective matrices)."""
-    a = m[:3, :3].T  # column convention: x_w = A x_l + t
-    scale = max(float(np.abs(a).max()), 1e-300)
-    if abs(np.linalg.det(a)) <= 1e-12 * scale ** 3:
+    if not linear_invertible(m):
         return None
+    a = m[:3, :3].T  # column convention: x_w = A x_l + t
+    if np.array_equal(a, _EYE3):  # a translation leaves the maps as they are
+        return maps
     return np.linalg.inv(a) @ maps @ a
 
 

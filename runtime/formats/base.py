@@ -74,6 +74,10 @@ class Sample:
         then passes maps whose normal transform follows the deformed surface (Jacobian)
     wants_maps : False when the piece has nothing the maps would change (no normals,
         no orientations): ``accept`` then gets None for them, and MLS skips them
+    lazy_maps : True when the piece needs the maps at a few points at most (a mesh whose
+        normals are refitted from its faces): ``accept`` then gets a callable
+        ``maps(index) -> (len(index), 3, 3)`` (:class:`neuralmls.runtime.mls.PointMaps`)
+        instead of the array, and MLS solves maps only for the points asked for
     """
 
     piece: str
@@ -82,6 +86,7 @@ class Sample:
     accept: object
     normals: np.ndarray = None
     wants_maps: bool = True
+    lazy_maps: bool = False
 
 
 @dataclass

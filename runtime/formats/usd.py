@@ -54,8 +54,8 @@ import numpy as np
 
 from ..atomic_io import atomic_path
 from ..errors import AssetError, OutputError
-from ..transforms import (invertible, maps_to_local, matrix_to_quaternion, nearest_rotation,
-                          np_matrix, quat_multiply, to_local, to_world)
+from ..transforms import (invertible, linear_invertible, maps_to_local, matrix_to_quaternion,
+                          nearest_rotation, np_matrix, quat_multiply, to_local, to_world)
 from .base import Asset, AssetOptions, Format, Sample, check_asset_points
 from .usd_normals import _as_vt, _normals_target, _write_normals
 from .usd_skel import joint_frames, moved_skeleton, rigid_motion
@@ -93,7 +93,7 @@ class UsdAsset(Asset):
             self.warnings.append(self.empty_reason.split(": ", 1)[1]
                                  + "; the output layer holds no overrides")
         self.layer = self.stage = None
-        self._maps, self._points = {}, {}  # prim path -> {time: local maps / (rest, moved)}
+        self._normals_done = set()  # prim paths whose normals were refitted at some time
         self._xforms = {}
         self.skeletons = []
 
@@ -146,7 +146,8 @@ class UsdAsset(Asset):
     def _sample(self, pg, prim, dst, tc):
         _, _, _, _, UsdGeom, _ = _pxr()
         rest_t, ut = _rest_time(tc), _usd_time(tc)
-        maps, pts = self._maps.setdefault(pg.path, {}), self._points.setdefault(pg.path, {})
+        is_mesh = prim.IsA(UsdGeom.Mesh)
+        has_normals = _normals_target(prim, UsdGeom)[0] is not None  # else: no maps wanted
         if pg.kind == "skinned":
             value = UsdGeom.PointBased(prim).GetPointsAttr().Get(rest_t)
             local = _vec3_array(value)
@@ -160,10 +161,12 @@ class UsdAsset(Asset):
                     self.warnings.append(f"{pg.path}: {int((~ok).sum())} point(s) with a "
                                          "singular skinning matrix kept at rest")
                 UsdGeom.PointBased(dst).GetPointsAttr().Set(_as_vt(value, bind), ut)
-                maps[tc] = pg.skin.maps_to_bind(lin)
-                pts[tc] = (local, bind)  # normals are refitted in bind space
                 _set_extent(dst, ut, UsdGeom)
-            return Sample(pg.path, tc, pg.skin.to_world(local), accept_skinned)
+                if lin is not None:  # normals are refitted in bind space
+                    _write_normals(prim, dst, tc, _maps_in(lin, pg.skin.maps_to_bind),
+                                   (local, bind), UsdGeom, self.warnings)
+            return Sample(pg.path, tc, pg.skin.to_world(local), accept_skinned,
+                          wants_maps=has_normals, lazy_maps=is_mesh)
         m = np_matrix(self._xform(tc).GetLocalToWorldTransform(prim))
         if not invertible(m):
             self.warnings.append(f"{pg.path}: non-invertible transform at time {tc}; skipped")
@@ -197,14 +200,14 @@ class UsdAsset(Asset):
         def accept_points(moved, lin):
             moved_local = to_local(moved, m)
             UsdGeom.PointBased(dst).GetPointsAttr().Set(_as_vt(value, moved_local), ut)
-            local_maps = maps_to_local(lin, m)
-            if local_maps is not None:
-                maps[tc] = local_maps
-                pts[tc] = (local, moved_local)
             _set_extent(dst, ut, UsdGeom)
-        normals = None if prim.IsA(UsdGeom.Mesh) else _world_point_normals(prim, m, rest_t,
-                                                                           len(world))
-        return Sample(pg.path, tc, world, accept_points, normals=normals)
+            if lin is not None and linear_invertible(m):
+                _write_normals(prim, dst, tc, _maps_in(lin, lambda maps, rows: maps_to_local(
+                    maps, m)), (local, moved_local), UsdGeom, self.warnings)
+                self._normals_done.add(pg.path)
+        normals = None if is_mesh else _world_point_normals(prim, m, rest_t, len(world))
+        return Sample(pg.path, tc, world, accept_points, normals=normals,
+                      wants_maps=has_normals, lazy_maps=is_mesh)
 
     def _skeleton_samples(self, time):
         """Joint origins of each skeleton of the skinned prims (static deformations only:
@@ -250,13 +253,10 @@ class UsdAsset(Asset):
         stage) written atomically. Returns notes."""
         _, _, _, _, UsdGeom, _ = _pxr()
         stage = self._override_stage()
-        for pg in self.geo.prims:
-            prim, dst = self.source.GetPrimAtPath(pg.path), stage.GetPrimAtPath(pg.path)
-            written = self._maps.get(pg.path)
-            if pg.kind in ("points", "skinned") and written:
-                _write_normals(prim, dst, written, list(written), UsdGeom, self.warnings,
-                               self._points[pg.path])
-            elif pg.kind == "points" and _normals_target(prim, UsdGeom)[0] is not None:
+        for pg in self.geo.prims:  # normals were written as each sample was accepted
+            prim = self.source.GetPrimAtPath(pg.path)
+            if (pg.kind == "points" and pg.path not in self._normals_done
+                    and _normals_target(prim, UsdGeom)[0] is not None):
                 self.warnings.append(f"{pg.path}: normals left unchanged (singular linear part "
                                      "of a projective transform)")
         restored = _restore_leaks(self.source, stage, self.pieces, _time_codes)
@@ -315,6 +315,17 @@ class UsdAsset(Asset):
                 raise OutputError(f"{output}: cannot write: {_pxr_reason(exc)}") from None
             if not ok:
                 raise OutputError(f"{output}: USD could not write the layer")
+
+
+def _maps_in(lin, to_space):
+    """The per-point maps of a sample in a prim's own space, as a callable index (m,) ->
+    (m, 3, 3) for :func:`_write_normals`: ``lin`` is the (n, 3, 3) array or a lazy
+    ``maps(index)`` (mls.PointMaps), ``to_space(maps, rows)`` takes world maps of the
+    points ``rows`` to the prim's space (rows None: all points)."""
+    if callable(lin):
+        return lambda index: to_space(lin(index), index)
+    local = to_space(lin, None)
+    return lambda index: local[index]
 
 
 def _world_point_normals(prim, m, rest_t, n):

@@ -17,7 +17,7 @@ from .usd_stage import _rest_time, _usd_time, _vec3_array
 
 def _as_vt(template, array):
     """A Vt array of the same type as ``template`` holding ``array``."""
-    dtype = np.array(template).dtype if len(template) else np.float32
+    dtype = np.asarray(template).dtype if len(template) else np.float32  # a view: no copy
     return type(template).FromNumpy(np.ascontiguousarray(array, dtype=dtype))
 
 
@@ -84,44 +84,54 @@ def _normal_groups(interpolation, faces, normals, index_of_element):
     return groups, groups
 
 
-def _write_normals(prim, dst_prim, maps_local, times_written, UsdGeom, notes, points_local):
-    """Read rest normals from ``prim`` (source stage), write them to ``dst_prim``.
+def _write_normals(prim, dst_prim, t, maps, points_local, UsdGeom, notes):
+    """Read the rest normals of ``prim`` (source stage) at time ``t``, write them fitted to
+    the deformed points on ``dst_prim`` (at ``t``).
 
-    points_local : {time: (rest, deformed) local points}: mesh normals are refitted from
-    the faces; other prims use the per-point maps (for point clouds, Jacobian maps).
+    maps : callable index (m,) -> (m, 3, 3), the per-point linear maps in the prim's local
+    space (for Points and curves, Jacobian maps); points_local : (rest, deformed) local
+    points (n, 3). Mesh normals are refitted from the faces, the maps giving only the
+    elements whose faces leave the refit undefined; other prims' normals follow the maps.
     """
     attr, primvar, interp = _normals_target(prim, UsdGeom)
     if attr is None:
         return
     dst_attr = dst_prim.GetAttribute(attr.GetName())
     indexed = primvar is not None and primvar.IsIndexed()
-    for t in times_written:
-        ut = _usd_time(t)
-        if indexed:
-            value = primvar.ComputeFlattened(_rest_time(t))
+    ut = _usd_time(t)
+    if indexed:
+        value = primvar.ComputeFlattened(_rest_time(t))
+    else:
+        value = attr.Get(_rest_time(t))
+    normals = _vec3_array(value)
+    if normals is None or not len(normals):
+        return
+    n_points = len(points_local[0])
+    owner, note, used, faces = _element_points(prim, len(normals), interp, n_points, UsdGeom)
+    if note and note not in notes:
+        notes.append(note)
+    if owner is None:
+        return
+
+    def linear(elements):
+        """The per-point linear maps' normals for the given elements (m,) -> (m, 3)."""
+        if owner[0] < 0:  # constant: the mean map
+            per = np.broadcast_to(maps(np.arange(n_points)).mean(axis=0), (1, 3, 3))
         else:
-            value = attr.Get(_rest_time(t))
-        normals = _vec3_array(value)
-        if normals is None or not len(normals):
-            return
-        owner, note, used, faces = _element_points(prim, len(normals), interp,
-                                                   len(maps_local[t]), UsdGeom)
-        if note and note not in notes:
-            notes.append(note)
-        if owner is None:
-            return
-        maps = maps_local[t]
-        per = maps[owner] if owner[0] >= 0 else np.broadcast_to(maps.mean(axis=0), (1, 3, 3))
-        out = transform_normals(normals, per)
-        if faces is not None and t in points_local:
-            element_index = (np.array(primvar.GetIndices(_rest_time(t)), dtype=np.int64)
-                             if indexed and used == "faceVarying" else None)
-            if element_index is not None and len(element_index) != len(normals):
-                element_index = None
-            groups, corner_groups = _normal_groups(used, faces, normals, element_index)
-            rest, moved = points_local[t]
-            out = fitted_mesh_normals(normals, groups, corner_groups, faces[0], faces[1],
-                                      rest, moved, out)
-        dst_attr.Set(_as_vt(value, out), ut)
-        if indexed:
-            dst_prim.GetAttribute(attr.GetName() + ":indices").Block()
+            per = maps(owner[elements])
+        return transform_normals(normals[elements], per)
+
+    if faces is not None:
+        element_index = (np.array(primvar.GetIndices(_rest_time(t)), dtype=np.int64)
+                         if indexed and used == "faceVarying" else None)
+        if element_index is not None and len(element_index) != len(normals):
+            element_index = None
+        groups, corner_groups = _normal_groups(used, faces, normals, element_index)
+        rest, moved = points_local
+        out = fitted_mesh_normals(normals, groups, corner_groups, faces[0], faces[1],
+                                  rest, moved, linear)
+    else:
+        out = linear(np.arange(len(normals)))
+    dst_attr.Set(_as_vt(value, out), ut)
+    if indexed:
+        dst_prim.GetAttribute(attr.GetName() + ":indices").Block()

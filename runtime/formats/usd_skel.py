@@ -68,11 +68,13 @@ class SkinBinding:
         out[ok] = np.linalg.solve(np.swapaxes(self.lin[ok], 1, 2), rhs[:, :, None])[:, :, 0]
         return out, ok
 
-    def maps_to_bind(self, maps):
+    def maps_to_bind(self, maps, rows=None):
         """World column-vector linear maps (n, 3, 3) -> bind space: a⁻¹ · L · a with
-        a = Aᵀ (the 3×3 part, column convention); identity where A is singular."""
-        a = np.swapaxes(self.lin, 1, 2)
-        ok = invertible_rows(self.lin)
+        a = Aᵀ (the 3×3 part, column convention); identity where A is singular.
+        rows : (m,) int, the points the m maps belong to (None: all n points)."""
+        lin = self.lin if rows is None else self.lin[rows]
+        a = np.swapaxes(lin, 1, 2)
+        ok = invertible_rows(lin)
         out = np.broadcast_to(np.eye(3), maps.shape).copy()
         out[ok] = np.linalg.solve(a[ok], maps[ok] @ a[ok])
         return out
