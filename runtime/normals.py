@@ -34,6 +34,12 @@ COMPILED_MIN_CORNERS = 1 << 20  # fewer: numpy is about as fast as loading numba
 CHUNK_ELEMENTS = 1 << 18  # normal elements turned per block (~50 MB of temporaries)
 
 
+def prefetch():
+    """Start loading the compiled normal sums in the background (for a mesh of at least
+    COMPILED_MIN_CORNERS corners about to be refitted)."""
+    _KERNELS.prefetch()
+
+
 def _unit(v, eps=1e-300):
     """Rows of v (n, 3) normalised; rows shorter than eps become zero."""
     length = np.linalg.norm(v, axis=1, keepdims=True)

@@ -52,8 +52,10 @@ from pathlib import Path
 
 import numpy as np
 
+from .. import mls
 from ..atomic_io import atomic_path
 from ..errors import AssetError, OutputError
+from ..normals import prefetch as prefetch_normal_sums
 from ..transforms import (invertible, linear_invertible, maps_to_local, matrix_to_quaternion,
                           nearest_rotation, np_matrix, quat_multiply, to_local, to_world)
 from .base import Asset, AssetOptions, Format, Sample, check_asset_points
@@ -64,6 +66,9 @@ from .usd_stage import (_first_line, _nothing_to_deform, _pxr, _rest_time, _sele
                         stage_triangles)
 
 SUFFIXES = (".usd", ".usda", ".usdc", ".usdz")
+# A root layer this large holds ~100k points or more (a crate Mesh with normals takes ~37
+# bytes a point): MLS and the normals' refit will run compiled kernels.
+PREFETCH_MIN_BYTES = 4 << 20
 WRITABLE_SUFFIXES = (".usd", ".usda", ".usdc")
 LAYER_METADATA = ("upAxis", "metersPerUnit", "startTimeCode", "endTimeCode",
                   "timeCodesPerSecond", "framesPerSecond", "defaultPrim", "kilogramsPerUnit")
@@ -328,6 +333,23 @@ def _maps_in(lin, to_space):
     return lambda index: local[index]
 
 
+def prefetch(path):
+    """Start loading the compiled MLS and normals kernels in the background (numba's
+    import, their cached code) for a large stage, so it overlaps loading the rig.
+
+    pxr is imported first, here: its extension modules and numba's loaded by two threads
+    at once can deadlock (seen: both waiting in their dlopen)."""
+    try:
+        size = os.stat(path).st_size
+    except OSError:
+        return
+    if size >= PREFETCH_MIN_BYTES:
+        _pxr()
+        from pxr import UsdSkel, UsdUtils  # noqa: F401  (imported later otherwise)
+        mls.prefetch()
+        prefetch_normal_sums()
+
+
 def _world_point_normals(prim, m, rest_t, n):
     """World-space normals (n, 3) of a prim with one authored normal per point and no
     faces (Points, curves), or None: the deform loop makes their maps follow the Jacobian."""
@@ -468,4 +490,4 @@ def load_stage_points(path, prims=None, purposes=None, instancing="transform"):
 
 FORMAT = Format("usd", SUFFIXES, UsdAsset, writable=WRITABLE_SUFFIXES,
                 options=("prims", "purposes", "instancing", "flatten"), animates=True,
-                space="world")
+                space="world", prefetch=prefetch)
