@@ -80,6 +80,12 @@ def deform_points(rig, points, targets, temperature=None, mode=None):
     return rig.deform(points, targets, temperature=temperature, mode=mode, return_transforms=True)
 
 
+def _max_distance(a, b, block=1 << 16):
+    """max |a - b| over rows of two (n, 3) arrays (n > 0), in blocks (bounded memory)."""
+    return max(float(np.linalg.norm(a[lo:lo + block] - b[lo:lo + block], axis=1).max())
+               for lo in range(0, len(a), block))
+
+
 def _frame_list(rig, targets, frames, path):
     if (targets is None) == (frames is None):
         raise UsageError("give either targets or frames")
@@ -152,7 +158,7 @@ def deform_asset(rig, asset, output, targets=None, frames=None, temperature=None
             t3 = clock()
             sample.accept(moved, maps)
             if len(moved):
-                max_disp = max(max_disp, float(np.linalg.norm(moved - sample.points, axis=1).max()))
+                max_disp = max(max_disp, _max_distance(moved, sample.points))
             del moved, maps  # (the lazy maps hold the weights) before the next sample's
             stages["weights"] += t2 - t1
             stages["mls"] += t3 - t2

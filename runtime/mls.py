@@ -518,7 +518,10 @@ def _solve(points, weights, sources, targets, mode, return_transforms, chunk_siz
         blocks = threads * -(-len(x) // (threads * chunk_size))
         chunk_size = max(4096, -(-len(x) // blocks))
         starts = range(0, len(x), chunk_size)
-    run_blocks(run, starts, threads, limit_blas=not compiled)
+    # One block (a small input) runs on this thread: BLAS is held to one thread only to
+    # keep parallel blocks from oversubscribing the cores, and finding BLAS (threadpoolctl
+    # scans every loaded library: ~0.2-0.7 s with pxr loaded) is not worth it for one.
+    run_blocks(run, starts, threads, limit_blas=not compiled and len(starts) > 1)
     return (out, maps) if return_transforms else out
 
 

@@ -28,10 +28,11 @@ import math
 import numpy as np
 
 from .compiled import Kernels
+from .cpu import default_threads, run_blocks
 
 CHUNK_CORNERS = 1 << 19  # face corners per block: bounds the temporaries (~150 MB)
 COMPILED_MIN_CORNERS = 1 << 20  # fewer: numpy is about as fast as loading numba
-CHUNK_ELEMENTS = 1 << 18  # normal elements turned per block (~50 MB of temporaries)
+CHUNK_ELEMENTS = 1 << 16  # normal elements turned per block (~15 MB of temporaries)
 
 
 def prefetch():
@@ -64,22 +65,33 @@ def corner_weighted_normals(point_sets, face_sizes, face_vertices, corner_group,
         return out
     ends = np.cumsum(sizes)
     compiled = _KERNELS.get() if len(corners) >= COMPILED_MIN_CORNERS else None
-    temp = np.empty((n_groups, 3)) if compiled is not None else None
-    face_lo = 0
+    blocks, face_lo = [], 0  # (face_lo, face_hi, first corner, end corner)
     while face_lo < len(sizes):  # blocks of whole faces, ~CHUNK_CORNERS corners each
         first = int(ends[face_lo] - sizes[face_lo])
         face_hi = max(int(np.searchsorted(ends, first + CHUNK_CORNERS, side="right")), face_lo + 1)
-        block = sizes[face_lo:face_hi]
-        last = int(ends[face_hi - 1])
-        if compiled is None:
-            _accumulate(out, sets, block, corners[first:last], group[first:last])
-        else:  # the same arithmetic in the same order, per corner: identical sums
-            for acc, pts in zip(out, sets, strict=True):
-                temp.fill(0.0)
-                compiled["accumulate"](pts, block, corners[first:last], group[first:last],
-                                       temp)
-                acc += temp
+        blocks.append((face_lo, face_hi, first, int(ends[face_hi - 1])))
         face_lo = face_hi
+    if compiled is None:
+        for face_lo, face_hi, first, last in blocks:
+            _accumulate(out, sets, sizes[face_lo:face_hi], corners[first:last],
+                        group[first:last])
+        return out
+
+    def one_set(i):
+        """The same arithmetic in the same order, per corner: identical sums. Each block's
+        sums go to ``acc`` as numpy's bincounts do, over just the range of groups the
+        block names (adding +0.0 to the others would change nothing)."""
+        acc, pts, temp = out[i], sets[i], np.zeros((n_groups, 3))
+        for face_lo, face_hi, first, last in blocks:
+            g = group[first:last]
+            compiled["accumulate"](pts, sizes[face_lo:face_hi], corners[first:last], g, temp)
+            lo, hi = max(int(g.min()), 0), int(g.max()) + 1
+            if hi > lo:
+                acc[lo:hi] += temp[lo:hi]
+                temp[lo:hi] = 0.0
+
+    # the point sets are independent: one thread each (the kernel releases the GIL)
+    run_blocks(one_set, range(len(sets)), min(len(sets), default_threads()), limit_blas=False)
     return out
 
 
@@ -228,9 +240,12 @@ def fitted_mesh_normals(normals, element_group, corner_group, face_sizes, face_v
     ok &= np.einsum("ij,ij->i", u0, u1) > -0.999
     g = element_group
     out = np.empty_like(normals)
-    for lo in range(0, len(g), CHUNK_ELEMENTS):  # bounded temporaries, row by row the same
+
+    def turn(lo):  # bounded temporaries; row by row the same arithmetic
         gb, hi = g[lo:lo + CHUNK_ELEMENTS], lo + CHUNK_ELEMENTS
         out[lo:hi] = _unit(minimal_rotation_apply(u0[gb], u1[gb], normals[lo:hi]))
+
+    run_blocks(turn, range(0, len(g), CHUNK_ELEMENTS), default_threads(), limit_blas=False)
     nonzero = np.abs(normals).sum(axis=1) > 0
     need = np.flatnonzero(~(ok[g] & (g >= 0)) & nonzero)
     if len(need):

@@ -69,6 +69,7 @@ SUFFIXES = (".usd", ".usda", ".usdc", ".usdz")
 # A root layer this large holds ~100k points or more (a crate Mesh with normals takes ~37
 # bytes a point): MLS and the normals' refit will run compiled kernels.
 PREFETCH_MIN_BYTES = 4 << 20
+_EYE4 = np.eye(4)
 WRITABLE_SUFFIXES = (".usd", ".usda", ".usdc")
 LAYER_METADATA = ("upAxis", "metersPerUnit", "startTimeCode", "endTimeCode",
                   "timeCodesPerSecond", "framesPerSecond", "defaultPrim", "kilogramsPerUnit")
@@ -201,9 +202,12 @@ class UsdAsset(Asset):
         if local is None or len(local) != pg.n:
             return None
         world = check_asset_points(to_world(local, m), f"{pg.path} at time {tc}")
+        # Under an identity transform (a stage's usual single mesh) the moved points are
+        # local already: no copy (nothing writes into the results handed back).
+        identity = np.array_equal(m, _EYE4)
 
         def accept_points(moved, lin):
-            moved_local = to_local(moved, m)
+            moved_local = moved if identity else to_local(moved, m)
             UsdGeom.PointBased(dst).GetPointsAttr().Set(_as_vt(value, moved_local), ut)
             _set_extent(dst, ut, UsdGeom)
             if lin is not None and linear_invertible(m):
