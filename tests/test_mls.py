@@ -217,3 +217,19 @@ def test_threads_and_inputs_untouched(rng):
     s_copy = s.copy()
     mls.best_rotation(s)
     np.testing.assert_array_equal(s, s_copy)
+
+
+@pytest.mark.parametrize("mode", ["rigid", "similarity", "affine"])
+def test_point_maps_are_the_full_solves_maps_at_the_points_asked(rng, mode):
+    """mls.PointMaps solves only the points asked for (a mesh's normal fallback) and
+    gives each the map the full solve with return_transforms gives it."""
+    x, w, p = _setup(rng, n=3000)
+    q = p + rng.normal(scale=0.3, size=p.shape)
+    _, full = mls.deform(x, w, p, q, mode=mode, return_transforms=True)
+    maps = mls.PointMaps(x, w, p, q, mode=mode)
+    assert len(maps) == len(x)
+    index = np.array([2999, 0, 17, 17, 1500])
+    np.testing.assert_allclose(maps(index), full[index], rtol=0, atol=1e-12)
+    assert maps(np.zeros(0, dtype=np.int64)).shape == (0, 3, 3)
+    with pytest.raises(ValueError):
+        mls.PointMaps(x, w, p, q, mode="projective")

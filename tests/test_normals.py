@@ -237,3 +237,98 @@ def test_usd_points_normals_follow_the_jacobian(ball, tmp_path):
     world_truth = vertex_normals(rig.deform(v, q), f)
     err = degrees(got / scale, world_truth)  # back to world: S⁻¹ n_l
     assert err.mean() <= 0.5 and np.percentile(err, 99) <= 2.0, (err.mean(), err.max())
+
+
+# ----------------------------------------------------------------------------- lazy fallback
+def _two_triangles_and_a_loose_point():
+    """A square of two triangles plus a point no face uses, and rest/deformed points."""
+    rest = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0], [5, 5, 5]], dtype=np.float64)
+    moved = rest + [[0, 0, 0], [0, 0, 0.3], [0, 0, 0.3], [0, 0, 0], [0, 0, 0]]
+    return rest, moved, np.array([3, 3]), np.array([0, 1, 2, 0, 2, 3])
+
+
+def test_callable_fallback_is_asked_only_for_undefined_groups():
+    from neuralmls.runtime.normals import fitted_mesh_normals
+    rest, moved, sizes, corners = _two_triangles_and_a_loose_point()
+    normals = np.array([[0, 0, 1.0]] * 4 + [[0, 1.0, 0]])
+    normals[2] = 0.0  # a zero authored normal needs no fallback either
+    asked = []
+
+    def fallback(elements):
+        asked.append(np.array(elements))
+        return np.tile([1.0, 0.0, 0.0], (len(elements), 1))
+
+    groups = np.arange(5)
+    got = fitted_mesh_normals(normals, groups, corners, sizes, corners, rest, moved, fallback)
+    assert len(asked) == 1 and asked[0].tolist() == [4]  # the loose point only
+    full = np.zeros((5, 3))
+    full[4] = [1.0, 0.0, 0.0]
+    want = fitted_mesh_normals(normals, groups, corners, sizes, corners, rest, moved, full)
+    assert np.array_equal(got, want)
+    assert np.array_equal(got[4], [1.0, 0.0, 0.0]) and np.array_equal(got[2], [0.0, 0.0, 0.0])
+
+
+def test_fitted_normals_blocks_give_identical_results(ball, monkeypatch):
+    """Element blocks (normals turned block by block, on threads) and corner blocks
+    whose groups are a narrow range, or only -1, give the single-block results."""
+    from neuralmls.runtime import normals as nm
+    folder, rig, obj, v, f, vn = ball
+    moved = rig.deform(v, lift_targets(rig))
+    corners = f.ravel()
+    sizes = np.full(len(f), 3)
+    fallback = np.tile([0.0, 1.0, 0.0], (len(vn), 1))
+    whole = nm.fitted_mesh_normals(vn, np.arange(len(vn)), corners, sizes, corners, v, moved,
+                                   fallback)
+    monkeypatch.setattr(nm, "CHUNK_ELEMENTS", 7)
+    blocks = nm.fitted_mesh_normals(vn, np.arange(len(vn)), corners, sizes, corners, v, moved,
+                                    fallback)
+    assert np.array_equal(blocks, whole)
+    # compiled sums (where numba is there) over many corner blocks: sorted groups (narrow
+    # ranges per block) and a stretch of corners in no group, against numpy's
+    if nm._KERNELS.get() is None:
+        pytest.skip(f"normals kernel unavailable ({nm._KERNELS.error})")
+    monkeypatch.setattr(nm, "CHUNK_CORNERS", 40)
+    group = np.sort(corners)
+    group[: len(group) // 3] = -1
+    sets = [v, moved]
+    monkeypatch.setattr(nm, "COMPILED_MIN_CORNERS", 1 << 62)
+    slow = nm.corner_weighted_normals(sets, sizes, corners, group, len(v))
+    monkeypatch.setattr(nm, "COMPILED_MIN_CORNERS", 0)
+    fast = nm.corner_weighted_normals(sets, sizes, corners, group, len(v))
+    for a, b in zip(fast, slow, strict=True):
+        assert np.array_equal(a, b)
+
+
+def test_usd_mesh_solves_maps_only_where_the_refit_is_undefined(ball, tmp_path, monkeypatch):
+    """A mesh's MLS skips the per-point maps; the linear fallback is solved afterwards for
+    the one point no face uses, and equals the eager solve's rotated normal."""
+    pytest.importorskip("pxr")
+    from neuralmls.runtime import deform_usd, mls
+    folder, rig, obj, v, f, vn = ball
+    loose = v.mean(axis=0)
+    points = np.vstack([v, loose])
+    normals = np.vstack([vn, [[0.0, 0.6, 0.8]]])
+    src = _usd_mesh_stage(tmp_path / "loose.usda", points, np.full(len(f), 3), f.ravel(),
+                          normals, "vertex", False)
+    asked, solves = [], []
+    call, solve = mls.PointMaps.__call__, mls.deform
+
+    def record_call(self, index):
+        asked.append(np.array(index))
+        return call(self, index)
+
+    def record_solve(*args, return_transforms=False, **kw):
+        solves.append((len(args[0]), return_transforms))
+        return solve(*args, return_transforms=return_transforms, **kw)
+
+    monkeypatch.setattr(mls.PointMaps, "__call__", record_call)
+    monkeypatch.setattr(mls, "deform", record_solve)
+    q = lift_targets(rig)
+    deform_usd(rig, src, targets=q, output=tmp_path / "loose_out.usda")
+    assert [a.tolist() for a in asked] == [[len(v)]]
+    assert (len(points), False) in solves and (len(points), True) not in solves
+    _, got = _read_normals(tmp_path / "loose_out.usda")
+    monkeypatch.setattr(mls, "deform", solve)
+    _, maps = rig.deform(points + [0.0, 0.0, 0.0], q, return_transforms=True)
+    want = transform_normals(normals[-1:], maps[-1:])
+    np.testing.assert_allclose(got[-1], want[0], atol=1e-6)

@@ -496,3 +496,39 @@ def test_animated_transform_with_static_points(box_rig, box_cp, tmp_path):
     for t, c in ((1, (2, 1, 3)), (10, (25, 4, 20))):
         np.testing.assert_allclose(world_points(dst, "/World/mover/pts", t),
                                    rig.deform(_cube_points(c, 1), q), atol=1e-4)
+
+
+_PREFETCH_DRIVER = """
+import sys, threading
+import neuralmls.runtime.formats.usd as usd
+seen, start = [], threading.Thread.start
+def recording_start(self):
+    seen.append((self.name, all(m in sys.modules for m in
+                                ("pxr.Usd", "pxr.UsdGeom", "pxr.Sdf", "pxr.UsdSkel"))))
+    start(self)
+threading.Thread.start = recording_start
+usd.PREFETCH_MIN_BYTES = 0
+from neuralmls.cli import main
+code = main(sys.argv[1:])
+print("SEEN", seen)
+sys.exit(code)
+"""
+
+
+def test_large_stage_prefetches_kernels_after_pxr_is_loaded(teapot_rig, teapot_paths, tmp_path):
+    """A stage of PREFETCH_MIN_BYTES or more starts loading the MLS and normals kernels
+    while the rig loads, and only once pxr's modules are loaded (numba's and pxr's
+    extension modules loaded in two threads at once deadlock)."""
+    import ast
+    import subprocess
+    import sys
+    teapot = need(USD / "teapot" / "Teapot.usd")
+    out = tmp_path / "teapot_prefetched.usda"
+    proc = subprocess.run([sys.executable, "-c", _PREFETCH_DRIVER, "deform", str(teapot_rig),
+                           str(teapot), "-d", f"{teapot_paths[1]}:tall_lid", "-o", str(out),
+                           "-q"], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    seen = ast.literal_eval(proc.stdout.strip().splitlines()[-1][len("SEEN "):])
+    assert ("neuralmls-mls-kernel", True) in seen and ("neuralmls-kernels", True) in seen
+    assert all(ready for _, ready in seen), seen
+    assert out.is_file()

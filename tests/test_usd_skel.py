@@ -236,3 +236,18 @@ def test_animate_time_samples_skinned_points_and_keeps_the_skeleton(character, t
         got = pxr_skinned_world(out, time)
         assert np.abs(got - rig.deform(shown, targets)).max() <= 1e-4 * diag
     np.testing.assert_allclose(joint_world_positions(out), joint_world_positions(stage))
+
+
+def test_maps_to_bind_of_some_rows_equals_those_rows_of_all():
+    """The lazy normal fallback takes the maps of a few points to bind space: rows=
+    gives those points' rows of the full conversion (a singular row stays identity)."""
+    from neuralmls.runtime.formats.usd_skel import SkinBinding
+    rng = np.random.default_rng(5)
+    lin = rng.normal(size=(40, 3, 3))
+    lin[7] = 0.0  # singular skinning matrix
+    skin = SkinBinding(path="/p", skeleton="/s", lin=lin, offset=np.zeros((40, 3)))
+    maps = rng.normal(size=(40, 3, 3))
+    rows = np.array([39, 7, 0, 7, 12])
+    np.testing.assert_allclose(skin.maps_to_bind(maps[rows], rows=rows),
+                               skin.maps_to_bind(maps)[rows], rtol=0, atol=1e-12)
+    assert np.array_equal(skin.maps_to_bind(maps[rows], rows=rows)[1], np.eye(3))
