@@ -95,6 +95,14 @@ def corner_weighted_normals(point_sets, face_sizes, face_vertices, corner_group,
     return out
 
 
+def _unit_in_place(v):
+    """:func:`_unit` of v (n, 3) float64 written into v, block by block (bounded memory;
+    the same floats row by row); returns v."""
+    for lo in range(0, len(v), CHUNK_ELEMENTS):
+        v[lo:lo + CHUNK_ELEMENTS] = _unit(v[lo:lo + CHUNK_ELEMENTS])
+    return v
+
+
 def _cross(a, b):
     """Row-wise cross products of (n, 3) arrays (faster than np.cross on long arrays)."""
     return np.stack([a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1],
@@ -233,10 +241,7 @@ def fitted_mesh_normals(normals, element_group, corner_group, face_sizes, face_v
                                      n_groups)
     scale = max(float(np.abs(n0).max(initial=0.0)), 1e-300)
     ok = (np.linalg.norm(n0, axis=1) > 1e-9 * scale) & (np.linalg.norm(n1, axis=1) > 1e-9 * scale)
-    u0 = _unit(n0)
-    del n0
-    u1 = _unit(n1)
-    del n1
+    u0, u1 = _unit_in_place(n0), _unit_in_place(n1)
     ok &= np.einsum("ij,ij->i", u0, u1) > -0.999
     g = element_group
     out = np.empty_like(normals)
