@@ -332,3 +332,35 @@ def test_usd_mesh_solves_maps_only_where_the_refit_is_undefined(ball, tmp_path, 
     _, maps = rig.deform(points + [0.0, 0.0, 0.0], q, return_transforms=True)
     want = transform_normals(normals[-1:], maps[-1:])
     np.testing.assert_allclose(got[-1], want[0], atol=1e-6)
+
+
+@pytest.mark.parametrize("suffix", [".obj", ".ply"])
+def test_mesh_files_solve_no_per_point_maps_where_the_refit_is_defined(ball, tmp_path,
+                                                                      monkeypatch, suffix):
+    """An OBJ with vn (or a PLY mesh with normals) refits its normals from the faces: the
+    3x3 maps are solved only where that is undefined (nowhere on the ball), not for every
+    point, and the normals are the same as with every map solved."""
+    from neuralmls.runtime import deform_file, mls
+    from neuralmls.runtime.formats import format_for
+    folder, rig, obj, v, f, vn = ball
+    src = tmp_path / f"ball{suffix}"
+    if suffix == ".obj":
+        src.write_bytes(obj.read_bytes())
+    else:
+        src.write_bytes(trimesh.Trimesh(v, f, vertex_normals=vn, process=False)
+                        .export(file_type="ply", encoding="binary", vertex_normal=True))
+    q = lift_targets(rig)
+    solved, real = [], mls.deform
+
+    def spy(points, *args, return_transforms=False, **kwargs):
+        if return_transforms:
+            solved.append(len(points))
+        return real(points, *args, return_transforms=return_transforms, **kwargs)
+
+    monkeypatch.setattr(mls, "deform", spy)
+    deform_file(rig, src, q, tmp_path / f"lazy{suffix}")
+    assert solved == []
+    monkeypatch.setattr(format_for(src).opener, "refits_normals", lambda self: False)
+    deform_file(rig, src, q, tmp_path / f"eager{suffix}")
+    assert solved == [len(v)]
+    assert (tmp_path / f"lazy{suffix}").read_bytes() == (tmp_path / f"eager{suffix}").read_bytes()

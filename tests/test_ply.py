@@ -243,10 +243,10 @@ def test_elements_between_and_after_are_walked_and_kept(tmp_path):
     assert np.array_equal(np.frombuffer(got, "<f4", 12, len(head)).reshape(4, 3), moved)
 
 
-def test_nan_normals_are_left_as_read_with_a_warning(teapot_rig, tmp_path, rng):
+def test_nan_normals_are_left_as_read_with_a_warning(tmp_path, rng):
     pts, normals, faces = _mesh(rng)
     normals[7, 1] = np.nan
-    src, out = tmp_path / "n.ply", tmp_path / "o.ply"
+    src = tmp_path / "n.ply"
     src.write_bytes(_binary_ply(pts, normals, faces)[0])
     asset = open_asset(src)
     assert asset.normals is None

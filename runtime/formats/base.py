@@ -137,10 +137,18 @@ class Asset:
         return ""
 
 
+def maps_at(maps, index):
+    """(m, 3, 3) maps of the points ``index`` from an (n, 3, 3) array or a lazy
+    ``maps(index)`` callable (:class:`neuralmls.runtime.mls.PointMaps`)."""
+    return maps(index) if callable(maps) else maps[index]
+
+
 class OnePieceAsset(Asset):
     """An asset that deforms as one piece: the whole file, in its own coordinates.
-    Subclasses set ``points`` and may override :meth:`point_normals`; ``result`` holds
-    the accepted (moved (n, 3), maps (n, 3, 3)) for ``write``."""
+    Subclasses set ``points`` and may override :meth:`point_normals`,
+    :meth:`has_normals` and :meth:`refits_normals`; ``result`` holds the accepted
+    (moved (n, 3), maps) for ``write``: maps (n, 3, 3), a callable index (m,) -> (m, 3, 3)
+    (:class:`neuralmls.runtime.mls.PointMaps`, when :meth:`refits_normals`), or None."""
 
     def __init__(self, path):
         super().__init__(path=str(path), pieces=[""])
@@ -154,9 +162,14 @@ class OnePieceAsset(Asset):
         """Whether the file holds normals (else the deformation's maps are not needed)."""
         return True
 
+    def refits_normals(self):
+        """Whether the file's normals are refitted from its faces (then the maps are needed
+        only where the refit is undefined, and are solved lazily)."""
+        return False
+
     def samples(self, time=None):
         yield Sample("", None, self.points, self._accept, normals=self.point_normals(),
-                     wants_maps=self.has_normals())
+                     wants_maps=self.has_normals(), lazy_maps=self.refits_normals())
 
     def _accept(self, moved, maps):
         self.result = (moved, maps)

@@ -13,7 +13,7 @@ import numpy as np
 from ..atomic_io import atomic_path, check_not_input
 from ..mls import transform_normals
 from ..normals import fitted_mesh_normals
-from .base import Format, OnePieceAsset, check_asset_points, prefetch_mls
+from .base import Format, OnePieceAsset, check_asset_points, maps_at, prefetch_mls
 from .mtl import material_libraries
 from . import text_kernel
 from .obj_document import parse_obj
@@ -31,18 +31,25 @@ class ObjAsset(OnePieceAsset):
     def has_normals(self):
         return bool(len(self.doc.normals))
 
+    def refits_normals(self):
+        return bool(len(self.doc.normals)) and bool(len(self.doc.face_sizes))
+
     def write(self, output, info=None):
         moved, maps = self.result
         doc = self.doc
         normals = None
         if maps is not None and len(doc.normals):
-            rotated = doc.normals.copy()
-            used = doc.vn_vertex >= 0
-            rotated[used] = transform_normals(rotated[used], maps[doc.vn_vertex[used]])
+            def turned(elements):  # where the refit is undefined: the linear maps' result
+                out = doc.normals[elements].copy()
+                vertex = doc.vn_vertex[elements]
+                used = vertex >= 0
+                out[used] = transform_normals(out[used], maps_at(maps, vertex[used]))
+                return out
+
             # each vn index is one group: the faces whose corners use it
             normals = fitted_mesh_normals(doc.normals, np.arange(len(doc.normals)),
                                           doc.face_normal_index, doc.face_sizes,
-                                          doc.face_vertices, self.points, moved, rotated)
+                                          doc.face_vertices, self.points, moved, turned)
         mtllib = {int(i): doc.line(int(i)) for i in doc.mtllib_line}
         replaced, copies = material_libraries(mtllib, doc.mtllib_line, self.path, output)
         check_not_input(output, [p for p, _ in copies.values()])

@@ -8,7 +8,7 @@ import numpy as np
 from ..atomic_io import atomic_write_bytes
 from ..mls import transform_normals
 from ..normals import fitted_mesh_normals
-from .base import Format, OnePieceAsset, check_asset_points, prefetch_mls
+from .base import Format, OnePieceAsset, check_asset_points, maps_at, prefetch_mls
 from .ply_document import read_ply
 
 
@@ -29,16 +29,21 @@ class PlyAsset(OnePieceAsset):
     def has_normals(self):
         return self.normals is not None
 
+    def refits_normals(self):
+        return self.normals is not None and bool(len(self.triangles()))
+
     def write(self, output, info=None):
         moved, maps = self.result
         normals = self.normals
         faces = self.triangles()
         if maps is not None and normals is not None:
-            normals = transform_normals(normals, maps)
             if len(faces):  # vertex normals: one group per vertex
-                normals = fitted_mesh_normals(self.normals, np.arange(len(normals)),
-                                              faces.ravel(), np.full(len(faces), 3),
-                                              faces.ravel(), self.points, moved, normals)
+                normals = fitted_mesh_normals(
+                    self.normals, np.arange(len(normals)), faces.ravel(),
+                    np.full(len(faces), 3), faces.ravel(), self.points, moved,
+                    lambda rows: transform_normals(self.normals[rows], maps_at(maps, rows)))
+            else:
+                normals = transform_normals(normals, maps)
         atomic_write_bytes(output, self.doc.render_bytes(moved, normals))
         if maps is None or self.normals is None:
             return []
