@@ -89,6 +89,11 @@ def test_reading_and_writing_match_the_numpy_path(tmp_path, monkeypatch, seed):
     replaced = {int(slow.mtllib_line[0]): "mtllib b.mtl" + ("\r\n" if seed % 3 == 0 else "\n")}
     assert bytes(fast.render_bytes(moved, normals, replaced)) == \
         slow.render_bytes(moved, normals, replaced)
+    for per_piece in (1, 2, 7):  # pieces end mid-file, before a replaced line's ending
+        monkeypatch.setattr(text_kernel, "SPLICE_LINES", per_piece)
+        pieces = list(fast.render_pieces(moved, normals, replaced))
+        assert len(pieces) > 1
+        assert b"".join(bytes(p) for p in pieces) == slow.render_bytes(moved, normals, replaced)
 
 
 @pytest.mark.parametrize("text, needle", [

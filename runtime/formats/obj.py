@@ -59,7 +59,9 @@ class ObjAsset(OnePieceAsset):
             target = stack.enter_context(atomic_path(output))  # its folder's errors first
             for copy, (_, data) in copies.items():
                 stack.enter_context(atomic_path(copy)).write_bytes(data)
-            target.write_bytes(doc.render_bytes(moved, normals, replaced))
+            with open(target, "wb") as fh:  # piece by piece: bounded memory
+                for piece in doc.render_pieces(moved, normals, replaced):
+                    fh.write(piece)
         notes = [f"material library {source} copied to {copy} (file references re-anchored "
                  "to the output's folder; mtllib names the copy)"
                  for copy, (source, _) in copies.items()]

@@ -73,12 +73,18 @@ class ObjDocument:
     def render_bytes(self, positions, normals=None, replaced=None):
         """The file's bytes with ``positions`` (n, 3), optionally ``normals`` (m, 3) and
         ``replaced`` lines ({line index: new line with its ending}): every other byte as
-        read. Large files read by the compiled scanner are spliced without building
-        text (:mod:`.text_kernel`; then a uint8 array, bytes-like); the result is the
-        same."""
+        read (bytes-like)."""
+        pieces = list(self.render_pieces(positions, normals, replaced))
+        return pieces[0] if len(pieces) == 1 else b"".join(pieces)
+
+    def render_pieces(self, positions, normals=None, replaced=None):
+        """:meth:`render_bytes` in consecutive pieces: large files read by the compiled
+        scanner are spliced piece by piece without building text (:mod:`.text_kernel`),
+        so their output never exists whole in memory; the bytes are the same."""
         if self.raw is None:
-            return self.bom + self.render(positions, normals, replaced).encode(
+            yield self.bom + self.render(positions, normals, replaced).encode(
                 "utf-8", "surrogateescape")
+            return
         parts = [(self.v_line, *text_kernel.format_lines(positions, b"v ", 9))]
         if normals is not None and len(self.vn_line):
             parts.append((self.vn_line, *text_kernel.format_lines(normals, b"vn ", 7)))
@@ -88,8 +94,9 @@ class ObjDocument:
                      for i in idx.tolist()]
             offsets = np.concatenate([[0], np.cumsum([len(t) for t in texts])]).astype(np.int64)
             parts.append((idx, np.frombuffer(b"".join(texts), np.uint8), offsets))
-        out = text_kernel.splice_lines(self.raw, self.line_starts, self.line_ends, parts)
-        return self.bom + out.tobytes() if self.bom else out
+        if self.bom:
+            yield self.bom
+        yield from text_kernel.splice_pieces(self.raw, self.line_starts, self.line_ends, parts)
 
     def render(self, positions, normals=None, replaced=None):
         """The file's text with ``positions`` (n, 3), optionally ``normals`` (m, 3) and

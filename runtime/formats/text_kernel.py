@@ -656,14 +656,25 @@ def _format_block(values, prefix, prec):
     return merged, offsets + np.concatenate([[0], np.cumsum(grown)])
 
 
+SPLICE_LINES = 1 << 18  # replaced lines per output piece (a few MiB each)
+
+
 def splice_lines(raw, starts, ends, replacements):
     """``raw`` with whole lines replaced, keeping each line's ending (``\\n``, ``\\r\\n``,
-    or none on an unterminated last line).
+    or none on an unterminated last line), as one uint8 array (see :func:`splice_pieces`
+    for the arguments)."""
+    pieces = list(splice_pieces(raw, starts, ends, replacements))
+    return pieces[0] if len(pieces) == 1 else np.concatenate(pieces)
+
+
+def splice_pieces(raw, starts, ends, replacements, lines_per_piece=None):
+    """:func:`splice_lines`'s output in consecutive pieces (uint8 arrays; write each as
+    is), so a large file's output never exists whole next to its input.
 
     starts, ends : (lines,) byte spans of every line (the newline excluded)
     replacements : list of (line indices (r,), text uint8, offsets (r + 1,)), in any
         order (v and vn lines may interleave)
-    Returns a uint8 array (write it as is: no copy into a bytes object).
+    lines_per_piece : replaced lines per piece (default SPLICE_LINES)
     """
     k = kernels()
     buf = np.frombuffer(raw, dtype=np.uint8)
@@ -680,18 +691,25 @@ def splice_lines(raw, starts, ends, replacements):
     if len(lines) > 1 and (np.diff(lines) <= 0).any():
         order = np.argsort(lines, kind="stable")
         lines, tstart, tlen = lines[order], tstart[order], tlen[order]
-    starts = np.asarray(starts, dtype=np.int64)
-    line_start = starts[lines]
+    line_start = np.asarray(starts, dtype=np.int64)[lines]
     line_end = np.asarray(ends, dtype=np.int64)[lines]
     cr = (line_end > line_start) & (buf[np.maximum(line_end - 1, 0)] == 13)
-    content_ends = np.asarray(ends, dtype=np.int64).copy()
-    content_ends[lines] = line_end - cr
-    size = len(buf) + int(tlen.sum() - (line_end - cr - line_start).sum())
-    out = np.empty(size, np.uint8)
-    written = k["splice"](buf, starts, content_ends, lines, text,
-                          np.ascontiguousarray(tstart, np.int64),
-                          np.ascontiguousarray(tlen, np.int64), out)
-    return out[:written]
+    content_end = line_end - cr  # each replaced line's text ends here (its ending stays)
+    tstart = np.ascontiguousarray(tstart, np.int64)
+    tlen = np.ascontiguousarray(tlen, np.int64)
+    step = max(1, int(lines_per_piece or SPLICE_LINES))
+    lo = 0  # raw bytes before ``lo`` are out
+    for first in range(0, max(len(lines), 1), step):
+        last = min(first + step, len(lines))
+        hi = len(buf) if last == len(lines) else int(content_end[last - 1])
+        rows = slice(first, last)
+        size = hi - lo + int(tlen[rows].sum() - (content_end[rows] - line_start[rows]).sum())
+        out = np.empty(size, np.uint8)
+        written = k["splice"](buf[lo:hi], line_start[rows] - lo, content_end[rows] - lo,
+                              np.arange(last - first, dtype=np.int64), text, tstart[rows],
+                              tlen[rows], out)
+        yield out[:written]
+        lo = hi
 
 
 def _self_test(found):
