@@ -143,10 +143,9 @@ def _vertex_dtype(path, vertex, order):
 
 @dataclass
 class _Rows:
-    """Where the rows of an element are: starts (count,) int64 byte offsets, and per list
-    property its counts (count,) and first item's offset (count,); end: the element's end."""
+    """An element's rows: per list property, its counts (count,) and the byte offset of
+    each row's first item (count,); end: where the element ends."""
 
-    starts: np.ndarray
     lists: dict
     end: int
 
@@ -169,16 +168,15 @@ def _walk(path, raw, offset, element, order):
     fit in the file (a count that runs past the end, or a negative one)."""
     props, items = _layout(element, order)
     n = element.count
-    if not any(kind == "list" for _, kind, _ in props):
+    if not any(kind == "list" for _, kind, _ in props):  # fixed rows: only its end matters
         size = sum(dt.itemsize for _, _, dt in props) * n
         if offset + size > len(raw):
             raise AssetError(f"{path}: the PLY body ends inside element {element.name!r} "
                              "(truncated)")
-        row = sum(dt.itemsize for _, _, dt in props)
-        return _Rows(offset + np.arange(n, dtype=np.int64) * row, {}, offset + size)
+        return _Rows({}, offset + size)
     if n == 0:
-        return _Rows(np.zeros(0, np.int64), {p[0]: (np.zeros(0, np.int64),) * 2
-                                             for p in props if p[1] == "list"}, offset)
+        return _Rows({p[0]: (np.zeros(0, np.int64),) * 2 for p in props if p[1] == "list"},
+                     offset)
     uniform = _uniform_rows(raw, offset, n, props, items)
     if uniform is not None:
         return uniform
@@ -226,13 +224,12 @@ def _uniform_rows(raw, offset, n, props, items):
             pos += dt.itemsize + count * items[name].itemsize
         else:
             pos += dt.itemsize
-    return _Rows(starts, out, offset + row * n)
+    return _Rows(out, offset + row * n)
 
 
 def _rows_one_by_one(path, raw, offset, element, props, items, byteorder):
     """Each row's start found from the counts before it (the one sequential step)."""
     n, end = element.count, len(raw)
-    starts = np.empty(n, np.int64)
     counts = {name: np.empty(n, np.int64) for name, kind, _ in props if kind == "list"}
     item_at = {name: np.empty(n, np.int64) for name in counts}
     steps = []  # per property: (list name or None, width, signed, item size)
@@ -241,7 +238,6 @@ def _rows_one_by_one(path, raw, offset, element, props, items, byteorder):
                       items[name].itemsize if kind == "list" else 0))
     at = offset
     for i in range(n):
-        starts[i] = at
         for name, width, signed, item in steps:
             if at + width > end:
                 raise AssetError(f"{path}: the PLY body ends inside {element.name} {i + 1} "
@@ -258,7 +254,7 @@ def _rows_one_by_one(path, raw, offset, element, props, items, byteorder):
                                  + ("(negative)" if c < 0 else "runs past the end of the file"))
             counts[name][i], item_at[name][i] = c, at + width
             at += width + c * item
-    return _Rows(starts, {k: (counts[k], item_at[k]) for k in counts}, at)
+    return _Rows({k: (counts[k], item_at[k]) for k in counts}, at)
 
 
 def _face_corners(path, raw, element, rows, order, vertex_count):
