@@ -124,7 +124,6 @@ def deform_asset(rig, asset, output, targets=None, frames=None, temperature=None
     check_outputs([output], asset.inputs() + ([rig.path] if rig.path else []),
                   replaceable=[asset.path] if force else [])
     read_warnings = list(asset.warnings)
-    mls.prefetch(len(asset.points))  # numba loads while the weights are evaluated
     fingerprint = (rig.fingerprint_warnings(asset.points, label=str(asset.path))
                    if len(asset.points) else [])
     stages = dict.fromkeys(("read", "weights", "mls", "write"), 0.0)

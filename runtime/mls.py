@@ -61,11 +61,12 @@ def backend(n=None):
 SOLVERS = ("auto", "numpy", "compiled")
 
 
-def prefetch(n=None):
-    """Start loading the compiled kernel in the background when a coming call of n points
-    (None: a large one) will use it (by ``use_kernel``), so numba's start-up overlaps
-    other work."""
-    if use_kernel is True or (use_kernel == "auto" and (n is None or n >= KERNEL_MIN_POINTS)):
+def prefetch():
+    """Start loading the compiled kernel in the background for a coming large call (unless
+    ``use_kernel`` is False), so numba's start-up overlaps other work. Callers start it
+    before importing pxr's modules or after, never while (both loading extension modules
+    in two threads at once can deadlock)."""
+    if use_kernel:
         mls_kernel.prefetch()
 
 
