@@ -175,12 +175,10 @@ class PiecewiseMLP:
         self.w0 = np.ascontiguousarray(w0, dtype=np.float32)           # (H0, 3)
         self.b0 = np.ascontiguousarray(b0, dtype=np.float32)
         self.w0_64, self.b0_64 = self.w0.astype(np.float64), self.b0.astype(np.float64)
-        self.w0b = np.ascontiguousarray(np.concatenate([w0, b0[:, None]], axis=1),
-                                        dtype=np.float32)              # (H0, 4)
-        self.w1 = np.ascontiguousarray(w1, dtype=np.float32)           # (H1, H0)
         self.w1_t = np.ascontiguousarray(w1.T, dtype=np.float32)       # (H0, H1)
-        self.w1_t_64 = self.w1_t.astype(np.float64)                    # for the boxes' affine parts
-        self.w0b_64 = self.w0b.astype(np.float64)
+        # for the boxes' affine parts (float64): W1ᵀ and [W0 | b0] (H0, 4)
+        self.w1_t_64 = self.w1_t.astype(np.float64)
+        self.w0b_64 = np.concatenate([self.w0_64, self.b0_64[:, None]], axis=1)
         self.b1 = np.ascontiguousarray(b1, dtype=np.float32)
         self.rest = [(np.ascontiguousarray(w.T, dtype=np.float32), np.asarray(b, np.float32))
                      for w, b in layers[2:]]
