@@ -659,22 +659,14 @@ def _format_block(values, prefix, prec):
 SPLICE_LINES = 1 << 18  # replaced lines per output piece (a few MiB each)
 
 
-def splice_lines(raw, starts, ends, replacements):
+def splice_pieces(raw, starts, ends, replacements):
     """``raw`` with whole lines replaced, keeping each line's ending (``\\n``, ``\\r\\n``,
-    or none on an unterminated last line), as one uint8 array (see :func:`splice_pieces`
-    for the arguments)."""
-    pieces = list(splice_pieces(raw, starts, ends, replacements))
-    return pieces[0] if len(pieces) == 1 else np.concatenate(pieces)
-
-
-def splice_pieces(raw, starts, ends, replacements, lines_per_piece=None):
-    """:func:`splice_lines`'s output in consecutive pieces (uint8 arrays; write each as
-    is), so a large file's output never exists whole next to its input.
+    or none on an unterminated last line), in consecutive pieces (uint8 arrays; write
+    each as is), so a large file's output never exists whole next to its input.
 
     starts, ends : (lines,) byte spans of every line (the newline excluded)
     replacements : list of (line indices (r,), text uint8, offsets (r + 1,)), in any
-        order (v and vn lines may interleave)
-    lines_per_piece : replaced lines per piece (default SPLICE_LINES)
+        order (v and vn lines may interleave); SPLICE_LINES of them per piece
     """
     k = kernels()
     buf = np.frombuffer(raw, dtype=np.uint8)
@@ -697,7 +689,7 @@ def splice_pieces(raw, starts, ends, replacements, lines_per_piece=None):
     content_end = line_end - cr  # each replaced line's text ends here (its ending stays)
     tstart = np.ascontiguousarray(tstart, np.int64)
     tlen = np.ascontiguousarray(tlen, np.int64)
-    step = max(1, int(lines_per_piece or SPLICE_LINES))
+    step = max(1, int(SPLICE_LINES))
     lo = 0  # raw bytes before ``lo`` are out
     for first in range(0, max(len(lines), 1), step):
         last = min(first + step, len(lines))
