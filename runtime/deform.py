@@ -139,7 +139,7 @@ def deform_asset(rig, asset, output, targets=None, frames=None, temperature=None
             stages["read"] += t1 - t0
             if sample is None:
                 break
-            w = rig.weights(sample.points, t)
+            w = rig.weights(sample.points, t, shared=True)  # read only: MLS does not write it
             t2 = clock()
             lazy = sample.wants_maps and sample.lazy_maps and sample.normals is None
             maps_wanted = (sample.wants_maps or sample.normals is not None) and not lazy

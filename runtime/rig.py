@@ -251,16 +251,18 @@ class Rig:
             self._memo = (key, t, logits, w)
         return w
 
-    def weights(self, points, temperature=None):
+    def weights(self, points, temperature=None, shared=False):
         """Weights softmax(logits / T + lock) (n, k) float32, rows sum to 1 (a new array).
 
         points : (n, 3) asset-space positions
         temperature : > 0; None = the rig's default. Low T -> nearly one-hot
             (interpolating), high T -> smooth (approximating).
+        shared : True: the rig's own read-only array where it keeps one for re-deforming
+            (no copy: a large asset's weights then exist once)
         """
         t = check_temperature(self.default_temperature if temperature is None else temperature)
         w = self._weights(check_points(points), t)
-        return w if w.flags.writeable else w.copy()
+        return w if w.flags.writeable or shared else w.copy()
 
     # ------------------------------------------------------------------ deformation
     def targets(self, targets):

@@ -89,11 +89,28 @@ def test_reading_and_writing_match_the_numpy_path(tmp_path, monkeypatch, seed):
     replaced = {int(slow.mtllib_line[0]): "mtllib b.mtl" + ("\r\n" if seed % 3 == 0 else "\n")}
     assert bytes(fast.render_bytes(moved, normals, replaced)) == \
         slow.render_bytes(moved, normals, replaced)
-    for per_piece in (1, 2, 7):  # pieces end mid-file, before a replaced line's ending
+    want = slow.render_bytes(moved, normals, replaced)
+    raw = np.frombuffer(fast.raw, np.uint8)
+    for per_piece, gap in ((1, 1 << 20), (2, 1 << 20), (7, 1 << 20), (1, 1), (3, 16), (7, 64)):
+        # pieces end mid-file, before a replaced line's ending; untouched stretches of at
+        # least ``gap`` bytes go out as views of the input (the rest as spliced copies)
         monkeypatch.setattr(text_kernel, "SPLICE_LINES", per_piece)
+        monkeypatch.setattr(text_kernel, "SPLICE_GAP", gap)
         pieces = list(fast.render_pieces(moved, normals, replaced))
         assert len(pieces) > 1
-        assert b"".join(bytes(p) for p in pieces) == slow.render_bytes(moved, normals, replaced)
+        assert b"".join(bytes(p) for p in pieces) == want
+        views = [p for p in pieces if np.shares_memory(p, raw)]
+        assert all(not p.flags.writeable for p in views)
+        if gap == 1:  # every untouched stretch, the tail included, is a view
+            assert views and bytes(views[-1]) == want[len(want) - len(views[-1]):]
+
+
+def test_splicing_without_replaced_lines_gives_the_input(monkeypatch):
+    raw = b"vt 0 1\nf 1 2 3\n"
+    empty = (np.zeros(0, np.int64), text_kernel.given([]))
+    starts, ends = np.array([0, 7]), np.array([6, 13])
+    assert b"".join(bytes(p) for p in text_kernel.splice_pieces(raw, starts, ends, [empty])) \
+        == raw
 
 
 @pytest.mark.parametrize("text, needle", [

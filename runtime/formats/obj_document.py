@@ -85,15 +85,13 @@ class ObjDocument:
             yield self.bom + self.render(positions, normals, replaced).encode(
                 "utf-8", "surrogateescape")
             return
-        parts = [(self.v_line, *text_kernel.format_lines(positions, b"v ", 9))]
+        parts = [(self.v_line, text_kernel.formatted(positions, b"v ", 9))]
         if normals is not None and len(self.vn_line):
-            parts.append((self.vn_line, *text_kernel.format_lines(normals, b"vn ", 7)))
+            parts.append((self.vn_line, text_kernel.formatted(normals, b"vn ", 7)))
         if replaced:
-            idx = np.array(sorted(replaced), dtype=np.int64)
-            texts = [replaced[i].rstrip("\r\n").encode("utf-8", "surrogateescape")
-                     for i in idx.tolist()]
-            offsets = np.concatenate([[0], np.cumsum([len(t) for t in texts])]).astype(np.int64)
-            parts.append((idx, np.frombuffer(b"".join(texts), np.uint8), offsets))
+            idx = sorted(replaced)
+            parts.append((np.array(idx, dtype=np.int64), text_kernel.given(
+                [replaced[i].rstrip("\r\n").encode("utf-8", "surrogateescape") for i in idx])))
         if self.bom:
             yield self.bom
         yield from text_kernel.splice_pieces(self.raw, self.line_starts, self.line_ends, parts)
@@ -440,11 +438,8 @@ def _parse_compiled(path, raw):
     vi, ni = scan["corner_v"], scan["corner_n"]
     normals = scan["normals"]
     vn_vertex = np.full(len(normals), -1, dtype=np.int64)
-    if ni is not None:
-        used = ni >= 0
-        if used.any():
-            first_use, where = np.unique(ni[used], return_index=True)
-            vn_vertex[first_use] = vi[used][where]
+    if ni is not None:  # as _assemble's np.unique, without its sorted copies
+        text_kernel.kernels()["first_use"](ni, vi, vn_vertex)
     if is_face.all():  # the usual case: no l/p elements to leave out
         face_vertices, face_ni, face_sizes = vi, ni, sizes
     else:

@@ -285,11 +285,13 @@ def scan_obj(raw):
     (starts, ends, kind, pos, nrm, unsure_v, unsure_n, sizes, is_face, corner_v, corner_n1,
      v_line, vn_line, counts) = arrays
     lines, nv, nvn, _, ne, nc = (int(c) for c in counts)
-    out = {"starts": starts[:lines], "ends": ends[:lines], "kind": kind[:lines],
+    span = np.int32 if len(buf) < 2 ** 31 else np.int64  # kept with the document: half
+    out = {"starts": starts[:lines].astype(span), "ends": ends[:lines].astype(span),
+           "kind": kind[:lines],
            "positions": pos[:nv], "normals": nrm[:nvn], "v_line": v_line[:nv],
            "vn_line": vn_line[:nvn], "sizes": sizes[:ne], "is_face": is_face[:ne],
            "corner_v": corner_v[:nc],
-           "corner_n": corner_n1[:nc] - 1 if nvn else None}
+           "corner_n": np.subtract(corner_n1[:nc], 1, out=corner_n1[:nc]) if nvn else None}
     for rows, unsure, line_of in ((out["positions"], unsure_v[:nv], out["v_line"]),
                                   (out["normals"], unsure_n[:nvn], out["vn_line"])):
         for r in np.flatnonzero(unsure).tolist():  # Python's float: correctly rounded too
@@ -612,6 +614,16 @@ def _splice(raw, starts, content_ends, lines, text, tstart, tlen, out):
     return p + n
 
 
+def _first_use(corner_n, corner_v, out):
+    """out[g] = the vertex of the first corner naming normal g, for each g no earlier
+    corner named (out must come as -1): np.unique's first occurrences, in one pass and
+    no memory."""
+    for c in range(len(corner_n)):
+        g = corner_n[c]
+        if 0 <= g < len(out) and out[g] < 0:
+            out[g] = corner_v[c]
+
+
 def format_lines(values, prefix, prec, threads=None):
     """(text bytes as uint8, offsets (n + 1,)) of ``prefix x y z`` lines, exactly as
     ``prefix + "%.{prec}g %.{prec}g %.{prec}g" % row``; rows are formatted in blocks on
@@ -657,51 +669,88 @@ def _format_block(values, prefix, prec):
 
 
 SPLICE_LINES = 1 << 18  # replaced lines per output piece (a few MiB each)
+SPLICE_GAP = 1 << 20  # untouched bytes between replaced lines from which they go out as a view
+
+
+def formatted(values, prefix, prec):
+    """A replacement's text maker for :func:`splice_pieces`: rows -> (text, offsets) of
+    those rows of ``values`` (n, 3) as :func:`format_lines` writes them."""
+    values = np.asarray(values, dtype=np.float64).reshape(-1, 3)
+    return lambda rows: format_lines(values[rows], prefix, prec)
+
+
+def given(texts):
+    """A replacement's text maker for :func:`splice_pieces` from a list of bytes."""
+    def make(rows):
+        chosen = [texts[r] for r in np.asarray(rows).tolist()]
+        offsets = np.concatenate([[0], np.cumsum([len(t) for t in chosen])]).astype(np.int64)
+        return np.frombuffer(b"".join(chosen), np.uint8), offsets
+    return make
 
 
 def splice_pieces(raw, starts, ends, replacements):
     """``raw`` with whole lines replaced, keeping each line's ending (``\\n``, ``\\r\\n``,
     or none on an unterminated last line), in consecutive pieces (uint8 arrays; write
-    each as is), so a large file's output never exists whole next to its input.
+    each as is), so a large file's output never exists whole, next to its input or at all.
+
+    Each piece holds at most SPLICE_LINES replaced lines, whose text is made for that
+    piece alone; a stretch of at least SPLICE_GAP untouched bytes (an OBJ's ``vt`` or
+    ``f`` block, the file's tail) goes out as a read-only view of ``raw``, not a copy.
 
     starts, ends : (lines,) byte spans of every line (the newline excluded)
-    replacements : list of (line indices (r,), text uint8, offsets (r + 1,)), in any
-        order (v and vn lines may interleave); SPLICE_LINES of them per piece
+    replacements : list of (line indices (r,), make) with make(rows) -> (text uint8,
+        offsets (len(rows) + 1,)) the new text of those of its lines (:func:`formatted`,
+        :func:`given`); any order across replacements (v and vn lines may interleave)
     """
     k = kernels()
     buf = np.frombuffer(raw, dtype=np.uint8)
+    starts, ends = np.asarray(starts), np.asarray(ends)  # (int32 or int64: indexed first)
+    sizes = [len(r[0]) for r in replacements]
+    if not sum(sizes):
+        yield buf
+        return
     lines = np.concatenate([np.asarray(r[0], np.int64) for r in replacements])
-    texts, tstart, tlen, base = [], [], [], 0
-    for _, text, offsets in replacements:
-        texts.append(text)
-        tstart.append(offsets[:-1] + base)
-        tlen.append(np.diff(offsets))
-        base += len(text)
-    text = np.concatenate(texts) if len(texts) > 1 else texts[0]
-    tstart = np.concatenate(tstart) if len(tstart) > 1 else tstart[0]
-    tlen = np.concatenate(tlen) if len(tlen) > 1 else tlen[0]
+    source = np.repeat(np.arange(len(replacements), dtype=np.int32), sizes)  # which replacement
+    row = np.concatenate([np.arange(n, dtype=np.int64) for n in sizes])  # its row there
     if len(lines) > 1 and (np.diff(lines) <= 0).any():
         order = np.argsort(lines, kind="stable")
-        lines, tstart, tlen = lines[order], tstart[order], tlen[order]
-    line_start = np.asarray(starts, dtype=np.int64)[lines]
-    line_end = np.asarray(ends, dtype=np.int64)[lines]
-    cr = (line_end > line_start) & (buf[np.maximum(line_end - 1, 0)] == 13)
-    content_end = line_end - cr  # each replaced line's text ends here (its ending stays)
-    tstart = np.ascontiguousarray(tstart, np.int64)
-    tlen = np.ascontiguousarray(tlen, np.int64)
-    step = max(1, int(SPLICE_LINES))
+        lines, source, row = lines[order], source[order], row[order]
+    # pieces: runs of replaced lines, cut after SPLICE_LINES lines or before a long gap
+    apart = np.flatnonzero(np.diff(lines) > 1) + 1
+    gaps = starts[lines[apart]].astype(np.int64) - ends[lines[apart - 1]]
+    cuts = apart[gaps >= SPLICE_GAP].tolist()
+    bounds, step = [], max(1, int(SPLICE_LINES))
+    for a, b in zip([0] + cuts, cuts + [len(lines)]):
+        bounds += [(first, min(first + step, b)) for first in range(a, b, step)]
     lo = 0  # raw bytes before ``lo`` are out
-    for first in range(0, max(len(lines), 1), step):
-        last = min(first + step, len(lines))
-        hi = len(buf) if last == len(lines) else int(content_end[last - 1])
-        rows = slice(first, last)
-        size = hi - lo + int(tlen[rows].sum() - (content_end[rows] - line_start[rows]).sum())
+    for first, last in bounds:
+        piece_lines = lines[first:last]
+        line_start = starts[piece_lines].astype(np.int64)
+        line_end = ends[piece_lines].astype(np.int64)
+        cr = (line_end > line_start) & (buf[np.maximum(line_end - 1, 0)] == 13)
+        content_end = line_end - cr  # each replaced line's text ends here (its ending stays)
+        if line_start[0] - lo >= SPLICE_GAP:
+            yield buf[lo:line_start[0]]
+            lo = int(line_start[0])
+        texts, tstart = [], np.empty(last - first, np.int64)
+        tlen, base = np.empty(last - first, np.int64), 0
+        for j in np.unique(source[first:last]).tolist():
+            at = np.flatnonzero(source[first:last] == j)
+            text, offsets = replacements[j][1](row[first:last][at])
+            texts.append(text)
+            tstart[at] = offsets[:-1] + base
+            tlen[at] = np.diff(offsets)
+            base += len(text)
+        text = texts[0] if len(texts) == 1 else np.concatenate(texts)
+        hi = int(content_end[-1])
+        size = hi - lo + int(tlen.sum() - (content_end - line_start).sum())
         out = np.empty(size, np.uint8)
-        written = k["splice"](buf[lo:hi], line_start[rows] - lo, content_end[rows] - lo,
-                              np.arange(last - first, dtype=np.int64), text, tstart[rows],
-                              tlen[rows], out)
+        written = k["splice"](buf[lo:hi], line_start - lo, content_end - lo,
+                              np.arange(last - first, dtype=np.int64), text, tstart, tlen, out)
         yield out[:written]
         lo = hi
+    if lo < len(buf):
+        yield buf[lo:]
 
 
 def _self_test(found):
@@ -726,8 +775,13 @@ def _self_test(found):
                         np.array([0], np.int64), np.array([7], np.int64), spliced)
     if bytes(spliced[:n]) != b"v 0 0 0" + raw[13:]:
         raise RuntimeError("splice self-test failed")
+    first = np.full(3, -1, np.int64)
+    found["first_use"](np.array([2, -1, 0, 2, 0]), np.array([5, 6, 7, 8, 9]), first)
+    if first.tolist() != [7, -1, 5]:
+        raise RuntimeError("first-use self-test failed")
 
 
 _KERNELS = Kernels(globals(), {"scan": _scan, "format": _format_rows, "splice": _splice,
-                               "scan_xyz": _scan_xyz, "render_xyz": _render_xyz},
+                               "scan_xyz": _scan_xyz, "render_xyz": _render_xyz,
+                               "first_use": _first_use},
                    helpers=_HELPERS, self_test=_self_test)
