@@ -720,7 +720,7 @@ def splice_pieces(raw, starts, ends, replacements):
     gaps = starts[lines[apart]].astype(np.int64) - ends[lines[apart - 1]]
     cuts = apart[gaps >= SPLICE_GAP].tolist()
     bounds, step = [], max(1, int(SPLICE_LINES))
-    for a, b in zip([0] + cuts, cuts + [len(lines)]):
+    for a, b in zip([0] + cuts, cuts + [len(lines)], strict=True):
         bounds += [(first, min(first + step, b)) for first in range(a, b, step)]
     lo = 0  # raw bytes before ``lo`` are out
     for first, last in bounds:
