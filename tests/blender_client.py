@@ -1,7 +1,7 @@
 """Run by the Blender virtualenv's python (``bpy`` as a module), never by the project's.
 
     .venv-blender/bin/python tests/blender_client.py INPUT.obj|INPUT.usd*|INPUT.gl*|INPUT.ply REPORT.json
-    .venv-blender/bin/python tests/blender_client.py --to-ply INPUT.obj OUTPUT.ply
+    .venv-blender/bin/python tests/blender_client.py --to-ply[-ascii] INPUT.obj OUTPUT.ply
 
 Imports the file headless as a user would (OBJ with Blender's Z-up axes so nothing is
 rotated; USD with its stage metadata; glTF with Blender's importer, which turns glTF's
@@ -78,10 +78,10 @@ def main(path, report):
         json.dump({"blender": bpy.app.version_string, "meshes": meshes}, fh)
 
 
-def to_ply(path, output):
+def to_ply(path, output, ascii_format=False):
     """Import an OBJ, join its triangles into quads where Blender can (a mesh of quads and
-    triangles, as modelled meshes are), and export it as Blender writes PLY: binary, with
-    vertex normals."""
+    triangles, as modelled meshes are), and export it as Blender writes PLY: binary (or
+    ASCII), with vertex normals."""
     bpy.ops.wm.read_factory_settings(use_empty=True)
     bpy.ops.wm.obj_import(filepath=path, forward_axis="Y", up_axis="Z")
     ob = next(o for o in bpy.context.scene.objects if o.type == "MESH")
@@ -90,12 +90,12 @@ def to_ply(path, output):
     bpy.ops.mesh.select_all(action="SELECT")
     bpy.ops.mesh.tris_convert_to_quads()
     bpy.ops.object.mode_set(mode="OBJECT")
-    bpy.ops.wm.ply_export(filepath=output, ascii_format=False, export_normals=True,
+    bpy.ops.wm.ply_export(filepath=output, ascii_format=ascii_format, export_normals=True,
                           forward_axis="Y", up_axis="Z")
 
 
 if __name__ == "__main__":
-    if sys.argv[1] == "--to-ply":
-        to_ply(sys.argv[2], sys.argv[3])
+    if sys.argv[1] in ("--to-ply", "--to-ply-ascii"):
+        to_ply(sys.argv[2], sys.argv[3], ascii_format=sys.argv[1] == "--to-ply-ascii")
     else:
         main(sys.argv[1], sys.argv[2])

@@ -80,22 +80,30 @@ def _check_normals(mesh):
     assert err.mean() <= 0.5 and np.percentile(err, 99) <= 2.0, (err.mean(), err.max())
 
 
+@pytest.mark.parametrize("encoding", ["binary", "ascii"])
 def test_blenders_ply_of_quads_and_triangles_deforms_and_opens_in_blender(ball, blender,
-                                                                          tmp_path):
-    """Blender writes binary PLY with mixed polygon sizes (which trimesh cannot read): it
-    is read from its bytes, deformed, written in its own layout, and Blender opens it."""
+                                                                          tmp_path, encoding):
+    """Blender writes PLY with mixed polygon sizes (which trimesh cannot read), binary or
+    ASCII: it is read from its bytes, deformed, written in its own layout, and Blender
+    opens it."""
     from neuralmls.runtime import deform_file
     from neuralmls.runtime.formats.ply_document import read_ply
     _, rig, obj, *_ = ball
     src, out = tmp_path / "ball.ply", tmp_path / "out.ply"
-    proc = subprocess.run([str(_blender_python()), str(CLIENT), "--to-ply", str(obj), str(src)],
+    flag = "--to-ply" if encoding == "binary" else "--to-ply-ascii"
+    proc = subprocess.run([str(_blender_python()), str(CLIENT), flag, str(obj), str(src)],
                           capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
     doc = read_ply(src)
-    assert doc.encoding == "binary" and doc.normals is not None
+    assert doc.encoding == encoding and doc.normals is not None
     deform_file(rig, src, lift_targets(rig), out)
     moved = read_ply(out)
-    assert len(out.read_bytes()) == len(src.read_bytes())
+    if encoding == "binary":
+        assert len(out.read_bytes()) == len(src.read_bytes())
+    else:  # the lines after the vertices (the faces) come back byte for byte
+        n = len(doc.positions)
+        tail = src.read_bytes().split(b"end_header\n")[1].split(b"\n")[n:]
+        assert out.read_bytes().split(b"end_header\n")[1].split(b"\n")[n:] == tail
     np.testing.assert_allclose(moved.positions, rig.deform(doc.positions, lift_targets(rig)),
                                atol=1e-6)
     data = blender(out)

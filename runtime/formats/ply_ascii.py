@@ -1,104 +1,394 @@
-"""ASCII PLY through trimesh (read without processing, so vertex order and count are
-kept; written in ASCII). The header is checked strictly first (:mod:`.ply_header`), and
-what trimesh reads is checked against it."""
+"""ASCII PLY read from its bytes and written back in its own layout.
+
+The body is read as the header declares it (:mod:`.ply_header`), values of ``float``
+properties as the float32 they stand for (the same as a binary file's): one line per element
+row, in the header's element order, values separated by spaces or tabs (lines may end
+in ``\\r\\n``; blank lines are skipped). Every row must hold exactly its properties' values:
+scalars, and for a list its count followed by that many items. Vertices hold scalar
+properties only, with float ``x y z``; face corners name existing vertices.
+
+Writing copies the input bytes and replaces only the ``x y z`` (and ``nx ny nz``) values
+of each vertex row, in place in its line: every other value, separator, line ending,
+comment and element stays as read. A ``float`` value is written as ``%.9g`` of the
+float32 it stands for (it reads back as that float), a ``double`` as ``%.17g``; three
+replaced values in a row (``x y z``) are joined by single spaces.
+
+Rows are read in blocks of CHUNK_LINES lines (bounded temporaries); values are parsed
+by numpy, the output spliced piece by piece (:func:`.text_kernel.splice_pieces`).
+"""
+
+import warnings
+from dataclasses import dataclass
 
 import numpy as np
 
 from ..errors import AssetError
+from . import text_kernel
+
+CHUNK_LINES = 1 << 17  # element rows tokenised at once
+FACE_LISTS = ("vertex_indices", "vertex_index")  # the face element's corner list, by name
+_REPLACED = (("x", "y", "z"), ("nx", "ny", "nz"))
 
 
-def load_ascii_ply(path, raw, header):
-    """(trimesh geometry, (n, 3) float64 vertices) of an ASCII PLY: its bytes ``raw``
-    (read once, so what is checked is what is parsed) and ``header``."""
-    import io
+@dataclass
+class AsciiLayout:
+    """Where the replaced values are: per run of consecutive replaced properties of the
+    vertex rows, (which: 0 positions / 1 normals, axes (m,), precisions (m,), starts (n,),
+    ends (n,)) with the byte span of the run in each row."""
 
-    import trimesh
+    runs: list
 
-    try:
-        geom = trimesh.load(io.BytesIO(raw), file_type="ply", process=False, force=None)
-    except Exception as exc:  # trimesh raises many types for malformed files
-        detail = str(exc).strip().splitlines()[0][:120] if str(exc).strip() else type(exc).__name__
-        raise AssetError(f"{path}: malformed PLY ({detail})") from None
-    vertices = getattr(geom, "vertices", None)
-    if vertices is None or len(vertices) == 0:
+
+def read_ascii_ply(path, raw, header):
+    """(positions (n, 3) float64, normals (n, 3) float64 or None, faces (sizes, corners)
+    or None, AsciiLayout) of an ASCII PLY: its bytes ``raw`` and parsed ``header``."""
+    vertex = header.element("vertex")
+    if vertex is None or vertex.count == 0:
         raise AssetError(f"{path}: PLY has no vertices")
-    _check_contents(path, geom, {e.name: e.count for e in header.elements})
-    return geom, np.array(vertices, dtype=np.float64)
+    columns = _vertex_columns(path, vertex)
+    buf = np.frombuffer(raw, dtype=np.uint8)
+    starts, ends = _body_lines(buf, header.body)
+    declared = sum(e.count for e in header.elements)
+    first_line = raw[:header.body].count(b"\n") + 1  # the body's first line, 1-based
+    numbers = _LineNumbers(buf, header.body, first_line, starts)
+    if len(starts) < declared:
+        at = len(starts)
+        element = _element_at(header.elements, at)
+        raise AssetError(f"{path}: the PLY body ends inside element {element.name!r} "
+                         f"(declared {declared:,} rows in all, found {len(starts):,} lines)")
+    if len(starts) > declared:
+        raise AssetError(f"{path}: line {numbers(declared)}: {len(starts) - declared:,} "
+                         "line(s) after the PLY's last element (the header does not describe "
+                         "the body)")
+    positions = normals = faces = layout = None
+    row = 0
+    for element in header.elements:
+        rows = slice(row, row + element.count)
+        if element is vertex:
+            positions, normals, layout = _read_vertices(path, buf, starts[rows], ends[rows],
+                                                        vertex, columns, numbers, row)
+        elif element.name == "face":
+            faces = _read_faces(path, buf, starts[rows], ends[rows], element, numbers, row,
+                                vertex.count)
+        else:
+            _check_rows(path, buf, starts[rows], ends[rows], element, numbers, row)
+        row += element.count
+    return positions, normals, faces, layout
 
 
-def ascii_normals(geom):
-    """The PLY's vertex normals (n, 3) float64 (its nx, ny, nz properties), or None."""
-    raw = (getattr(geom, "metadata", None) or {}).get("_ply_raw", {})
-    data = raw.get("vertex", {}).get("data") if isinstance(raw, dict) else None
-    names = (list(data) if isinstance(data, dict)
-             else getattr(getattr(data, "dtype", None), "names", None) or ())
-    if not all(k in names for k in ("nx", "ny", "nz")):
+def render_ascii_ply(raw, layout, positions, normals=None):
+    """The file's bytes with ``positions`` (n, 3) and, when given, ``normals`` (n, 3) in
+    place of the values :func:`read_ascii_ply` found (bytes)."""
+    values = (np.asarray(positions, dtype=np.float64),
+              None if normals is None else np.asarray(normals, dtype=np.float64))
+    runs = [r for r in layout.runs if values[r[0]] is not None]
+    if not runs:
+        return bytes(raw)
+    n = len(runs[0][3])
+    span_starts = np.stack([r[3] for r in runs], axis=1).reshape(-1)
+    span_ends = np.stack([r[4] for r in runs], axis=1).reshape(-1)
+    parts = []
+    for j, (which, axes, precs, _, _) in enumerate(runs):
+        spans = np.arange(n, dtype=np.int64) * len(runs) + j
+        parts.append((spans, _values_text(values[which][:, list(axes)], precs)))
+    return b"".join(bytes(p) for p in text_kernel.splice_pieces(raw, span_starts, span_ends,
+                                                                 parts))
+
+
+# --------------------------------------------------------------------------- reading
+def _vertex_columns(path, vertex):
+    """{name: (column, precision)} of the replaced vertex properties present (x y z always,
+    nx ny nz when all three are float); AssetError for vertices this reader cannot keep."""
+    if any(kind != "scalar" for _, kind, _ in vertex.properties):
+        raise AssetError(f"{path}: PLY vertices with list properties are not supported")
+    types = {name: ty for name, _, ty in vertex.properties}
+    missing = [n for n in "xyz" if n not in types]
+    if missing:
+        raise AssetError(f"{path}: PLY vertices have no {'/'.join(missing)} property")
+    ints = [n for n in "xyz" if types[n] not in ("float", "float32", "double", "float64")]
+    if ints:
+        raise AssetError(f"{path}: PLY vertex coordinates {'/'.join(ints)} are integers, which "
+                         "cannot hold deformed positions (convert them to float)")
+    index = {name: i for i, (name, _, _) in enumerate(vertex.properties)}
+    out = {}
+    for names in _REPLACED:
+        if all(types.get(n) in ("float", "float32", "double", "float64") for n in names):
+            for n in names:
+                out[n] = (index[n], 9 if types[n] in ("float", "float32") else 17)
+    return out
+
+
+def _body_lines(buf, body):
+    """(starts, ends) int64 of the body's non-blank lines (ends before the newline and a
+    trailing ``\\r``)."""
+    nl = np.flatnonzero(buf[body:] == 10) + body
+    starts = np.concatenate([[body], nl + 1]).astype(np.int64)
+    ends = np.concatenate([nl, [len(buf)]]).astype(np.int64)
+    if starts[-1] == len(buf):
+        starts, ends = starts[:-1], ends[:-1]
+    cr = (ends > starts) & (buf[np.maximum(ends - 1, 0)] == 13)
+    ends = ends - cr
+    filled = np.zeros(len(starts), dtype=bool)
+    for lo in range(0, len(starts), CHUNK_LINES):  # a line is blank if all whitespace
+        s, e = starts[lo:lo + CHUNK_LINES], ends[lo:lo + CHUNK_LINES]
+        if not len(s):
+            continue
+        ink = ~_space(buf[s[0]:e[-1]])
+        before = np.concatenate([[0], np.cumsum(ink, dtype=np.int64)])
+        filled[lo:lo + len(s)] = before[e - s[0]] > before[s - s[0]]
+    return starts[filled], ends[filled]
+
+
+class _LineNumbers:
+    """The file's 1-based line number of a body row (blank lines counted)."""
+
+    def __init__(self, buf, body, first_line, starts):
+        self.buf, self.body, self.first, self.starts = buf, body, first_line, starts
+
+    def __call__(self, row):
+        if row >= len(self.starts):
+            return self.first + int(np.count_nonzero(self.buf[self.body:] == 10))
+        return self.first + int(np.count_nonzero(self.buf[self.body:self.starts[row]] == 10))
+
+
+def _element_at(elements, row):
+    for element in elements:
+        if row < element.count:
+            return element
+        row -= element.count
+    return elements[-1]
+
+
+def _space(b):
+    return (b == 32) | (b == 9) | (b == 13) | (b == 11) | (b == 12)
+
+
+def _tokens(buf, starts, ends):
+    """Token spans of a block of lines: (token starts (t,), token ends (t,), tokens per
+    line (lines,)), absolute byte offsets."""
+    lo, hi = int(starts[0]), int(ends[-1])
+    b = buf[lo:hi]
+    space = _space(b) | (b == 10)
+    ink = ~space
+    edge = np.diff(np.concatenate([[0], ink.view(np.int8), [0]]))
+    ts = np.flatnonzero(edge == 1)
+    te = np.flatnonzero(edge == -1)
+    per_line = np.diff(np.searchsorted(ts, np.concatenate([starts - lo, [hi - lo]])))
+    return ts + lo, te + lo, per_line
+
+
+def _parse_numbers(buf, ts, te, path, numbers, row0, line_of_token):
+    """float64 values of the tokens (every token must be a number)."""
+    lo, hi = int(ts[0]), int(te[-1])
+    data = buf[lo:hi].tobytes()
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            values = np.fromstring(data, dtype=np.float64, sep=" ")
+    except (ValueError, DeprecationWarning):
+        values = None
+    if values is not None and len(values) == len(ts):
+        return values
+    for i, (s, e) in enumerate(zip(ts.tolist(), te.tolist(), strict=True)):
+        token = bytes(buf[s:e])
+        try:
+            float(token)
+        except ValueError:
+            shown = token.decode("ascii", "replace")[:40]
+            raise AssetError(f"{path}: line {numbers(row0 + int(line_of_token(i)))}: "
+                             f"{shown!r} is not a number") from None
+    raise AssetError(f"{path}: malformed PLY body near line {numbers(row0)}")
+
+
+def _blocks(starts, ends):
+    for lo in range(0, len(starts), CHUNK_LINES):
+        yield lo, starts[lo:lo + CHUNK_LINES], ends[lo:lo + CHUNK_LINES]
+
+
+def _count_error(path, numbers, row, element, found, want):
+    return AssetError(f"{path}: line {numbers(row)}: {element.name} row has {found} value(s), "
+                      f"the header declares {want}")
+
+
+def _read_vertices(path, buf, starts, ends, vertex, columns, numbers, row0):
+    n, p = len(starts), len(vertex.properties)
+    positions = np.empty((n, 3))
+    normals = np.empty((n, 3)) if "nx" in columns else None
+    order = sorted(columns, key=lambda k: columns[k][0])
+    spans = {name: (np.empty(n, np.int64), np.empty(n, np.int64)) for name in order}
+    for lo, s, e in _blocks(starts, ends):
+        ts, te, per_line = _tokens(buf, s, e)
+        bad = np.flatnonzero(per_line != p)
+        if len(bad):
+            raise _count_error(path, numbers, row0 + lo + int(bad[0]), vertex,
+                               int(per_line[bad[0]]), p)
+        values = _parse_numbers(buf, ts, te, path, numbers, row0 + lo,
+                                lambda i, lo=lo: lo + i // p).reshape(-1, p)
+        for column, prec in columns.values():
+            if prec == 9:  # a float property holds a float32, as in a binary file
+                values[:, column] = values[:, column].astype(np.float32)
+        ts, te = ts.reshape(-1, p), te.reshape(-1, p)
+        for axis, name in enumerate("xyz"):
+            positions[lo:lo + len(s), axis] = values[:, columns[name][0]]
+        if normals is not None:
+            for axis, name in enumerate(("nx", "ny", "nz")):
+                normals[lo:lo + len(s), axis] = values[:, columns[name][0]]
+        for name in order:
+            spans[name][0][lo:lo + len(s)] = ts[:, columns[name][0]]
+            spans[name][1][lo:lo + len(s)] = te[:, columns[name][0]]
+    return positions, normals, AsciiLayout(_runs(order, columns, spans))
+
+
+def _runs(order, columns, spans):
+    """Runs of consecutive replaced columns of one kind (x y z, or nx ny nz), in column
+    order: each becomes one span per row."""
+    kinds = {n: (0, a) for a, n in enumerate("xyz")}
+    kinds.update({n: (1, a) for a, n in enumerate(("nx", "ny", "nz"))})
+    runs, current = [], []
+    for name in order:
+        if current and (kinds[name][0] != kinds[current[-1]][0]
+                        or columns[name][0] != columns[current[-1]][0] + 1):
+            runs.append(current)
+            current = []
+        current.append(name)
+    if current:
+        runs.append(current)
+    return [(kinds[r[0]][0], tuple(kinds[n][1] for n in r), tuple(columns[n][1] for n in r),
+             spans[r[0]][0], spans[r[-1]][1]) for r in runs]
+
+
+def _list_position(path, element):
+    """(scalars before the corner list, scalars after it) of the face element, or None
+    when its rows cannot be split by position (another list property)."""
+    names = [p[0] for p in element.properties if p[1] == "list" and p[0] in FACE_LISTS]
+    if len(names) != 1:
+        raise AssetError(f"{path}: the PLY face element has no vertex_indices list")
+    props = element.properties
+    at = [p[0] for p in props].index(names[0])
+    item = props[at][2][1]
+    if item in ("float", "float32", "double", "float64"):
+        raise AssetError(f"{path}: PLY face corners ({names[0]}) must be integers, not {item}")
+    if sum(p[1] == "list" for p in props) != 1:
         return None
-    normals = np.stack([np.asarray(data[k], dtype=np.float64).reshape(-1)
-                        for k in ("nx", "ny", "nz")], axis=1)
-    return normals if len(normals) == len(geom.vertices) else None
+    return at, len(props) - at - 1
 
 
-def ascii_triangles(geom):
-    """(t, 3) int64 triangles of the geometry (none for a cloud)."""
-    faces = getattr(geom, "faces", None)
-    if faces is None:
-        return np.zeros((0, 3), np.int64)
-    return np.asarray(faces, np.int64).reshape(-1, 3)
+def _read_faces(path, buf, starts, ends, element, numbers, row0, vertex_count):
+    """(sizes (f,), corners (sum,)) int64 of the face element's corner lists."""
+    where = _list_position(path, element)
+    if where is None:
+        return _walk_rows(path, buf, starts, ends, element, numbers, row0, vertex_count)
+    before, after = where
+    sizes, corners = [], []
+    for lo, s, e in _blocks(starts, ends):
+        ts, te, per_line = _tokens(buf, s, e)
+        first = np.concatenate([[0], np.cumsum(per_line)[:-1]])
+        short = np.flatnonzero(per_line < before + 1 + after)
+        if len(short):
+            raise _count_error(path, numbers, row0 + lo + int(short[0]), element,
+                               int(per_line[short[0]]), f"at least {before + 1 + after}")
+        values = _parse_numbers(buf, ts, te, path, numbers, row0 + lo,
+                                lambda i, first=first, lo=lo: lo + int(np.searchsorted(
+                                    first, i, side="right")) - 1)
+        count = values[first + before]
+        want = before + 1 + after + count
+        bad = np.flatnonzero((count < 0) | (count != np.floor(count)) | (per_line != want))
+        if len(bad):
+            i = int(bad[0])
+            raise AssetError(f"{path}: line {numbers(row0 + lo + i)}: face row has "
+                             f"{int(per_line[i])} value(s) but its corner count "
+                             f"{values[first[i] + before]:g} needs {want[i]:g}")
+        count = count.astype(np.int64)
+        j = np.arange(int(count.sum()), dtype=np.int64) - np.repeat(np.cumsum(count) - count,
+                                                                     count)
+        picked = values[np.repeat(first + before + 1, count) + j]
+        sizes.append(count)
+        corners.append(picked)
+    return _checked_corners(path, np.concatenate(sizes) if sizes else np.zeros(0, np.int64),
+                            np.concatenate(corners) if corners else np.zeros(0), vertex_count,
+                            numbers, row0)
 
 
-def _check_contents(path, geom, declared):
-    """AssetError unless the vertices read are the ones the header declares and every face
-    index names an existing vertex."""
-    n = len(geom.vertices)
-    if "vertex" in declared and declared["vertex"] != n:
-        raise AssetError(f"{path}: the PLY header declares {declared['vertex']:,} vertices but "
-                         f"{n:,} were read")
-    faces = ascii_triangles(geom)
-    bad = (faces < 0) | (faces >= n)
-    if bad.any():
-        row = int(np.argmax(bad.any(axis=1)))
-        raise AssetError(f"{path}: face {row + 1} refers to vertex {int(faces[row][bad[row]][0])} "
-                         f"but the PLY has {n} vertices (0-based)")
+def _checked_corners(path, sizes, corners, vertex_count, numbers, row0):
+    bad = np.flatnonzero((corners < 0) | (corners >= vertex_count) | (corners != np.floor(corners)))
+    if len(bad):
+        face = int(np.searchsorted(np.cumsum(sizes), bad[0], side="right"))
+        value = corners[bad[0]]
+        shown = f"{int(value)}" if value == np.floor(value) else f"{value:g}"
+        raise AssetError(f"{path}: face {face + 1} refers to vertex {shown} but the PLY has "
+                         f"{vertex_count} vertices (0-based)")
+    return sizes.astype(np.int64), corners.astype(np.int64)
 
 
-def export_ascii_ply(geom, positions, normals=None):
-    """ASCII PLY bytes of ``geom`` with its vertices replaced by ``positions`` (n, 3) and,
-    if given, vertex normals (n, 3) written as nx, ny, nz."""
-    import trimesh
+def _walk_rows(path, buf, starts, ends, element, numbers, row0, vertex_count=None):
+    """Rows checked one by one against the element's properties (elements with several
+    lists); for the face element also its (sizes, corners)."""
+    sizes, corners = [], []
+    for i, (s, e) in enumerate(zip(starts.tolist(), ends.tolist(), strict=True)):
+        tokens = bytes(buf[s:e]).split()
+        at = 0
+        for name, kind, _ in element.properties:
+            if at >= len(tokens):
+                raise _count_error(path, numbers, row0 + i, element, len(tokens), "more")
+            if kind == "scalar":
+                at += 1
+                continue
+            try:
+                count = float(tokens[at])
+                items = [float(t) for t in tokens[at + 1:at + 1 + int(count)]]
+            except ValueError:
+                raise AssetError(f"{path}: line {numbers(row0 + i)}: a {name} list that is "
+                                 "not numbers") from None
+            if count < 0 or count != int(count) or len(items) != count:
+                raise AssetError(f"{path}: line {numbers(row0 + i)}: a {name} count of "
+                                 f"{count:g} does not fit the row")
+            if name in FACE_LISTS:
+                sizes.append(int(count))
+                corners.extend(items)
+            at += 1 + int(count)
+        if at != len(tokens):
+            raise _count_error(path, numbers, row0 + i, element, len(tokens), at)
+        try:
+            [float(t) for t in tokens]
+        except ValueError:
+            raise AssetError(f"{path}: line {numbers(row0 + i)}: a value that is not a "
+                             "number") from None
+    if vertex_count is None:
+        return None
+    return _checked_corners(path, np.asarray(sizes, np.int64), np.asarray(corners, np.float64),
+                            vertex_count, numbers, row0)
 
-    out = geom.copy()
-    out.vertices = np.asarray(positions, dtype=np.float64)
-    if hasattr(out, "faces") and not len(ascii_triangles(out)):  # faces of < 3 corners only
-        out = trimesh.PointCloud(out.vertices)
-    if normals is None:
-        return out.export(file_type="ply", encoding="ascii")
-    normals = np.asarray(normals, dtype=np.float64)
-    if hasattr(out, "faces"):
-        out.vertex_normals = normals
-        return out.export(file_type="ply", encoding="ascii", vertex_normal=True)
-    return _cloud_ply(out.vertices, normals, getattr(out, "colors", None))
+
+def _check_rows(path, buf, starts, ends, element, numbers, row0):
+    """Rows of another element: numbers, as many as its properties ask for."""
+    if not len(starts):
+        return
+    if any(kind == "list" for _, kind, _ in element.properties):
+        _walk_rows(path, buf, starts, ends, element, numbers, row0)
+        return
+    p = len(element.properties)
+    for lo, s, e in _blocks(starts, ends):
+        ts, te, per_line = _tokens(buf, s, e)
+        bad = np.flatnonzero(per_line != p)
+        if len(bad):
+            raise _count_error(path, numbers, row0 + lo + int(bad[0]), element,
+                               int(per_line[bad[0]]), p)
+        _parse_numbers(buf, ts, te, path, numbers, row0 + lo, lambda i, lo=lo: lo + i // p)
 
 
-def _cloud_ply(positions, normals, colors):
-    """ASCII PLY bytes of a point cloud: float x y z nx ny nz (+ uchar red green blue alpha)."""
-    fields = [(k, "<f4") for k in ("x", "y", "z", "nx", "ny", "nz")]
-    has_colors = colors is not None and len(colors) == len(positions)
-    if has_colors:
-        fields += [(k, "u1") for k in ("red", "green", "blue", "alpha")]
-    rows = np.zeros(len(positions), dtype=fields)
-    for axis, k in enumerate("xyz"):
-        rows[k] = np.asarray(positions)[:, axis]
-        rows["n" + k] = normals[:, axis]
-    if has_colors:
-        rgba = np.asarray(colors, dtype=np.uint8)
-        rgba = np.hstack([rgba, np.full((len(rgba), 1), 255, np.uint8)]) if rgba.shape[1] == 3 else rgba
-        for axis, k in enumerate(("red", "green", "blue", "alpha")):
-            rows[k] = rgba[:, axis]
-    header = (f"ply\nformat ascii 1.0\nelement vertex {len(rows)}\n"
-              + "".join(f"property {'float' if t == '<f4' else 'uchar'} {k}\n" for k, t in fields)
-              + "end_header\n").encode("ascii")
-    cols = [rows[k].astype(np.float64) if t == "<f4" else rows[k].astype(np.int64) for k, t in fields]
-    fmt_row = " ".join("%.8g" if t == "<f4" else "%d" for _, t in fields)
-    body = "\n".join(fmt_row % tuple(r) for r in zip(*[c.tolist() for c in cols], strict=True))
-    return header + (body + "\n").encode("ascii")
+# --------------------------------------------------------------------------- writing
+def _values_text(values, precs):
+    """A replacement's text maker (:func:`.text_kernel.splice_pieces`) for the rows of
+    ``values`` (n, m): each row's m numbers, single spaces between them."""
+    m = values.shape[1]
+    stored = values.copy()
+    for c, prec in enumerate(precs):
+        if prec == 9:  # a float property: the float32 it will read back as
+            stored[:, c] = stored[:, c].astype(np.float32).astype(np.float64)
+    if m == 3 and len(set(precs)) == 1:
+        return text_kernel.formatted(stored, b"", precs[0])
+    fmt = " ".join(f"%.{p}g" for p in precs)
+
+    def make(rows):
+        return text_kernel.python_lines(stored[rows], fmt)
+    return make

@@ -8,8 +8,8 @@ own layout: a copy of the input bytes with the ``x y z`` (and ``nx ny nz``) fiel
 replaced in their own types, every other property, element, comment and byte as read.
 The vertex element must hold scalar properties only, with float ``x y z`` (integer
 coordinates cannot hold deformed positions); face corner lists must hold integers.
-ASCII PLY is read and written by trimesh (:mod:`.ply_ascii`). Both answer the same
-:class:`PlyDocument` interface.
+An ASCII body is read and written back in its own layout the same way, value by value in
+its lines (:mod:`.ply_ascii`). Both answer the same :class:`PlyDocument` interface.
 """
 
 from dataclasses import dataclass
@@ -19,10 +19,8 @@ import numpy as np
 from ..bounded_read import read_regular_file
 from ..errors import AssetError
 from .base import fan_triangulate
-from .ply_ascii import ascii_normals, ascii_triangles, export_ascii_ply, load_ascii_ply
+from .ply_ascii import FACE_LISTS, read_ascii_ply, render_ascii_ply
 from .ply_header import PLY_TYPES, parse_ply_header
-
-FACE_LISTS = ("vertex_indices", "vertex_index")  # the face element's corner list, by name
 
 
 @dataclass
@@ -37,10 +35,10 @@ class PlyDocument:
     triangles: np.ndarray
     encoding: str
     warnings: list
-    raw: object = None  # the file's bytes (binary)
+    raw: object = None  # the file's bytes
     vertex_offset: int = 0  # where the vertex element starts in ``raw``
     vertex_dtype: object = None  # np.dtype of one vertex row (binary)
-    geom: object = None  # the trimesh geometry (ASCII)
+    layout: object = None  # where the replaced values are in the lines (ASCII)
 
     def render_bytes(self, positions, normals=None):
         """The file (bytes) with ``positions`` (n, 3) and, when the file has normals and
@@ -48,7 +46,7 @@ class PlyDocument:
         if normals is not None and self.normals is None:
             normals = None
         if self.encoding == "ascii":
-            return export_ascii_ply(self.geom, positions, normals)
+            return render_ascii_ply(self.raw, self.layout, positions, normals)
         out = bytearray(self.raw)
         rows = np.frombuffer(out, dtype=self.vertex_dtype, count=len(self.positions),
                              offset=self.vertex_offset)
@@ -70,11 +68,24 @@ def read_ply(path):
     header = parse_ply_header(raw, path)
     if header.encoding == "binary":
         return _read_binary(path, raw, header)
-    geom, points = load_ascii_ply(path, raw, header)
-    normals, warnings = _finite_normals(path, ascii_normals(geom))
-    return PlyDocument(path=str(path), positions=points, normals=normals,
-                       triangles=ascii_triangles(geom), encoding="ascii", warnings=warnings,
-                       geom=geom)
+    positions, normals, faces, layout = read_ascii_ply(path, raw, header)
+    normals, warnings = _finite_normals(path, normals)
+    return PlyDocument(path=str(path), positions=positions, normals=normals,
+                       triangles=_triangles(path, faces, warnings), encoding="ascii",
+                       warnings=warnings, raw=raw, layout=layout)
+
+
+def _triangles(path, faces, warnings):
+    """(t, 3) int64 fan triangles of (sizes, corners) faces or None; polygons of fewer
+    than 3 corners get a warning (kept in the file, not used)."""
+    if faces is None:
+        return np.zeros((0, 3), np.int64)
+    sizes, corners = faces
+    short = int((sizes < 3).sum())
+    if short:
+        warnings.append(f"{path}: {short} face(s) with fewer than 3 corners (kept in the "
+                        "file, not used)")
+    return fan_triangulate(sizes, corners)
 
 
 def _finite_normals(path, normals):
@@ -112,18 +123,10 @@ def _read_binary(path, raw, header):
     if all(n in vdtype.names and vdtype[n].kind == "f" for n in ("nx", "ny", "nz")):
         normals = np.stack([vrows[n].astype(np.float64) for n in ("nx", "ny", "nz")], axis=1)
     normals, warnings = _finite_normals(path, normals)
-    if faces is None:
-        triangles = np.zeros((0, 3), np.int64)
-    else:
-        sizes, corners = faces
-        short = int((sizes < 3).sum())
-        if short:
-            warnings.append(f"{path}: {short} face(s) with fewer than 3 corners (kept in the "
-                            "file, not used)")
-        triangles = fan_triangulate(sizes, corners)
     return PlyDocument(path=str(path), positions=positions, normals=normals,
-                       triangles=triangles, encoding="binary", warnings=warnings, raw=raw,
-                       vertex_offset=vertex_offset, vertex_dtype=vdtype)
+                       triangles=_triangles(path, faces, warnings), encoding="binary",
+                       warnings=warnings, raw=raw, vertex_offset=vertex_offset,
+                       vertex_dtype=vdtype)
 
 
 def _vertex_dtype(path, vertex, order):

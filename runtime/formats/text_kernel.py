@@ -624,12 +624,24 @@ def _first_use(corner_n, corner_v, out):
             out[g] = corner_v[c]
 
 
+def python_lines(values, fmt):
+    """(text bytes as uint8, offsets (n + 1,)) of ``fmt % row`` for each row of values
+    (n, m), rows back to back: Python's own formatting (no numba needed)."""
+    rows = [(fmt % tuple(r)).encode("ascii") for r in np.asarray(values).tolist()]
+    offsets = np.zeros(len(rows) + 1, np.int64)
+    np.cumsum([len(r) for r in rows], out=offsets[1:])
+    return np.frombuffer(b"".join(rows), np.uint8), offsets
+
+
 def format_lines(values, prefix, prec, threads=None):
     """(text bytes as uint8, offsets (n + 1,)) of ``prefix x y z`` lines, exactly as
     ``prefix + "%.{prec}g %.{prec}g %.{prec}g" % row``; rows are formatted in blocks on
-    ``threads`` threads (default: one per core; the kernel releases the GIL)."""
+    ``threads`` threads (default: one per core; the kernel releases the GIL). Without
+    numba, Python formats them (:func:`python_lines`)."""
     from ..cpu import default_threads, run_blocks
     values = np.ascontiguousarray(values, dtype=np.float64).reshape(-1, 3)
+    if kernels() is None:
+        return python_lines(values, prefix.decode("ascii") + " ".join([f"%.{prec}g"] * 3))
     threads = default_threads() if threads is None else max(1, int(threads))
     n = len(values)
     step = max(1 << 16, -(-n // threads))
@@ -668,7 +680,24 @@ def _format_block(values, prefix, prec):
     return merged, offsets + np.concatenate([[0], np.cumsum(grown)])
 
 
+def _splice_numpy(raw, starts, content_ends, lines, text, tstart, tlen, out):
+    """:func:`_splice` in numpy (no numba): one gather over the raw and text bytes."""
+    s, e = starts[lines], content_ends[lines]
+    raw_from = np.concatenate([[0], e])  # segments: raw, text, raw, text, ..., raw
+    raw_len = np.concatenate([s, [len(raw)]]) - raw_from
+    seg_from = np.empty(2 * len(s) + 1, np.int64)
+    seg_len = np.empty(2 * len(s) + 1, np.int64)
+    seg_from[0::2], seg_len[0::2] = raw_from, raw_len
+    seg_from[1::2], seg_len[1::2] = tstart + len(raw), tlen
+    total = int(seg_len.sum())
+    pick = np.arange(total, dtype=np.int64) + np.repeat(
+        seg_from - (np.cumsum(seg_len) - seg_len), seg_len)
+    out[:total] = np.concatenate([raw, text])[pick]
+    return total
+
+
 SPLICE_LINES = 1 << 18  # replaced lines per output piece (a few MiB each)
+SPLICE_LINES_NUMPY = 1 << 14  # the same without numba (its gather indexes every byte)
 SPLICE_GAP = 1 << 20  # untouched bytes between replaced lines from which they go out as a view
 
 
@@ -703,6 +732,7 @@ def splice_pieces(raw, starts, ends, replacements):
         :func:`given`); any order across replacements (v and vn lines may interleave)
     """
     k = kernels()
+    splice = _splice_numpy if k is None else k["splice"]
     buf = np.frombuffer(raw, dtype=np.uint8)
     starts, ends = np.asarray(starts), np.asarray(ends)  # (int32 or int64: indexed first)
     sizes = [len(r[0]) for r in replacements]
@@ -719,7 +749,7 @@ def splice_pieces(raw, starts, ends, replacements):
     apart = np.flatnonzero(np.diff(lines) > 1) + 1
     gaps = starts[lines[apart]].astype(np.int64) - ends[lines[apart - 1]]
     cuts = apart[gaps >= SPLICE_GAP].tolist()
-    bounds, step = [], max(1, int(SPLICE_LINES))
+    bounds, step = [], max(1, int(SPLICE_LINES if k is not None else SPLICE_LINES_NUMPY))
     for a, b in zip([0] + cuts, cuts + [len(lines)], strict=True):
         bounds += [(first, min(first + step, b)) for first in range(a, b, step)]
     lo = 0  # raw bytes before ``lo`` are out
@@ -745,7 +775,7 @@ def splice_pieces(raw, starts, ends, replacements):
         hi = int(content_end[-1])
         size = hi - lo + int(tlen.sum() - (content_end - line_start).sum())
         out = np.empty(size, np.uint8)
-        written = k["splice"](buf[lo:hi], line_start - lo, content_end - lo,
+        written = splice(buf[lo:hi], line_start - lo, content_end - lo,
                               np.arange(last - first, dtype=np.int64), text, tstart, tlen, out)
         yield out[:written]
         lo = hi

@@ -1,0 +1,171 @@
+"""ASCII PLY read from its bytes and written back in its own layout: only the x y z (and
+nx ny nz) values of each vertex row change; every other value, separator, line ending,
+comment and element comes back as read. Read as the binary file of the same content is
+read; deformed the same."""
+
+import numpy as np
+import pytest
+from neuralmls.cli import main
+from neuralmls.runtime.formats import text_kernel
+from neuralmls.runtime.formats.ply_document import read_ply
+from test_ply import VERTEX, _binary_ply, _mesh
+
+PLY_NAMES = {"f4": "float", "f8": "double", "u1": "uchar", "i4": "int"}
+LIFT = '{"deformations": [{"name": "lift", "targets": {"spout_tip": [0, 0.25, -0.3]}}]}'
+
+
+def _ascii_twin(pts, normals, faces, crlf=False, messy=False):
+    """The ASCII PLY of :func:`test_ply._binary_ply`'s content (the same float32 values,
+    as %.9g), with CRLF endings, tabs, runs of spaces and blank lines when asked."""
+    nl = "\r\n" if crlf else "\n"
+    head = ["ply", "format ascii 1.0", "comment made by a test", f"element vertex {len(pts)}"]
+    head += [f"property {PLY_NAMES[t]} {name}" for name, t in VERTEX]
+    head += [f"element face {len(faces)}", "property list uchar int vertex_indices",
+             "property uchar flags", "element material 2", "property float shine", "end_header"]
+    rows = []
+    p32, n32 = pts.astype(np.float32), normals.astype(np.float32)
+    for i in range(len(pts)):
+        values = ["%.9g" % v for v in p32[i].tolist()] + ["%.9g" % v for v in n32[i].tolist()]
+        values += [str(i % 256), "0", "0", repr(i * 0.5)]
+        sep = ("\t", "  ", " ")[i % 3] if messy else " "
+        rows.append(sep.join(values) + (" " if messy and i % 5 == 0 else ""))
+        if messy and i % 50 == 7:
+            rows.append("   ")
+    for i, face in enumerate(faces):
+        rows.append(" ".join(str(v) for v in [len(face), *face.tolist(), i % 7]))
+    rows += ["0.25", "0.75"]
+    return (nl.join(head + rows) + nl).encode()
+
+
+@pytest.mark.parametrize("crlf, messy", [(False, False), (True, False), (False, True),
+                                         (True, True)])
+def test_ascii_ply_deforms_like_its_binary_twin_and_keeps_its_layout(teapot_rig, tmp_path, rng,
+                                                                     monkeypatch, crlf, messy):
+    pts, normals, faces = _mesh(rng)
+    data = _ascii_twin(pts, normals, faces, crlf, messy)
+    src, out, bsrc, bout = (tmp_path / n for n in ("a.ply", "a_out.ply", "b.ply", "b_out.ply"))
+    src.write_bytes(data)
+    bsrc.write_bytes(_binary_ply(pts, normals, faces)[0])
+    doc, twin = read_ply(src), read_ply(bsrc)
+    assert doc.encoding == "ascii"
+    for name in ("positions", "normals", "triangles"):
+        assert np.array_equal(getattr(doc, name), getattr(twin, name)), name
+    cp = tmp_path / "cp.json"
+    cp.write_text(LIFT)
+    for a, b in ((src, out), (bsrc, bout)):
+        assert main(["deform", str(teapot_rig), str(a), "-d", f"{cp}:lift", "-o", str(b),
+                     "-q"]) == 0
+    assert src.read_bytes() == data
+    got, want = read_ply(out), read_ply(bout)
+    assert np.array_equal(got.positions, want.positions)  # the binary twin's float32s
+    assert np.array_equal(got.normals, want.normals)
+    assert not np.allclose(got.positions, doc.positions)
+    nl = b"\r\n" if crlf else b"\n"
+    old, new = data.split(nl), out.read_bytes().split(nl)
+    assert len(old) == len(new)
+    body = old.index(b"end_header") + 1
+    assert new[:body] == old[:body]  # the header, comments included
+    vertex_lines = [i for i in range(body, len(old)) if old[i].strip()][:len(pts)]
+    for i in range(body, len(old)):
+        if i not in vertex_lines:
+            assert new[i] == old[i]  # blank lines, faces, flags, the trailing element
+    for i in vertex_lines[:40]:
+        assert old[i].split()[6:] == new[i].split()[6:]  # colours, quality as written
+        assert old[i][-1:] == new[i][-1:]  # a trailing space too
+    # the same bytes without numba (numpy splice, Python's formatting)
+    monkeypatch.setattr(text_kernel, "kernels", lambda: None)
+    again = tmp_path / "again.ply"
+    assert main(["deform", str(teapot_rig), str(src), "-d", f"{cp}:lift", "-o", str(again),
+                 "-q"]) == 0
+    assert again.read_bytes() == out.read_bytes()
+
+
+def test_double_and_scattered_columns_are_written_in_their_own_precision(tmp_path, rng):
+    """x double, y/z floats with another property between, normals scattered: every
+    value lands in its own place, doubles exactly (%.17g), floats as their float32."""
+    head = ["ply", "format ascii 1.0", "element vertex 3", "property double x",
+            "property float nx", "property float y", "property uchar tag", "property float z",
+            "property float ny", "property float nz", "end_header"]
+    rows = ["0.1 0 0.2 7 0.3 0 1", "1.5 0 2.5 8 3.5 1 0", "-1 1 -2 9 -3 0 0"]
+    src = tmp_path / "s.ply"
+    src.write_text("\n".join(head + rows) + "\n")
+    doc = read_ply(src)
+    assert doc.positions[0].tolist() == [0.1, float(np.float32(0.2)), float(np.float32(0.3))]
+    moved = doc.positions + rng.normal(size=(3, 3))
+    turned = np.array([[0.0, 0.6, 0.8], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
+    (tmp_path / "o.ply").write_bytes(doc.render_bytes(moved, turned))
+    back = read_ply(tmp_path / "o.ply")
+    assert back.positions[:, 0].tolist() == moved[:, 0].tolist()  # double: exact
+    assert back.positions[:, 1:].tolist() == moved[:, 1:].astype(np.float32).tolist()
+    np.testing.assert_array_equal(back.normals, turned.astype(np.float32))
+    lines = (tmp_path / "o.ply").read_text().splitlines()[len(head):]
+    assert [ln.split()[3] for ln in lines] == ["7", "8", "9"]
+
+
+def test_faces_with_more_lists_are_walked(tmp_path):
+    head = ["ply", "format ascii 1.0", "element vertex 4", "property float x",
+            "property float y", "property float z", "element face 2",
+            "property list uchar float texcoord", "property list uchar int vertex_indices",
+            "end_header"]
+    rows = ["0 0 0", "1 0 0", "1 1 0", "0 1 0", "2 0.5 0.5 3 0 1 2", "0 4 0 1 2 3"]
+    path = tmp_path / "t.ply"
+    path.write_text("\n".join(head + rows) + "\n")
+    assert read_ply(path).triangles.tolist() == [[0, 1, 2], [0, 1, 2], [0, 2, 3]]
+
+
+def _ascii(*rows, vertex=4, faces=None, props=("x", "y", "z")):
+    head = ["ply", "format ascii 1.0", f"element vertex {vertex}"]
+    head += [f"property float {p}" for p in props]
+    if faces is not None:
+        head += [f"element face {faces}", "property list uchar int vertex_indices"]
+    return ("\n".join(head + ["end_header", *rows]) + "\n").encode()
+
+
+QUAD = ["0 0 0", "1 0 0", "1 1 0", "0 1 0"]
+HOSTILE = [
+    ("a-short-vertex-row", _ascii("0 0 0", "1 0" + " " * 20, "1 1 0", "0 1 0"),
+     "line 9: vertex row has 2 value(s), the header declares 3"),
+    ("a-word-for-a-number", _ascii("0 0 0", "1 zero 0", "1 1 0", "0 1 0"),
+     "line 9: 'zero' is not a number"),
+    ("lines-after-the-last-element", _ascii(*QUAD, "9 9 9"), "1 line(s) after the PLY's last"),
+    ("truncated-vertices", _ascii(*QUAD[:3], "", " " * 20), "ends inside element 'vertex'"),
+    ("truncated-faces", _ascii(*QUAD, "3 0 1 2", faces=2), "ends inside element 'face'"),
+    ("face-count-too-big", _ascii(*QUAD, "3 0 1 2", "4 0 1 2", faces=2),
+     "line 15: face row has 4 value(s) but its corner count 4 needs 5"),
+    ("face-naming-vertex-9", _ascii(*QUAD, "3 0 1 2", "3 0 2 9", faces=2),
+     "face 2 refers to vertex 9"),
+    ("negative-corner", _ascii(*QUAD, "3 0 1 -1", faces=1), "face 1 refers to vertex -1"),
+    ("fractional-corner", _ascii(*QUAD, "3 0 1 2.5", faces=1), "refers to vertex 2.5"),
+    ("negative-count", _ascii(*QUAD, "-1 0 1 2", faces=1), "corner count -1"),
+    ("nan-coordinate", _ascii("0 0 0", "nan 0 0", "1 1 0", "0 1 0"), "NaN or infinite"),
+]
+
+
+@pytest.mark.parametrize("name, data, message", HOSTILE, ids=[h[0] for h in HOSTILE])
+def test_hostile_ascii_ply_is_refused_in_one_line(teapot_rig, tmp_path, capsys, name, data,
+                                                  message):
+    src, out = tmp_path / "h.ply", tmp_path / "o.ply"
+    src.write_bytes(data)
+    cp = tmp_path / "cp.json"
+    cp.write_text('{"deformations": [{"name": "up", "offsets": {}}]}')
+    rc = main(["deform", str(teapot_rig), str(src), "-d", f"{cp}:up", "-o", str(out)])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 3 and len(err) == 1 and err[0].startswith("neuralmls: error: "), (rc, err)
+    assert message in err[0], err[0]
+    assert not out.exists() and src.read_bytes() == data
+
+
+def test_a_large_ascii_cloud_is_read_in_blocks(tmp_path, rng, monkeypatch):
+    """Blocks of a few rows give the same document and bytes as one block."""
+    from neuralmls.runtime.formats import ply_ascii
+    pts = rng.normal(size=(1000, 3)).astype(np.float32)
+    path = tmp_path / "c.ply"
+    path.write_bytes(_ascii(*["%.9g %.9g %.9g" % tuple(p) for p in pts.tolist()], vertex=1000))
+    whole = read_ply(path)
+    moved = whole.positions * 2.0
+    want = whole.render_bytes(moved)
+    monkeypatch.setattr(ply_ascii, "CHUNK_LINES", 7)
+    monkeypatch.setattr(text_kernel, "SPLICE_LINES", 13)
+    doc = read_ply(path)
+    assert np.array_equal(doc.positions, pts.astype(np.float64))
+    assert doc.render_bytes(moved) == want
