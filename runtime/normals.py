@@ -33,6 +33,7 @@ from .cpu import default_threads, run_blocks
 CHUNK_CORNERS = 1 << 19  # face corners per block: bounds the temporaries (~150 MB)
 COMPILED_MIN_CORNERS = 1 << 20  # fewer: numpy is about as fast as loading numba
 CHUNK_ELEMENTS = 1 << 16  # normal elements turned per block (~15 MB of temporaries)
+CHUNK_PROBED = 1 << 17  # cloud points whose Jacobian is probed at once (4 probes each)
 
 
 def prefetch():
@@ -290,18 +291,23 @@ def jacobian_maps(points, normals, deform, linear_maps, step):
     """
     pts = np.asarray(points, dtype=np.float64)
     maps = np.asarray(linear_maps, dtype=np.float64)
-    t1, t2 = tangent_frames(normals)
-    n = np.cross(t1, t2)
-    probes = np.concatenate([pts + step * t1, pts - step * t1, pts + step * t2, pts - step * t2])
-    moved = np.asarray(deform(probes), dtype=np.float64).reshape(4, len(pts), 3)
-    jt1 = (moved[0] - moved[1]) / (2.0 * step)
-    jt2 = (moved[2] - moved[3]) / (2.0 * step)
-    jn = np.einsum("nij,nj->ni", maps, n)
-    image = np.stack([jt1, jt2, jn], axis=2)  # columns L t1, L t2, L n
-    frame = np.stack([t1, t2, n], axis=2)  # orthonormal: inverse = transpose
-    out = image @ np.swapaxes(frame, 1, 2)
-    valid = (np.linalg.norm(n, axis=1) > 0.5)
-    return np.where(valid[:, None, None], out, maps)
+    normals = np.asarray(normals, dtype=np.float64)
+    out = np.empty((len(pts), 3, 3))
+    for lo in range(0, len(pts), CHUNK_PROBED):  # bounded: the probes' weights and maps
+        rows = slice(lo, lo + CHUNK_PROBED)
+        p, m = pts[rows], maps[rows]
+        t1, t2 = tangent_frames(normals[rows])
+        n = np.cross(t1, t2)
+        probes = np.concatenate([p + step * t1, p - step * t1, p + step * t2, p - step * t2])
+        moved = np.asarray(deform(probes), dtype=np.float64).reshape(4, len(p), 3)
+        jt1 = (moved[0] - moved[1]) / (2.0 * step)
+        jt2 = (moved[2] - moved[3]) / (2.0 * step)
+        jn = np.einsum("nij,nj->ni", m, n)
+        image = np.stack([jt1, jt2, jn], axis=2)  # columns L t1, L t2, L n
+        frame = np.stack([t1, t2, n], axis=2)  # orthonormal: inverse = transpose
+        valid = (np.linalg.norm(n, axis=1) > 0.5)
+        out[rows] = np.where(valid[:, None, None], image @ np.swapaxes(frame, 1, 2), m)
+    return out
 
 
 def difference_step(points):

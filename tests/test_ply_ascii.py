@@ -37,10 +37,29 @@ def _ascii_twin(pts, normals, faces, crlf=False, messy=False):
     return (nl.join(head + rows) + nl).encode()
 
 
+@pytest.fixture(params=["numpy", "compiled"])
+def reader(request, monkeypatch):
+    """Both readers: the numpy one, and the compiled scanner (numba) for any size."""
+    if request.param == "compiled":
+        if text_kernel.kernels() is None:
+            pytest.skip(f"numba kernels unavailable: {text_kernel._KERNELS.error}")
+        monkeypatch.setattr(text_kernel, "MIN_BYTES", 0)
+    used = []
+    scan = text_kernel.scan_ply_rows
+
+    def spy(*args, **kwargs):
+        got = scan(*args, **kwargs)
+        used.append(got is not None)
+        return got
+    monkeypatch.setattr(text_kernel, "scan_ply_rows", spy)
+    return request.param, used
+
+
 @pytest.mark.parametrize("crlf, messy", [(False, False), (True, False), (False, True),
                                          (True, True)])
 def test_ascii_ply_deforms_like_its_binary_twin_and_keeps_its_layout(teapot_rig, tmp_path, rng,
-                                                                     monkeypatch, crlf, messy):
+                                                                     monkeypatch, crlf, messy,
+                                                                     reader):
     pts, normals, faces = _mesh(rng)
     data = _ascii_twin(pts, normals, faces, crlf, messy)
     src, out, bsrc, bout = (tmp_path / n for n in ("a.ply", "a_out.ply", "b.ply", "b_out.ply"))
@@ -48,6 +67,7 @@ def test_ascii_ply_deforms_like_its_binary_twin_and_keeps_its_layout(teapot_rig,
     bsrc.write_bytes(_binary_ply(pts, normals, faces)[0])
     doc, twin = read_ply(src), read_ply(bsrc)
     assert doc.encoding == "ascii"
+    assert reader[1] == ([True, True] if reader[0] == "compiled" else [])  # vertices, faces
     for name in ("positions", "normals", "triangles"):
         assert np.array_equal(getattr(doc, name), getattr(twin, name)), name
     cp = tmp_path / "cp.json"
@@ -80,7 +100,7 @@ def test_ascii_ply_deforms_like_its_binary_twin_and_keeps_its_layout(teapot_rig,
     assert again.read_bytes() == out.read_bytes()
 
 
-def test_double_and_scattered_columns_are_written_in_their_own_precision(tmp_path, rng):
+def test_double_and_scattered_columns_are_written_in_their_own_precision(tmp_path, rng, reader):
     """x double, y/z floats with another property between, normals scattered: every
     value lands in its own place, doubles exactly (%.17g), floats as their float32."""
     head = ["ply", "format ascii 1.0", "element vertex 3", "property double x",
@@ -102,7 +122,7 @@ def test_double_and_scattered_columns_are_written_in_their_own_precision(tmp_pat
     assert [ln.split()[3] for ln in lines] == ["7", "8", "9"]
 
 
-def test_faces_with_more_lists_are_walked(tmp_path):
+def test_faces_with_more_lists_are_walked(tmp_path, reader):
     head = ["ply", "format ascii 1.0", "element vertex 4", "property float x",
             "property float y", "property float z", "element face 2",
             "property list uchar float texcoord", "property list uchar int vertex_indices",
@@ -143,7 +163,7 @@ HOSTILE = [
 
 @pytest.mark.parametrize("name, data, message", HOSTILE, ids=[h[0] for h in HOSTILE])
 def test_hostile_ascii_ply_is_refused_in_one_line(teapot_rig, tmp_path, capsys, name, data,
-                                                  message):
+                                                  message, reader):
     src, out = tmp_path / "h.ply", tmp_path / "o.ply"
     src.write_bytes(data)
     cp = tmp_path / "cp.json"
@@ -153,6 +173,18 @@ def test_hostile_ascii_ply_is_refused_in_one_line(teapot_rig, tmp_path, capsys, 
     assert rc == 3 and len(err) == 1 and err[0].startswith("neuralmls: error: "), (rc, err)
     assert message in err[0], err[0]
     assert not out.exists() and src.read_bytes() == data
+
+
+def test_unsure_numbers_and_many_digits_read_exactly(tmp_path, reader):
+    """Numbers the compiled scanner cannot round exactly go to Python's float."""
+    rows = ["0.1234567890123456789 1e-30 -3.5E+2", "123456789012345678901 2 3", "1 2 3"]
+    head = ["ply", "format ascii 1.0", "element vertex 3", "property double x",
+            "property double y", "property double z", "end_header"]
+    path = tmp_path / "u.ply"
+    path.write_text("\n".join(head + rows) + "\n")
+    doc = read_ply(path)
+    assert doc.positions.tolist() == [[float(t) for t in r.split()] for r in rows]
+    assert reader[1] == ([True] if reader[0] == "compiled" else [])
 
 
 def test_a_large_ascii_cloud_is_read_in_blocks(tmp_path, rng, monkeypatch):

@@ -5,7 +5,7 @@ follow the deformation's Jacobian on a cloud without faces."""
 
 import numpy as np
 
-from ..atomic_io import atomic_write_bytes
+from ..atomic_io import atomic_path
 from ..mls import transform_normals
 from ..normals import fitted_mesh_normals
 from .base import Format, OnePieceAsset, check_asset_points, maps_at, prefetch_mls
@@ -44,7 +44,9 @@ class PlyAsset(OnePieceAsset):
                     lambda rows: transform_normals(self.normals[rows], maps_at(maps, rows)))
             else:
                 normals = transform_normals(normals, maps)
-        atomic_write_bytes(output, self.doc.render_bytes(moved, normals))
+        with atomic_path(output) as target, open(target, "wb") as fh:  # piece by piece
+            for piece in self.doc.render_pieces(moved, normals):
+                fh.write(piece)
         if maps is None or self.normals is None:
             return []
         how = "refitted to the deformed faces" if len(faces) else \

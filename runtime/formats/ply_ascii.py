@@ -78,12 +78,14 @@ def read_ascii_ply(path, raw, header):
 
 def render_ascii_ply(raw, layout, positions, normals=None):
     """The file's bytes with ``positions`` (n, 3) and, when given, ``normals`` (n, 3) in
-    place of the values :func:`read_ascii_ply` found (bytes)."""
+    place of the values :func:`read_ascii_ply` found, in consecutive pieces (bytes-like;
+    write each as is)."""
     values = (np.asarray(positions, dtype=np.float64),
               None if normals is None else np.asarray(normals, dtype=np.float64))
     runs = [r for r in layout.runs if values[r[0]] is not None]
     if not runs:
-        return bytes(raw)
+        yield raw
+        return
     n = len(runs[0][3])
     span_starts = np.stack([r[3] for r in runs], axis=1).reshape(-1)
     span_ends = np.stack([r[4] for r in runs], axis=1).reshape(-1)
@@ -91,8 +93,7 @@ def render_ascii_ply(raw, layout, positions, normals=None):
     for j, (which, axes, precs, _, _) in enumerate(runs):
         spans = np.arange(n, dtype=np.int64) * len(runs) + j
         parts.append((spans, _values_text(values[which][:, list(axes)], precs)))
-    return b"".join(bytes(p) for p in text_kernel.splice_pieces(raw, span_starts, span_ends,
-                                                                 parts))
+    yield from text_kernel.splice_pieces(raw, span_starts, span_ends, parts)
 
 
 # --------------------------------------------------------------------------- reading
@@ -128,11 +129,18 @@ def _body_lines(buf, body):
         starts, ends = starts[:-1], ends[:-1]
     cr = (ends > starts) & (buf[np.maximum(ends - 1, 0)] == 13)
     ends = ends - cr
-    filled = np.zeros(len(starts), dtype=bool)
-    for lo in range(0, len(starts), CHUNK_LINES):  # a line is blank if all whitespace
+    # a line is blank if all whitespace: only lines that are empty or start with it can be
+    maybe = np.flatnonzero((ends == starts) | _space(buf[np.minimum(starts, len(buf) - 1)]))
+    if not len(maybe):
+        return starts, ends
+    filled = np.ones(len(starts), dtype=bool)
+    if len(maybe) <= (1 << 16):
+        filled[maybe] = [bool(bytes(buf[a:b]).strip(b" \t\r\x0b\x0c"))
+                         for a, b in zip(starts[maybe].tolist(), ends[maybe].tolist(),
+                                         strict=True)]
+        return starts[filled], ends[filled]
+    for lo in range(0, len(starts), CHUNK_LINES):
         s, e = starts[lo:lo + CHUNK_LINES], ends[lo:lo + CHUNK_LINES]
-        if not len(s):
-            continue
         ink = ~_space(buf[s[0]:e[-1]])
         before = np.concatenate([[0], np.cumsum(ink, dtype=np.int64)])
         filled[lo:lo + len(s)] = before[e - s[0]] > before[s - s[0]]
@@ -212,9 +220,14 @@ def _count_error(path, numbers, row, element, found, want):
 
 def _read_vertices(path, buf, starts, ends, vertex, columns, numbers, row0):
     n, p = len(starts), len(vertex.properties)
+    order = sorted(columns, key=lambda k: columns[k][0])
+    groups = _run_groups(order, columns)
+    if text_kernel.worth_it(len(buf)):
+        fast = _scan_vertices(buf, starts, ends, p, columns, order, groups)
+        if fast is not None:
+            return fast
     positions = np.empty((n, 3))
     normals = np.empty((n, 3)) if "nx" in columns else None
-    order = sorted(columns, key=lambda k: columns[k][0])
     spans = {name: (np.empty(n, np.int64), np.empty(n, np.int64)) for name in order}
     for lo, s, e in _blocks(starts, ends):
         ts, te, per_line = _tokens(buf, s, e)
@@ -236,25 +249,60 @@ def _read_vertices(path, buf, starts, ends, vertex, columns, numbers, row0):
         for name in order:
             spans[name][0][lo:lo + len(s)] = ts[:, columns[name][0]]
             spans[name][1][lo:lo + len(s)] = te[:, columns[name][0]]
-    return positions, normals, AsciiLayout(_runs(order, columns, spans))
+    runs = [_run(group, columns, spans[group[0]][0], spans[group[-1]][1]) for group in groups]
+    return positions, normals, AsciiLayout(runs)
 
 
-def _runs(order, columns, spans):
+_KINDS = {**{n: (0, a) for a, n in enumerate("xyz")},
+          **{n: (1, a) for a, n in enumerate(("nx", "ny", "nz"))}}
+
+
+def _run_groups(order, columns):
     """Runs of consecutive replaced columns of one kind (x y z, or nx ny nz), in column
-    order: each becomes one span per row."""
-    kinds = {n: (0, a) for a, n in enumerate("xyz")}
-    kinds.update({n: (1, a) for a, n in enumerate(("nx", "ny", "nz"))})
+    order (lists of names): each becomes one span per row."""
     runs, current = [], []
     for name in order:
-        if current and (kinds[name][0] != kinds[current[-1]][0]
+        if current and (_KINDS[name][0] != _KINDS[current[-1]][0]
                         or columns[name][0] != columns[current[-1]][0] + 1):
             runs.append(current)
             current = []
         current.append(name)
     if current:
         runs.append(current)
-    return [(kinds[r[0]][0], tuple(kinds[n][1] for n in r), tuple(columns[n][1] for n in r),
-             spans[r[0]][0], spans[r[-1]][1]) for r in runs]
+    return runs
+
+
+def _run(group, columns, starts, ends):
+    """One AsciiLayout run of the names in ``group`` with its spans."""
+    return (_KINDS[group[0]][0], tuple(_KINDS[n][1] for n in group),
+            tuple(columns[n][1] for n in group), starts, ends)
+
+
+def _scan_vertices(buf, starts, ends, p, columns, order, groups):
+    """:func:`_read_vertices` by the compiled scanner, or None (irregular rows: the numpy
+    reader then finds and names the problem)."""
+    slot = {name: i for i, name in enumerate(order)}
+    want = [-1] * p
+    for name in order:
+        want[columns[name][0]] = slot[name]
+    runs = [(slot[g[0]], slot[g[-1]]) for g in groups]
+    got = text_kernel.scan_ply_rows(buf, starts, ends, p, want=want, runs=runs)
+    if got is None:
+        return None
+    values = got["values"]
+    for r in np.flatnonzero(got["unsure"]).tolist():  # Python's float: correctly rounded
+        tokens = bytes(buf[starts[r]:ends[r]]).split()
+        values[r] = [float(tokens[columns[name][0]]) for name in order]
+    for name in order:
+        if columns[name][1] == 9:  # a float property holds a float32, as in a binary file
+            values[:, slot[name]] = values[:, slot[name]].astype(np.float32)
+    positions = np.stack([values[:, slot[n]] for n in "xyz"], axis=1)
+    normals = (np.stack([values[:, slot[n]] for n in ("nx", "ny", "nz")], axis=1)
+               if "nx" in columns else None)
+    spans = got["spans"]
+    runs = [_run(g, columns, spans[:, 2 * i].copy(), spans[:, 2 * i + 1].copy())
+            for i, g in enumerate(groups)]
+    return positions, normals, AsciiLayout(runs)
 
 
 def _list_position(path, element):
@@ -279,6 +327,11 @@ def _read_faces(path, buf, starts, ends, element, numbers, row0, vertex_count):
     if where is None:
         return _walk_rows(path, buf, starts, ends, element, numbers, row0, vertex_count)
     before, after = where
+    if text_kernel.worth_it(len(buf)) and len(starts):
+        got = text_kernel.scan_ply_rows(buf, starts, ends, before, after, listed=True)
+        if got is not None:
+            return _checked_corners(path, got["sizes"], got["items"], vertex_count, numbers,
+                                    row0)
     sizes, corners = [], []
     for lo, s, e in _blocks(starts, ends):
         ts, te, per_line = _tokens(buf, s, e)

@@ -43,10 +43,19 @@ class PlyDocument:
     def render_bytes(self, positions, normals=None):
         """The file (bytes) with ``positions`` (n, 3) and, when the file has normals and
         they are given, ``normals`` (n, 3)."""
+        return b"".join(self.render_pieces(positions, normals))
+
+    def render_pieces(self, positions, normals=None):
+        """:meth:`render_bytes` in consecutive pieces (bytes-like; write each as is): an
+        ASCII file's output never exists whole."""
         if normals is not None and self.normals is None:
             normals = None
         if self.encoding == "ascii":
-            return render_ascii_ply(self.raw, self.layout, positions, normals)
+            yield from render_ascii_ply(self.raw, self.layout, positions, normals)
+            return
+        yield self._binary_bytes(positions, normals)
+
+    def _binary_bytes(self, positions, normals):
         out = bytearray(self.raw)
         rows = np.frombuffer(out, dtype=self.vertex_dtype, count=len(self.positions),
                              offset=self.vertex_offset)
@@ -57,7 +66,7 @@ class PlyDocument:
             values = np.asarray(values, dtype=np.float64)
             for axis, name in enumerate(names):
                 rows[name] = values[:, axis]
-        return bytes(out)
+        return out  # a bytearray: written as is, no copy
 
 
 def read_ply(path):
