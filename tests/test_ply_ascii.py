@@ -156,8 +156,15 @@ HOSTILE = [
      "face 2 refers to vertex 9"),
     ("negative-corner", _ascii(*QUAD, "3 0 1 -1", faces=1), "face 1 refers to vertex -1"),
     ("fractional-corner", _ascii(*QUAD, "3 0 1 2.5", faces=1), "refers to vertex 2.5"),
-    ("negative-count", _ascii(*QUAD, "-1 0 1 2", faces=1), "corner count -1"),
+    ("negative-count", _ascii(*QUAD, "-1 0 1 2", faces=1), "corner count of -1"),
     ("nan-coordinate", _ascii("0 0 0", "nan 0 0", "1 1 0", "0 1 0"), "NaN or infinite"),
+    ("infinite-corner", _ascii(*QUAD, "3 0 1 inf", faces=1), "face 1 refers to vertex inf"),
+    ("huge-corner", _ascii(*QUAD, "3 0 1 1e300", faces=1), "face 1 refers to vertex 1e+300"),
+    ("infinite-count", _ascii(*QUAD, "inf 0 1 2", faces=1), "corner count of inf"),
+    ("infinite-count-beside-another-list",
+     _ascii(*QUAD, "inf 0 1 2 0", faces=1).replace(
+         b"vertex_indices\n", b"vertex_indices\nproperty list uchar float texcoord\n"),
+     "a vertex_indices count of inf does not fit the row"),
 ]
 
 
@@ -185,6 +192,38 @@ def test_unsure_numbers_and_many_digits_read_exactly(tmp_path, reader):
     doc = read_ply(path)
     assert doc.positions.tolist() == [[float(t) for t in r.split()] for r in rows]
     assert reader[1] == ([True] if reader[0] == "compiled" else [])
+
+
+def test_corners_with_many_digits_are_read_exactly(tmp_path, reader):
+    """A corner index the compiled scanner cannot parse exactly goes to the numpy reader."""
+    path = tmp_path / "d.ply"
+    path.write_bytes(_ascii("0 0 0", "1 0 0", "0 1 0", "1 1 0", "4 1 2.0000000000000000 0 "
+                            + " ".join(["3.0000000000000000"]), faces=1))
+    assert read_ply(path).triangles.tolist() == [[1, 2, 0], [1, 0, 3]]
+
+
+def test_errors_name_the_right_line_past_the_first_block(tmp_path, monkeypatch, reader):
+    from neuralmls.runtime.formats import ply_ascii
+    monkeypatch.setattr(ply_ascii, "CHUNK_LINES", 3)
+    rows = ["%d 0 0" % i for i in range(20)]
+    rows[13] = "0 zz 0"
+    path = tmp_path / "l.ply"
+    path.write_bytes(_ascii(*rows, vertex=20))
+    with pytest.raises(Exception, match="line 21: 'zz' is not a number"):
+        read_ply(path)
+
+
+def test_float_values_beyond_float32_become_inf_quietly(teapot_rig, tmp_path, capsys, reader):
+    """As in a binary file: a float property cannot hold 1e39; the normals holding it are
+    left as read, with our warning and no numpy one."""
+    src, out = tmp_path / "f.ply", tmp_path / "o.ply"
+    src.write_bytes(_ascii("0 0 0 0 0 1e39", "0.1 0 0 0 0 1", "0 0.1 0 0 0 1", vertex=3,
+                           props=("x", "y", "z", "nx", "ny", "nz")))
+    cp = tmp_path / "cp.json"
+    cp.write_text('{"deformations": [{"name": "up", "offsets": {}}]}')
+    assert main(["deform", str(teapot_rig), str(src), "-d", f"{cp}:up", "-o", str(out)]) == 0
+    err = capsys.readouterr().err
+    assert "RuntimeWarning" not in err and "vertex normal(s) are NaN/inf" in err
 
 
 def test_a_large_ascii_cloud_is_read_in_blocks(tmp_path, rng, monkeypatch):

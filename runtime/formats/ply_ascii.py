@@ -17,6 +17,7 @@ Rows are read in blocks of CHUNK_LINES lines (bounded temporaries); values are p
 by numpy, the output spliced piece by piece (:func:`.text_kernel.splice_pieces`).
 """
 
+import math
 import warnings
 from dataclasses import dataclass
 
@@ -167,6 +168,12 @@ def _element_at(elements, row):
     return elements[-1]
 
 
+def _float32(values):
+    """values rounded to float32 (beyond its range: inf, like a binary file's cast)."""
+    with np.errstate(over="ignore"):
+        return values.astype(np.float32).astype(np.float64)
+
+
 def _space(b):
     return (b == 32) | (b == 9) | (b == 13) | (b == 11) | (b == 12)
 
@@ -186,7 +193,8 @@ def _tokens(buf, starts, ends):
 
 
 def _parse_numbers(buf, ts, te, path, numbers, row0, line_of_token):
-    """float64 values of the tokens (every token must be a number)."""
+    """float64 values of the tokens (every token must be a number); row0: the block's
+    first row, line_of_token(i): the row of token i (both rows of the body)."""
     lo, hi = int(ts[0]), int(te[-1])
     data = buf[lo:hi].tobytes()
     try:
@@ -203,7 +211,7 @@ def _parse_numbers(buf, ts, te, path, numbers, row0, line_of_token):
             float(token)
         except ValueError:
             shown = token.decode("ascii", "replace")[:40]
-            raise AssetError(f"{path}: line {numbers(row0 + int(line_of_token(i)))}: "
+            raise AssetError(f"{path}: line {numbers(int(line_of_token(i)))}: "
                              f"{shown!r} is not a number") from None
     raise AssetError(f"{path}: malformed PLY body near line {numbers(row0)}")
 
@@ -236,10 +244,10 @@ def _read_vertices(path, buf, starts, ends, vertex, columns, numbers, row0):
             raise _count_error(path, numbers, row0 + lo + int(bad[0]), vertex,
                                int(per_line[bad[0]]), p)
         values = _parse_numbers(buf, ts, te, path, numbers, row0 + lo,
-                                lambda i, lo=lo: lo + i // p).reshape(-1, p)
+                                lambda i, lo=lo: row0 + lo + i // p).reshape(-1, p)
         for column, prec in columns.values():
             if prec == 9:  # a float property holds a float32, as in a binary file
-                values[:, column] = values[:, column].astype(np.float32)
+                values[:, column] = _float32(values[:, column])
         ts, te = ts.reshape(-1, p), te.reshape(-1, p)
         for axis, name in enumerate("xyz"):
             positions[lo:lo + len(s), axis] = values[:, columns[name][0]]
@@ -295,7 +303,7 @@ def _scan_vertices(buf, starts, ends, p, columns, order, groups):
         values[r] = [float(tokens[columns[name][0]]) for name in order]
     for name in order:
         if columns[name][1] == 9:  # a float property holds a float32, as in a binary file
-            values[:, slot[name]] = values[:, slot[name]].astype(np.float32)
+            values[:, slot[name]] = _float32(values[:, slot[name]])
     positions = np.stack([values[:, slot[n]] for n in "xyz"], axis=1)
     normals = (np.stack([values[:, slot[n]] for n in ("nx", "ny", "nz")], axis=1)
                if "nx" in columns else None)
@@ -341,16 +349,20 @@ def _read_faces(path, buf, starts, ends, element, numbers, row0, vertex_count):
             raise _count_error(path, numbers, row0 + lo + int(short[0]), element,
                                int(per_line[short[0]]), f"at least {before + 1 + after}")
         values = _parse_numbers(buf, ts, te, path, numbers, row0 + lo,
-                                lambda i, first=first, lo=lo: lo + int(np.searchsorted(
+                                lambda i, first=first, lo=lo: row0 + lo + int(np.searchsorted(
                                     first, i, side="right")) - 1)
         count = values[first + before]
         want = before + 1 + after + count
-        bad = np.flatnonzero((count < 0) | (count != np.floor(count)) | (per_line != want))
+        whole = np.isfinite(count) & (count >= 0) & (count == np.floor(count))
+        bad = np.flatnonzero(~(whole & (per_line == want)))
         if len(bad):
             i = int(bad[0])
+            if not whole[i]:
+                raise AssetError(f"{path}: line {numbers(row0 + lo + i)}: a corner count of "
+                                 f"{count[i]:g} (not a count)")
             raise AssetError(f"{path}: line {numbers(row0 + lo + i)}: face row has "
                              f"{int(per_line[i])} value(s) but its corner count "
-                             f"{values[first[i] + before]:g} needs {want[i]:g}")
+                             f"{count[i]:g} needs {want[i]:g}")
         count = count.astype(np.int64)
         j = np.arange(int(count.sum()), dtype=np.int64) - np.repeat(np.cumsum(count) - count,
                                                                      count)
@@ -363,11 +375,12 @@ def _read_faces(path, buf, starts, ends, element, numbers, row0, vertex_count):
 
 
 def _checked_corners(path, sizes, corners, vertex_count, numbers, row0):
-    bad = np.flatnonzero((corners < 0) | (corners >= vertex_count) | (corners != np.floor(corners)))
+    bad = np.flatnonzero(~((corners >= 0) & (corners < vertex_count)
+                           & (corners == np.floor(corners))))
     if len(bad):
         face = int(np.searchsorted(np.cumsum(sizes), bad[0], side="right"))
-        value = corners[bad[0]]
-        shown = f"{int(value)}" if value == np.floor(value) else f"{value:g}"
+        value = float(corners[bad[0]])
+        shown = f"{int(value)}" if abs(value) < 1e15 and value == int(value) else f"{value:g}"
         raise AssetError(f"{path}: face {face + 1} refers to vertex {shown} but the PLY has "
                          f"{vertex_count} vertices (0-based)")
     return sizes.astype(np.int64), corners.astype(np.int64)
@@ -388,11 +401,12 @@ def _walk_rows(path, buf, starts, ends, element, numbers, row0, vertex_count=Non
                 continue
             try:
                 count = float(tokens[at])
-                items = [float(t) for t in tokens[at + 1:at + 1 + int(count)]]
+                whole = math.isfinite(count) and count >= 0 and count == int(count)
+                items = [float(t) for t in tokens[at + 1:at + 1 + int(count)]] if whole else []
             except ValueError:
                 raise AssetError(f"{path}: line {numbers(row0 + i)}: a {name} list that is "
                                  "not numbers") from None
-            if count < 0 or count != int(count) or len(items) != count:
+            if not whole or len(items) != count:
                 raise AssetError(f"{path}: line {numbers(row0 + i)}: a {name} count of "
                                  f"{count:g} does not fit the row")
             if name in FACE_LISTS:
@@ -426,7 +440,7 @@ def _check_rows(path, buf, starts, ends, element, numbers, row0):
         if len(bad):
             raise _count_error(path, numbers, row0 + lo + int(bad[0]), element,
                                int(per_line[bad[0]]), p)
-        _parse_numbers(buf, ts, te, path, numbers, row0 + lo, lambda i, lo=lo: lo + i // p)
+        _parse_numbers(buf, ts, te, path, numbers, row0 + lo, lambda i, lo=lo: row0 + lo + i // p)
 
 
 # --------------------------------------------------------------------------- writing
@@ -437,7 +451,7 @@ def _values_text(values, precs):
     stored = values.copy()
     for c, prec in enumerate(precs):
         if prec == 9:  # a float property: the float32 it will read back as
-            stored[:, c] = stored[:, c].astype(np.float32).astype(np.float64)
+            stored[:, c] = _float32(stored[:, c])
     if m == 3 and len(set(precs)) == 1:
         return text_kernel.formatted(stored, b"", precs[0])
     fmt = " ".join(f"%.{p}g" for p in precs)

@@ -349,7 +349,8 @@ def _scan_ply(buf, starts, ends, before, after, listed, want, run_first, run_las
             elif listed and tok <= before + c:
                 if nitems >= items.shape[0]:
                     return IRREGULAR
-                j = _number(buf, j, e, items, nitems, 0, flags)
+                j = _number(buf, j, e, scratch, 0, 0, flags)  # flags[0]: unsure
+                items[nitems, 0] = scratch[0, 0]
                 nitems += 1
             else:
                 j = _number(buf, j, e, scratch, 0, 0, flags)
