@@ -148,6 +148,8 @@ HOSTILE = [
     ("a-word-for-a-number", _ascii("0 0 0", "1 zero 0", "1 1 0", "0 1 0"),
      "line 9: 'zero' is not a number"),
     ("lines-after-the-last-element", _ascii(*QUAD, "9 9 9"), "1 line(s) after the PLY's last"),
+    ("a-row-split-over-two-lines", _ascii("0 0", "0", "1 0 0", "1 1 0", "0 1 0"),
+     "line 8: vertex row has 2 value(s), the header declares 3"),
     ("truncated-vertices", _ascii(*QUAD[:3], "", " " * 20), "ends inside element 'vertex'"),
     ("truncated-faces", _ascii(*QUAD, "3 0 1 2", faces=2), "ends inside element 'face'"),
     ("face-count-too-big", _ascii(*QUAD, "3 0 1 2", "4 0 1 2", faces=2),

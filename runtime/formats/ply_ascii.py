@@ -57,10 +57,6 @@ def read_ascii_ply(path, raw, header):
         element = _element_at(header.elements, at)
         raise AssetError(f"{path}: the PLY body ends inside element {element.name!r} "
                          f"(declared {declared:,} rows in all, found {len(starts):,} lines)")
-    if len(starts) > declared:
-        raise AssetError(f"{path}: line {numbers(declared)}: {len(starts) - declared:,} "
-                         "line(s) after the PLY's last element (the header does not describe "
-                         "the body)")
     positions = normals = faces = layout = None
     row = 0
     for element in header.elements:
@@ -74,6 +70,10 @@ def read_ascii_ply(path, raw, header):
         else:
             _check_rows(path, buf, starts[rows], ends[rows], element, numbers, row)
         row += element.count
+    if len(starts) > declared:  # after the rows: a row split over two lines is named there
+        raise AssetError(f"{path}: line {numbers(declared)}: {len(starts) - declared:,} "
+                         "line(s) after the PLY's last element (the header does not describe "
+                         "the body)")
     return positions, normals, faces, layout
 
 
