@@ -67,7 +67,8 @@ def test_ascii_ply_deforms_like_its_binary_twin_and_keeps_its_layout(teapot_rig,
     bsrc.write_bytes(_binary_ply(pts, normals, faces)[0])
     doc, twin = read_ply(src), read_ply(bsrc)
     assert doc.encoding == "ascii"
-    assert reader[1] == ([True, True] if reader[0] == "compiled" else [])  # vertices, faces
+    # vertices, faces, the trailing element: each by the scanner when it is on
+    assert reader[1] == ([True, True, True] if reader[0] == "compiled" else [])
     for name in ("positions", "normals", "triangles"):
         assert np.array_equal(getattr(doc, name), getattr(twin, name)), name
     cp = tmp_path / "cp.json"
@@ -131,6 +132,7 @@ def test_faces_with_more_lists_are_walked(tmp_path, reader):
     path = tmp_path / "t.ply"
     path.write_text("\n".join(head + rows) + "\n")
     assert read_ply(path).triangles.tolist() == [[0, 1, 2], [0, 1, 2], [0, 2, 3]]
+    assert reader[1] == ([True, True] if reader[0] == "compiled" else [])
 
 
 def _ascii(*rows, vertex=4, faces=None, props=("x", "y", "z")):

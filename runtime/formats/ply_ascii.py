@@ -294,7 +294,7 @@ def _scan_vertices(buf, starts, ends, p, columns, order, groups):
     for name in order:
         want[columns[name][0]] = slot[name]
     runs = [(slot[g[0]], slot[g[-1]]) for g in groups]
-    got = text_kernel.scan_ply_rows(buf, starts, ends, p, want=want, runs=runs)
+    got = text_kernel.scan_ply_rows(buf, starts, ends, [0] * p, want=want, runs=runs)
     if got is None:
         return None
     values = got["values"]
@@ -332,14 +332,14 @@ def _list_position(path, element):
 def _read_faces(path, buf, starts, ends, element, numbers, row0, vertex_count):
     """(sizes (f,), corners (sum,)) int64 of the face element's corner lists."""
     where = _list_position(path, element)
-    if where is None:
-        return _walk_rows(path, buf, starts, ends, element, numbers, row0, vertex_count)
-    before, after = where
     if text_kernel.worth_it(len(buf)) and len(starts):
-        got = text_kernel.scan_ply_rows(buf, starts, ends, before, after, listed=True)
+        got = text_kernel.scan_ply_rows(buf, starts, ends, _kinds(element, FACE_LISTS))
         if got is not None:
             return _checked_corners(path, got["sizes"], got["items"], vertex_count, numbers,
                                     row0)
+    if where is None:
+        return _walk_rows(path, buf, starts, ends, element, numbers, row0, vertex_count)
+    before, after = where
     sizes, corners = [], []
     for lo, s, e in _blocks(starts, ends):
         ts, te, per_line = _tokens(buf, s, e)
@@ -372,6 +372,13 @@ def _read_faces(path, buf, starts, ends, element, numbers, row0, vertex_count):
     return _checked_corners(path, np.concatenate(sizes) if sizes else np.zeros(0, np.int64),
                             np.concatenate(corners) if corners else np.zeros(0), vertex_count,
                             numbers, row0)
+
+
+def _kinds(element, collected=()):
+    """Per property of ``element``, for :func:`.text_kernel.scan_ply_rows`: 0 scalar, 1 a
+    list named in ``collected``, 2 another list."""
+    return [0 if kind == "scalar" else 1 if name in collected else 2
+            for name, kind, _ in element.properties]
 
 
 def _checked_corners(path, sizes, corners, vertex_count, numbers, row0):
@@ -429,6 +436,9 @@ def _walk_rows(path, buf, starts, ends, element, numbers, row0, vertex_count=Non
 def _check_rows(path, buf, starts, ends, element, numbers, row0):
     """Rows of another element: numbers, as many as its properties ask for."""
     if not len(starts):
+        return
+    if text_kernel.worth_it(len(buf)) and text_kernel.scan_ply_rows(
+            buf, starts, ends, _kinds(element)) is not None:
         return
     if any(kind == "list" for _, kind, _ in element.properties):
         _walk_rows(path, buf, starts, ends, element, numbers, row0)
