@@ -59,8 +59,7 @@ def corner_weighted_normals(point_sets, face_sizes, face_vertices, corner_group,
     """
     sets = [np.asarray(p, dtype=np.float64) for p in point_sets]
     sizes = np.asarray(face_sizes, dtype=np.int64)
-    corners = np.asarray(face_vertices, dtype=np.int64)
-    group = np.asarray(corner_group, dtype=np.int64)
+    corners, group = _indices(face_vertices), _indices(corner_group)
     out = [np.zeros((n_groups, 3)) for _ in sets]
     if not len(sizes) or not n_groups:
         return out
@@ -94,6 +93,13 @@ def corner_weighted_normals(point_sets, face_sizes, face_vertices, corner_group,
     # the point sets are independent: one thread each (the kernel releases the GIL)
     run_blocks(one_set, range(len(sets)), min(len(sets), default_threads()), limit_blas=False)
     return out
+
+
+def _indices(a):
+    """An index array as int32 or int64, as given (a large mesh's int32 tables are not
+    copied; the compiled sums take both)."""
+    a = np.asarray(a)
+    return a if a.dtype in (np.int32, np.int64) else a.astype(np.int64)
 
 
 def _unit_in_place(v):
@@ -202,10 +208,11 @@ def _self_test(found):
     group = rng.integers(-1, 500, size=len(corners))
     want = [np.zeros((500, 3))]
     _accumulate(want, [pts], sizes, corners, group)
-    got = np.zeros((500, 3))
-    found["accumulate"](pts, sizes, corners, group, got)
-    if not np.array_equal(got, want[0]):
-        raise RuntimeError("normals kernel self-test: results differ from numpy's")
+    for kind in (np.int64, np.int32):  # both index widths (an OBJ's tables are int32)
+        got = np.zeros((500, 3))
+        found["accumulate"](pts, sizes, corners.astype(kind), group.astype(kind), got)
+        if not np.array_equal(got, want[0]):
+            raise RuntimeError("normals kernel self-test: results differ from numpy's")
 
 
 def minimal_rotation_apply(a, b, v):

@@ -440,6 +440,9 @@ def _parse_compiled(path, raw):
     vn_vertex = np.full(len(normals), -1, dtype=np.int64)
     if ni is not None:  # as _assemble's np.unique, without its sorted copies
         text_kernel.kernels()["first_use"](ni, vi, vn_vertex)
+    if max(len(scan["positions"]), len(normals)) < 2 ** 31:  # the corner tables kept: half
+        vi = vi.astype(np.int32)
+        ni = None if ni is None else ni.astype(np.int32)
     if is_face.all():  # the usual case: no l/p elements to leave out
         face_vertices, face_ni, face_sizes = vi, ni, sizes
     else:
@@ -447,7 +450,7 @@ def _parse_compiled(path, raw):
         face_vertices, face_sizes = vi[corner_face], sizes[is_face]
         face_ni = None if ni is None else ni[corner_face]
     if face_ni is None:  # no vn in the file: no corner names a normal (read only)
-        face_ni = np.broadcast_to(np.int64(-1), face_vertices.shape)
+        face_ni = np.broadcast_to(np.array(-1, face_vertices.dtype), face_vertices.shape)
     return ObjDocument(path=str(path), lines=None, positions=scan["positions"],
                        v_line=scan["v_line"], v_tail=None, normals=normals,
                        vn_line=scan["vn_line"], vn_vertex=vn_vertex, face_count=len(sizes),
