@@ -28,8 +28,8 @@ $(STAMP): pyproject.toml
 	  && $(BIN)/python -m pip install --disable-pip-version-check torch==2.13.0 >>$(SETUP_LOG) 2>&1 \
 	  && $(BIN)/python -m pip install --disable-pip-version-check -e '.[train,preview,evaluate,batch,fast,dev]' >>$(SETUP_LOG) 2>&1 \
 	  || { tail -n 40 $(SETUP_LOG); echo "make: set-up failed (see $(SETUP_LOG))"; exit 1; }
-	@echo "make: compiling the optional numba kernels once (MLS, large-file reader/writer)"
-	@$(BIN)/python -c "from neuralmls.runtime import mls_kernel; from neuralmls.runtime.formats import text_kernel; mls_kernel.kernel(); text_kernel.kernels()" >>$(SETUP_LOG) 2>&1 || true
+	@echo "make: compiling the optional numba kernels once (MLS, large-file reader/writer, normal sums)"
+	@$(BIN)/python -c "from neuralmls.runtime import mls_kernel, normals; from neuralmls.runtime.formats import text_kernel; mls_kernel.kernel(); text_kernel.kernels(); normals.kernels()" >>$(SETUP_LOG) 2>&1 || true
 	@touch $(STAMP)
 
 setup: $(STAMP)

@@ -36,6 +36,11 @@ CHUNK_ELEMENTS = 1 << 16  # normal elements turned per block (~15 MB of temporar
 CHUNK_PROBED = 1 << 17  # cloud points whose Jacobian is probed at once (4 probes each)
 
 
+def kernels():
+    """The compiled normal sums ({name: function}), or None without numba (loads them)."""
+    return _KERNELS.get()
+
+
 def prefetch():
     """Start loading the compiled normal sums in the background (for a mesh of at least
     COMPILED_MIN_CORNERS corners about to be refitted)."""
