@@ -252,7 +252,8 @@ class Rig:
         return w
 
     def weights(self, points, temperature=None, shared=False):
-        """Weights softmax(logits / T + lock) (n, k) float32, rows sum to 1 (a new array).
+        """Weights softmax(logits / T + lock) (n, k) float32, rows sum to 1 (a new array,
+        unless ``shared``).
 
         points : (n, 3) asset-space positions
         temperature : > 0; None = the rig's default. Low T -> nearly one-hot

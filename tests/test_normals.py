@@ -124,6 +124,23 @@ def test_point_cloud_normals_follow_the_jacobian(ball, tmp_path):
     assert err.mean() <= 0.5 and np.percentile(err, 99) <= 2.0, (err.mean(), err.max())
 
 
+def test_jacobian_probes_in_blocks_give_the_same_maps(ball, monkeypatch):
+    """Probed in blocks of a few points or all at once: the same maps (with a deformation
+    that does not depend on its batch)."""
+    from neuralmls.runtime import normals as N
+    _, rig, _, v, _, vn = ball
+    rng = np.random.default_rng(3)
+    a = rng.normal(size=(3, 3)) * 0.1 + np.eye(3)
+
+    def deform(x):  # smooth, batch-independent
+        return x @ a.T + 0.05 * np.sin(3.0 * x)
+    maps = np.repeat(a[None], len(v), axis=0)
+    step = N.difference_step(v)
+    whole = N.jacobian_maps(v, vn, deform, maps, step)
+    monkeypatch.setattr(N, "CHUNK_PROBED", 7)
+    np.testing.assert_array_equal(N.jacobian_maps(v, vn, deform, maps, step), whole)
+
+
 def test_ply_mesh_vertex_normals_kept_and_refitted(ball, tmp_path):
     folder, rig, obj, v, f, vn = ball
     q = lift_targets(rig)

@@ -204,6 +204,35 @@ def test_corners_with_many_digits_are_read_exactly(tmp_path, reader):
     path.write_bytes(_ascii("0 0 0", "1 0 0", "0 1 0", "1 1 0", "4 1 2.0000000000000000 0 "
                             + " ".join(["3.0000000000000000"]), faces=1))
     assert read_ply(path).triangles.tolist() == [[1, 2, 0], [1, 0, 3]]
+    assert reader[1] == ([True, False] if reader[0] == "compiled" else [])  # faces declined
+
+
+def test_a_long_number_only_checked_keeps_the_compiled_scanner(tmp_path, reader):
+    """A 21-digit value in a column that is not kept (a texcoord, a colour) is a number:
+    the scanner checks it without needing it exact."""
+    path = tmp_path / "t.ply"
+    head = ["ply", "format ascii 1.0", "element vertex 3", "property float x",
+            "property float y", "property float z", "property float quality", "element face 1",
+            "property list uchar int vertex_indices", "property list uchar float texcoord",
+            "end_header"]
+    rows = ["0 0 0 0.123456789012345678901", "1 0 0 1", "0 1 0 2",
+            "3 0 1 2 2 0.123456789012345678901 1"]
+    path.write_text("\n".join(head + rows) + "\n")
+    assert read_ply(path).triangles.tolist() == [[0, 1, 2]]
+    assert reader[1] == ([True, True] if reader[0] == "compiled" else [])
+
+
+def test_small_ascii_writes_do_not_load_numba(tmp_path):
+    import subprocess
+    import sys
+    path = tmp_path / "s.ply"
+    path.write_bytes(_ascii(*QUAD))
+    code = ("import sys; from neuralmls.runtime.formats.ply_document import read_ply; "
+            f"d = read_ply({str(path)!r}); d.render_bytes(d.positions + 1.0); "
+            "print('numba' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True).stdout.strip()
+    assert out == "False"
 
 
 def test_errors_name_the_right_line_past_the_first_block(tmp_path, monkeypatch, reader):
@@ -241,6 +270,8 @@ def test_a_large_ascii_cloud_is_read_in_blocks(tmp_path, rng, monkeypatch):
     want = whole.render_bytes(moved)
     monkeypatch.setattr(ply_ascii, "CHUNK_LINES", 7)
     monkeypatch.setattr(text_kernel, "SPLICE_LINES", 13)
+    monkeypatch.setattr(text_kernel, "SPLICE_LINES_NUMPY", 11)
+    monkeypatch.setattr(text_kernel, "SPLICE_BYTES", 100)
     doc = read_ply(path)
     assert np.array_equal(doc.positions, pts.astype(np.float64))
     assert doc.render_bytes(moved) == want

@@ -91,18 +91,24 @@ def test_reading_and_writing_match_the_numpy_path(tmp_path, monkeypatch, seed):
         slow.render_bytes(moved, normals, replaced)
     want = slow.render_bytes(moved, normals, replaced)
     raw = np.frombuffer(fast.raw, np.uint8)
-    for per_piece, gap in ((1, 1 << 20), (2, 1 << 20), (7, 1 << 20), (1, 1), (3, 16), (7, 64)):
-        # pieces end mid-file, before a replaced line's ending; untouched stretches of at
-        # least ``gap`` bytes go out as views of the input (the rest as spliced copies)
+    for per_piece, gap, budget in ((1, 1 << 20, 1 << 26), (2, 1 << 20, 1 << 26),
+                                   (7, 1 << 20, 1 << 26), (1, 1, 1 << 26), (3, 16, 1 << 26),
+                                   (7, 64, 1 << 26), (1 << 18, 1 << 20, 40), (5, 16, 90)):
+        # pieces end mid-file, before a replaced line's ending, after ``per_piece`` replaced
+        # lines or ``budget`` input bytes; untouched stretches of at least ``gap`` bytes go
+        # out as views of the input (the rest as spliced copies)
         monkeypatch.setattr(text_kernel, "SPLICE_LINES", per_piece)
         monkeypatch.setattr(text_kernel, "SPLICE_GAP", gap)
+        monkeypatch.setattr(text_kernel, "SPLICE_BYTES", budget)
         pieces = list(fast.render_pieces(moved, normals, replaced))
         assert len(pieces) > 1
         assert b"".join(bytes(p) for p in pieces) == want
         views = [p for p in pieces if np.shares_memory(p, raw)]
         assert all(not p.flags.writeable for p in views)
-        if gap == 1:  # every untouched stretch, the tail included, is a view
+        if gap == 1:  # every untouched stretch is a view (so pieces alternate), the tail too
             assert views and bytes(views[-1]) == want[len(want) - len(views[-1]):]
+            assert not any(np.shares_memory(a, raw) and np.shares_memory(b, raw)
+                           for a, b in zip(pieces, pieces[1:], strict=False))
 
 
 def test_splicing_without_replaced_lines_gives_the_input(monkeypatch):

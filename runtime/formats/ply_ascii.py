@@ -13,8 +13,11 @@ comment and element stays as read. A ``float`` value is written as ``%.9g`` of t
 float32 it stands for (it reads back as that float), a ``double`` as ``%.17g``; three
 replaced values in a row (``x y z``) are joined by single spaces.
 
-Rows are read in blocks of CHUNK_LINES lines (bounded temporaries); values are parsed
-by numpy, the output spliced piece by piece (:func:`.text_kernel.splice_pieces`).
+Large files (``text_kernel.worth_it``) are read by a compiled row scanner
+(:func:`.text_kernel.scan_ply_rows`); anything it finds irregular, and every smaller file
+or an install without numba, is read by numpy in blocks of CHUNK_LINES rows (bounded
+temporaries), which owns every error message. The output is spliced piece by piece
+(:func:`.text_kernel.splice_pieces`).
 """
 
 import math

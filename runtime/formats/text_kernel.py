@@ -1,8 +1,10 @@
 """Compiled reading and writing of large text assets (optional: numba, the 'fast' extra).
 
 One pass over the bytes of an OBJ classifies its lines and parses ``v``/``vn`` numbers
-and ``f``/``l``/``p`` corners; writing splices newly formatted lines into the original
-bytes. Both give exactly what the numpy/Python path gives:
+and ``f``/``l``/``p`` corners (likewise the rows of an ``.xyz`` cloud and of an ASCII
+PLY element); writing splices newly formatted lines (or values) into the original
+bytes, piece by piece (:func:`splice_pieces`, which with :func:`format_lines` also runs
+without numba, in numpy and Python). Both give exactly what the numpy/Python path gives:
 
 - numbers are read with the exact fast path of decimal conversion (an integer mantissa
   of at most 15 digits times a power of ten up to 10^22 is one correctly rounded float
@@ -306,15 +308,16 @@ def scan_obj(raw):
 
 # ----------------------------------------------------------------------------- ASCII PLY
 def _scan_ply(buf, starts, ends, kinds, want, run_first, run_last, out, spans, unsure, sizes,
-              items, scratch, flags):
+              items, scratch, flags, junk):
     """One pass over an ASCII PLY element's rows (line spans ``starts``/``ends``): every
     token must be a number, each row exactly its properties' values. kinds per property:
     0 a scalar (column c goes to out[row, want[c]]; want -1: only checked), 1 the list
     whose counts go to sizes[row] and items to ``items`` (flat), 2 another list (checked).
     run_first / run_last name, per output slot, the run whose span (spans[row, 2 run],
     spans[row, 2 run + 1]) it starts / ends (-1: none). Sets unsure[row] where a wanted
-    value needs Python. Returns OK, or IRREGULAR for anything else (the numpy reader then
-    owns every message); flags[1] gets the item count."""
+    value needs Python; values only checked may be inexact (``junk`` takes their flag),
+    counts and collected items may not. Returns OK, or IRREGULAR for anything else (the
+    numpy reader then owns every message); flags[1] gets the item count."""
     nitems = 0
     nprops = len(kinds)
     for r in range(len(starts)):
@@ -329,12 +332,14 @@ def _scan_ply(buf, starts, ends, kinds, want, run_first, run_last, out, spans, u
                 break
             s = j
             if left > 0:
-                j = _number(buf, j, e, scratch, 0, 0, flags)  # flags[0]: unsure
                 if kinds[prop] == 1:
+                    j = _number(buf, j, e, scratch, 0, 0, flags)  # flags[0]: unsure
                     if nitems >= items.shape[0]:
                         return IRREGULAR
                     items[nitems, 0] = scratch[0, 0]
                     nitems += 1
+                else:
+                    j = _number(buf, j, e, scratch, 0, 0, junk)
                 left -= 1
                 if left == 0:
                     prop += 1
@@ -349,7 +354,7 @@ def _scan_ply(buf, starts, ends, kinds, want, run_first, run_last, out, spans, u
                     if run_last[slot] >= 0:
                         spans[r, 2 * run_last[slot] + 1] = j
                 else:
-                    j = _number(buf, j, e, scratch, 0, 0, flags)
+                    j = _number(buf, j, e, scratch, 0, 0, junk)
                 prop += 1
             else:
                 j = _number(buf, j, e, scratch, 0, 0, flags)
@@ -393,6 +398,8 @@ def scan_ply_rows(raw, starts, ends, kinds, want=(), runs=(), scan=None):
     n = len(starts)
     kinds = np.asarray(kinds, dtype=np.int64)
     want = np.asarray(list(want) or [-1] * len(kinds), dtype=np.int64)
+    if len(want) != len(kinds) or (kinds == 1).sum() > 1 or not np.isin(kinds, (0, 1, 2)).all():
+        raise ValueError("scan_ply_rows: one want per property, kinds 0/1/2, one list kept")
     slots = int(want.max(initial=-1)) + 1
     run_first = np.full(max(slots, 1), -1, np.int64)
     run_last = np.full(max(slots, 1), -1, np.int64)
@@ -408,7 +415,7 @@ def scan_ply_rows(raw, starts, ends, kinds, want=(), runs=(), scan=None):
     flags = np.zeros(2, np.int64)
     if scan(buf, np.asarray(starts, np.int64), np.asarray(ends, np.int64), kinds, want,
             run_first, run_last, out, spans, unsure, sizes, items, np.empty((1, 1)),
-            flags) != OK:
+            flags, np.zeros(1, np.bool_)) != OK:
         return None
     return {"values": out[:, :slots], "spans": spans[:, :2 * len(runs)], "unsure": unsure,
             "sizes": sizes if collect else None, "items": items[:int(flags[1]), 0]}
@@ -734,6 +741,9 @@ def _first_use(corner_n, corner_v, out):
             out[g] = corner_v[c]
 
 
+FORMAT_MIN_ROWS = 1 << 14  # fewer rows: Python formats them (no numba to load for them)
+
+
 def python_lines(values, fmt):
     """(text bytes as uint8, offsets (n + 1,)) of ``fmt % row`` for each row of values
     (n, m), rows back to back: Python's own formatting (no numba needed)."""
@@ -750,7 +760,7 @@ def format_lines(values, prefix, prec, threads=None):
     numba, Python formats them (:func:`python_lines`)."""
     from ..cpu import default_threads, run_blocks
     values = np.ascontiguousarray(values, dtype=np.float64).reshape(-1, 3)
-    if kernels() is None:
+    if len(values) < FORMAT_MIN_ROWS or kernels() is None:
         return python_lines(values, prefix.decode("ascii") + " ".join([f"%.{prec}g"] * 3))
     threads = default_threads() if threads is None else max(1, int(threads))
     n = len(values)
@@ -809,6 +819,7 @@ def _splice_numpy(raw, starts, content_ends, lines, text, tstart, tlen, out):
 SPLICE_LINES = 1 << 18  # replaced lines per output piece (a few MiB each)
 SPLICE_LINES_NUMPY = 1 << 14  # the same without numba (its gather indexes every byte)
 SPLICE_GAP = 1 << 20  # untouched bytes between replaced lines from which they go out as a view
+SPLICE_BYTES = 1 << 26  # input bytes a piece spans at most (short gaps are copied into it)
 
 
 def formatted(values, prefix, prec):
@@ -832,16 +843,17 @@ def splice_pieces(raw, starts, ends, replacements):
     or none on an unterminated last line), in consecutive pieces (uint8 arrays; write
     each as is), so a large file's output never exists whole, next to its input or at all.
 
-    Each piece holds at most SPLICE_LINES replaced lines, whose text is made for that
-    piece alone; a stretch of at least SPLICE_GAP untouched bytes (an OBJ's ``vt`` or
-    ``f`` block, the file's tail) goes out as a read-only view of ``raw``, not a copy.
+    Each piece holds at most SPLICE_LINES replaced lines and spans at most SPLICE_BYTES of
+    the input, its replaced lines' text made for that piece alone; a stretch of at least
+    SPLICE_GAP untouched bytes (an OBJ's ``vt`` or ``f`` block, the file's tail) goes out
+    as a read-only view of ``raw``, not a copy.
 
     starts, ends : (lines,) byte spans of every line (the newline excluded)
     replacements : list of (line indices (r,), make) with make(rows) -> (text uint8,
         offsets (len(rows) + 1,)) the new text of those of its lines (:func:`formatted`,
         :func:`given`); any order across replacements (v and vn lines may interleave)
     """
-    k = kernels()
+    k = kernels() if worth_it(len(raw)) else None  # a small file: not worth loading numba
     splice = _splice_numpy if k is None else k["splice"]
     buf = np.frombuffer(raw, dtype=np.uint8)
     starts, ends = np.asarray(starts), np.asarray(ends)  # (int32 or int64: indexed first)
@@ -860,8 +872,12 @@ def splice_pieces(raw, starts, ends, replacements):
     gaps = starts[lines[apart]].astype(np.int64) - ends[lines[apart - 1]]
     cuts = apart[gaps >= SPLICE_GAP].tolist()
     bounds, step = [], max(1, int(SPLICE_LINES if k is not None else SPLICE_LINES_NUMPY))
+    budget = max(1, int(SPLICE_BYTES))
     for a, b in zip([0] + cuts, cuts + [len(lines)], strict=True):
-        bounds += [(first, min(first + step, b)) for first in range(a, b, step)]
+        at = starts[lines[a:b]].astype(np.int64)  # a piece also ends after SPLICE_BYTES
+        firsts = np.union1d(np.arange(0, b - a, step),
+                            np.flatnonzero(np.diff((at - at[0]) // budget)) + 1) + a
+        bounds += list(zip(firsts.tolist(), np.append(firsts[1:], b).tolist(), strict=True))
     lo = 0  # raw bytes before ``lo`` are out
     for first, last in bounds:
         piece_lines = lines[first:last]
