@@ -161,6 +161,11 @@ HOSTILE = [
     ("negative-corner", _ascii(*QUAD, "3 0 1 -1", faces=1), "face 1 refers to vertex -1"),
     ("fractional-corner", _ascii(*QUAD, "3 0 1 2.5", faces=1), "refers to vertex 2.5"),
     ("negative-count", _ascii(*QUAD, "-1 0 1 2", faces=1), "corner count of -1"),
+    ("end-header-without-newline", b"ply\nformat ascii 1.0\nelement vertex 0\nproperty "
+     b"float x\nproperty float y\nproperty float z\nend_header", "PLY has no vertices"),
+    ("two-corner-lists", _ascii(*QUAD, "3 0 1 2 3 0 1 2", faces=1).replace(
+        b"vertex_indices\n", b"vertex_indices\nproperty list uchar int vertex_index\n"),
+     "two corner lists (vertex_indices and vertex_index)"),
     ("nan-coordinate", _ascii("0 0 0", "nan 0 0", "1 1 0", "0 1 0"), "NaN or infinite"),
     ("infinite-corner", _ascii(*QUAD, "3 0 1 inf", faces=1), "face 1 refers to vertex inf"),
     ("huge-corner", _ascii(*QUAD, "3 0 1 1e300", faces=1), "face 1 refers to vertex 1e+300"),

@@ -321,7 +321,9 @@ def _list_position(path, element):
     when its rows cannot be split by position (another list property)."""
     names = [p[0] for p in element.properties if p[1] == "list" and p[0] in FACE_LISTS]
     if len(names) != 1:
-        raise AssetError(f"{path}: the PLY face element has no vertex_indices list")
+        raise AssetError(f"{path}: the PLY face element has " + (
+            "no vertex_indices list" if not names else
+            f"two corner lists ({' and '.join(names)})"))
     props = element.properties
     at = [p[0] for p in props].index(names[0])
     item = props[at][2][1]

@@ -273,7 +273,9 @@ def _face_corners(path, raw, element, rows, order, vertex_count):
     """(sizes (f,), corners (sum,)) int64 of the face element; every corner names a vertex."""
     names = [p[0] for p in element.properties if p[1] == "list" and p[0] in FACE_LISTS]
     if len(names) != 1:
-        raise AssetError(f"{path}: the PLY face element has no vertex_indices list")
+        raise AssetError(f"{path}: the PLY face element has " + (
+            "no vertex_indices list" if not names else
+            f"two corner lists ({' and '.join(names)})"))
     name = names[0]
     item = np.dtype(order + PLY_TYPES[dict((p[0], p[2]) for p in element.properties)[name][1]])
     if item.kind not in "iu":

@@ -67,11 +67,13 @@ def parse_ply_header(raw, path):
     head = raw[:PLY_HEADER_MAX]
     while at < len(head):
         end = head.find(b"\n", at)
-        if end < 0:
-            break
+        if end < 0:  # a last line without its newline: only 'end_header' (an empty body)
+            end = len(head) if len(raw) <= PLY_HEADER_MAX else -1
+            if end < 0 or head[at:].rstrip(b"\r").strip(b" \t") != b"end_header":
+                break
         line = head[at:end]
         line = line[:-1] if line.endswith(b"\r") else line
-        at = end + 1
+        at = min(end + 1, len(head))
         if line.strip(b" \t") == b"end_header":
             body = at
             break
