@@ -200,6 +200,12 @@ HOSTILE = [
 
 @pytest.mark.parametrize("name, data, message", HOSTILE, ids=[h[0] for h in HOSTILE])
 def test_hostile_ply_is_refused_in_one_line(teapot_rig, tmp_path, capsys, name, data, message):
+    assert_refused_in_one_line(teapot_rig, tmp_path, capsys, data, message)
+
+
+def assert_refused_in_one_line(teapot_rig, tmp_path, capsys, data, message):
+    """``neuralmls deform`` of a PLY holding ``data``: exit 3, one error line (holding
+    ``message`` unless None), nothing written, the input as it was."""
     src, out = tmp_path / "h.ply", tmp_path / "o.ply"
     src.write_bytes(data)
     cp = tmp_path / "cp.json"

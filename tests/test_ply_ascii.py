@@ -8,7 +8,7 @@ import pytest
 from neuralmls.cli import main
 from neuralmls.runtime.formats import text_kernel
 from neuralmls.runtime.formats.ply_document import read_ply
-from test_ply import VERTEX, _binary_ply, _mesh
+from test_ply import VERTEX, _binary_ply, _mesh, assert_refused_in_one_line
 
 PLY_NAMES = {"f4": "float", "f8": "double", "u1": "uchar", "i4": "int"}
 LIFT = '{"deformations": [{"name": "lift", "targets": {"spout_tip": [0, 0.25, -0.3]}}]}'
@@ -180,15 +180,7 @@ HOSTILE = [
 @pytest.mark.parametrize("name, data, message", HOSTILE, ids=[h[0] for h in HOSTILE])
 def test_hostile_ascii_ply_is_refused_in_one_line(teapot_rig, tmp_path, capsys, name, data,
                                                   message, reader):
-    src, out = tmp_path / "h.ply", tmp_path / "o.ply"
-    src.write_bytes(data)
-    cp = tmp_path / "cp.json"
-    cp.write_text('{"deformations": [{"name": "up", "offsets": {}}]}')
-    rc = main(["deform", str(teapot_rig), str(src), "-d", f"{cp}:up", "-o", str(out)])
-    err = capsys.readouterr().err.strip().splitlines()
-    assert rc == 3 and len(err) == 1 and err[0].startswith("neuralmls: error: "), (rc, err)
-    assert message in err[0], err[0]
-    assert not out.exists() and src.read_bytes() == data
+    assert_refused_in_one_line(teapot_rig, tmp_path, capsys, data, message)
 
 
 def test_unsure_numbers_and_many_digits_read_exactly(tmp_path, reader):

@@ -241,17 +241,10 @@ def _read_vertices(path, buf, starts, ends, vertex, columns, numbers, row0):
     normals = np.empty((n, 3)) if "nx" in columns else None
     spans = {name: (np.empty(n, np.int64), np.empty(n, np.int64)) for name in order}
     for lo, s, e in _blocks(starts, ends):
-        ts, te, per_line = _tokens(buf, s, e)
-        bad = np.flatnonzero(per_line != p)
-        if len(bad):
-            raise _count_error(path, numbers, row0 + lo + int(bad[0]), vertex,
-                               int(per_line[bad[0]]), p)
-        values = _parse_numbers(buf, ts, te, path, numbers, row0 + lo,
-                                lambda i, lo=lo: row0 + lo + i // p).reshape(-1, p)
+        ts, te, values = _scalar_rows(path, buf, s, e, vertex, numbers, row0 + lo)
         for column, prec in columns.values():
             if prec == 9:  # a float property holds a float32, as in a binary file
                 values[:, column] = _float32(values[:, column])
-        ts, te = ts.reshape(-1, p), te.reshape(-1, p)
         for axis, name in enumerate("xyz"):
             positions[lo:lo + len(s), axis] = values[:, columns[name][0]]
         if normals is not None:
@@ -448,14 +441,21 @@ def _check_rows(path, buf, starts, ends, element, numbers, row0):
     if any(kind == "list" for _, kind, _ in element.properties):
         _walk_rows(path, buf, starts, ends, element, numbers, row0)
         return
-    p = len(element.properties)
     for lo, s, e in _blocks(starts, ends):
-        ts, te, per_line = _tokens(buf, s, e)
-        bad = np.flatnonzero(per_line != p)
-        if len(bad):
-            raise _count_error(path, numbers, row0 + lo + int(bad[0]), element,
-                               int(per_line[bad[0]]), p)
-        _parse_numbers(buf, ts, te, path, numbers, row0 + lo, lambda i, lo=lo: row0 + lo + i // p)
+        _scalar_rows(path, buf, s, e, element, numbers, row0 + lo)
+
+
+def _scalar_rows(path, buf, starts, ends, element, numbers, first):
+    """(token starts, token ends, values), each (rows, properties), of a block of rows of
+    scalars only, ``first`` the body row of its first; an AssetError naming the line of a
+    row with another count of values or a value that is not a number."""
+    p = len(element.properties)
+    ts, te, per_line = _tokens(buf, starts, ends)
+    bad = np.flatnonzero(per_line != p)
+    if len(bad):
+        raise _count_error(path, numbers, first + int(bad[0]), element, int(per_line[bad[0]]), p)
+    values = _parse_numbers(buf, ts, te, path, numbers, first, lambda i: first + i // p)
+    return ts.reshape(-1, p), te.reshape(-1, p), values.reshape(-1, p)
 
 
 # --------------------------------------------------------------------------- writing
