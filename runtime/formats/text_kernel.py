@@ -936,6 +936,21 @@ def _self_test(found):
                         scan=found["scan_ply"])
     if got is None or got["sizes"].tolist() != [3] or got["items"].tolist() != [0, 1, 2]:
         raise RuntimeError("PLY row scanner self-test failed")
+    # the .xyz scanner and writer too (so a set-up that loads the kernels caches them all)
+    buf = np.frombuffer(b"# c\n1 2 3 0 0 1 7\n", np.uint8)
+    starts, ends, point_line, tail3, tail6 = (np.zeros(3, np.int64) for _ in range(5))
+    pos, nrm = np.zeros((3, 3)), np.zeros((3, 3))
+    has6, unsure, counts = np.zeros(3, np.bool_), np.zeros(3, np.bool_), np.zeros(2, np.int64)
+    if found["scan_xyz"](buf, starts, ends, point_line, pos, nrm, has6, tail3, tail6, unsure,
+                         counts) != OK or pos[0].tolist() != [1.0, 2.0, 3.0] or not has6[0]:
+        raise RuntimeError(".xyz scanner self-test failed")
+    text = np.frombuffer(b"4 5 6", np.uint8)
+    out = np.zeros(64, np.uint8)
+    n = found["render_xyz"](buf, starts[:2], ends[:2], point_line[:1], tail3[:1], text,
+                            np.array([0, 5], np.int64), np.zeros(0, np.uint8),
+                            np.zeros(1, np.int64), False, out)
+    if not bytes(out[:n]).startswith(b"# c\n4 5 6"):
+        raise RuntimeError(f".xyz writer self-test failed: {bytes(out[:n])!r}")
     first = np.full(3, -1, np.int64)
     found["first_use"](np.array([2, -1, 0, 2, 0]), np.array([5, 6, 7, 8, 9]), first)
     if first.tolist() != [7, -1, 5]:
