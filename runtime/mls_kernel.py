@@ -285,16 +285,18 @@ def _load():
 
 
 def _warm_up(fn):
-    """Compile (or load) both weight dtypes now, on a tiny input, and check one result."""
+    """Compile (or load) both weight dtypes, writable and read-only (a rig's shared
+    weights), now, on a tiny input, and check one result."""
     x = np.array([[0.2, 0.1, 0.3]])
     p = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
     turn = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])  # about z
     q = p @ turn.T
     zero = np.zeros(3)
-    for dtype in (np.float64, np.float32):
+    for dtype, writable in ((np.float64, True), (np.float32, True), (np.float32, False)):
         out, lin, flagged = np.empty((1, 3)), np.empty((1, 9)), np.zeros(1, dtype=np.bool_)
-        fn(x, zero, zero, np.array([[0.1, 0.2, 0.3, 0.4]], dtype=dtype), p, q, False, 1.0,
-           out, lin, flagged)
+        w = np.array([[0.1, 0.2, 0.3, 0.4]], dtype=dtype)
+        w.setflags(write=writable)
+        fn(x, zero, zero, w, p, q, False, 1.0, out, lin, flagged)
         if flagged[0] or not np.allclose(out, x @ turn.T):
             raise RuntimeError(f"kernel self-test failed: {out.tolist()}")
 

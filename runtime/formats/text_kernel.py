@@ -925,12 +925,16 @@ def _self_test(found):
     if bytes(out[:size]).decode() != want or unsure.any():
         raise RuntimeError("formatter self-test failed")
     lines = np.array([0], np.int64)
-    text = np.frombuffer(b"v 0 0 0", np.uint8)
-    spliced = np.empty(64, np.uint8)
-    n = found["splice"](buf, np.array([0, 14, 23]), np.array([13, 22, 40]), lines, text,
-                        np.array([0], np.int64), np.array([7], np.int64), spliced)
-    if bytes(spliced[:n]) != b"v 0 0 0" + raw[13:]:
-        raise RuntimeError("splice self-test failed")
+    given = np.frombuffer(b"v 0 0 0", np.uint8)
+    for source, text in ((buf, given), (buf, given.copy()), (buf.copy(), given)):
+        # read-only or writable input and text (a file's bytes, given lines and Python's
+        # numbers are read-only; format_lines' text and its own merge are not): numba
+        # compiles each kind once, so all are cached here
+        spliced = np.empty(64, np.uint8)
+        n = found["splice"](source, np.array([0, 14, 23]), np.array([13, 22, 40]), lines, text,
+                            np.array([0], np.int64), np.array([7], np.int64), spliced)
+        if bytes(spliced[:n]) != b"v 0 0 0" + raw[13:]:
+            raise RuntimeError("splice self-test failed")
     rows = np.frombuffer(b"1 2.5 x\n3 0 1 2 9\n", np.uint8)
     got = scan_ply_rows(rows.tobytes(), np.array([8]), np.array([17]), [1, 0],
                         scan=found["scan_ply"])
@@ -944,7 +948,7 @@ def _self_test(found):
     if found["scan_xyz"](buf, starts, ends, point_line, pos, nrm, has6, tail3, tail6, unsure,
                          counts) != OK or pos[0].tolist() != [1.0, 2.0, 3.0] or not has6[0]:
         raise RuntimeError(".xyz scanner self-test failed")
-    text = np.frombuffer(b"4 5 6", np.uint8)
+    text = np.frombuffer(b"4 5 6", np.uint8).copy()  # writable, as format_lines' text
     out = np.zeros(64, np.uint8)
     n = found["render_xyz"](buf, starts[:2], ends[:2], point_line[:1], tail3[:1], text,
                             np.array([0, 5], np.int64), np.zeros(0, np.uint8),
