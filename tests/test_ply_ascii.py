@@ -135,6 +135,30 @@ def test_faces_with_more_lists_are_walked(tmp_path, reader):
     assert reader[1] == ([True, True] if reader[0] == "compiled" else [])
 
 
+def test_many_rows_with_several_lists_take_the_compiled_scanner(tmp_path, monkeypatch):
+    """In a small file too: a Python walk over many such rows costs more than numba."""
+    from neuralmls.runtime.formats import ply_ascii
+    if text_kernel.kernels() is None:
+        pytest.skip(f"numba kernels unavailable: {text_kernel._KERNELS.error}")
+    head = ["ply", "format ascii 1.0", "element vertex 4", "property float x",
+            "property float y", "property float z", "element face 3",
+            "property list uchar int vertex_indices", "property list uchar float texcoord",
+            "element edge 2", "property list uchar int vertex_index", "end_header"]
+    rows = ["0 0 0", "1 0 0", "1 1 0", "0 1 0", "3 0 1 2 2 0.5 0.5", "3 0 2 3 0", "4 0 1 2 3 0",
+            "2 0 1", "2 1 2"]
+    path = tmp_path / "w.ply"
+    path.write_text("\n".join(head + rows) + "\n")
+    walked = read_ply(path).triangles.tolist()
+    used = []
+    scan = text_kernel.scan_ply_rows
+    monkeypatch.setattr(text_kernel, "scan_ply_rows",
+                        lambda *a, **k: used.append(1) or scan(*a, **k))
+    monkeypatch.setattr(ply_ascii, "WALK_ROWS", 2)
+    assert read_ply(path).triangles.tolist() == walked == [[0, 1, 2], [0, 2, 3], [0, 1, 2],
+                                                            [0, 2, 3]]
+    assert len(used) == 2  # the faces and the edges
+
+
 def _ascii(*rows, vertex=4, faces=None, props=("x", "y", "z")):
     head = ["ply", "format ascii 1.0", f"element vertex {vertex}"]
     head += [f"property float {p}" for p in props]

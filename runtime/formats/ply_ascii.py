@@ -30,6 +30,7 @@ from ..errors import AssetError
 from . import text_kernel
 
 CHUNK_LINES = 1 << 17  # element rows tokenised at once
+WALK_ROWS = 1 << 16  # rows from which the compiled scanner reads what Python would walk
 FACE_LISTS = ("vertex_indices", "vertex_index")  # the face element's corner list, by name
 _REPLACED = (("x", "y", "z"), ("nx", "ny", "nz"))
 
@@ -330,7 +331,7 @@ def _list_position(path, element):
 def _read_faces(path, buf, starts, ends, element, numbers, row0, vertex_count):
     """(sizes (f,), corners (sum,)) int64 of the face element's corner lists."""
     where = _list_position(path, element)
-    if text_kernel.worth_it(len(buf)) and len(starts):
+    if len(starts) and _compiled_rows(buf, starts, walked=where is None):
         got = text_kernel.scan_ply_rows(buf, starts, ends, _kinds(element, FACE_LISTS))
         if got is not None:
             return _checked_corners(path, got["sizes"], got["items"], vertex_count, numbers,
@@ -370,6 +371,14 @@ def _read_faces(path, buf, starts, ends, element, numbers, row0, vertex_count):
     return _checked_corners(path, np.concatenate(sizes) if sizes else np.zeros(0, np.int64),
                             np.concatenate(corners) if corners else np.zeros(0), vertex_count,
                             numbers, row0)
+
+
+def _compiled_rows(buf, starts, walked=False):
+    """Whether the compiled scanner should read these rows: a large file, or rows that
+    numpy cannot split (several lists: a Python walk, ~10 us a row) numerous enough that
+    loading numba costs less (WALK_ROWS)."""
+    return text_kernel.worth_it(len(buf)) or (
+        walked and len(starts) >= WALK_ROWS and text_kernel.kernels() is not None)
 
 
 def _kinds(element, collected=()):
@@ -435,10 +444,11 @@ def _check_rows(path, buf, starts, ends, element, numbers, row0):
     """Rows of another element: numbers, as many as its properties ask for."""
     if not len(starts):
         return
-    if text_kernel.worth_it(len(buf)) and text_kernel.scan_ply_rows(
+    lists = any(kind == "list" for _, kind, _ in element.properties)
+    if _compiled_rows(buf, starts, walked=lists) and text_kernel.scan_ply_rows(
             buf, starts, ends, _kinds(element)) is not None:
         return
-    if any(kind == "list" for _, kind, _ in element.properties):
+    if lists:
         _walk_rows(path, buf, starts, ends, element, numbers, row0)
         return
     for lo, s, e in _blocks(starts, ends):
