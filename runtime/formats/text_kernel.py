@@ -744,13 +744,17 @@ def _first_use(corner_n, corner_v, out):
 FORMAT_MIN_ROWS = 1 << 14  # fewer rows: Python formats them (no numba to load for them)
 
 
+def _joined(texts):
+    """(text bytes as uint8, offsets (n + 1,)) of a list of bytes, back to back."""
+    offsets = np.zeros(len(texts) + 1, np.int64)
+    np.cumsum([len(t) for t in texts], out=offsets[1:])
+    return np.frombuffer(b"".join(texts), np.uint8), offsets
+
+
 def python_lines(values, fmt):
     """(text bytes as uint8, offsets (n + 1,)) of ``fmt % row`` for each row of values
     (n, m), rows back to back: Python's own formatting (no numba needed)."""
-    rows = [(fmt % tuple(r)).encode("ascii") for r in np.asarray(values).tolist()]
-    offsets = np.zeros(len(rows) + 1, np.int64)
-    np.cumsum([len(r) for r in rows], out=offsets[1:])
-    return np.frombuffer(b"".join(rows), np.uint8), offsets
+    return _joined([(fmt % tuple(r)).encode("ascii") for r in np.asarray(values).tolist()])
 
 
 def format_lines(values, prefix, prec, threads=None):
@@ -831,11 +835,7 @@ def formatted(values, prefix, prec):
 
 def given(texts):
     """A replacement's text maker for :func:`splice_pieces` from a list of bytes."""
-    def make(rows):
-        chosen = [texts[r] for r in np.asarray(rows).tolist()]
-        offsets = np.concatenate([[0], np.cumsum([len(t) for t in chosen])]).astype(np.int64)
-        return np.frombuffer(b"".join(chosen), np.uint8), offsets
-    return make
+    return lambda rows: _joined([texts[r] for r in np.asarray(rows).tolist()])
 
 
 def splice_pieces(raw, starts, ends, replacements):
@@ -902,7 +902,7 @@ def splice_pieces(raw, starts, ends, replacements):
         size = hi - lo + int(tlen.sum() - (content_end - line_start).sum())
         out = np.empty(size, np.uint8)
         written = splice(buf[lo:hi], line_start - lo, content_end - lo,
-                              np.arange(last - first, dtype=np.int64), text, tstart, tlen, out)
+                         np.arange(last - first, dtype=np.int64), text, tstart, tlen, out)
         yield out[:written]
         lo = hi
     if lo < len(buf):
