@@ -149,7 +149,7 @@ def export_rig(result, path, names, control_points, rest_points, asset_path=None
         "normalization": {"center": model.center.numpy().astype(float).tolist(),
                           "scale": float(1.0 / model.inv_scale.item())},
         "defaults": {"temperature": float(temperature), "mode": mode,
-                     **({"lock_radius": list(result.lock_radius)}
+                     **({"lock": {"form": "blend", "radius": list(result.lock_radius)}}
                         if any(getattr(result, "lock_radius", ())) else {})},
         "model": {
             "architecture": f"MLP {'3' if not cfg.fourier_frequencies else 2 * cfg.fourier_frequencies}"

@@ -83,13 +83,12 @@ def torch_reference_mls(torch, x, w, p, q):
 
 
 def torch_reference_weights(torch, manifest, model_bytes, x, temperature, chunk=100_000,
-                            lock=None):
+                            rig=None):
     """The same MLP in torch (weights read from the rig), forward in large batches.
 
-    lock : the rig's singular-lock terms for x (``Rig.lock(x)``), or None; added to
-        logits / T as the runtime does
+    rig : the loaded rig, whose lock (if any) is applied to torch's logits as the runtime
+        applies it; None: the plain softmax
     """
-    rows, cols, values, exact_rows, exact_cols = lock if lock is not None else ((),) * 5
     import onnx
     from onnx import numpy_helper
     graph = onnx.load_from_string(model_bytes).graph
@@ -100,16 +99,12 @@ def torch_reference_weights(torch, manifest, model_bytes, x, temperature, chunk=
             h = (torch.as_tensor(x[lo:lo + chunk], dtype=torch.float32) - t["center"]) * t["inv_scale"]
             h = torch.relu(h @ t["W0"].T + t["b0"])
             h = torch.relu(h @ t["W1"].T + t["b1"])
-            z = (h @ t["W2"].T + t["b2"]) / temperature
-            if len(rows):
-                mine = (rows >= lo) & (rows < lo + len(z))
-                z[rows[mine] - lo, cols[mine]] += torch.as_tensor(values[mine])
-            out.append(torch.softmax(z, dim=1).numpy())
-    w = np.vstack(out)
-    if len(exact_rows):
-        w[exact_rows] = 0.0
-        w[exact_rows, exact_cols] = 1.0
-    return w
+            z = h @ t["W2"].T + t["b2"]
+            if rig is not None and rig.weight_lock is not None:
+                out.append(rig.weights_from_logits(x[lo:lo + chunk], z.numpy(), temperature))
+            else:
+                out.append(torch.softmax(z / temperature, dim=1).numpy())
+    return np.vstack(out)
 
 
 # --------------------------------------------------------------------------- assets
@@ -282,8 +277,7 @@ def bench_end_to_end(rig, torch, points, faces, tmp, repeat, console, manifest, 
     _log(console, line)
     if torch is not None:
         def reference():
-            w = torch_reference_weights(torch, manifest, model_bytes, points, t,
-                                        lock=rig.lock(points))
+            w = torch_reference_weights(torch, manifest, model_bytes, points, t, rig=rig)
             return torch_reference_mls(torch, points, w, rig.control_points,
                                        rig.control_points + offsets[0])
         t_ref, out_ref = _best(reference, 1)

@@ -118,6 +118,73 @@ def control_point_error(v0, v1, control_points, targets):
     return float(np.linalg.norm(v1[idx] - targets, axis=1).mean())
 
 
+NEEDLE_RADIUS = 0.02  # the needle measure's neighbourhood, a fraction of the bbox diagonal
+NEEDLE_SAMPLES = 40_000
+
+
+def needle_probes(v, f, control_points, radius=NEEDLE_RADIUS, samples=NEEDLE_SAMPLES, seed=0):
+    """Where the needle measure looks: for each control point, the vertex nearest it and
+    the surface around that vertex.
+
+    v : (n, 3) vertices; f : (t, 3) triangles; control_points : (k, 3)
+    radius : the neighbourhood, a fraction of the bounding-box diagonal
+    returns : (probes (m, 3) float64, groups: list of k index arrays into probes, the
+        first index of each being the centre vertex and the rest the area-weighted surface
+        samples within the radius of it (at least the 8 nearest samples))
+    The neighbourhood is a distance on the surface's own scale, not the mesh's one-ring,
+    so the measure does not depend on how finely the asset is tessellated: a coarse
+    chair leg's one-ring reaches the seat, and there every method "spikes".
+    """
+    from scipy.spatial import cKDTree
+    v = np.asarray(v, dtype=np.float64)
+    tri = v[np.asarray(f, dtype=np.int64).reshape(-1, 3)]
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    rng = np.random.default_rng(seed)
+    pick = rng.choice(len(tri), samples, p=area / area.sum())
+    a, b = rng.random((2, samples, 1))
+    flip = a + b > 1
+    a, b = np.where(flip, 1 - a, a), np.where(flip, 1 - b, b)
+    t = tri[pick]
+    pts = t[:, 0] + a * (t[:, 1] - t[:, 0]) + b * (t[:, 2] - t[:, 0])
+    tree = cKDTree(pts)
+    reach = radius * float(np.linalg.norm(v.max(axis=0) - v.min(axis=0)))
+    centres = v[nearest_vertices(v, control_points)]
+    probes, groups = [], []
+    for c in centres:
+        near = tree.query_ball_point(c, reach)
+        if len(near) < 8:
+            near = tree.query(c, 8)[1]
+        groups.append(np.arange(len(near) + 1) + sum(len(p) for p in probes))
+        probes.append(np.vstack([c[None], pts[np.asarray(near)]]))
+    return np.vstack(probes), groups
+
+
+def needle_spike(rest, moved, groups, control_points, targets, relative_to="largest"):
+    """The needle measure: for each moved control point, how much further along its
+    offset the surface point nearest it moves than the surface around it does.
+
+    rest, moved : (m, 3) the probes of :func:`needle_probes`, at rest and deformed
+    groups : their groups; control_points, targets : (k, 3)
+    relative_to : "largest" (default): in units of the deformation's largest offset;
+        "own": of the control point's own offset (the share of its offset). They agree
+        when one control point moves, or all move as far; "own" magnifies, by the ratio
+        of the offsets, the small rotations rigid MLS gives near a control point that
+        barely moves while its neighbours move far.
+    returns : (k,) float, NaN where a control point does not move. A smooth field gives
+    ~0; a vertex pulled all the way while its surroundings stay gives up to 1.
+    """
+    offsets = np.asarray(targets, np.float64) - np.asarray(control_points, np.float64)
+    disp = np.asarray(moved, np.float64) - np.asarray(rest, np.float64)
+    lengths = np.linalg.norm(offsets, axis=1)
+    out = np.full(len(offsets), np.nan)
+    for i, (o, g) in enumerate(zip(offsets, groups, strict=True)):
+        if lengths[i] > 0.0:
+            unit = lengths[i] if relative_to == "own" else lengths.max()
+            along = disp[g] @ o / (lengths[i] * unit)
+            out[i] = along[0] - along[1:].mean()
+    return out
+
+
 def euclidean_weights(points, control_points, alpha=DEFAULT_ALPHA, epsilon=DEFAULT_EPSILON):
     """Classic MLS weights 1 / (|x - p_i|^(2α) + ε), (n, k)."""
     d2 = ((points[:, None, :] - control_points[None]) ** 2).sum(axis=2)

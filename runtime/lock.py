@@ -1,36 +1,179 @@
-"""The singular lock: each control point reaches its target exactly, at any temperature.
+"""Locks: each control point reaches its target exactly where the rig promises it.
 
-Plain MLS interpolates because its weight 1/d² goes to infinity at each control point.
-A learned field at a smooth temperature does not: the control points lag behind their
-targets. The lock restores the singularity only near each control point, as runtime
-math on the rig's control points and its recorded radii (``defaults.lock_radius``):
+A learned field at a smooth temperature does not interpolate: the control points lag
+behind their targets. A lock corrects the weights near each control point c_i, inside a
+ball of radius r_i (``0``: no lock for that control point). Two forms exist.
 
-    z_i(x) = logit_i(x) / T + log(1 + rho_i(x)),
-    rho_i(x) = (r_i / d_i)² · max(0, 1 - (d_i / r_i)²)² = (r_i / d_i - d_i / r_i)²  (d_i < r_i)
+**Blend lock** (``defaults.lock``, rig format 3; what ``neuralmls train`` writes for the
+surface objective). Near c_i the weights are blended towards control point i alone:
 
-with d_i = |x - c_i|, r_i the lock radius of control point i (0: no lock), and weights
-softmax(z). So the network's unnormalised weight exp(logit_i / T) is multiplied by
-(1 + rho_i): 1 outside r_i (nothing changes there; rho_i and its slope are 0 at r_i, so
-the weights stay continuously differentiable), growing like (r_i / d_i)² inside, and a
-point at c_i gets weight exactly 1 on control point i, so rigid MLS maps c_i to its target.
+    w'(x) = (1 - a(x)) · w(x) + a_i(x) · e_i,    a_i(x) = λ_i(T) · φ(|x - c_i|² / r_i²),
+    φ(u) = max(0, 1 - u)²,                         a(x) = Σ_i a_i(x)
 
-The lock is added after the division by the temperature: its reach and strength are then
-the same at every T, and the temperature stays the dial of the network's field alone.
-Added before it, the factor would be (1 + rho_i)^(1/T), whose region of noticeable effect
-widens as T falls.
+with w = softmax(logits / T) the network's weights and e_i the one-hot row of control
+point i. φ is 1 at c_i, falls smoothly (a polynomial in |x - c_i|²) and reaches 0 with
+zero slope at r_i, so the correction has no kink and nothing changes beyond r_i. The radii
+are at most half the distance to the nearest other control point, so no two balls
+overlap: a(x) ≤ 1 and w' is a convex blend of two weight rows (non-negative, rows sum to
+1, equal to e_i at c_i when λ_i = 1).
+
+The strength λ_i depends on the temperature. With s_i(T) = softmax(L_i / T)_i the
+network's own weight at c_i (L: the (k, k) logits at the control points, computed once
+when the rig loads) and δ_i = 1 - s_i(T_d) its deficit at the rig's default
+temperature T_d:
+
+    λ_i(T) = 1                            if T <= T_d or 1 - s_i(T) <= δ_i
+    λ_i(T) = δ_i / (1 - s_i(T))           otherwise
+
+So at and below the default temperature every control point is one-hot at its own
+position: rigid MLS maps it to its target exactly (interpolation). Above it the lock lifts
+the weight at c_i by exactly δ_i - never more than it lifts it at T_d - so the control
+points approach their targets smoothly as T rises (approximation), and no vertex is
+pulled further ahead of its neighbours than the default temperature's small correction:
+a singular lock at a high temperature pulls the one vertex at c_i all the way while its
+neighbours lag (a needle). λ is continuous in T (1 at T_d from both sides). All of this
+is a handful of elementwise operations on (n, k) arrays: the portable ONNX graphs compute
+the same formula, with L and T_d as constants.
+
+**Singular lock** (``defaults.lock_radius``, rigs of format 2): log(1 + ρ_i) with
+ρ_i = (r_i / d_i - d_i / r_i)² (d_i < r_i) added to logit i / T, so the weight at c_i is
+exactly 1 at every temperature. Rigs that record it keep loading and give the same
+weights as before; new rigs do not write it (its needles, above).
 
 Cost: per locked control point, one pass over the points' x coordinates finds the few
 inside the slab |x - c_x| < r; the lock is evaluated on those alone (exact differences).
-About 4 ms per control point per million points here, memory O(n).
 """
 
 import numpy as np
 
 MAX_LOCK_RADIUS = 1e15  # like the control points' coordinates: squares stay finite
+LOCK_FORMS = ("blend",)
+OVERLAP_TOLERANCE = 1e-9  # relative slack on r_i + r_j <= |c_i - c_j| (rounding of the writer)
+
+
+def _inside(points, centre, radius, xs, gap):
+    """(rows, u): the points strictly inside the ball, u = (d / r)² in [0, 1)."""
+    np.subtract(xs, centre[0], out=gap)
+    rows = np.flatnonzero(np.abs(gap, out=gap) < radius)
+    d = points[rows] - centre
+    u = np.einsum("ij,ij->i", d, d) / (radius * radius)
+    inside = u < 1.0
+    return rows[inside], u[inside]
+
+
+def nearest_distances(control_points):
+    """(k,) float64: each control point's distance to its nearest other one (inf for k = 1).
+
+    control_points : (k, 3) float
+    """
+    cps = np.asarray(control_points, dtype=np.float64).reshape(-1, 3)
+    d = np.sqrt(((cps[:, None, :] - cps[None, :, :]) ** 2).sum(axis=2))
+    np.fill_diagonal(d, np.inf)
+    return d.min(axis=1)
+
+
+def self_weights(anchor_logits, temperature):
+    """(k,) float64: softmax(L / T)[i, i], each control point's own weight at itself.
+
+    anchor_logits : (k, k) float, the network's logits at the control points
+    """
+    z = np.asarray(anchor_logits, dtype=np.float64) / float(temperature)
+    z -= z.max(axis=1, keepdims=True)
+    e = np.exp(z)
+    return np.diagonal(e) / e.sum(axis=1)
+
+
+def _profile(u):
+    """φ as a function of u = (d / r)² in [0, 1): (1 - u)²."""
+    return (1.0 - u) ** 2
+
+
+class BlendLock:
+    """The blend lock of a rig (see the module docstring).
+
+    control_points : (k, 3) float; radius : (k,) float >= 0, no two balls overlapping
+    anchor_logits : (k, k) float, the rig's network at its control points
+    default_temperature : T_d, the rig's default temperature (exact at and below it)
+    """
+
+    form = "blend"
+
+    def __init__(self, control_points, radius, anchor_logits, default_temperature):
+        self.control_points = np.asarray(control_points, dtype=np.float64).reshape(-1, 3)
+        self.radius = np.asarray(radius, dtype=np.float64).reshape(-1)
+        self.anchor_logits = np.asarray(anchor_logits, dtype=np.float64)
+        self.default_temperature = float(default_temperature)
+        self.deficit = 1.0 - self_weights(self.anchor_logits, self.default_temperature)
+
+    def strengths(self, temperature):
+        """(k,) float64 λ_i(T) in [0, 1]."""
+        t = float(temperature)
+        if t <= self.default_temperature:
+            return np.ones(len(self.radius))
+        lack = 1.0 - self_weights(self.anchor_logits, t)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return np.where(lack <= self.deficit, 1.0, self.deficit / lack)
+
+    def apply(self, points, weights, temperature):
+        """Blend ``weights`` (n, k) float32 in place towards each control point near it.
+
+        points : (n, 3) rig-space points, the rows of ``weights``
+        returns : weights
+        """
+        pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        lam = self.strengths(temperature)
+        xs = np.ascontiguousarray(pts[:, 0])
+        gap = np.empty_like(xs)
+        for i in np.flatnonzero((self.radius > 0) & (lam > 0)):
+            rows, u = _inside(pts, self.control_points[i], self.radius[i], xs, gap)
+            if not len(rows):
+                continue
+            a = (lam[i] * _profile(u)).astype(np.float32)
+            block = weights[rows]
+            block *= (np.float32(1.0) - a)[:, None]
+            block[:, i] += a
+            weights[rows] = block
+        return weights
+
+    def weights(self, points, logits, temperature, softmax):
+        """The locked weights (n, k) float32 of ``logits`` at ``points``."""
+        return self.apply(points, softmax(logits, temperature), temperature)
+
+    def describe(self):
+        """A few words for ``inspect``."""
+        return "blend lock" + _radius_text(self.radius)
+
+
+class SingularLock:
+    """The singular lock of a format-2 rig (``defaults.lock_radius``)."""
+
+    form = "singular"
+
+    def __init__(self, control_points, radius):
+        self.control_points = np.asarray(control_points, dtype=np.float64).reshape(-1, 3)
+        self.radius = np.asarray(radius, dtype=np.float64).reshape(-1)
+
+    def terms(self, points):
+        """The lock's nonzero entries for these points (see :func:`lock_terms`)."""
+        return lock_terms(points, self.control_points, self.radius)
+
+    def weights(self, points, logits, temperature, softmax):
+        return softmax(logits, temperature, self.terms(points))
+
+    def describe(self):
+        return "singular lock" + _radius_text(self.radius)
+
+
+def _radius_text(radius):
+    radii = [float(r) for r in radius if r > 0]
+    if not radii:
+        return ""
+    lo, hi = min(radii), max(radii)
+    return f", radius {lo:.4g}" + (f"-{hi:.4g}" if hi > lo else "")
 
 
 def lock_terms(points, control_points, radii):
-    """The lock's nonzero entries for these points.
+    """The singular lock's nonzero entries for these points.
 
     points : (n, 3) float; control_points : (k, 3) float; radii : (k,) float >= 0
     returns : (rows, cols, values, exact_rows, exact_cols): log(1 + rho) (float32) at
@@ -44,13 +187,7 @@ def lock_terms(points, control_points, radii):
     xs = np.ascontiguousarray(pts[:, 0])
     gap = np.empty_like(xs)
     for i in np.flatnonzero(radii > 0):
-        c, r2 = cps[i], radii[i] ** 2
-        np.subtract(xs, c[0], out=gap)
-        rows = np.flatnonzero(np.abs(gap, out=gap) < radii[i])
-        d = pts[rows] - c
-        u = np.einsum("ij,ij->i", d, d) / r2  # (d / r)²
-        inside = u < 1.0
-        rows, u = rows[inside], u[inside]
+        rows, u = _inside(pts, cps[i], radii[i], xs, gap)
         at = u == 0.0
         parts[3].append(rows[at])
         parts[4].append(np.full(int(at.sum()), i))
@@ -73,3 +210,13 @@ def check_lock_radius(value, k):
     if not (np.isfinite(radii) & (radii >= 0) & (radii <= MAX_LOCK_RADIUS)).all():
         return None
     return radii
+
+
+def radii_overlap(control_points, radii):
+    """True when two lock balls overlap (r_i + r_j > |c_i - c_j|, beyond rounding)."""
+    cps = np.asarray(control_points, dtype=np.float64).reshape(-1, 3)
+    r = np.asarray(radii, dtype=np.float64).reshape(-1)
+    d = np.sqrt(((cps[:, None, :] - cps[None, :, :]) ** 2).sum(axis=2))
+    reach = r[:, None] + r[None, :]
+    np.fill_diagonal(reach, 0.0)
+    return bool((reach > d * (1.0 + OVERLAP_TOLERANCE)).any())

@@ -28,13 +28,13 @@ import math
 import numpy as np
 
 from .errors import RigError, UsageError
-from .rig_format import (MLS_MODES, manifest_lock_radius, package_digest, points_fingerprint,
-                         read_rig)
+from .rig_format import (MLS_MODES, manifest_lock, manifest_lock_radius, package_digest,
+                         points_fingerprint, read_rig)
 
 from . import mls
 from .engines import DEFAULT_CHUNK, ENGINES, PIECEWISE_MIN_POINTS, WeightEngines  # noqa: F401
 from .graph_check import GraphRejected, check_graph
-from .lock import lock_terms
+from .lock import BlendLock, SingularLock
 from .signature import OUTPUT_LOGITS
 from .weight_cache import DEFAULT_CACHE, entry_binding
 
@@ -109,8 +109,10 @@ class Rig:
         self.control_points.setflags(write=False)
         self.default_temperature = float(manifest["defaults"]["temperature"])
         self.default_mode = manifest["defaults"]["mode"]
-        # (k,) radii of the singular lock (:mod:`neuralmls.runtime.lock`), None: no lock
-        self.lock_radius = manifest_lock_radius(manifest, self.path or "<rig>")
+        # (k,) lock radii (:mod:`neuralmls.runtime.lock`), None: no lock
+        singular = manifest_lock_radius(manifest, self.path or "<rig>")
+        blend = manifest_lock(manifest, self.path or "<rig>")
+        self.lock_radius = singular if blend is None else blend[1]
         self.space = manifest.get("space", "asset")
         self.cache = cache if cache is not False else None
         self.threads = int(threads)
@@ -122,6 +124,7 @@ class Rig:
         self.engines = WeightEngines(model_bytes, self.k, engine, self.path or "<rig>",
                                      threads, chunk_size, anchors=self.control_points)
         self.requested_engine = engine
+        self.weight_lock = self._make_lock(singular, blend)
         self._memo = None  # (cache key, temperature, logits, weights) of the last query
 
     @classmethod
@@ -215,18 +218,31 @@ class Rig:
                     f"(> {limit:.3g})")
         return None
 
-    def lock(self, points):
-        """The singular lock's terms for (n, 3) rig-space points (for :func:`softmax`), or
-        None when the rig has no lock (rigs written before it, paper-objective rigs)."""
-        if self.lock_radius is None:
-            return None
-        return lock_terms(points, self.control_points, self.lock_radius)
+    def _make_lock(self, singular, blend):
+        """The rig's lock object (:mod:`neuralmls.runtime.lock`), or None."""
+        if blend is not None:
+            if self._output != OUTPUT_LOGITS:
+                raise RigError(f"{self.path or '<rig>'}: a blend lock needs the model's "
+                               f"'{OUTPUT_LOGITS}' output")
+            anchors = self.engines.reference.logits(self.control_points)
+            return BlendLock(self.control_points, blend[1], anchors, self.default_temperature)
+        if singular is not None:
+            return SingularLock(self.control_points, singular)
+        return None
+
+    @property
+    def anchor_logits(self):
+        """(k, k) float64 logits at the control points (the blend lock's L), or None."""
+        lock = self.weight_lock
+        return lock.anchor_logits if isinstance(lock, BlendLock) else None
 
     def weights_from_logits(self, points, logits, temperature):
         """The rig's weights (n, k) float32 from its network's ``logits`` (n, k) at
-        ``points`` (n, 3): softmax(logits / T) with the rig's lock. The one place the lock
-        is applied (every engine, the cache, the add-on's binding go through it)."""
-        return softmax(logits, temperature, self.lock(points))
+        ``points`` (n, 3): softmax(logits / T) with the rig's lock, if any. The one place
+        the lock is applied (every engine, the cache, the add-on's binding go through it)."""
+        if self.weight_lock is None:
+            return softmax(logits, temperature)
+        return self.weight_lock.weights(points, logits, temperature, softmax)
 
     def _weights(self, pts, t):
         """Weights for checked points and temperature; may be a read-only shared array.
@@ -236,9 +252,9 @@ class Rig:
         """
         if self._output != OUTPUT_LOGITS:
             w = self.engines.reference.run(pts, t)
-            if self.lock_radius is None:
+            if self.weight_lock is None:
                 return w
-            with np.errstate(divide="ignore"):
+            with np.errstate(divide="ignore"):  # only singular locks here (a blend needs logits)
                 return self.weights_from_logits(pts, np.log(w), 1.0)  # same as (logits, t)
         key, logits = self._logits(pts)
         memo = self._memo
@@ -252,7 +268,7 @@ class Rig:
         return w
 
     def weights(self, points, temperature=None, shared=False):
-        """Weights softmax(logits / T + lock) (n, k) float32, rows sum to 1 (a new array,
+        """Weights softmax(logits / T) with the rig's lock (n, k) float32, rows sum to 1 (a new array,
         unless ``shared``).
 
         points : (n, 3) asset-space positions

@@ -35,10 +35,10 @@ import numpy as np
 from .atomic_io import atomic_path
 from .bounded_read import read_regular_file
 from .errors import RigError, UsageError
-from .lock import MAX_LOCK_RADIUS, check_lock_radius
+from .lock import LOCK_FORMS, MAX_LOCK_RADIUS, check_lock_radius, radii_overlap
 
 FORMAT_NAME = "neuralmls-rig"
-FORMAT_VERSION = 2
+FORMAT_VERSION = 3
 MANIFEST_NAME = "rig.json"
 MODEL_NAME = "model.onnx"
 MEMBERS = (MANIFEST_NAME, MODEL_NAME)
@@ -171,6 +171,7 @@ def validate_manifest(manifest, path):
     _require(defaults.get("mode") in MLS_MODES, path,
              f"defaults.mode must be one of {', '.join(MLS_MODES)}")
     manifest_lock_radius(manifest, path)
+    manifest_lock(manifest, path)
     model = manifest.get("model", {})
     _require(isinstance(model, dict) and isinstance(model.get("sha256"), str), path,
              "rig.json has no model sha256")
@@ -193,6 +194,32 @@ def manifest_lock_radius(manifest, path):
              f"[0, {MAX_LOCK_RADIUS:g}], one per control point")
     radii.setflags(write=False)
     return radii
+
+
+def manifest_lock(manifest, path):
+    """The manifest's blend lock (``defaults.lock``, format 3) as ``(form, radii)`` with
+    radii a read-only (k,) float64 array, None when it records none; RigError unless it is
+    ``{"form": "blend", "radius": [k numbers in [0, 1e15]]}`` with no two balls overlapping,
+    in a format-3 rig without the older ``lock_radius``."""
+    defaults = manifest.get("defaults", {})
+    value = defaults.get("lock")
+    if value is None:
+        return None
+    k = len(manifest["control_points"]["names"])
+    _require(manifest["format_version"] >= 3, path,
+             f"defaults.lock needs rig format version 3 (this rig says {manifest['format_version']})")
+    _require(defaults.get("lock_radius") is None, path,
+             "defaults.lock and defaults.lock_radius are both set (one lock per rig)")
+    _require(isinstance(value, dict) and value.get("form") in LOCK_FORMS, path,
+             f"defaults.lock.form must be one of {', '.join(LOCK_FORMS)}")
+    radii = check_lock_radius(value.get("radius"), k)
+    _require(radii is not None, path, f"defaults.lock.radius must be {k} numbers in "
+             f"[0, {MAX_LOCK_RADIUS:g}], one per control point")
+    _require(not radii_overlap(manifest["control_points"]["positions"], radii), path,
+             "defaults.lock.radius: two control points' locks overlap (each radius must be "
+             "at most half the distance to the nearest other control point)")
+    radii.setflags(write=False)
+    return value["form"], radii
 
 
 def _no_constants(token):
@@ -371,10 +398,13 @@ def manifest_summary(manifest, digest=None):
 
 
 def _lock_text(defaults):
-    radii = [r for r in defaults.get("lock_radius") or [] if r > 0]
+    lock = defaults.get("lock")
+    form = lock["form"] if lock else "singular"
+    radii = [r for r in (lock["radius"] if lock else defaults.get("lock_radius") or []) if r > 0]
     if not radii:
         return ""
-    return f", lock radius {min(radii):.4g}" + (f"-{max(radii):.4g}" if max(radii) > min(radii) else "")
+    return (f", {form} lock radius {min(radii):.4g}"
+            + (f"-{max(radii):.4g}" if max(radii) > min(radii) else ""))
 
 
 def _fmt(v):

@@ -108,8 +108,9 @@ def test_manifest_is_self_describing(trained_rig):
     assert manifest["format_version"] == FORMAT_VERSION
     assert len(manifest["control_points"]["names"]) == 10
     tr = manifest["training"]
-    radii = manifest["defaults"].pop("lock_radius")
-    assert len(radii) == 10 and min(radii) > 0 and tr["lock_rule"]
+    lock = manifest["defaults"].pop("lock")
+    assert lock["form"] == "blend" and tr["lock_rule"] and tr["lock"] == 0.5
+    assert len(lock["radius"]) == 10 and min(lock["radius"]) > 0
     assert manifest["defaults"] == {"temperature": tr["temperature"], "mode": "rigid"}
     assert tr["objective"] == "surface" and 0.1 <= tr["temperature"] <= 10
     assert tr["lr"] == 3e-4 and len(tr["confidence"]) == 10 and tr["loss_curve"]
@@ -164,7 +165,12 @@ def test_temperature_limits_on_a_trained_rig(teapot_rig, rng):
     sharp = rig.weights(x, temperature=1e-3)
     assert np.median(sharp.max(axis=1)) > 0.999
     smooth = rig.weights(x, temperature=1e4)
-    np.testing.assert_allclose(smooth, 1.0 / rig.k, atol=2e-3)
+    d = np.linalg.norm(x[:, None] - rig.control_points[None], axis=2)
+    outside = (d >= rig.lock_radius[None]).all(axis=1)
+    assert outside.sum() > 2000
+    np.testing.assert_allclose(smooth[outside], 1.0 / rig.k, atol=2e-3)
+    # inside a lock its control point is lifted by at most its deficit at the default T
+    assert (smooth.max(axis=1) <= 1.0 / rig.k + rig.weight_lock.deficit.max() + 2e-3).all()
     mid = rig.weights(x, temperature=1.0)
     np.testing.assert_allclose(mid.sum(axis=1), 1.0, atol=1e-5)
     assert mid.dtype == np.float32 and mid.shape == (3000, rig.k)

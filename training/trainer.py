@@ -15,10 +15,11 @@ normalisation scale; optionally the Dirichlet energy of the weights along the gr
 edges (``smooth_weight``). It runs a fixed number of steps on minibatches of samples, then
 chooses the rig's default temperature: the largest T in [0.1, 10] at which every control
 point keeps weight >= ``target_confidence`` (0.9 for this objective) on itself, and a
-singular lock radius for each control point, ``lock`` (0.05) × its distance to the
-nearest other control point. The runtime's lock (:mod:`neuralmls.runtime.lock`) makes
-each control point's weight exactly 1 at its own position at any temperature, so the
-temperature rule can aim at a smooth field rather than at reaching the control points.
+blend-lock radius for each control point, ``lock`` (0.5) × its distance to the nearest
+other control point. The runtime's blend lock (:mod:`neuralmls.runtime.lock`) makes each
+control point's weight exactly 1 at its own position at and below that temperature, and
+lifts it by no more than its deficit there above it, so the temperature rule can aim at a
+smooth field rather than at reaching the control points.
 """
 
 import math
@@ -43,9 +44,10 @@ TEMPERATURE_RULE = {
     "surface": "largest T in [0.1, 10] with every control point's weight on itself >= "
                "target_confidence (the network's logits, before the lock)",
 }
-LOCK_RULE = "lock x the distance from each control point to its nearest other one"
+LOCK_RULE = ("blend lock, radius = lock x the distance from each control point to its nearest "
+             "other one; exact at and below the default temperature")
 DEFAULT_CONFIDENCE = {"paper": 0.99, "surface": 0.9}  # paper: early stop; surface: T rule
-DEFAULT_LOCK = {"paper": 0.0, "surface": 0.05}
+DEFAULT_LOCK = {"paper": 0.0, "surface": 0.5}  # <= 0.5: no two locks overlap
 
 
 def lock_radii(control_points, fraction):
@@ -108,7 +110,7 @@ class TrainConfig:
     smooth_weight: float = 0.0  # Dirichlet energy of the weights over k-NN edges
     softening: float = 0.3  # target width h as a fraction of the normalisation scale
     kernel: str = "inverse"  # target 1/(d² + h²) ("inverse") or exp(-d/h) ("exponential")
-    lock: float = None  # lock radius / nearest other control point; None: 0 "paper", 0.05 "surface"
+    lock: float = None  # lock radius / nearest other control point; None: 0 "paper", 0.5 "surface"
 
     def __post_init__(self):
         if self.max_steps is None:
