@@ -502,6 +502,7 @@ def test_version_1_rig_loads_with_a_warning(ws, capsys, monkeypatch):
     manifest, model = _rig_parts(ws)
     manifest.pop("package_sha256")
     manifest["format_version"] = 1
+    manifest["defaults"].pop("lock")  # format 1 knew no lock
     _write(ws / "v1.rig", [("rig.json", json.dumps(manifest)), ("model.onnx", model)])
     monkeypatch.chdir(ws)
     assert main(["deform", "v1.rig", "teapot.obj", "-d", D, "-o", "v1.obj", "-q",
