@@ -114,7 +114,7 @@ def test_above_the_default_temperature_the_lift_is_the_deficit_at_it(locked_rig)
         errors.append(np.abs(rig.deform(rig.control_points, targets, temperature=t)
                              - targets).max())
     assert errors[0] < 1e-3 * np.abs(targets - rig.control_points).max() + 1e-6
-    assert all(a < b for a, b in zip(errors, errors[1:]))
+    assert all(a < b for a, b in zip(errors[:-1], errors[1:], strict=True))
     # continuous in T at T_d: the strengths are 1 on both sides
     np.testing.assert_allclose(lock.strengths(td * (1 + 1e-9)), 1.0, atol=1e-6)
     assert (lock.strengths(td) == 1).all()
