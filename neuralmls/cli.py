@@ -502,9 +502,12 @@ def build_parser():
     p.set_defaults(func=_lazy("neuralmls.batch", "cmd_batch"))
 
     p = sub.add_parser("evaluate", help="compare NeuralMLS with plain MLS and ARAP (paper metrics)",
-                       description="Mean |Δ mean curvature|, mean |Δ Laplacian magnitude| and "
-                                   "control-point error of NeuralMLS vs plain MLS (inverse "
-                                   "distance weights) and ARAP (libigl; manifold meshes only). "
+                       description="Mean |Δ mean curvature|, mean |Δ Laplacian magnitude|, "
+                                   "control-point error, needle, bleed (movement where the "
+                                   "nearest control point along the surface stays put), folded "
+                                   "triangles and edge stretch of NeuralMLS vs plain MLS (inverse "
+                                   "distance weights 1/d² and 1/d), ARAP and BBW (libigl; "
+                                   "manifold meshes only). "
                                    "ASSET may be a folder of shape folders (model.obj + "
                                    "control_points.json), e.g. ../shared/data/shapes.")
     p.add_argument("asset", help="OBJ mesh, or a folder of shape folders")
@@ -513,6 +516,8 @@ def build_parser():
                    help="evaluate only this deformation (repeatable; default: all)")
     p.add_argument("--rig", default=None, help="use this rig (default: train one on the fly)")
     p.add_argument("--temperature", "-t", type=_temperature, default=None)
+    p.add_argument("--temperatures", type=_temperature_list, default=None, metavar="T1,T2,...",
+                   help="also evaluate NeuralMLS at each of these temperatures")
     p.add_argument("--alpha", type=float, default=1.0,
                    help="plain-MLS weights 1/(d^(2 alpha) + epsilon): alpha (default 1)")
     p.add_argument("--epsilon", type=float, default=1e-8, help="plain-MLS epsilon (default 1e-8)")

@@ -37,8 +37,9 @@ from neuralmls.runtime.errors import AssetError, DependencyError, UsageError
 
 DEFAULT_ALPHA = 1.0
 DEFAULT_EPSILON = 1e-8
-METHODS = ("NeuralMLS", "NeuralMLS (paper)", "MLS", "ARAP", "BBW")
+METHODS = ("NeuralMLS", "NeuralMLS (paper)", "MLS", "MLS (1/d)", "ARAP", "BBW")
 MANIFOLD_ONLY = ("ARAP", "BBW")
+POINTWISE = ("NeuralMLS", "NeuralMLS (paper)", "MLS", "MLS (1/d)")  # deform any point
 
 
 def _igl():
@@ -57,6 +58,12 @@ class MethodResult:
     mean_abs_delta_mean_curvature: float = None
     mean_abs_delta_laplacian: float = None
     control_point_error: float = None
+    needle: float = None  # needle_spike, max over the moved control points
+    bleed: float = None  # mean movement where the nearest control point (on the surface) stays
+    bleed_p95: float = None
+    folded: float = None  # share of triangles whose normal turns by > 90 degrees
+    max_stretch: float = None  # largest edge length ratio
+    temperature: float = None  # NeuralMLS rows: the temperature used
     undefined_vertices: int = 0
     seconds: float = 0.0
     note: str = ""
@@ -136,16 +143,10 @@ def needle_probes(v, f, control_points, radius=NEEDLE_RADIUS, samples=NEEDLE_SAM
     chair leg's one-ring reaches the seat, and there every method "spikes".
     """
     from scipy.spatial import cKDTree
+
+    from neuralmls.training.surface import sample_surface
     v = np.asarray(v, dtype=np.float64)
-    tri = v[np.asarray(f, dtype=np.int64).reshape(-1, 3)]
-    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
-    rng = np.random.default_rng(seed)
-    pick = rng.choice(len(tri), samples, p=area / area.sum())
-    a, b = rng.random((2, samples, 1))
-    flip = a + b > 1
-    a, b = np.where(flip, 1 - a, a), np.where(flip, 1 - b, b)
-    t = tri[pick]
-    pts = t[:, 0] + a * (t[:, 1] - t[:, 0]) + b * (t[:, 2] - t[:, 0])
+    pts = sample_surface(v, f, count=samples, seed=seed)
     tree = cKDTree(pts)
     reach = radius * float(np.linalg.norm(v.max(axis=0) - v.min(axis=0)))
     centres = v[nearest_vertices(v, control_points)]
@@ -183,6 +184,66 @@ def needle_spike(rest, moved, groups, control_points, targets, relative_to="larg
             along = disp[g] @ o / (lengths[i] * unit)
             out[i] = along[0] - along[1:].mean()
     return out
+
+
+def surface_owners(v, f, control_points, samples=2048, neighbours=8, seed=0):
+    """Each vertex's nearest control point *along the surface*: the graph the surface
+    objective trains on (area-weighted samples, their k-NN graph, shortest paths from each
+    control point, :mod:`neuralmls.training.surface`), each vertex taking the owner of its
+    nearest sample.
+
+    v : (n, 3); f : (t, 3) triangles; control_points : (k, 3)
+    returns : (n,) int, an index into control_points
+    """
+    import torch
+    from scipy.spatial import cKDTree
+
+    from neuralmls.training.surface import graph_distances, knn_graph, sample_surface
+    pts = sample_surface(v, f, count=samples, seed=seed)
+    x = torch.as_tensor(pts, dtype=torch.float64)
+    index, length = knn_graph(x, neighbours)
+    d = graph_distances(x, index, length, torch.tensor(np.asarray(control_points,
+                                                                  dtype=np.float64)))
+    owner = d.argmin(dim=1).numpy()
+    return owner[cKDTree(pts).query(np.asarray(v, dtype=np.float64))[1]]
+
+
+def bleed(v0, v1, owners, control_points, targets):
+    """How far the points move whose nearest control point along the surface stays put,
+    relative to the largest target offset: (mean, 95th percentile), or (None, None) when
+    every control point moves. Vertices are welded by position (a soup's copies count once).
+
+    v0, v1 : (n, 3) rest and deformed; owners : (n,) from :func:`surface_owners`
+    """
+    offsets = np.linalg.norm(np.asarray(targets, np.float64)
+                             - np.asarray(control_points, np.float64), axis=1)
+    still = offsets[owners] == 0
+    if not still.any() or offsets.max() == 0:
+        return None, None
+    _, first = np.unique(np.asarray(v0, np.float64)[still], axis=0, return_index=True)
+    moved = np.linalg.norm((np.asarray(v1) - np.asarray(v0))[still][first], axis=1)
+    return float(moved.mean() / offsets.max()), float(np.percentile(moved, 95) / offsets.max())
+
+
+def folds(v0, v1, f):
+    """(share of triangles whose normal turns by more than 90 degrees, largest edge stretch
+    |e1| / |e0|) between two embeddings; degenerate rest triangles and edges (below 1e-9 of
+    the diagonal) are left out.
+
+    v0, v1 : (n, 3); f : (t, 3) int
+    """
+    f = np.asarray(f, dtype=np.int64).reshape(-1, 3)
+    v0, v1 = np.asarray(v0, np.float64), np.asarray(v1, np.float64)
+    tiny = 1e-9 * float(np.linalg.norm(v0.max(axis=0) - v0.min(axis=0)))
+    n0 = np.cross(v0[f[:, 1]] - v0[f[:, 0]], v0[f[:, 2]] - v0[f[:, 0]])
+    n1 = np.cross(v1[f[:, 1]] - v1[f[:, 0]], v1[f[:, 2]] - v1[f[:, 0]])
+    ok = np.linalg.norm(n0, axis=1) > tiny * tiny
+    flipped = float((np.einsum("ij,ij->i", n0[ok], n1[ok]) < 0).mean()) if ok.any() else 0.0
+    edges = f[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
+    e0 = np.linalg.norm(v0[edges[:, 0]] - v0[edges[:, 1]], axis=1)
+    e1 = np.linalg.norm(v1[edges[:, 0]] - v1[edges[:, 1]], axis=1)
+    long = e0 > tiny
+    return flipped, float((e1[long] / e0[long]).max()) if long.any() else 1.0
 
 
 def euclidean_weights(points, control_points, alpha=DEFAULT_ALPHA, epsilon=DEFAULT_EPSILON):
@@ -246,14 +307,16 @@ def check_triangles(tris, n_points, path):
 
 def evaluate_shape(asset_path, cp_path, deformations=None, rig=None, temperature=None,
                    alpha=DEFAULT_ALPHA, epsilon=DEFAULT_EPSILON, train_config=None, name=None,
-                   paper_rig=None):
+                   paper_rig=None, temperatures=None, paper=True):
     """Evaluate every (or the named) deformation of one shape -> list of DeformationResult.
 
     rig : the NeuralMLS rig (None: train one with ``train_config``, and a paper-objective
     rig for "NeuralMLS (paper)" unless ``paper_rig`` is given)
+    temperatures : NeuralMLS at each of these temperatures too ("NeuralMLS T=...")
+    paper : False: no paper-objective rig is trained (its rows say "skipped")
     """
     from neuralmls.runtime.control_points import load_control_points
-    from neuralmls.runtime import Rig, mls
+    from neuralmls.runtime import Rig
     from .service import load_surface, train_rig
     igl = _igl()  # noqa: F841  (fail early with a clear message)
     asset = load_surface(asset_path)
@@ -261,64 +324,126 @@ def evaluate_shape(asset_path, cp_path, deformations=None, rig=None, temperature
     cpf = load_control_points(cp_path)
     wanted = cpf.deformations if not deformations else [cpf.deformation(d) for d in deformations]
     if rig is None:
-        from dataclasses import replace
-
-        from neuralmls.training import TrainConfig
-        config = train_config or TrainConfig()
-        own = config.objective == "paper"  # else the paper objective's own defaults
-        paper = replace(config, objective="paper", max_steps=config.max_steps if own else None,
-                        target_confidence=config.target_confidence if own else None,
-                        lock=config.lock if own else None)
         with tempfile.TemporaryDirectory() as tmp:
-            rig = Rig.load(train_rig(asset_path, cp_path, Path(tmp) / "r.rig", config).path)
-            if paper_rig is None:
-                paper_rig = Rig.load(train_rig(asset_path, cp_path, Path(tmp) / "p.rig",
-                                               paper).path)
-    v0 = asset.points
-    used = np.unique(tris)
-    measures0 = curvature_and_laplacian(v0, tris)
-    manifold = is_manifold(tris)
-    # ARAP handles: the vertex nearest each control point (shared ones count once)
-    unique_handles, first, inverse = np.unique(nearest_vertices(v0, rig.control_points),
-                                               return_index=True, return_inverse=True)
-    w_mls = euclidean_weights(v0, rig.control_points, alpha, epsilon)
-    w_bbw = bounded_biharmonic_weights(v0, tris, unique_handles, inverse) if manifold else None
+            rig, trained = _train_pair(train_rig, Rig, asset_path, cp_path, tmp, train_config,
+                                       paper and paper_rig is None)
+            paper_rig = trained if paper_rig is None else paper_rig
+    scene = _Scene(asset.points, tris, rig, alpha, epsilon)
+    methods = [(m, None) for m in METHODS] + [("NeuralMLS", t) for t in temperatures or ()]
     results = []
     for deformation in wanted:
         targets = deformation.resolve(rig.names, rig.control_points, source=str(cp_path))
         row = DeformationResult(shape=name or Path(asset_path).parent.name,
-                                deformation=deformation.name, vertices=int(len(used)),
+                                deformation=deformation.name, vertices=int(len(scene.used)),
                                 faces=int(len(tris)))
-        for method in METHODS:
-            start = time.perf_counter()
-            res = MethodResult(method)
-            if method in MANIFOLD_ONLY and not manifold:
-                res.note = "skipped: not manifold"
-                row.methods.append(res)
-                continue
-            if method == "NeuralMLS (paper)" and paper_rig is None:
-                res.note = "skipped: a rig was given"
-                row.methods.append(res)
-                continue
-            if method == "NeuralMLS":
-                v1 = rig.deform(v0, targets, temperature=temperature)
-            elif method == "NeuralMLS (paper)":
-                v1 = paper_rig.deform(v0, targets, temperature=temperature)
-            elif method == "MLS":
-                v1 = mls.rigid(v0, w_mls, rig.control_points, targets)
-            elif method == "BBW":
-                v1 = mls.rigid(v0, w_bbw, rig.control_points, targets)
-            else:
-                v1 = arap(v0, tris, unique_handles, targets[first])
-            res.mean_abs_delta_mean_curvature, res.mean_abs_delta_laplacian, \
-                res.undefined_vertices = distortion(v0, v1, tris, measures0)
-            res.control_point_error = control_point_error(v0, v1, rig.control_points, targets)
-            res.seconds = time.perf_counter() - start
-            if method == "ARAP":
-                res.note = "handles: nearest vertices, moved exactly to the targets"
-            row.methods.append(res)
+        for method, t in methods:
+            row.methods.append(scene.measure(method, targets, t if t is not None else temperature,
+                                             paper_rig, fixed=t is not None))
         results.append(row)
     return results
+
+
+def _train_pair(train_rig, rig_class, asset_path, cp_path, tmp, config, with_paper=True):
+    """(rig, paper-objective rig or None) trained with ``config`` (the paper rig with the
+    paper objective's own defaults unless ``config`` is itself the paper objective)."""
+    from dataclasses import replace
+
+    from neuralmls.training import TrainConfig
+    config = config or TrainConfig()
+    own = config.objective == "paper"
+    paper = replace(config, objective="paper", max_steps=config.max_steps if own else None,
+                    target_confidence=config.target_confidence if own else None,
+                    lock=config.lock if own else None)
+    rig = rig_class.load(train_rig(asset_path, cp_path, Path(tmp) / "r.rig", config).path)
+    if not with_paper:
+        return rig, None
+    return rig, rig_class.load(train_rig(asset_path, cp_path, Path(tmp) / "p.rig", paper).path)
+
+
+class _Scene:
+    """One shape's rest state and its per-method deformations and measures."""
+
+    def __init__(self, v0, tris, rig, alpha, epsilon):
+        self.v0, self.tris, self.rig = v0, tris, rig
+        self.used = np.unique(tris)
+        self.measures0 = curvature_and_laplacian(v0, tris)
+        self.manifold = is_manifold(tris)
+        # ARAP handles: the vertex nearest each control point (shared ones count once)
+        self.handles, self.first, inverse = np.unique(
+            nearest_vertices(v0, rig.control_points), return_index=True, return_inverse=True)
+        self.w = {"MLS": euclidean_weights(v0, rig.control_points, alpha, epsilon),
+                  "MLS (1/d)": euclidean_weights(v0, rig.control_points, alpha / 2, epsilon)}
+        self.w_bbw, self.bbw_failed = None, None
+        if self.manifold:
+            try:
+                self.w_bbw = bounded_biharmonic_weights(v0, tris, self.handles, inverse)
+            except RuntimeError as exc:  # e.g. a component with no handle
+                self.bbw_failed = f"skipped: libigl failed ({str(exc)[:80]})"
+        self.probes, self.groups = needle_probes(v0, tris, rig.control_points)
+        self.probe_w = {m: euclidean_weights(self.probes, rig.control_points, alpha * e, epsilon)
+                        for m, e in (("MLS", 1.0), ("MLS (1/d)", 0.5))}
+        try:
+            self.owners = surface_owners(v0, tris, rig.control_points)
+        except ImportError:  # torch absent: no surface graph, no bleed
+            self.owners = None
+
+    def deform(self, method, points, targets, temperature, paper_rig, probes=False):
+        from neuralmls.runtime import mls
+        rig, cps = self.rig, self.rig.control_points
+        if method == "NeuralMLS":
+            return rig.deform(points, targets, temperature=temperature)
+        if method == "NeuralMLS (paper)":
+            return paper_rig.deform(points, targets, temperature=temperature)
+        if method in self.w:
+            return mls.rigid(points, (self.probe_w if probes else self.w)[method], cps, targets)
+        if method == "BBW":
+            return mls.rigid(points, self.w_bbw, cps, targets)
+        return arap(points, self.tris, self.handles, targets[self.first])
+
+    def measure(self, method, targets, temperature, paper_rig, fixed=False):
+        start = time.perf_counter()
+        res = MethodResult(method if not fixed else f"{method} T={temperature:g}")
+        if method in MANIFOLD_ONLY and not self.manifold:
+            res.note = "skipped: not manifold"
+            return res
+        if method == "NeuralMLS (paper)" and paper_rig is None:
+            res.note = "skipped: not trained (a rig was given)"
+            return res
+        if method == "BBW" and self.bbw_failed:
+            res.note = self.bbw_failed
+            return res
+        v0, cps = self.v0, self.rig.control_points
+        try:
+            v1 = self.deform(method, v0, targets, temperature, paper_rig)
+        except RuntimeError as exc:  # libigl's solvers (a part with no handle)
+            if method not in MANIFOLD_ONLY:
+                raise
+            res.note = f"skipped: libigl failed ({str(exc)[:80]})"
+            return res
+        if not np.isfinite(v1).all():
+            res.note = "skipped: the method gave non-finite positions (a part with no handle?)"
+            return res
+        res.mean_abs_delta_mean_curvature, res.mean_abs_delta_laplacian, \
+            res.undefined_vertices = distortion(v0, v1, self.tris, self.measures0)
+        res.control_point_error = control_point_error(v0, v1, cps, targets)
+        res.folded, res.max_stretch = folds(v0, v1, self.tris)
+        if self.owners is not None:
+            res.bleed, res.bleed_p95 = bleed(v0, v1, self.owners, cps, targets)
+        if method in POINTWISE:
+            moved = self.deform(method, self.probes, targets, temperature, paper_rig, probes=True)
+            res.needle = float(np.nanmax(needle_spike(self.probes, moved, self.groups, cps,
+                                                      targets), initial=0.0))
+        if method.startswith("NeuralMLS"):
+            rig = self.rig if method == "NeuralMLS" else paper_rig
+            res.temperature = rig.default_temperature if temperature is None else temperature
+        res.seconds = time.perf_counter() - start
+        if method == "ARAP":
+            res.note = "handles: nearest vertices, moved exactly to the targets"
+        return res
+
+
+def _cell(value, fmt=".4g"):
+    return "–" if value is None else format(value, fmt)
 
 
 def results_markdown(results, title=None):
@@ -326,25 +451,29 @@ def results_markdown(results, title=None):
     if title:
         lines += [f"## {title}", ""]
     lines += ["| shape | deformation | method | mean abs dH | mean abs d abs(Lx) | control-point error "
-              "| undefined vertices | note |",
-              "|---|---|---|---:|---:|---:|---:|---|"]
+              "| needle | bleed | folded | max stretch | undefined vertices | note |",
+              "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---|"]
     for row in results:
         for m in row.methods:
             if m.mean_abs_delta_mean_curvature is None:
-                lines.append(f"| {row.shape} | {row.deformation} | {m.method} | – | – | – | – | "
-                             f"{m.note} |")
+                lines.append(f"| {row.shape} | {row.deformation} | {m.method} | – | – | – | – | – "
+                             f"| – | – | – | {m.note} |")
                 continue
             lines.append(f"| {row.shape} | {row.deformation} | {m.method} | "
                          f"{m.mean_abs_delta_mean_curvature:.4g} | {m.mean_abs_delta_laplacian:.4g} | "
-                         f"{m.control_point_error:.4g} | {m.undefined_vertices} | {m.note} |")
+                         f"{m.control_point_error:.4g} | {_cell(m.needle, '.3f')} | "
+                         f"{_cell(m.bleed, '.3f')} | {_cell(m.folded, '.2%')} | "
+                         f"{_cell(m.max_stretch, '.3g')} | {m.undefined_vertices} | {m.note} |")
     return "\n".join(lines)
 
 
 def summary_ratios(results):
-    """Per method: geometric mean over deformations of its ΔH / MLS's ΔH (and Δ|Lx|)."""
+    """Per method: geometric mean over deformations of its ΔH / MLS's ΔH (and Δ|Lx|), and
+    of its bleed / MLS's bleed where both are defined."""
+    names = list(dict.fromkeys(m.method for row in results for m in row.methods))
     ratios = {}
-    for method in (m for m in METHODS if m != "MLS"):
-        rh, rl = [], []
+    for method in (m for m in names if m != "MLS"):
+        rh, rl, rb = [], [], []
         for row in results:
             by = {m.method: m for m in row.methods}
             base, mine = by["MLS"], by.get(method)
@@ -354,10 +483,14 @@ def summary_ratios(results):
                 continue
             rh.append(mine.mean_abs_delta_mean_curvature / base.mean_abs_delta_mean_curvature)
             rl.append(mine.mean_abs_delta_laplacian / base.mean_abs_delta_laplacian)
+            if mine.bleed is not None and base.bleed:
+                rb.append(max(mine.bleed, 1e-12) / base.bleed)
         if rh:
             ratios[method] = {"dH_ratio_to_MLS": float(np.exp(np.mean(np.log(rh)))),
                               "dL_ratio_to_MLS": float(np.exp(np.mean(np.log(rl)))),
                               "deformations": len(rh)}
+            if rb:
+                ratios[method]["bleed_ratio_to_MLS"] = float(np.exp(np.mean(np.log(rb))))
     return ratios
 
 
@@ -392,12 +525,15 @@ def cmd_evaluate(args, console):
         console.info(f"evaluating {name} ...")
         results += evaluate_shape(asset, cp, deformations=args.deformation, rig=rig,
                                   temperature=args.temperature, alpha=args.alpha,
-                                  epsilon=args.epsilon, name=name)
+                                  epsilon=args.epsilon, name=name,
+                                  temperatures=args.temperatures)
     table = results_markdown(results)
     ratios = summary_ratios(results)
     ratio_text = "\n".join(
         f"- {m}: mean-curvature distortion {r['dH_ratio_to_MLS']:.3f}× plain MLS, Laplacian "
-        f"{r['dL_ratio_to_MLS']:.3f}× (geometric mean over {r['deformations']} deformations)"
+        f"{r['dL_ratio_to_MLS']:.3f}×"
+        + (f", bleed {r['bleed_ratio_to_MLS']:.3f}×" if "bleed_ratio_to_MLS" in r else "")
+        + f" (geometric mean over {r['deformations']} deformations)"
         for m, r in ratios.items())
     if args.output:
         atomic_write_text(args.output, table + "\n\n" + ratio_text + "\n")

@@ -50,13 +50,13 @@ def test_evaluate_chair_against_mls_and_arap(tmp_path, capsys):
     report = json.loads(capsys.readouterr().out)
     (row,) = report["results"]
     methods = {m["method"]: m for m in row["methods"]}
-    assert set(methods) == {"NeuralMLS", "NeuralMLS (paper)", "MLS", "ARAP", "BBW"}
+    assert set(methods) == {"NeuralMLS", "NeuralMLS (paper)", "MLS", "MLS (1/d)", "ARAP", "BBW"}
     for name in ("NeuralMLS", "NeuralMLS (paper)", "MLS"):
         m = methods[name]
         assert m["mean_abs_delta_mean_curvature"] > 0 and m["control_point_error"] < 0.2
     assert methods["ARAP"]["note"].startswith("skipped: not manifold")  # a ShapeNet soup
     assert methods["BBW"]["note"].startswith("skipped: not manifold")
-    assert set(report["ratios"]) == {"NeuralMLS", "NeuralMLS (paper)"}
+    assert set(report["ratios"]) == {"NeuralMLS", "NeuralMLS (paper)", "MLS (1/d)"}
     text = out.read_text()
     assert "| chair_b | paper | NeuralMLS |" in text and "plain MLS" in text
 
