@@ -97,7 +97,8 @@ def _run_deform(spec, rig):
                                     spec.get("instancing", "transform"), spec.get("flatten"))
     service.deform(rig, spec["asset"], spec["deformation"], spec["output"],
                    temperature=spec.get("temperature"), mode=spec.get("mode"),
-                   animate=bool(spec.get("animate")), options=options)
+                   animate=bool(spec.get("animate")), options=options,
+                   require_source_asset=bool(spec.get("require_source_asset")))
     return rig
 
 

@@ -16,6 +16,7 @@ from pathlib import Path
 from neuralmls.runtime.errors import DependencyError, NeuralMLSError, UsageError
 from neuralmls.runtime.engines import ENGINES
 from neuralmls.runtime.rig_format import MLS_MODES
+from neuralmls.training.temperature_rule import RULE_RANGE, defaults_text, describe_choice
 
 from . import __version__, service
 
@@ -23,8 +24,13 @@ INTERNAL_ERROR = 70
 
 
 class _Parser(argparse.ArgumentParser):
+    """argparse with the one error form of every verb: ``neuralmls: error: <verb>:
+    <problem> (see 'neuralmls <verb> --help')`` (the verb is left out for the top level)."""
+
     def error(self, message):
-        self.exit(2, f"{self.prog}: error: {message} (see '{self.prog} --help')\n")
+        verb = self.prog.split(" ", 1)[1] if " " in self.prog else ""
+        self.exit(2, f"neuralmls: error: {verb + ': ' if verb else ''}{message} "
+                     f"(see '{self.prog} --help')\n")
 
 
 def _temperature(text):
@@ -114,18 +120,24 @@ def cmd_train(args, console):
                        temperature=args.temperature, mode=args.mode,
                        progress=not console.quiet, prims=args.prim, purposes=args.purpose)
     tr = report.manifest["training"]
+    for w in tr.get("warnings", []):
+        console.warn(f"{args.control_points}: {w}")
+    temperature = report.manifest["defaults"]["temperature"]
+    choice = describe_choice(tr, temperature)
     console.result(
         {"rig": report.path, "steps": tr["steps"], "final_loss": tr["final_loss"],
          "min_confidence": min(tr["confidence"]), "seconds": tr["seconds"],
          "objective": tr["objective"],
-         "default_temperature": report.manifest["defaults"]["temperature"],
+         "default_temperature": temperature, "temperature_choice": choice,
+         "temperature_rule": tr["temperature_rule"],
+         "default_min_confidence": tr["default_min_confidence"],
+         "pose": tr.get("pose"), "warnings": tr.get("warnings", []),
          "parity_error": report.parity_error, "parity_max_abs": report.parity_max_abs,
          "model_sha256": report.manifest["model"]["sha256"],
          "rig_sha256": report.manifest["package_sha256"]},
         f"trained {len(tr['confidence'])} control points in {tr['steps']} steps "
-        f"({tr['seconds']:.1f} s, {tr['objective']} objective): loss {tr['final_loss']:.3g}, "
-        f"min confidence {min(tr['confidence']):.3f}, default T "
-        f"{report.manifest['defaults']['temperature']:g}; ONNX parity "
+        f"({tr['seconds']:.1f} s, {tr['objective']} objective): loss {tr['final_loss']:.3g}; "
+        f"{choice}; {'at the ' + tr['pose'] + '; ' if tr.get('pose') else ''}ONNX parity "
         f"{report.parity_error:.1e}; wrote {report.path}")
     return 0
 
@@ -153,7 +165,8 @@ def cmd_deform(args, console):
     name, report = service.deform(rig, args.asset, args.deformation, args.output,
                                   temperature=args.temperature, mode=args.mode,
                                   animate=args.animate, options=_options(args),
-                                  force=args.force, warn=console.warn)
+                                  force=args.force, warn=console.warn,
+                                  require_source_asset=args.require_source_asset)
     for w in report.warnings:
         console.warn(w)
     _cache_warnings(rig, console)
@@ -206,7 +219,8 @@ def cmd_demo(args, console):
                        progress=not console.quiet)
     tr = report.manifest["training"]
     console.info(f"  trained {len(tr['confidence'])} control points in {tr['steps']} steps "
-                 f"({tr['seconds']:.1f} s), min confidence {min(tr['confidence']):.3f}, "
+                 f"({tr['seconds']:.1f} s): "
+                 f"{describe_choice(tr, report.manifest['defaults']['temperature'])}; "
                  f"ONNX parity {report.parity_error:.1e} -> {rig_path}")
     rig = Rig.load(rig_path)
     cpf = load_control_points(cp_path)
@@ -271,7 +285,7 @@ def cmd_preview(args, console):
         _, targets, _ = service.targets_of(rig, args.deformation, warn=console.warn)
         if args.temperatures:
             path = preview.render_temperature_strip(rig, args.asset, targets, args.temperatures,
-                                                    args.output, mode=args.mode)
+                                                    args.output, mode=args.mode, size=args.size)
         else:
             path = preview.render_comparison(rig, args.asset, targets, args.output,
                                              temperature=args.temperature, mode=args.mode,
@@ -389,10 +403,11 @@ def build_parser():
                    help="Adam steps: surface runs exactly this many (default 200); paper "
                         "stops at --confidence or after this many (default 2000)")
     p.add_argument("--lr", type=float, default=3e-4, help="Adam learning rate (default 3e-4)")
-    p.add_argument("--confidence", type=float, default=None,
-                   help="paper objective: stop once every control point has this softmax "
-                        "confidence (default 0.99); surface objective: the temperature rule's "
-                        "confidence (default 0.9, see --temperature)")
+    p.add_argument("--confidence", type=float, default=None, metavar="C",
+                   help="surface objective: the temperature rule's confidence (see "
+                        "--temperature); paper objective: stop once every control point has "
+                        "this softmax confidence on itself at T = 1. Default: "
+                        f"{defaults_text()}")
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     p.add_argument("--fourier-frequencies", type=int, default=0, metavar="M",
                    help="random Fourier feature encoding with M frequencies (default 0 = off)")
@@ -400,9 +415,9 @@ def build_parser():
                    help="standard deviation of the Fourier frequencies (default 1)")
     p.add_argument("--temperature", "-t", type=_temperature, default=None,
                    help="default temperature stored in the rig (default: surface objective, "
-                        "the largest T at which every control point keeps --confidence on "
-                        "itself, before the lock that makes it reach its target exactly; "
-                        "paper objective, 1)")
+                        f"the largest T in [{RULE_RANGE[0]:g}, {RULE_RANGE[1]:g}] at which "
+                        "every control point keeps --confidence on itself, before the lock "
+                        "that makes it reach its target exactly; paper objective, 1)")
     p.add_argument("--mode", choices=MLS_MODES, default="rigid",
                    help="default MLS mode stored in the rig (default rigid)")
     p.add_argument("--threads", type=_positive_int, default=0, metavar="N",
@@ -429,6 +444,10 @@ def build_parser():
     p.add_argument("--force", action="store_true",
                    help="allow the output to replace the asset itself (never the rig or the "
                         "deformation file)")
+    p.add_argument("--require-source-asset", action="store_true",
+                   help="refuse (exit 3, nothing written) an asset that is not the rig's "
+                        "source asset (point count and positions); without it that is a "
+                        "warning, for a rig trained on a proxy of this asset")
     p.add_argument("--cache-dir", default=None, metavar="DIR",
                    help="keep the network's logits for this asset in DIR (checksummed); later "
                         "deformations of the same asset with the same rig skip the network")
@@ -472,7 +491,9 @@ def build_parser():
     p.add_argument("--temperatures", type=_temperature_list, default=None, metavar="T1,T2,...",
                    help="temperature strip: one panel per temperature")
     p.add_argument("--mode", choices=MLS_MODES, default=None)
-    p.add_argument("--size", type=_size, default=(1200, 600), help="WIDTHxHEIGHT (default 1200x600)")
+    p.add_argument("--size", type=_size, default=(1200, 600),
+                   help="WIDTHxHEIGHT of the whole picture, a temperature strip's too (its "
+                        "panels share the width; default 1200x600)")
     p.add_argument("--output", "-o", required=True, help="PNG file to write")
     _expect_sha256(p)
     common(p)

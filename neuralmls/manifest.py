@@ -21,6 +21,8 @@ Manifest (YAML or JSON; relative paths are relative to the manifest's folder)::
 - A deform job whose rig is the output of a train job waits for that job.
 - ``rig_sha256`` (deform) pins the rig to a digest you trust (``neuralmls inspect`` prints
   it; the sha256 of the .rig file works too): a rig that differs fails that job.
+- ``require_source_asset: true`` (deform) fails the job when the asset is not the rig's
+  source asset (``deform --require-source-asset``), instead of a warning.
 - The whole manifest is validated before any work starts (exit 2 naming the job and
   field): unknown job kinds or fields, missing files, cycles, duplicate outputs, paths
   escaping the manifest's folder or the output root (unless ``allow_outside_paths``).
@@ -50,7 +52,8 @@ JOB_FIELDS = {
               "temperature", "mode", "prim", "purpose", "fourier_frequencies", "fourier_sigma",
               "objective"},
     "deform": {"rig", "asset", "deformation", "output", "temperature", "mode", "flatten",
-               "prim", "purpose", "animate", "instancing", "rig_sha256"},
+               "prim", "purpose", "animate", "instancing", "rig_sha256",
+               "require_source_asset"},
 }
 REQUIRED = {"train": ("asset", "control_points", "output"),
             "deform": ("rig", "asset", "deformation", "output")}
@@ -263,6 +266,9 @@ def _resolve_job(kind, v, where, base, out_root, allow_outside, outputs):
         _check_temperature(spec["temperature"], where)
     if "mode" in spec and spec["mode"] not in MLS_MODES:
         raise ManifestError(f"{where}.mode: unknown mode {spec['mode']!r}")
+    if "require_source_asset" in spec and not isinstance(spec["require_source_asset"], bool):
+        raise ManifestError(f"{where}.require_source_asset must be true or false, got "
+                            f"{spec['require_source_asset']!r}")
     if "rig_sha256" in spec:
         from neuralmls.runtime.rig_format import check_expected_digest
         try:

@@ -112,8 +112,10 @@ def render_weights(rig, asset_path, control_point, output, temperature=None, log
     """Heat map of the weight of ``control_point`` (name) over the asset. Returns path."""
     pv = _pyvista()
     if control_point not in rig.names:
-        raise UsageError(f"unknown control point '{control_point}' (the rig has: "
-                         f"{', '.join(rig.names)})")
+        from neuralmls.runtime.control_points import did_you_mean, name_listing
+        raise UsageError(f"unknown control point '{control_point}'"
+                         f"{did_you_mean(control_point, rig.names)} (the rig has: "
+                         f"{name_listing(rig.names)})")
     asset, tris = _load(rig, asset_path)
     w = rig.weights(asset.points, temperature)[:, rig.names.index(control_point)].astype(float)
     mesh = _surface(pv, asset.points, tris)
@@ -137,16 +139,21 @@ def render_weights(rig, asset_path, control_point, output, temperature=None, log
 
 
 def render_temperature_strip(rig, asset_path, targets, temperatures, output, mode=None,
-                             panel=(450, 450)):
-    """One deformed panel per temperature, same camera. Returns path."""
+                             panel=(450, 450), size=None):
+    """One deformed panel per temperature, same camera. Returns path.
+
+    size : (width, height) of the whole strip (its panels share the width); None: one
+        ``panel`` (width, height) per temperature
+    """
     pv = _pyvista()
     if not temperatures:
         raise UsageError("give at least one temperature")
     asset, tris = _load(rig, asset_path)
     q = rig.targets(targets)
     shapes = [rig.deform(asset.points, q, temperature=t, mode=mode) for t in temperatures]
+    window = list(size) if size is not None else [panel[0] * len(temperatures), panel[1]]
     plotter = pv.Plotter(shape=(1, len(temperatures)), off_screen=True, border=False,
-                         window_size=[panel[0] * len(temperatures), panel[1]])
+                         window_size=window)
     everything = np.vstack([asset.points, q, *shapes])
     radius = 0.012 * float(np.linalg.norm(np.ptp(everything, axis=0)))
     for col, (t, pts) in enumerate(zip(temperatures, shapes, strict=True)):

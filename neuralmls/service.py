@@ -16,6 +16,8 @@ import os
 from importlib import resources
 from pathlib import Path
 
+import numpy as np
+
 from neuralmls.runtime.errors import AssetError, DependencyError, UsageError
 
 
@@ -68,13 +70,48 @@ def train_rig(asset, control_points, output, config=None, temperature=None, mode
     check_train_config(config)
     cpf = load_control_points(control_points)
     surface = load_surface(asset, asset_options(prims, purposes))
+    triangles = surface.triangles()
+    far = far_control_points(cpf.names, cpf.positions, surface.points, triangles)
     with training.torch_threads(config.threads or training.TRAINING_THREADS):
         result = training.train_weightnet(cpf.positions, surface.points, config,
-                                          progress=progress, triangles=surface.triangles())
+                                          progress=progress, triangles=triangles)
+    result.given_temperature = temperature
+    result.pose = surface.pose()
+    result.warnings = far
     return exporters.export_rig(result, output, cpf.names, cpf.positions, surface.points,
                                 asset_path=os.path.basename(str(asset)),
-                                temperature=result.temperature if temperature is None
-                                else temperature, mode=mode, space=format_for(asset).space)
+                                temperature=result.default_temperature(), mode=mode,
+                                space=format_for(asset).space)
+
+
+FAR_FROM_SURFACE = 0.10  # a control point this share of the bounding-box diagonal off warns
+
+
+def far_control_points(names, positions, points, triangles):
+    """Warnings (list of str, at most one) when control points lie farther than
+    ``FAR_FROM_SURFACE`` × the asset's bounding-box diagonal from its surface: placed on
+    another pose (a skinned asset's animated frame instead of its rest pose), in another
+    unit or with another up axis. The shared shapes' control points lie at most 4.2 % off.
+
+    names : k str; positions : (k, 3); points : (n, 3) the asset's rest points
+    triangles : (t, 3) int indices into points (empty: a point cloud)
+    """
+    from neuralmls.training.surface import surface_distances
+    pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    diagonal = float(np.linalg.norm(np.ptp(pts, axis=0))) if len(pts) else 0.0
+    if not diagonal > 0:
+        return []
+    ratio = surface_distances(positions, pts, triangles) / diagonal
+    far = np.flatnonzero(ratio > FAR_FROM_SURFACE)
+    if not len(far):
+        return []
+    from neuralmls.runtime.control_points import name_listing
+    worst = int(far[np.argmax(ratio[far])])
+    return [f"{len(far)} control point(s) lie far from the asset's surface (more than "
+            f"{FAR_FROM_SURFACE:.0%} of its bounding-box diagonal: "
+            f"{name_listing([names[i] for i in far])}; '{names[worst]}' is "
+            f"{ratio[worst]:.0%} off): placed on another pose, in another unit or with "
+            "another up axis?"]
 
 
 def check_train_config(config):
@@ -128,13 +165,18 @@ def targets_of(rig, spec, animate=False, warn=None):
 
 
 def deform(rig, asset, spec, output, temperature=None, mode=None, animate=False, options=None,
-           force=False, warn=None):
+           force=False, warn=None, require_source_asset=False):
     """Deform ``asset`` (any format) with the deformation ``spec`` (``JSON[:NAME]``) and
-    write ``output``. Returns (deformation name or None, DeformReport)."""
+    write ``output``. Returns (deformation name or None, DeformReport).
+
+    require_source_asset : an asset that is not the rig's source asset is an error
+        (AssetError, nothing written) instead of a warning
+    """
     from neuralmls.runtime.deform import deform_file
     name, targets, frames = targets_of(rig, spec, animate=animate, warn=warn)
     report = deform_file(rig, asset, targets, output, temperature=temperature, mode=mode,
-                         force=force, frames=frames, options=options)
+                         force=force, frames=frames, options=options,
+                         require_source_asset=require_source_asset)
     return name, report
 
 
@@ -144,5 +186,6 @@ def demo_paths():
     return Path(str(root / "model.obj")), Path(str(root / "control_points.json"))
 
 
-__all__ = ["asset_options", "check_train_config", "deform", "demo_paths", "prefetch",
+__all__ = ["FAR_FROM_SURFACE", "asset_options", "check_train_config", "deform", "demo_paths",
+           "far_control_points", "prefetch",
            "load_rig", "load_surface", "require_training", "targets_of", "train_rig"]

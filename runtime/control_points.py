@@ -19,6 +19,7 @@ holding only deformations (no ``control_points``), or a single deformation objec
 """
 
 import collections
+import difflib
 import json
 import math
 import os
@@ -33,7 +34,9 @@ MAX_CONTROL_POINTS = 1024  # the network's output layer has one logit per contro
 MAX_FILE_BYTES = 64 * 1024 * 1024  # control-point / deformation JSON files are read whole
 MAX_COORDINATE = 1e15  # |x| of every coordinate read: control points, targets, asset points
 COINCIDENT_TOLERANCE = 1e-9  # relative to max(1, the larger coordinate magnitude of the pair)
-_LISTED = 5  # names listed in a message before "and N more"
+# said when a deformation's control points do not match the rig's in count
+WRONG_ONE = "the deformation, the rig or the asset may be the wrong one"
+LISTED_NAMES = 50  # names listed in a message (sorted) before "and N more"
 
 
 @dataclass(frozen=True)
@@ -59,19 +62,20 @@ class Deformation:
             if len(self.target_list) != len(names):
                 raise ControlPointError(
                     f"{source}: deformation '{self.name}' lists {len(self.target_list)} "
-                    f"targets but the rig has {len(names)} control points")
+                    f"targets but the rig has {len(names)} control points ({WRONG_ONE})")
             targets[:] = self.target_list
         for kind, table in (("offsets", self.offsets), ("targets", self.targets)):
             unknown = sorted(set(table) - set(index))
             if unknown:
                 raise ControlPointError(
                     f"{source}: deformation '{self.name}' names unknown control point(s) "
-                    f"{_listing(unknown)} in {kind} (known: {_listing(names)})")
+                    f"{name_listing(unknown)} in {kind}{did_you_mean(unknown[0], names)} "
+                    f"(known: {name_listing(names)})")
         both = sorted(set(self.offsets) & set(self.targets))
         if both:
             raise ControlPointError(
                 f"{source}: deformation '{self.name}' gives both an offset and a target "
-                f"for {_listing(both)}")
+                f"for {name_listing(both)}")
         for n, v in self.targets.items():
             targets[index[n]] = v
         for n, v in self.offsets.items():
@@ -108,13 +112,14 @@ class ControlPointFile:
                 return self.deformations[0]
             raise ControlPointError(
                 f"{self.path}: holds {len(self.deformations)} deformations; pick one with "
-                f"{self.path}:NAME (one of: {', '.join(d.name for d in self.deformations)})")
+                f"{self.path}:NAME (one of: {name_listing(d.name for d in self.deformations)})")
         for d in self.deformations:
             if d.name == name:
                 return d
+        known = [d.name for d in self.deformations]
         raise ControlPointError(
-            f"{self.path}: no deformation named '{name}' "
-            f"(available: {', '.join(d.name for d in self.deformations)})")
+            f"{self.path}: no deformation named {_short(name, 40)}{did_you_mean(name, known)} "
+            f"(available: {name_listing(known)})")
 
 
 def _vec3(value, where):
@@ -137,11 +142,19 @@ def _short(value, limit=60):
     return text if len(text) <= limit else text[:limit] + "..."
 
 
-def _listing(names, limit=_LISTED):
-    """'a', 'b', ... and 12 more: a bounded list of names for one-line messages."""
-    names = list(names)
+def name_listing(names, limit=LISTED_NAMES):
+    """'a', 'b', ... and 12 more: the names sorted, at most ``limit`` of them, for
+    one-line messages."""
+    names = sorted(names)
     shown = ", ".join(_short(n, 40) for n in names[:limit])
     return shown + (f" and {len(names) - limit} more" if len(names) > limit else "")
+
+
+def did_you_mean(name, known):
+    """"; did you mean 'paper'?" for the closest of the ``known`` names to a misspelled
+    ``name`` (difflib's ratio >= 0.6), or "" when none is close."""
+    close = difflib.get_close_matches(str(name), [str(k) for k in known], n=1, cutoff=0.6)
+    return f"; did you mean {_short(close[0], 40)}?" if close else ""
 
 
 def _reject_constant(token):
@@ -243,7 +256,7 @@ def parse_control_points(data, path="<control points>", require_points=True):
         counts = collections.Counter(d.name for d in deformations)
         dup = sorted(n for n, c in counts.items() if c > 1)
         if dup:
-            raise ControlPointError(f"{path}: duplicate deformation name(s) {_listing(dup)}")
+            raise ControlPointError(f"{path}: duplicate deformation name(s) {name_listing(dup)}")
     asset = data.get("asset") if isinstance(data.get("asset"), str) else None
     return ControlPointFile(path=str(path), names=names, positions=pos,
                             deformations=deformations, asset=asset)
@@ -310,13 +323,16 @@ def load_deformation(spec, names, positions, warnings=None):
     cpf = load_control_points(path, require_points=False)
     if cpf.k and cpf.k != len(names):
         raise ControlPointError(
-            f"{path}: defines {cpf.k} control points but the rig has {len(names)}")
+            f"{path}: defines {cpf.k} control points but the rig has {len(names)} "
+            f"({WRONG_ONE})")
     if cpf.k and set(cpf.names) != set(names):
         missing = sorted(set(names) - set(cpf.names))
         extra = sorted(set(cpf.names) - set(names))
+        hint = did_you_mean(extra[0], missing) if extra and missing else ""
         raise ControlPointError(
             f"{path}: control-point names differ from the rig's "
-            f"(not in the rig: {', '.join(extra) or '-'}; missing: {', '.join(missing) or '-'})")
+            f"(not in the rig: {name_listing(extra) or '-'}{hint}; missing: "
+            f"{name_listing(missing) or '-'})")
     if cpf.k and warnings is not None:
         rig_pos = np.asarray(positions, dtype=np.float64)
         index = {n: i for i, n in enumerate(cpf.names)}

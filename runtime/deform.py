@@ -16,7 +16,7 @@ import numpy as np
 
 from . import mls
 from .atomic_io import check_outputs
-from .errors import ControlPointError, UsageError
+from .errors import AssetError, ControlPointError, UsageError
 from .formats import AssetOptions, format_for
 from .normals import difference_step, jacobian_maps
 from .rig import check_temperature
@@ -98,7 +98,7 @@ def _frame_list(rig, targets, frames, path):
 
 
 def deform_asset(rig, asset, output, targets=None, frames=None, temperature=None, mode=None,
-                 force=False, read_seconds=0.0):
+                 force=False, read_seconds=0.0, require_source_asset=False):
     """Deform an opened asset (:func:`neuralmls.runtime.formats.open_asset`) and write
     ``output`` in the same format.
 
@@ -107,6 +107,9 @@ def deform_asset(rig, asset, output, targets=None, frames=None, temperature=None
     force : allow ``output`` to replace the asset's own file (never the rig or a layer
         it references)
     read_seconds : time already spent opening the asset (reported as part of "read")
+    require_source_asset : an asset that is not the rig's source asset (its fingerprint:
+        point count and positions) is an AssetError, nothing written; otherwise a warning
+        (a rig trained on a proxy deforms its high-resolution twin)
     returns : DeformReport (``stages``: seconds spent reading, in the weights, in MLS and
         writing)
     """
@@ -124,6 +127,11 @@ def deform_asset(rig, asset, output, targets=None, frames=None, temperature=None
     check_outputs([output], asset.inputs() + ([rig.path] if rig.path else []),
                   replaceable=[asset.path] if force else [])
     read_warnings = list(asset.warnings)
+    if require_source_asset:
+        why = rig.source_mismatch(asset.points)
+        if why is not None:
+            raise AssetError(f"{asset.path}: not the rig's source asset ({why}); refused by "
+                             "--require-source-asset")
     fingerprint = (rig.fingerprint_warnings(asset.points, label=str(asset.path))
                    if len(asset.points) else [])
     stages = dict.fromkeys(("read", "weights", "mls", "write"), 0.0)
@@ -183,10 +191,11 @@ def deform_asset(rig, asset, output, targets=None, frames=None, temperature=None
 
 
 def deform_file(rig, asset_path, targets, output, temperature=None, mode=None, force=False,
-                frames=None, options=None):
+                frames=None, options=None, require_source_asset=False):
     """Open ``asset_path`` (any registered format) and :func:`deform_asset` it.
 
     options : AssetOptions (USD/glTF scene options: prims, purposes, instancing, flatten)
+    require_source_asset : refuse an asset that is not the rig's source asset
     """
     fmt = format_for(asset_path)
     fmt.check_output(output)
@@ -197,7 +206,8 @@ def deform_file(rig, asset_path, targets, output, temperature=None, mode=None, f
     asset = fmt.open(asset_path, options or AssetOptions())
     return deform_asset(rig, asset, output, targets=targets, frames=frames,
                         temperature=temperature, mode=mode, force=force,
-                        read_seconds=time.perf_counter() - t0)
+                        read_seconds=time.perf_counter() - t0,
+                        require_source_asset=require_source_asset)
 
 
 def deform_obj(rig, path, targets, output, temperature=None, mode=None, force=False):

@@ -304,18 +304,24 @@ class Rig:
         return mls.deform(pts, w, self.control_points, q, mode=mode,
                           return_transforms=return_transforms, threads=self.threads or None)
 
-    def fingerprint_warnings(self, points, label="asset"):
-        """Warnings (list of str) when ``points`` do not look like the rig's source asset."""
+    def source_mismatch(self, points):
+        """Why ``points`` (n, 3) are not the rig's source asset (its fingerprint), in a few
+        words, or None when they are (or the rig records no fingerprint)."""
         src = self.manifest.get("asset") or {}
         if not src.get("points_sha256"):
-            return []
+            return None
         fp = points_fingerprint(points)
         if fp["points_sha256"] == src["points_sha256"]:
-            return []
+            return None
         if fp["vertex_count"] != src.get("vertex_count"):
-            why = f"{fp['vertex_count']} points, the rig was trained on {src.get('vertex_count')}"
-        else:
-            why = "same point count but different positions"
+            return f"{fp['vertex_count']} points, the rig was trained on {src.get('vertex_count')}"
+        return "same point count but different positions"
+
+    def fingerprint_warnings(self, points, label="asset"):
+        """Warnings (list of str) when ``points`` do not look like the rig's source asset."""
+        why = self.source_mismatch(points)
+        if why is None:
+            return []
         return [f"{label} does not match the rig's source asset ({why}); deforming anyway"]
 
     def __repr__(self):

@@ -282,3 +282,86 @@ def test_closed_stdout_is_not_an_internal_error(teapot_rig):
         os.close(write_end)
     assert proc.returncode == 141, proc.stderr
     assert "internal error" not in proc.stderr and "Traceback" not in proc.stderr
+
+
+# ------------------------------------------------------------------ messages (issue 26)
+def test_misspelled_deformation_name_suggests_the_closest(capsys, rig_and_inputs):
+    w = rig_and_inputs
+    _expect_error(capsys, w, 4, "no deformation named 'long_spuot'; did you mean 'long_spout'? "
+                  "(available: 'long_spout', 'tall_lid', 'wide_body')",
+                  *_deform(w, deformation=f"{w / 'cp.json'}:long_spuot"))
+    code, _, err = run(capsys, *_deform(w, deformation=f"{w / 'cp.json'}:zzz"))
+    assert code == 4 and "did you mean" not in err  # nothing close: no guess
+
+
+def test_misspelled_control_point_name_suggests_the_closest(capsys, rig_and_inputs):
+    w = rig_and_inputs
+    write_json(w / "d.json", {"deformations": [{"name": "x", "offsets": {"spout_tpi": [0, 1, 0]}}]})
+    _expect_error(capsys, w, 4, "unknown control point(s) 'spout_tpi' in offsets; did you mean "
+                  "'spout_tip'?", *_deform(w, deformation=str(w / "d.json")))
+
+
+def test_known_names_are_listed_in_full_and_sorted(capsys, tmp_path):
+    """Every known name (sorted), not the first five; 50 at most, then 'and N more'."""
+    from neuralmls.runtime.control_points import LISTED_NAMES, load_deformation
+    from neuralmls.runtime.errors import ControlPointError
+    names = [f"cp{i:03d}" for i in range(12)][::-1]
+    positions = np.arange(36, dtype=float).reshape(12, 3)
+    write_json(tmp_path / "d.json", {"name": "x", "offsets": {"nose": [0, 1, 0]}})
+    with pytest.raises(ControlPointError) as info:
+        load_deformation(str(tmp_path / "d.json"), names, positions)
+    assert "(known: " + ", ".join(f"'cp{i:03d}'" for i in range(12)) + ")" in str(info.value)
+    many = [f"cp{i:03d}" for i in range(LISTED_NAMES + 7)]
+    with pytest.raises(ControlPointError) as info:
+        load_deformation(str(tmp_path / "d.json"), many,
+                         np.arange(3 * len(many), dtype=float).reshape(-1, 3))
+    text = str(info.value)
+    assert f"'cp{LISTED_NAMES - 1:03d}' and 7 more)" in text and f"'cp{LISTED_NAMES:03d}'" not in text
+
+
+def test_argument_errors_have_the_documented_form(capsys, rig_and_inputs):
+    """argparse's errors read like every other error: 'neuralmls: error: <verb>: ...', as
+    README's exit-code section shows."""
+    from conftest import ROOT
+    w = rig_and_inputs
+    _expect_error(capsys, w, 2, "neuralmls: error: deform: argument --temperature/-t: ",
+                  *_deform(w, "--temperature", "0"))
+    readme = (ROOT / "README.md").read_text()
+    assert "`neuralmls: error: deform: argument --temperature/-t: " in readme
+    assert "`neuralmls: error: <file>: <problem>`" in readme
+    code, _, err = run(capsys, "bogus-verb")
+    assert code == 2 and err.startswith("neuralmls: error: argument COMMAND: invalid choice")
+    code, _, err = run(capsys, "train", w / "teapot.obj")  # a required option missing
+    assert code == 2 and err.startswith("neuralmls: error: train: the following arguments are "
+                                        "required: --control-points/-c, --output/-o")
+    assert "(see 'neuralmls train --help')" in err and len(err.strip().splitlines()) == 1
+
+
+# --------------------------------------------------- source asset (issue 26)
+def _other_teapot(w):
+    lines = (w / "teapot.obj").read_text().splitlines(keepends=True)
+    (w / "other.obj").write_text("".join(ln.replace("0.171707", "0.171") for ln in lines))
+    return w / "other.obj"
+
+
+def test_require_source_asset_refuses_another_asset(capsys, rig_and_inputs):
+    w = rig_and_inputs
+    other = _other_teapot(w)
+    _expect_error(capsys, w, 3, f"{other}: not the rig's source asset (same point count but "
+                  "different positions); refused by --require-source-asset",
+                  *_deform(w, "--require-source-asset", asset=other), output=w / "o.obj")
+    code, _, err = run(capsys, *_deform(w, "--require-source-asset"))  # its own asset: fine
+    assert code == 0 and "warning" not in err and (w / "o.obj").exists()
+
+
+def test_deformation_for_another_rig_says_which_may_be_wrong(capsys, rig_and_inputs):
+    w = rig_and_inputs
+    cp = json.loads((w / "cp.json").read_text())
+    cp["control_points"] = cp["control_points"][:5]
+    cp["deformations"] = [{"name": "a", "offsets": {"spout_tip": [0, 0.1, 0]}}]
+    write_json(w / "five.json", cp)
+    _expect_error(capsys, w, 4, "defines 5 control points but the rig has 8 (the deformation, "
+                  "the rig or the asset may be the wrong one)",
+                  *_deform(w, deformation=str(w / "five.json")))
+    write_json(w / "list.json", {"name": "l", "targets": [[0, 0, 0]] * 3})
+    _expect_error(capsys, w, 4, "may be the wrong one", *_deform(w, deformation=str(w / "list.json")))

@@ -7,7 +7,9 @@ geodesic-like distances from each control point over that graph.
 - :func:`graph_distances` - shortest-path length from each control point to every sample
   over the symmetric k-NN graph (Bellman-Ford sweeps, vectorised over all sources);
 - :func:`target_weights` - target weights from those graph distances: inverse-distance,
-  w_i(x) ∝ 1 / (d_i(x)² + h²) (the default), or exponential, w_i ∝ exp(-d_i / h).
+  w_i(x) ∝ 1 / (d_i(x)² + h²) (the default), or exponential, w_i ∝ exp(-d_i / h);
+- :func:`surface_distances` - how far each control point lies from the surface (its
+  nearest point among the asset's points and dense surface samples).
 
 Everything is deterministic for a seed and bounded in memory by the sample count, not
 by the asset's size (an asset of millions of points costs one pass over its triangles).
@@ -92,6 +94,35 @@ def graph_distances(samples, index, length, sources, seeds=4):
     reached = torch.isfinite(d)
     far = torch.where(reached, d, torch.zeros_like(d)).amax(dim=0, keepdim=True)
     return torch.where(reached, d, euclid + far)
+
+
+def surface_distances(queries, points, triangles=None, count=16384, seed=0, cells=1 << 22):
+    """Distance from each query to the nearest of the asset's ``points`` and ``count``
+    area-weighted samples of its triangles (:func:`sample_surface`): the distance to the
+    surface, overestimated by at most the samples' spacing. Numpy only, in blocks of
+    ``block`` surface points (memory: block × q).
+
+    queries : (q, 3) float (control points); points : (n, 3) float
+    triangles : (t, 3) int indices into points, or None/empty (a point cloud)
+    returns : (q,) float64
+    """
+    qs = np.asarray(queries, dtype=np.float64).reshape(-1, 3)
+    pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    tris = None if triangles is None else np.asarray(triangles).reshape(-1, 3)
+    extra = sample_surface(pts, tris, count, seed) if tris is not None and len(tris) else pts[:0]
+    best = np.full(len(qs), np.inf)
+    if not len(qs) or not len(pts):
+        return best
+    center = 0.5 * (pts.min(axis=0) + pts.max(axis=0))  # |a|² + |b|² - 2ab near the origin
+    pts, extra, qs = pts - center, extra - center, qs - center
+    qq = (qs ** 2).sum(axis=1)
+    block = max(256, cells // len(qs))
+    for cloud in (pts, extra):
+        for lo in range(0, len(cloud), block):
+            part = cloud[lo:lo + block]
+            d2 = (part ** 2).sum(axis=1)[:, None] + qq[None, :] - 2.0 * (part @ qs.T)
+            best = np.minimum(best, d2.min(axis=0))
+    return np.sqrt(np.maximum(best, 0.0))
 
 
 TARGET_KERNELS = ("exponential", "inverse")

@@ -13,8 +13,9 @@ default; ``"exponential"``: t_i ∝ exp(-d_i / h)), d_i the shortest-path distan
 control point i along a k-NN graph of the samples and h = ``softening`` × the
 normalisation scale; optionally the Dirichlet energy of the weights along the graph's
 edges (``smooth_weight``). It runs a fixed number of steps on minibatches of samples, then
-chooses the rig's default temperature: the largest T in [0.1, 10] at which every control
-point keeps weight >= ``target_confidence`` (0.9 for this objective) on itself, and a
+chooses the rig's default temperature by the rule of :mod:`.temperature_rule` (the
+largest T in [0.1, 10] at which every control point keeps weight >= ``target_confidence``
+on itself; its default is ``DEFAULT_CONFIDENCE["surface"]``), and a
 singular lock radius for each control point, ``lock`` (0.05) × its distance to the
 nearest other control point. The runtime's lock (:mod:`neuralmls.runtime.lock`) makes
 each control point's weight exactly 1 at its own position at any temperature, so the
@@ -29,6 +30,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from .temperature_rule import RULE_RANGE, default_confidence, rule_text, self_weights
 from .surface import TARGET_KERNELS, graph_distances, knn_graph, sample_surface, target_weights
 from .weightnet import HIDDEN, WeightNet, bbox_normalization
 
@@ -38,13 +40,7 @@ PAPER_MAX_STEPS = 2000
 SURFACE_STEPS = 200
 
 
-TEMPERATURE_RULE = {
-    "paper": "1",
-    "surface": "largest T in [0.1, 10] with every control point's weight on itself >= "
-               "target_confidence (the network's logits, before the lock)",
-}
 LOCK_RULE = "lock x the distance from each control point to its nearest other one"
-DEFAULT_CONFIDENCE = {"paper": 0.99, "surface": 0.9}  # paper: early stop; surface: T rule
 DEFAULT_LOCK = {"paper": 0.0, "surface": 0.05}
 
 
@@ -62,7 +58,7 @@ def lock_radii(control_points, fraction):
     return float(fraction) * d.min(axis=1)
 
 
-def choose_temperature(logits, confidence, lo=0.1, hi=10.0, iterations=40):
+def choose_temperature(logits, confidence, lo=RULE_RANGE[0], hi=RULE_RANGE[1], iterations=40):
     """The largest T in [lo, hi] at which softmax(logits / T)[i, i] >= confidence for all i.
 
     logits : (k, k) tensor, the network at the control points
@@ -80,7 +76,7 @@ def choose_temperature(logits, confidence, lo=0.1, hi=10.0, iterations=40):
     for _ in range(iterations):
         mid = 0.5 * (a + b)
         a, b = (mid, b) if ok(math.exp(mid)) else (a, mid)
-    return round(math.exp(a), 4)
+    return max(lo, math.floor(math.exp(a) * 1e4) / 1e4)  # rounded down: the rule still holds
 
 
 
@@ -94,7 +90,7 @@ class TrainConfig:
 
     max_steps: int = None  # None: 2000 for "paper" (it stops early), 200 for "surface"
     lr: float = 3e-4
-    target_confidence: float = None  # None: 0.99 for "paper" (early stop), 0.9 for "surface" (T rule)
+    target_confidence: float = None  # None: DEFAULT_CONFIDENCE[objective] (temperature_rule)
     seed: int = 0
     fourier_frequencies: int = 0  # 0 = no Fourier encoding (the paper's default)
     fourier_sigma: float = 1.0
@@ -114,7 +110,7 @@ class TrainConfig:
         if self.max_steps is None:
             self.max_steps = PAPER_MAX_STEPS if self.objective == "paper" else SURFACE_STEPS
         if self.target_confidence is None:
-            self.target_confidence = DEFAULT_CONFIDENCE.get(self.objective, 0.99)
+            self.target_confidence = default_confidence(self.objective)
         if self.lock is None:
             self.lock = DEFAULT_LOCK.get(self.objective, 0.0)
 
@@ -175,9 +171,22 @@ class TrainResult:
     seconds: float = 0.0
     temperature: float = 1.0  # the default temperature this training chose for the rig
     lock_radius: list = field(default_factory=list)  # (k,) lock radii (LOCK_RULE), asset space
+    control_logits: np.ndarray = None  # (k, k) the network at the control points
+    temperature_rule_met: bool = True  # False: the surface rule failed even at its lowest T
+    # set by whoever exports the rig (neuralmls.service.train_rig), recorded as given:
+    given_temperature: float = None  # the rig's default temperature when given (-t)
+    pose: str = None  # which pose of the asset the points were at (skinned assets)
+    warnings: list = field(default_factory=list)  # about the inputs (control points far off)
+
+    def default_temperature(self):
+        """The rig's default temperature: the given one, else the one the rule chose."""
+        return self.temperature if self.given_temperature is None else self.given_temperature
 
     def record(self):
         """JSON-ready training record for the rig manifest."""
+        t = self.default_temperature()
+        conf = (None if self.control_logits is None
+                else float(self_weights(self.control_logits, t).min()))
         return {
             **{k: v for k, v in asdict(self.config).items() if k != "threads"},
             "steps": self.steps,
@@ -186,7 +195,12 @@ class TrainResult:
             "confidence": self.confidence,
             "stopped_early": self.stopped_early,
             "temperature": self.temperature,
-            "temperature_rule": TEMPERATURE_RULE[self.config.objective],
+            "temperature_rule": rule_text(self.config.objective, self.config.target_confidence),
+            "temperature_rule_met": self.temperature_rule_met,
+            "temperature_given": self.given_temperature is not None,
+            "default_min_confidence": conf,  # min self-weight at the rig's default T
+            **({"pose": self.pose} if self.pose else {}),
+            "warnings": list(self.warnings),
             **({"lock_rule": LOCK_RULE} if any(self.lock_radius) else {}),
             "seconds": round(self.seconds, 3),
             "torch_version": torch.__version__,
@@ -321,11 +335,14 @@ def train_weightnet(control_points, rest_points, config=None, progress=False, tr
         conf = torch.softmax(logits, dim=1).diagonal()
     if not curve or curve[-1][0] != steps:
         curve.append([steps, final_loss])
-    temperature = 1.0
+    temperature, rule_met = 1.0, True
     if surface is not None:
         temperature = choose_temperature(logits, config.target_confidence)
+        rule_met = bool(self_weights(logits.numpy(), RULE_RANGE[0]).min()
+                        >= config.target_confidence)
     return TrainResult(model=model, config=config, steps=steps, final_loss=final_loss,
                        loss_curve=curve, confidence=[float(c) for c in conf],
                        stopped_early=stopped_early, seconds=time.perf_counter() - start,
-                       temperature=temperature,
+                       temperature=temperature, temperature_rule_met=rule_met,
+                       control_logits=logits.numpy().astype(np.float64),
                        lock_radius=[float(r) for r in lock_radii(cps, config.lock)])

@@ -136,6 +136,11 @@ class Asset:
         """A few words for the report's summary line ('' when nothing to add)."""
         return ""
 
+    def pose(self):
+        """Which pose ``points`` are at, in a few words, when the file could show another
+        (a skinned asset: its skeleton's rest pose); None when the file holds one pose."""
+        return None
+
 
 def maps_at(maps, index):
     """(m, 3, 3) maps of the points ``index`` from an (n, 3, 3) array or a lazy

@@ -171,6 +171,13 @@ class GltfAsset(Asset):
     def describe(self):
         return "GLB" if self.doc.glb else "glTF"
 
+    def pose(self):
+        skinned = sum(p.skin is not None for p in self.parts)
+        if not skinned:
+            return None
+        return (f"rest pose: {skinned} skinned primitive(s) through their joints' node "
+                "transforms, not an animation's pose")
+
 
 def _world_normals(part):
     """(n, 3) rest normals of a faceless piece in world space (normals go by A⁻ᵀ)."""

@@ -284,6 +284,13 @@ class UsdAsset(Asset):
                 "skinned": [pg.path for pg in self.geo.prims if pg.kind == "skinned"],
                 "skeletons": list(self.skeletons)}
 
+    def pose(self):
+        skinned = sum(pg.kind == "skinned" for pg in self.geo.prims)
+        if not skinned:
+            return None
+        return (f"rest pose: {skinned} skinned prim(s) at their skeleton's restTransforms, "
+                "not the animated pose pxr and DCCs show at a time code")
+
     def describe(self):
         skinned = sum(pg.kind == "skinned" for pg in self.geo.prims)
         return ("flattened" if self.options.flatten else "override layer") + (
