@@ -284,3 +284,111 @@ def test_training_runs_on_one_thread_unless_asked_and_restores_torch(threads, mo
         assert torch.get_num_threads() == 2
     finally:
         torch.set_num_threads(before)
+
+
+# ------------------------------------------------- the temperature rule, said (issue 26)
+def _train_line(capsys, tmp_path, teapot_paths, *extra):
+    import json as _json
+
+    from neuralmls.cli import main
+    out_rig = tmp_path / f"t{len(list(tmp_path.iterdir()))}.rig"
+    code = main(["train", str(teapot_paths[0]), "-c", str(teapot_paths[1]), "-o", str(out_rig),
+                 *extra])
+    out, err = capsys.readouterr()
+    assert code == 0, err
+    line, = [ln for ln in out.splitlines() if ln.startswith("trained ")]
+    return line, Rig.load(out_rig).manifest["training"], _json
+
+
+def _min_confidence(line):
+    import re
+    return float(re.search(r"min confidence ([0-9.]+) at T = ", line).group(1))
+
+
+def test_train_summary_says_which_temperature_rule_applied(capsys, tmp_path, teapot_paths):
+    """The summary names the rule and what it chose; the min confidence it prints is the
+    one at that temperature, never below the rule's without saying why."""
+    line, record, _ = _train_line(capsys, tmp_path, teapot_paths, "--steps", "20")
+    t = record["temperature"]
+    assert (f"temperature {t:g} (rule: largest T in [0.1, 10] with self-weight >= 0.9; "
+            f"min confidence ") in line and f" at T = {t:g})" in line
+    assert _min_confidence(line) >= 0.9 and record["default_min_confidence"] >= 0.9
+    assert record["temperature_rule"] == "largest T in [0.1, 10] with self-weight >= 0.9"
+    assert record["temperature_rule_met"] is True and record["temperature_given"] is False
+
+    line, record, _ = _train_line(capsys, tmp_path, teapot_paths, "--steps", "20", "-t", "1")
+    assert "temperature 1 (given with -t; min confidence " in line and record["temperature_given"]
+
+    line, record, _ = _train_line(capsys, tmp_path, teapot_paths, "--steps", "0")
+    assert _min_confidence(line) < 0.9 and record["temperature_rule_met"] is False
+    assert ("temperature 0.1 (rule: largest T in [0.1, 10] with self-weight >= 0.9: not met "
+            "even at T = 0.1, the lowest allowed") in line
+
+    line, record, _ = _train_line(capsys, tmp_path, teapot_paths, "--objective", "paper",
+                                  "--steps", "3")
+    assert _min_confidence(line) < 0.99 and "0.99 not reached in 3 steps" in line
+
+
+def test_confidence_default_is_one_number_in_one_place(capsys):
+    """DEFAULT_CONFIDENCE is what TrainConfig uses, what train --help says and what README
+    says (no other number next to --confidence)."""
+    import re
+
+    from conftest import ROOT
+    from neuralmls.cli import main
+    from neuralmls.training import DEFAULT_CONFIDENCE
+    from neuralmls.training.temperature_rule import defaults_text
+    for objective, value in DEFAULT_CONFIDENCE.items():
+        assert TrainConfig(objective=objective).target_confidence == value
+    assert main(["train", "--help"]) == 0
+    help_text = " ".join(capsys.readouterr().out.split())
+    assert defaults_text() in help_text
+    readme = ROOT.joinpath("README.md").read_text()
+    flat = " ".join(readme.split())
+    assert defaults_text() in flat and "[--confidence C]" in readme
+    for match in re.finditer(r"(?<!min )confidence\W{0,6}(0\.\d+)", flat):  # a stale copy
+        assert float(match.group(1)) in DEFAULT_CONFIDENCE.values(), match.group(0)
+    assert not re.search(r"--confidence \d", readme)
+
+
+# ------------------------------------------- control points far from the surface (issue 26)
+def _surface_ratio(asset_path, cp_path):
+    from neuralmls.service import load_surface
+    from neuralmls.training.surface import surface_distances
+    asset, cpf = load_surface(asset_path), load_control_points(cp_path)
+    diagonal = np.linalg.norm(np.ptp(asset.points, axis=0))
+    ratio = surface_distances(cpf.positions, asset.points, asset.triangles()) / diagonal
+    return asset, cpf, ratio
+
+
+def test_no_shared_shape_has_control_points_far_from_its_surface(teapot_paths):
+    """The threshold is calibrated on real placements: every shared shape (and the shared
+    USD teapot and sedan) stays under half of it (measured max 4.2 %, shapenet_chair_2)."""
+    from conftest import ROOT, SHAPES, USD
+    from neuralmls.service import FAR_FROM_SURFACE, far_control_points
+    cases = [(d / "model.obj", d / "control_points.json") for d in sorted(SHAPES.iterdir())
+             if (d / "control_points.json").exists()]
+    if not cases:
+        pytest.skip(f"shared shapes not found at {SHAPES}")
+    cases += [tuple(teapot_paths), (USD / "teapot" / "Teapot.usd", teapot_paths[1]),
+              (USD / "mini_car_kit/assets/vehicles/sedan/asset/sedanFullAsset.usda",
+               ROOT / "tests/data/sedan_control_points.json")]
+    worst = 0.0
+    for asset_path, cp_path in cases:
+        if not asset_path.exists():
+            continue
+        asset, cpf, ratio = _surface_ratio(asset_path, cp_path)
+        assert far_control_points(cpf.names, cpf.positions, asset.points, asset.triangles()) == []
+        worst = max(worst, float(ratio.max()))
+    assert 0.03 < worst < FAR_FROM_SURFACE / 2
+
+
+def test_control_points_in_another_unit_warn(teapot_paths):
+    from neuralmls.service import far_control_points, load_surface
+    asset, cpf = load_surface(teapot_paths[0]), load_control_points(teapot_paths[1])
+    assert far_control_points(cpf.names, cpf.positions, asset.points, asset.triangles()) == []
+    warning, = far_control_points(cpf.names, cpf.positions * 100, asset.points,
+                                  asset.triangles())  # centimetres on a metre asset
+    assert warning.startswith(f"{len(cpf.names)} control point(s) lie far from the asset's "
+                              "surface (more than 10% of its bounding-box diagonal: ")
+    assert ", ".join(f"'{n}'" for n in sorted(cpf.names)) in warning

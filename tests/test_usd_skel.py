@@ -251,3 +251,35 @@ def test_maps_to_bind_of_some_rows_equals_those_rows_of_all():
     np.testing.assert_allclose(skin.maps_to_bind(maps[rows], rows=rows),
                                skin.maps_to_bind(maps)[rows], rtol=0, atol=1e-12)
     assert np.array_equal(skin.maps_to_bind(maps[rows], rows=rows)[1], np.eye(3))
+
+
+def _train_cli(capsys, stage, cps, rig):
+    code = main(["train", str(stage), "-c", str(cps), "-o", str(rig), "--steps", "5"])
+    out, err = capsys.readouterr()
+    assert code == 0, err
+    return out, err, Rig.load(rig).manifest["training"]
+
+
+def test_train_says_the_pose_and_warns_about_control_points_off_it(tmp_path, capsys):
+    """A skinned stage trains at its skeleton's rest pose: the summary and the rig's
+    training record say so; control points placed on an animated frame (far from the rest
+    surface) are a warning, in train's output and in the record."""
+    pytest.importorskip("torch")
+    stage = make_character(tmp_path / "char.usda")
+    at_rest, animated = pxr_skinned_world(stage), pxr_skinned_world(stage, time=10.0, rest=False)
+    picks = [-2, 26, 1, 40]
+    for name, shown in (("rest", at_rest), ("animated", animated)):
+        write_json(tmp_path / f"{name}.json", {"control_points": [
+            {"name": f"c{i}", "position": shown[j].tolist()} for i, j in enumerate(picks)]})
+    out, err, record = _train_cli(capsys, stage, tmp_path / "rest.json", tmp_path / "rest.rig")
+    assert "at the rest pose: 1 skinned prim(s) at their skeleton's restTransforms" in out
+    assert record["pose"].startswith("rest pose") and record["warnings"] == []
+    assert "warning" not in err
+
+    out, err, record = _train_cli(capsys, stage, tmp_path / "animated.json",
+                                  tmp_path / "animated.rig")
+    warning, = [ln for ln in err.splitlines() if ln.startswith("neuralmls: warning:")]
+    assert "2 control point(s) lie far from the asset's surface (more than 10% of its " \
+           "bounding-box diagonal: 'c1', 'c2'" in warning and "another pose" in warning
+    assert record["warnings"] and record["warnings"][0] in warning
+    assert "at the rest pose" in out

@@ -73,9 +73,9 @@ def describe_choice(record, temperature):
     if record.get("objective") == "surface":
         lo, hi = RULE_RANGE
         if record.get("temperature_rule_met") is False:
-            why = (f"not met even at T = {lo:g}, the lowest allowed (some control point is "
-                   "not its own strongest weight); the lock still makes every control point "
-                   "reach its target")
+            why = (f"not met even at T = {lo:g}, the lowest allowed, so it took that (train "
+                   "longer: --steps); the lock still makes every control point reach its "
+                   "target")
             return f"temperature {temperature:g} (rule: {rule}: {why}; {at})"
         if temperature >= hi:
             return f"temperature {temperature:g} (rule: {rule}: every T in range passes; {at})"
