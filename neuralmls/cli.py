@@ -271,14 +271,18 @@ def cmd_quantize(args, console):
 
 
 # --------------------------------------------------------------------------- preview
+PREVIEW_SIZE = (1200, 600)  # --size's default, except for temperature strips (450x450 a panel)
+
+
 def cmd_preview(args, console):
     from neuralmls import preview
 
     rig = _load_rig(args, console)
+    size = args.size or PREVIEW_SIZE
     if args.weights:
         path = preview.render_weights(rig, args.asset, args.weights, args.output,
                                       temperature=args.temperature, log_scale=args.log,
-                                      size=args.size)
+                                      size=size)
     else:
         if not args.deformation:
             raise UsageError("preview needs --deformation JSON[:NAME] or --weights NAME")
@@ -289,7 +293,7 @@ def cmd_preview(args, console):
         else:
             path = preview.render_comparison(rig, args.asset, targets, args.output,
                                              temperature=args.temperature, mode=args.mode,
-                                             size=args.size)
+                                             size=size)
     console.result({"preview": path}, f"wrote {path}")
     return 0
 
@@ -491,9 +495,10 @@ def build_parser():
     p.add_argument("--temperatures", type=_temperature_list, default=None, metavar="T1,T2,...",
                    help="temperature strip: one panel per temperature")
     p.add_argument("--mode", choices=MLS_MODES, default=None)
-    p.add_argument("--size", type=_size, default=(1200, 600),
+    p.add_argument("--size", type=_size, default=None,
                    help="WIDTHxHEIGHT of the whole picture, a temperature strip's too (its "
-                        "panels share the width; default 1200x600)")
+                        f"panels share the width; default {PREVIEW_SIZE[0]}x{PREVIEW_SIZE[1]}, "
+                        "a strip 450x450 per panel)")
     p.add_argument("--output", "-o", required=True, help="PNG file to write")
     _expect_sha256(p)
     common(p)

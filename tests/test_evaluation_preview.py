@@ -134,3 +134,15 @@ def test_preview_errors(preview_ok, teapot_rig, teapot_paths, tmp_path, capsys):
                "-o", str(tmp_path / "x.jpg")])
     assert rc == 2 and not (tmp_path / "x.jpg").exists()
     assert not (tmp_path / "x.png").exists()
+
+
+def test_preview_strip_honours_size(preview_ok, teapot_rig, teapot_paths, tmp_path):
+    """--size is the whole strip's size (its panels share the width), as for the other
+    pictures."""
+    s = tmp_path / "s.png"
+    assert main(["preview", str(teapot_rig), str(teapot_paths[0]), "-d",
+                 f"{teapot_paths[1]}:long_spout", "--temperatures", "0.25,1,4",
+                 "--size", "1200x600", "-o", str(s), "-q"]) == 0
+    strip = _png(s)
+    assert strip.shape == (600, 1200, 3)
+    assert np.abs(strip[:, :400] - strip[:, 800:]).mean() > 0.5  # three different panels
