@@ -339,3 +339,31 @@ def test_a_hostile_report_is_read_as_untrusted(tmp_path, cluster):
     os.mkfifo(report)
     with pytest.raises(OutputError, match="not a regular file"):
         run_batch(manifest, client=cluster)
+
+
+def test_require_source_asset_in_a_deform_job(tmp_path, teapot_rig):
+    """require_source_asset: true (as deform --require-source-asset) fails a job whose
+    asset is not the rig's source asset (exit code 3 in the report, nothing written);
+    other values are refused when the manifest is validated."""
+    from neuralmls.batch import run_task
+    from neuralmls.batch import _payload as payload_of
+    ws = _workspace(tmp_path, shapes=("teapot",))
+    shutil.copy(teapot_rig, ws / "t.rig")
+    text = (ws / "teapot" / "model.obj").read_text()
+    (ws / "other.obj").write_text(text.replace("0.171707", "0.171"))
+    deform = {"rig": "t.rig", "deformation": "teapot/control_points.json:tall_lid"}
+    manifest = _write(ws / "jobs.yaml", {"jobs": [
+        {"deform": dict(deform, asset="other.obj", output="strict.obj", require_source_asset=True)},
+        {"deform": dict(deform, asset="other.obj", output="lenient.obj")},
+        {"deform": dict(deform, asset="teapot/model.obj", output="own.obj",
+                        require_source_asset=True)}]})
+    results = {r["output"]: r for job in load_jobs(manifest) for r in run_task([payload_of(job)])}
+    strict = results[str(ws / "strict.obj")]
+    assert strict["status"] == "failed" and strict["exit_code"] == 3
+    assert "not the rig's source asset" in strict["error"] and not (ws / "strict.obj").exists()
+    assert results[str(ws / "lenient.obj")]["status"] == "succeeded"
+    assert results[str(ws / "own.obj")]["status"] == "succeeded"
+    _write(manifest, {"jobs": [{"deform": dict(deform, asset="other.obj", output="x.obj",
+                                               require_source_asset="yes")}]})
+    with pytest.raises(ManifestError, match="require_source_asset must be true or false"):
+        load_jobs(manifest)
