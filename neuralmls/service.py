@@ -186,6 +186,15 @@ def demo_paths():
     return Path(str(root / "model.obj")), Path(str(root / "control_points.json"))
 
 
+def demo_stage():
+    """The bundled teapot as a one-mesh USD stage (``/Teapot/Body``: the OBJ's points and
+    faces, no transforms), so the OBJ's control points apply to it as they are. (A rig
+    trained on the OBJ still calls it another asset: pxr's world transform turns the OBJ's
+    -0 coordinates into 0, which changes the fingerprint's float32 bytes.)"""
+    return Path(str(resources.files("neuralmls.data") / "teapot" / "teapot.usda"))
+
+
 __all__ = ["FAR_FROM_SURFACE", "asset_options", "check_train_config", "deform", "demo_paths",
+           "demo_stage",
            "far_control_points", "prefetch",
            "load_rig", "load_surface", "require_training", "targets_of", "train_rig"]

@@ -1,0 +1,71 @@
+"""The documentation's examples run as printed: every ```python block of README.md and
+docs/*.md, each alone in a fresh interpreter (the venv's) in an empty folder; and the
+command-line examples name their files consistently."""
+
+import re
+import subprocess
+import sys
+
+import pytest
+
+from conftest import ROOT
+
+DOCS = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
+PYTHON_BLOCK = re.compile(r"^```python\n(.*?)^```", re.S | re.M)
+
+
+def python_blocks():
+    """(label, code) of every ```python block, in document order."""
+    found = []
+    for doc in DOCS:
+        text = doc.read_text()
+        for match in PYTHON_BLOCK.finditer(text):
+            line = text.count("\n", 0, match.start()) + 1
+            found.append((f"{doc.name}:{line}", match.group(1)))
+    return found
+
+
+def test_the_docs_hold_python_examples():
+    assert len(python_blocks()) >= 2
+
+
+@pytest.mark.parametrize("label,code", python_blocks(), ids=[b[0] for b in python_blocks()])
+def test_python_example_runs_as_printed(label, code, tmp_path):
+    if "neuralmls.training" in code or "train_rig" in code:
+        pytest.importorskip("torch")
+    proc = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True,
+                          text=True, timeout=600)
+    assert proc.returncode == 0, f"{label} failed:\n{proc.stderr[-3000:]}"
+
+
+def _command_blocks(text):
+    return re.findall(r"^```\n(.*?)^```", text, re.S | re.M)
+
+
+def test_cli_examples_deform_the_asset_they_trained_on():
+    """In each example block, a rig trained on ASSET deforms that same path (README's USD
+    example once trained on sedan/asset/sedanFullAsset.usda and deformed sedanFullAsset.usda)."""
+    checked = 0
+    for block in _command_blocks((ROOT / "README.md").read_text()):
+        lines = block.replace("\\\n", " ").splitlines()
+        trained = {}
+        for ln in lines:
+            words = ln.split()
+            if words[:2] == ["neuralmls", "train"] and "-o" in words:
+                trained[words[words.index("-o") + 1]] = words[2]
+            elif words[:2] == ["neuralmls", "deform"] and len(words) > 3 and words[2] in trained:
+                assert words[3] == trained[words[2]], ln
+                checked += 1
+    assert checked >= 3
+
+
+def test_paper_the_deformation_is_told_from_paper_the_objective():
+    """`:paper` (the shared shapes' deformation named paper) is said to be a deformation's
+    name wherever an example uses it, and --objective paper is said to be unrelated."""
+    readme = (ROOT / "README.md").read_text()
+    flat = " ".join(readme.split())
+    assert "the shared shapes' deformation named `paper`" in flat
+    assert "not the `paper` objective" in flat
+    for match in re.finditer(r":paper\b", readme):
+        near = " ".join(readme[max(0, match.start() - 900):match.end() + 900].split())
+        assert "deformation named `paper`" in near, readme[match.start() - 80:match.end() + 80]
