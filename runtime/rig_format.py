@@ -354,9 +354,16 @@ def manifest_summary(manifest, digest=None):
         lines.append(f"  training       {tr.get('objective', 'paper')} objective, "
                      f"{tr.get('steps')} steps (max {tr.get('max_steps')}), "
                      f"lr {tr.get('lr'):g}, seed {tr.get('seed')}, final loss "
-                     f"{tr.get('final_loss'):.3g}, min confidence {min(tr.get('confidence', [0])):.3f}, "
+                     f"{tr.get('final_loss'):.3g}, min confidence "
+                     f"{min(tr.get('confidence', [0])):.3f} at T = 1, "
                      f"{tr.get('seconds', 0):.1f} s"
                      + (" (stopped early)" if tr.get("stopped_early") else ""))
+        if tr.get("temperature_rule"):
+            lines.append(f"  temperature    {'given (-t)' if tr.get('temperature_given') else 'rule: '}"
+                         f"{'' if tr.get('temperature_given') else tr['temperature_rule']}")
+        if tr.get("pose"):
+            lines.append(f"  pose           {tr['pose']}")
+        lines.extend(f"  warning        {w}" for w in tr.get("warnings") or [])
     asset = manifest.get("asset")
     if asset:
         lines.append(f"  source asset   {asset.get('path')}: {asset.get('vertex_count')} points, "

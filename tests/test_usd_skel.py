@@ -283,3 +283,7 @@ def test_train_says_the_pose_and_warns_about_control_points_off_it(tmp_path, cap
            "bounding-box diagonal: 'c1', 'c2'" in warning and "another pose" in warning
     assert record["warnings"] and record["warnings"][0] in warning
     assert "at the rest pose" in out
+    assert main(["inspect", str(tmp_path / "animated.rig")]) == 0
+    shown = capsys.readouterr().out
+    assert "  pose           rest pose: 1 skinned prim(s)" in shown
+    assert "  warning        2 control point(s) lie far from the asset's surface" in shown
