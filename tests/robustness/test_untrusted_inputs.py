@@ -205,7 +205,7 @@ CASES = [
      "'a' and 'b' are at the same position"),
     ("unknown-names-listed-boundedly", _write("d.json", json.dumps(
         {"offsets": {f"nobody_{i}": [0, 0, 0] for i in range(80_000)}})),
-     _deform(deformation="d.json"), 4, "and 79995 more"),
+     _deform(deformation="d.json"), 4, "and 79950 more"),
     ("deformation-file-over-64mb", lambda ws: os.truncate(_touch(ws / "d.json"), 65 * 2**20),
      _deform(deformation="d.json"), 4, "at most 64 MiB"),
     # ---- batch resource bombs
