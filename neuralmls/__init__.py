@@ -2,7 +2,8 @@
 
 The installed package is namespaced:
 
-- ``neuralmls.training``  – torch-only per-shape trainer (``train`` extra)
+- ``neuralmls.training``  – torch per-shape trainer (``train`` extra); its temperature rule
+  (``.temperature_rule``) imports without torch
 - ``neuralmls.exporters`` – torch model -> ONNX weighting graph + rig package
 - ``neuralmls.runtime``   – numpy + onnxruntime deformation (no torch)
 
