@@ -1,5 +1,6 @@
 """Batch manifests on a real Dask cluster: isolation, worker loss, reruns, validation."""
 
+import hashlib
 import json
 import os
 import shutil
@@ -39,6 +40,11 @@ def _write(path, data):
 
 
 def _report(path):
+    """The report's job lines (one per finished job)."""
+    return [rec for rec in _report_lines(path) if "job" in rec]
+
+
+def _report_lines(path):
     return [json.loads(line) for line in Path(path).read_text().splitlines()]
 
 
@@ -316,8 +322,9 @@ def test_worker_wait_must_be_a_sane_number_of_seconds(tmp_path, capsys, value):
 
 
 def test_a_hostile_report_is_read_as_untrusted(tmp_path, cluster):
-    """Report lines are untrusted: an unhashable job id, nesting deep enough to overflow a
-    parser, inputs of the wrong kind - ignored or read as 'not done', never a crash; a
+    """Report lines and completion records are untrusted: an unhashable job id, nesting
+    deep enough to overflow a parser, inputs of the wrong kind - ignored or read as 'not
+    done', never a crash; a
     report that is a FIFO is refused in one line before anything runs."""
     from neuralmls.runtime.errors import OutputError
     ws = _workspace(tmp_path, shapes=("teapot",))
@@ -333,9 +340,222 @@ def test_a_hostile_report_is_read_as_untrusted(tmp_path, cluster):
         rec["inputs"] = [1, 2]  # wrong kind: the job is not up to date
     hostile = ['{"job": ["a"], "status": "succeeded"}', "[" * 100_000, "\ufeff{", "null"]
     report.write_text("\n".join(hostile + [json.dumps(r) for r in lines]) + "\n")
+    from neuralmls.batch import RECORD_FOLDER
+    for rec in (ws / RECORD_FOLDER).glob("*.json"):  # completion records are untrusted too
+        rec.write_text("[" * 100_000)
     again = run_batch(manifest, client=cluster)
     assert again.failed == 0 and again.succeeded == 3 and again.skipped == 0
     report.unlink()
     os.mkfifo(report)
     with pytest.raises(OutputError, match="not a regular file"):
         run_batch(manifest, client=cluster)
+
+
+# ------------------------------------------------------------------ failures named at the end
+def test_failed_jobs_are_named_at_the_end_of_the_run(tmp_path, cluster, capsys):
+    """A run with failed jobs names each one (job id, output, one-line error) at the end:
+    on the console, in --json and in the report's summary line."""
+    ws = _workspace(tmp_path, shapes=("teapot",))
+    (ws / "broken.obj").write_bytes(b"\x00\x01garbage" * 100)
+    manifest = _write(ws / "jobs.yaml", {"jobs": [
+        {"train": {"asset": "teapot/model.obj", "control_points": "teapot/control_points.json",
+                   "output": "rigs/teapot.rig", "steps": 5}},
+        {"train": {"asset": "broken.obj", "control_points": "teapot/control_points.json",
+                   "output": "rigs/broken.rig", "steps": 5}},
+        {"deform": {"rig": "rigs/teapot.rig", "asset": "teapot/model.obj",
+                    "deformation": "teapot/control_points.json:tall_lid",
+                    "output": "out/good.obj"}},
+        {"deform": {"rig": "rigs/teapot.rig", "asset": "broken.obj",
+                    "deformation": "teapot/control_points.json:tall_lid",
+                    "output": "out/broken.obj"}},
+        {"deform": {"rig": "rigs/broken.rig", "asset": "teapot/model.obj",
+                    "deformation": "teapot/control_points.json:wide_body",
+                    "output": "out/orphan.obj"}}]})
+    address = cluster.scheduler_info()["address"]
+    rc = main(["batch", str(manifest), "--scheduler", address, "--quiet"])
+    captured = capsys.readouterr()
+    assert rc == 1
+    failed = {r["job"]: r for r in _report(ws / "jobs.report.jsonl") if r["status"] == "failed"}
+    assert sorted(r["index"] for r in failed.values()) == [1, 3, 4]
+    # --quiet still names the failures (on stderr): one line each, in job order
+    named = [ln for ln in captured.err.splitlines() if ln.startswith("failed: ")]
+    assert len(named) == 3, captured.err
+    for line, (job_id, rec) in zip(named, sorted(failed.items(), key=lambda kv: kv[1]["index"]),
+                                   strict=True):
+        assert line.startswith(f"failed: jobs[{rec['index']}] {job_id} -> {rec['output']}: ")
+    assert "not a text OBJ file" in named[0] and "not a text OBJ file" in named[1]
+    assert "a job it depends on failed (jobs[1]" in named[2]
+
+    rc = main(["batch", str(manifest), "--scheduler", address])  # the failed jobs run again
+    out = capsys.readouterr().out.strip().splitlines()
+    assert rc == 1 and out[0].startswith("0 succeeded, 3 failed, 2 skipped (up to date)")
+    assert [ln.split(" -> ")[0] for ln in out[1:]] == [
+        f"failed: jobs[{r['index']}] {j}" for j, r in sorted(failed.items(),
+                                                            key=lambda kv: kv[1]["index"])]
+
+    rc = main(["batch", str(manifest), "--scheduler", address, "--json"])
+    doc = json.loads(capsys.readouterr().out)
+    assert rc == 1 and doc["failed"] == 3 and doc["skipped"] == 2
+    assert [(f["job"], f["index"], f["output"]) for f in doc["failures"]] == [
+        (j, r["index"], r["output"]) for j, r in sorted(failed.items(),
+                                                        key=lambda kv: kv[1]["index"])]
+    assert all(f["error"] and "\n" not in f["error"] for f in doc["failures"])
+    # the report ends each run with a summary line naming the same jobs
+    summaries = [rec["summary"] for rec in _report_lines(ws / "jobs.report.jsonl")
+                 if "summary" in rec]
+    assert len(summaries) == 3 and summaries[-1]["failures"] == doc["failures"]
+    assert (summaries[-1]["failed"], summaries[-1]["skipped"]) == (3, 2)
+
+
+# ------------------------------------------------------------------ deformation names, validated
+def _deform_case(deformation, rig="r.rig", train=True):
+    jobs = [{"deform": {"rig": rig, "asset": "teapot/model.obj", "deformation": deformation,
+                        "output": "out/o.obj"}}]
+    if train:
+        jobs.insert(0, {"train": {"asset": "teapot/model.obj",
+                                  "control_points": "teapot/control_points.json", "output": rig}})
+    return {"jobs": jobs}
+
+
+@pytest.mark.parametrize("case,message", [
+    (_deform_case("teapot/control_points.json:papr"),
+     "jobs.yaml: jobs[1].deformation: teapot/control_points.json: no deformation named 'papr' "
+     "(available: 'long_spout', 'tall_lid', 'wide_body')"),
+    (_deform_case("teapot/control_points.json:tall_lit"),
+     "no deformation named 'tall_lit'; did you mean 'tall_lid'?"),
+    (_deform_case("teapot/control_points.json"), "holds 3 deformations; name one"),
+    (_deform_case("typo.json:lift"),
+     "jobs[1].deformation: typo.json: deformation 'lift' moves control point 'spout_tipp' "
+     "(in offsets), which the file does not have; did you mean 'spout_tip'?"),
+    (_deform_case("only.json:lift"),  # a deformation-only file: checked against the training file
+     "moves control point 'lid_knb' (in targets), which the rig's (jobs[0] trains it from "
+     "teapot/control_points.json) does not have; did you mean 'lid_knob'?"),
+])
+def test_misspelled_deformation_and_control_point_names_fail_validation(
+        tmp_path, capsys, case, message):
+    """Names are checked before anything runs, against the deformation file's own lists,
+    or the training file of the rig a job trains; one line with the closest name."""
+    ws = _workspace(tmp_path, shapes=("teapot",))
+    cp = json.loads((ws / "teapot" / "control_points.json").read_text())
+    cp["deformations"] = [{"name": "lift", "offsets": {"spout_tipp": [0, 0.1, 0]}}]
+    (ws / "typo.json").write_text(json.dumps(cp))
+    (ws / "only.json").write_text(json.dumps(
+        {"deformations": [{"name": "lift", "targets": {"lid_knb": [0, 1, 0]}}]}))
+    manifest = _write(ws / "jobs.yaml", case)
+    before = tree_hashes(ws)
+    rc = main(["batch", str(manifest), "--workers", "1"])
+    err = capsys.readouterr().err
+    assert rc == 2, err
+    assert message in err, err
+    assert len(err.strip().splitlines()) == 1 and "Traceback" not in err
+    assert tree_hashes(ws) == before  # nothing ran, nothing was written
+
+
+def test_deformation_names_are_checked_against_an_existing_rig(tmp_path):
+    """Where the rig already exists (and no job trains it), a deformation-only file is
+    checked against the rig's control points; an unreadable rig is left to its job."""
+    from conftest import _train
+    ws = _workspace(tmp_path, shapes=("teapot",))
+    (ws / "rigs").mkdir()
+    _train(ws / "teapot" / "model.obj", ws / "teapot" / "control_points.json",
+           ws / "rigs" / "teapot.rig", max_steps=5)
+    (ws / "moves.json").write_text(json.dumps({"deformations": [
+        {"name": "good", "offsets": {"lid_knob": [0, 0.1, 0]}},
+        {"name": "bad", "offsets": {"lid_knob": [0, 0.1, 0], "handel_top": [0, 0.1, 0]}}]}))
+    (ws / "junk.rig").write_bytes(b"not a rig")
+    good = _write(ws / "good.yaml", _deform_case("moves.json:good", "rigs/teapot.rig", False))
+    assert len(load_jobs(good)) == 1
+    bad = _write(ws / "bad.yaml", _deform_case("moves.json:bad", "rigs/teapot.rig", False))
+    with pytest.raises(ManifestError, match=r"moves control point 'handel_top' \(in offsets\), "
+                       r"which the rig's \(rigs/teapot.rig\) does not have; did you mean "
+                       r"'handle_top'\?"):
+        load_jobs(bad)
+    junk = _write(ws / "junk.yaml", _deform_case("moves.json:bad", "junk.rig", False))
+    assert len(load_jobs(junk)) == 1  # cannot tell: the job fails at run time, reported
+
+
+# ------------------------------------------------------------------ idempotence under recomputation
+def test_a_recomputed_train_never_rewrites_the_rig_its_deforms_used(tmp_path, cluster,
+                                                                   monkeypatch):
+    """The worker holding a finished train's result is SIGKILLed while a client still wants
+    that result, so Dask recomputes the train on another worker. The recomputation finds
+    the job's completion record and does nothing: the rig keeps the bytes its deforms
+    read, every output is valid, and a rerun does no work."""
+    from distributed import Future
+    ws = _workspace(tmp_path, shapes=("teapot",))
+    manifest = _write(ws / "jobs.yaml", {"jobs": [
+        {"train": {"asset": "teapot/model.obj", "control_points": "teapot/control_points.json",
+                   "output": "rigs/teapot.rig", "steps": 5}},
+        {"deform": {"rig": "rigs/teapot.rig", "asset": "teapot/model.obj",
+                    "deformation": ["teapot/control_points.json:long_spout",
+                                    "teapot/control_points.json:tall_lid",
+                                    "teapot/control_points.json:wide_body"],
+                    "temperature": [0.5, 2.0], "output": "out/{deformation}_T{temperature}.obj"}}]})
+    rig = ws / "rigs" / "teapot.rig"
+    held = []  # a second client-side reference to every task: the scheduler must keep them
+    submit = cluster.submit
+
+    def submit_and_hold(*args, **kwargs):
+        future = submit(*args, **kwargs)
+        held.append(Future(future.key, cluster))
+        return future
+
+    monkeypatch.setattr(cluster, "submit", submit_and_hold)
+    killed = {}
+
+    def kill_the_trains_worker(res):
+        if res["kind"] == "train" and not killed:
+            killed.update(pid=res["worker_pid"], rig=rig.read_bytes())
+            os.kill(res["worker_pid"], signal.SIGKILL)
+
+    summary = run_batch(manifest, client=cluster, on_result=kill_the_trains_worker)
+    monkeypatch.undo()
+    assert (summary.succeeded, summary.failed) == (7, 0)
+    recomputed = held[0].result(timeout=120)  # Dask ran the lost train again, elsewhere
+    del held[:]
+    assert recomputed[0]["worker_pid"] != killed["pid"]
+    assert rig.read_bytes() == killed["rig"]  # never rewritten
+    assert recomputed[0]["status"] == "succeeded" and recomputed[0].get("reused") is True
+    Rig.load(rig, cache=None)
+    lines = _report(summary.report)
+    assert sorted(r["index"] for r in lines) == list(range(7))
+    rig_sha = hashlib.sha256(killed["rig"]).hexdigest()
+    source_vertices = (ws / "teapot" / "model.obj").read_text().count("\nv ")
+    for r in lines:
+        assert hashlib.sha256(Path(r["output"]).read_bytes()).hexdigest() == r["output_sha256"]
+        if r["kind"] == "deform":
+            assert r["inputs"][str(rig)] == rig_sha  # made with the rig that is on disk
+            assert Path(r["output"]).read_text().count("\nv ") == source_vertices
+    assert sorted(p.name for p in (ws / "out").iterdir()) == sorted(
+        Path(r["output"]).name for r in lines if r["kind"] == "deform")  # no temporaries
+
+    mtimes = {p: p.stat().st_mtime_ns for p in [rig, *(ws / "out").iterdir()]}
+    again = run_batch(manifest, client=cluster)
+    assert (again.succeeded, again.failed, again.skipped) == (0, 0, 7)  # no work
+    assert {p: p.stat().st_mtime_ns for p in mtimes} == mtimes
+
+
+def test_completion_records_survive_a_lost_report_and_are_untrusted(tmp_path, cluster):
+    """The completion records alone say a job is done (a report lost, or never written by
+    a client that died); a corrupt record reads as not done, never a crash."""
+    from neuralmls.batch import RECORD_FOLDER
+    ws = _workspace(tmp_path, shapes=("teapot",))
+    manifest = _write(ws / "jobs.yaml", {"jobs": [
+        {"train": {"asset": "teapot/model.obj", "control_points": "teapot/control_points.json",
+                   "output": "rigs/teapot.rig", "steps": 5}},
+        {"deform": {"rig": "rigs/teapot.rig", "asset": "teapot/model.obj",
+                    "deformation": "teapot/control_points.json:tall_lid",
+                    "output": "out/tall.obj"}}]})
+    first = run_batch(manifest, client=cluster)
+    assert first.succeeded == 2
+    Path(first.report).unlink()
+    again = run_batch(manifest, client=cluster)
+    assert (again.succeeded, again.skipped) == (0, 2)
+    Path(first.report).unlink()
+    records = sorted((ws / RECORD_FOLDER).glob("*.json"))
+    assert len(records) == 2
+    records[0].write_bytes(b"\x00{not json")
+    records[1].write_text(json.dumps({"format": "neuralmls-batch-record", "version": 1,
+                                      "job": ["x"], "inputs": "nope"}))
+    third = run_batch(manifest, client=cluster)
+    assert (third.succeeded, third.failed) == (2, 0)
