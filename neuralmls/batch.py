@@ -63,11 +63,14 @@ def file_hash(path):
 
 
 def input_hashes(job, hashes=None):
-    """{input path: sha256 or None (not a file)}; ``hashes`` memoises by path and stat
-    while one run checks many jobs sharing inputs."""
+    """{input path: sha256, or None when it is not a readable file}; ``hashes`` memoises
+    by path and stat while one run checks many jobs sharing inputs."""
     out = {}
     for p in job.inputs():
-        out[p] = _cached_hash(p, hashes) if Path(p).is_file() else None
+        try:
+            out[p] = _cached_hash(p, hashes) if Path(p).is_file() else None
+        except OSError:  # vanished or unreadable: not up to date (the job says why)
+            out[p] = None
     return out
 
 

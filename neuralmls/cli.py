@@ -481,8 +481,10 @@ def build_parser():
     p = sub.add_parser("batch", help="run a manifest of train/deform jobs (Dask)",
                        description="Run a YAML/JSON manifest of train and deform jobs on Dask: an "
                                    "embedded local cluster of worker processes, or an existing "
-                                   "scheduler. Resumable (a JSON-lines report), failure-isolated; "
-                                   "exit 0 = all succeeded, 1 = some failed, 2 = invalid manifest.")
+                                   "scheduler. Resumable (a JSON-lines report and per-job "
+                                   "completion records), failure-isolated, every failed job named "
+                                   "at the end; exit 0 = all succeeded, 1 = some failed, "
+                                   "2 = invalid manifest.")
     p.add_argument("manifest", help="jobs.yaml or jobs.json")
     p.add_argument("--workers", type=_workers, default=None,
                    help="local worker processes (default: one per core)")
@@ -492,8 +494,9 @@ def build_parser():
                    help="seconds the cluster may have no worker before the jobs left fail "
                         "(default 120)")
     p.add_argument("--report", default=None, metavar="JSONL",
-                   help="report file (default: <manifest>.report.jsonl); reruns skip jobs it "
-                        "records as done with unchanged inputs")
+                   help="report file (default: <manifest>.report.jsonl); reruns skip jobs it, "
+                        "or their completion records (<output root>/.neuralmls-batch), record "
+                        "as done with unchanged inputs and output")
     p.add_argument("--output-root", default=None,
                    help="outputs must stay under this folder (default: the manifest's folder)")
     p.add_argument("--allow-outside", action="store_true",
