@@ -328,11 +328,13 @@ def run_batch(manifest, report=None, workers=None, scheduler=None, output_root=N
     del hashes
     done_ids = {j.id for j in jobs} - {j.id for j in todo}
     summary.skipped = len(done_ids)
-    for folder in sorted({str(Path(j.output).parent) for j in todo}) + ([str(records)] if todo else []):
+    folders = [(f, "this output folder") for f in sorted({str(Path(j.output).parent) for j in todo})]
+    for folder, what in folders + ([(str(records), "this folder for the jobs' completion "
+                                     "records")] if todo else []):
         try:
             Path(folder).mkdir(parents=True, exist_ok=True)
         except OSError as exc:
-            raise OutputError(f"{shown(folder)}: cannot create this output folder "
+            raise OutputError(f"{shown(folder)}: cannot create {what} "
                               f"({exc.strerror or exc})") from None
     bar = None
     if progress:

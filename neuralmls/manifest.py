@@ -510,17 +510,15 @@ def _check_deformations(jobs, path):
     file. A rig or training file that cannot be read is left to the job (it fails there,
     reported)."""
     trains = {j.id: j for j in jobs if j.kind == "train"}
-    parsed, references, verdicts = {}, {}, {}
+    references, verdicts = {}, {}
     base = str(Path(path).resolve().parent)
 
+    @functools.lru_cache(maxsize=64)  # parsed files (up to 64 MiB each) kept: a few
     def control_points(file, require_points):
-        key = (file, require_points)
-        if key not in parsed:
-            try:
-                parsed[key] = load_control_points(file, require_points=require_points)
-            except NeuralMLSError as exc:
-                parsed[key] = exc
-        return parsed[key]
+        try:
+            return load_control_points(file, require_points=require_points)
+        except NeuralMLSError as exc:
+            return exc
 
     def reference(job):
         """(names or None, label) of the rig ``job`` deforms."""

@@ -427,6 +427,10 @@ def _deform_case(deformation, rig="r.rig", train=True):
     (_deform_case("typo.json:lift"),
      "jobs[1].deformation: typo.json: deformation 'lift' moves control point 'spout_tipp' "
      "(in offsets), which the file does not have; did you mean 'spout_tip'?"),
+    (_deform_case("renamed.json:lift"),  # its own list differs from the rig's
+     "renamed.json: control-point names differ from the rig's (jobs[0] trains it from "
+     "teapot/control_points.json) (not in the rig: 'spout_end'; missing: 'spout_tip')"),
+    (_deform_case("malformed.json:lift"), "jobs[1].deformation: "),
     (_deform_case("only.json:lift"),  # a deformation-only file: checked against the training file
      "moves control point 'lid_knb' (in targets), which the rig's (jobs[0] trains it from "
      "teapot/control_points.json) does not have; did you mean 'lid_knob'?"),
@@ -439,6 +443,11 @@ def test_misspelled_deformation_and_control_point_names_fail_validation(
     cp = json.loads((ws / "teapot" / "control_points.json").read_text())
     cp["deformations"] = [{"name": "lift", "offsets": {"spout_tipp": [0, 0.1, 0]}}]
     (ws / "typo.json").write_text(json.dumps(cp))
+    for c in cp["control_points"]:
+        c["name"] = "spout_end" if c["name"] == "spout_tip" else c["name"]
+    cp["deformations"] = [{"name": "lift", "offsets": {"spout_end": [0, 0.1, 0]}}]
+    (ws / "renamed.json").write_text(json.dumps(cp))
+    (ws / "malformed.json").write_text('{"deformations": [')
     (ws / "only.json").write_text(json.dumps(
         {"deformations": [{"name": "lift", "targets": {"lid_knb": [0, 1, 0]}}]}))
     manifest = _write(ws / "jobs.yaml", case)
