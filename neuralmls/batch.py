@@ -239,13 +239,12 @@ def is_up_to_date(job, record, completion=None, hashes=None):
     any field of the wrong kind means no). ``hashes`` memoises file hashes."""
     if not Path(job.output).is_file():
         return False
-    if record is not None and record.get("status") != "succeeded":
-        record = None
+    candidates = [rec for rec in (record, read_record(completion) if completion else None)
+                  if isinstance(rec, dict) and rec.get("status", "succeeded") == "succeeded"]
+    if not candidates:
+        return False
     inputs = input_hashes(job, hashes)
-    if record is not None and matches(record, job.id, job.output, inputs, hashes):
-        return True
-    return completion is not None and matches(read_record(completion), job.id, job.output,
-                                              inputs, hashes)
+    return any(matches(rec, job.id, job.output, inputs, hashes) for rec in candidates)
 
 
 def one_line(text, limit=ERROR_CHARS):
