@@ -82,6 +82,7 @@ class Job:
     spec: dict  # resolved: absolute paths, expanded values
     output: str
     needs: list = field(default_factory=list)  # job ids this job waits for
+    entry: int = None  # its position in the manifest's jobs list (index: after expansion)
 
     def inputs(self):
         """Input files of this job (for hashing)."""
@@ -217,7 +218,9 @@ def load_jobs(manifest_path, output_root=None, allow_outside=False):
         for combo in combos:
             v = dict(values, **dict(zip(expand, combo, strict=True)))
             v["_index"] = len(jobs)
-            jobs.append(_resolve_job(kind, v, where, base, out_root, allow_outside, outputs))
+            job = _resolve_job(kind, v, where, base, out_root, allow_outside, outputs)
+            job.entry = i
+            jobs.append(job)
     _link_dependencies(jobs, path)
     _check_outputs_are_not_inputs(jobs, path)
     _check_acyclic(jobs, path)
@@ -525,7 +528,7 @@ def _check_deformations(jobs, path):
         train = next((trains[d] for d in job.needs if d in trains), None)
         if train is not None:
             key = ("train", train.spec["control_points"])
-            label = (f"the rig's (jobs[{train.index}] trains it from "
+            label = (f"the rig's (jobs[{train.entry}] trains it from "
                      f"{_as_written(train.spec['control_points'], base)})")
         else:
             key = ("rig", job.spec["rig"])
@@ -558,7 +561,7 @@ def _check_deformations(jobs, path):
                                      _deformation_problem(cpf, name, animate, names, label,
                                                           base))
         if verdicts[verdict_key]:
-            raise ManifestError(f"{path}: jobs[{j.index}].deformation: {verdicts[verdict_key]}")
+            raise ManifestError(f"{path}: jobs[{j.entry}].deformation: {verdicts[verdict_key]}")
 
 
 def check_report_path(report, manifest, jobs):

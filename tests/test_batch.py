@@ -411,26 +411,30 @@ def test_failed_jobs_are_named_at_the_end_of_the_run(tmp_path, cluster, capsys):
 def _deform_case(deformation, rig="r.rig", train=True):
     jobs = [{"deform": {"rig": rig, "asset": "teapot/model.obj", "deformation": deformation,
                         "output": "out/o.obj"}}]
-    if train:
+    if train:  # and jobs expanded before the one named: messages give the manifest's entry
+        jobs.insert(0, {"train": {"asset": "teapot/model.obj", "seed": [1, 2],
+                                  "control_points": "teapot/control_points.json",
+                                  "output": "{index}.rig"}})
         jobs.insert(0, {"train": {"asset": "teapot/model.obj",
                                   "control_points": "teapot/control_points.json", "output": rig}})
+        jobs[-1]["deform"]["rig"] = rig
     return {"jobs": jobs}
 
 
 @pytest.mark.parametrize("case,message", [
     (_deform_case("teapot/control_points.json:papr"),
-     "jobs.yaml: jobs[1].deformation: teapot/control_points.json: no deformation named 'papr' "
+     "jobs.yaml: jobs[2].deformation: teapot/control_points.json: no deformation named 'papr' "
      "(available: 'long_spout', 'tall_lid', 'wide_body')"),
     (_deform_case("teapot/control_points.json:tall_lit"),
      "no deformation named 'tall_lit'; did you mean 'tall_lid'?"),
     (_deform_case("teapot/control_points.json"), "holds 3 deformations; name one"),
     (_deform_case("typo.json:lift"),
-     "jobs[1].deformation: typo.json: deformation 'lift' moves control point 'spout_tipp' "
+     "jobs[2].deformation: typo.json: deformation 'lift' moves control point 'spout_tipp' "
      "(in offsets), which the file does not have; did you mean 'spout_tip'?"),
     (_deform_case("renamed.json:lift"),  # its own list differs from the rig's
      "renamed.json: control-point names differ from the rig's (jobs[0] trains it from "
      "teapot/control_points.json) (not in the rig: 'spout_end'; missing: 'spout_tip')"),
-    (_deform_case("malformed.json:lift"), "jobs[1].deformation: "),
+    (_deform_case("malformed.json:lift"), "jobs[2].deformation: "),
     (_deform_case("only.json:lift"),  # a deformation-only file: checked against the training file
      "moves control point 'lid_knb' (in targets), which the rig's (jobs[0] trains it from "
      "teapot/control_points.json) does not have; did you mean 'lid_knob'?"),
