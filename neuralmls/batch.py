@@ -278,7 +278,7 @@ class BatchSummary:
         lines = [f"{self.succeeded} succeeded, {self.failed} failed, {self.skipped} skipped "
                  f"(up to date) in {self.seconds:.1f} s; report: {self.report}"]
         for f in self.failures[:limit]:
-            lines.append(f"failed: jobs[{f['index']}] {f['job']} -> {shown(f['output'])}: "
+            lines.append(f"failed: {f['job']} (job {f['index']}) -> {shown(f['output'])}: "
                          f"{f['error']}")
         if len(self.failures) > limit:
             lines.append(f"... and {len(self.failures) - limit} more failed jobs (all named "
@@ -492,8 +492,8 @@ def _execute(client, todo, done_ids, record, worker_wait, records):
                     for j in tasks[t]:
                         failed_ids.add(j.id)
                         bad = next(d for d in j.needs if d in failed_ids)
-                        record(_failed(j, f"a job it depends on failed (jobs[{index_of[bad]}] "
-                                          f"{bad})"))
+                        record(_failed(j, f"a job it depends on failed: {bad} (job "
+                                          f"{index_of[bad]})"))
                     continue
                 fut = client.submit(run_task, [_payload(j, records) for j in tasks[t]],
                                     retries=RETRIES,

@@ -382,16 +382,17 @@ def test_failed_jobs_are_named_at_the_end_of_the_run(tmp_path, cluster, capsys):
     assert len(named) == 3, captured.err
     for line, (job_id, rec) in zip(named, sorted(failed.items(), key=lambda kv: kv[1]["index"]),
                                    strict=True):
-        assert line.startswith(f"failed: jobs[{rec['index']}] {job_id} -> {rec['output']}: ")
+        assert line.startswith(f"failed: {job_id} (job {rec['index']}) -> {rec['output']}: ")
     assert "not a text OBJ file" in named[0] and "not a text OBJ file" in named[1]
-    assert "a job it depends on failed (jobs[1]" in named[2]
+    train_id = next(j for j, r in failed.items() if r["index"] == 1)
+    assert f"a job it depends on failed: {train_id} (job 1)" in named[2]
 
     rc = main(["batch", str(manifest), "--scheduler", address])  # the failed jobs run again
     out = capsys.readouterr().out.strip().splitlines()
     assert rc == 1 and out[0].startswith("0 succeeded, 3 failed, 2 skipped (up to date)")
     assert [ln.split(" -> ")[0] for ln in out[1:]] == [
-        f"failed: jobs[{r['index']}] {j}" for j, r in sorted(failed.items(),
-                                                            key=lambda kv: kv[1]["index"])]
+        f"failed: {j} (job {r['index']})" for j, r in sorted(failed.items(),
+                                                           key=lambda kv: kv[1]["index"])]
 
     rc = main(["batch", str(manifest), "--scheduler", address, "--json"])
     doc = json.loads(capsys.readouterr().out)
