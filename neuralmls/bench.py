@@ -362,6 +362,8 @@ def run_bench(rig_path=None, subdivisions=5, repeat=2, memory_points=1_000_000, 
         torch = None
     from neuralmls.runtime.rig_format import read_rig
     from neuralmls.runtime import Rig
+
+    from .service import compiled_kernels
     with tempfile.TemporaryDirectory() as tmp:
         if rig_path is None:
             if torch is None:
@@ -398,6 +400,10 @@ def run_bench(rig_path=None, subdivisions=5, repeat=2, memory_points=1_000_000, 
         if int8:
             report["int8"] = bench_int8(rig_path, points, report["end_to_end"].get("reference_s"),
                                         tmp, console)
+    # last, so the MLS section still measures the compiled kernel's first use in a process
+    report["machine"]["compiled_kernels"] = kernels = compiled_kernels()
+    _log(console, "compiled kernels: " + "; ".join(
+        f"{k['name']} {'active' if k['active'] else 'off'} ({k['status']})" for k in kernels))
     return report
 
 

@@ -364,7 +364,10 @@ def build_parser():
                      description="NeuralMLS: train a learned weight field on a shape's control "
                                  "points, export it to ONNX, deform OBJ/PLY/XYZ/USD/glTF assets with "
                                  "rigid MLS.")
-    parser.add_argument("--version", action="version", version=f"neuralmls {__version__}")
+    parser.add_argument("--version", action="store_true",
+                        help="print the version and exit (with --verbose: the dependencies' "
+                             "versions and which compiled kernels are active, and why not)")
+    parser.add_argument("--verbose", action="store_true", help="with --version: the details")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
 
     def common(p, json_flag=True):
@@ -571,12 +574,33 @@ def build_parser():
     return parser
 
 
+def print_version(verbose=False):
+    """``neuralmls --version [--verbose]``: the version; verbose, also Python's and the
+    dependencies' versions and each compiled kernel: active, or why not (loads them)."""
+    print(f"neuralmls {__version__}")
+    if not verbose:
+        return
+    info = service.installation()
+    print(f"python {info['python']}; "
+          + ", ".join(f"{dist} {version or 'not installed'}"
+                      for dist, version in info["packages"].items()))
+    print("compiled kernels (the 'fast' extra; where one is off, the numpy path runs):")
+    kernels = service.compiled_kernels()
+    width = max(len(k["name"]) for k in kernels)
+    for k in kernels:
+        state = "active" if k["active"] else "off"
+        print(f"  {k['name']:<{width}}  {state:<6}  {k['status']}  - {k['does']}")
+
+
 def main(argv=None):
     parser = build_parser()
     try:
         args = parser.parse_args(argv)
     except SystemExit as exc:  # --help, --version, or a usage error already printed
         return exc.code if isinstance(exc.code, int) else 2
+    if args.version:
+        print_version(verbose=args.verbose)
+        return 0
     if not args.command:
         parser.print_help()
         return 2

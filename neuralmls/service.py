@@ -138,11 +138,49 @@ def deform(rig, asset, spec, output, temperature=None, mode=None, animate=False,
     return name, report
 
 
+# The optional compiled kernels (the 'fast' extra): what each does, and its module.
+COMPILED_KERNELS = (
+    ("mls", "rigid/similarity MLS solver (>= 100k points)", "neuralmls.runtime.mls_kernel"),
+    ("normals", "normal refit sums (>= 1M face corners)", "neuralmls.runtime.normals"),
+    ("text", "large OBJ/PLY/.xyz readers and writers (>= 16 MiB)",
+     "neuralmls.runtime.formats.text_kernel"),
+)
+
+
+def compiled_kernels():
+    """[{"name", "does", "active", "status"}] of the optional compiled kernels: each is
+    loaded now (numba's import and the cached code, ~1-3 s once) and its self-test run;
+    ``status`` is 'compiled (numba X)' or why the numpy path is used."""
+    from importlib import import_module
+    out = []
+    for name, does, module in COMPILED_KERNELS:
+        status = import_module(module).status()
+        out.append({"name": name, "does": does, "active": status.startswith("compiled"),
+                    "status": status})
+    return out
+
+
+def installation():
+    """{"python", "packages": {distribution: version or None}}: the versions this
+    installation runs with (read from the installed metadata; nothing is imported)."""
+    import platform
+    from importlib import metadata
+    versions = {}
+    for dist in ("numpy", "onnxruntime", "numba", "torch", "onnx", "usd-core", "pygltflib",
+                 "trimesh"):
+        try:
+            versions[dist] = metadata.version(dist)
+        except metadata.PackageNotFoundError:
+            versions[dist] = None
+    return {"python": platform.python_version(), "packages": versions}
+
+
 def demo_paths():
     """(teapot OBJ, its control-point JSON), bundled with the package."""
     root = resources.files("neuralmls.data") / "teapot"
     return Path(str(root / "model.obj")), Path(str(root / "control_points.json"))
 
 
-__all__ = ["asset_options", "check_train_config", "deform", "demo_paths", "prefetch",
+__all__ = ["asset_options", "check_train_config", "compiled_kernels", "deform", "demo_paths",
+           "installation", "prefetch",
            "load_rig", "load_surface", "require_training", "targets_of", "train_rig"]

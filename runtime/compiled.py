@@ -34,7 +34,12 @@ def wait_for_background():
 
 class Kernels:
     """kernels = Kernels(globals(), {"scan": _scan}, helpers=("_number",), self_test=fn)
-    kernels.get() -> {name: compiled} or None; kernels.error -> why None."""
+    kernels.get() -> {name: compiled} or None; kernels.error -> why None;
+    kernels.status() -> one line for ``neuralmls --version --verbose``.
+
+    The kernels are compiled with numba's defaults: no fastmath, so no reassociation or
+    contraction of floating-point operations (a self-test may compare bit for bit with
+    numpy when both sides write one order of operations)."""
 
     def __init__(self, module_globals, functions, helpers=(), self_test=None):
         self._globals = module_globals
@@ -48,6 +53,13 @@ class Kernels:
     def get(self):
         with self._lock:
             return self._load()
+
+    def status(self):
+        """'compiled (numba X)', or why the numpy path is used (loads the kernels)."""
+        if self.get() is None:
+            return self.error
+        import numba
+        return f"compiled (numba {numba.__version__})"
 
     def prefetch(self):
         """Load in a background thread (numba's import and the cached code overlap other

@@ -41,6 +41,11 @@ def kernels():
     return _KERNELS.get()
 
 
+def status():
+    """'compiled (numba X)', or why the numpy path computes the normal sums."""
+    return _KERNELS.status()
+
+
 def prefetch():
     """Start loading the compiled normal sums in the background (for a mesh of at least
     COMPILED_MIN_CORNERS corners about to be refitted)."""
@@ -83,13 +88,17 @@ def corner_weighted_normals(point_sets, face_sizes, face_vertices, corner_group,
         return out
 
     def one_set(i):
-        """The same arithmetic in the same order, per corner: identical sums. Each block's
-        sums go to ``acc`` as numpy's bincounts do, over just the range of groups the
-        block names (adding +0.0 to the others would change nothing)."""
+        """The same arithmetic in the same order as :func:`_accumulate`, per corner:
+        identical sums. Each block's sums go to ``acc`` as numpy's bincounts do, over just
+        the range of groups the block names (adding +0.0 to the others would change
+        nothing)."""
         acc, pts, temp = out[i], sets[i], np.zeros((n_groups, 3))
         for face_lo, face_hi, first, last in blocks:
-            g = group[first:last]
-            compiled["accumulate"](pts, sizes[face_lo:face_hi], corners[first:last], g, temp)
+            g, sz, cn = group[first:last], sizes[face_lo:face_hi], corners[first:last]
+            face_n, y, x = np.empty((len(sz), 3)), np.empty(len(cn)), np.empty(len(cn))
+            compiled["terms"](pts, sz, cn, g, face_n, y, x)
+            np.arctan2(y, x, out=y)  # numpy's, as the numpy path: one atan2 for both
+            compiled["add"](sz, g, face_n, y, temp)
             lo, hi = max(int(g.min()), 0), int(g.max()) + 1
             if hi > lo:
                 acc[lo:hi] += temp[lo:hi]
@@ -122,6 +131,38 @@ def _cross(a, b):
                      a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]], axis=1)
 
 
+# The order of every sum below is written out, one IEEE operation per array operation
+# (elementwise products, sums and square roots are correctly rounded, so equal on every
+# CPU), never left to numpy's reductions (reduceat's pairwise blocks, einsum's and
+# norm's SIMD lanes depend on the numpy build and the CPU's vector width). The compiled
+# sums (_corner_terms, _add_terms) do the same operations in the same order and take the
+# angles from the same np.arctan2, so both paths give the same floats on every CPU.
+
+def _length(x, y, z):
+    """sqrt((x² + y²) + z²), elementwise (float arrays or scalars)."""
+    return np.sqrt((x * x + y * y) + z * z)
+
+
+def _dot3(ax, ay, az, bx, by, bz):
+    """a·b as ((0 + ax bx) + az bz) + (0 + ay by), elementwise: the order numpy's einsum
+    used for the dot of 3 on the CPUs these sums were first checked on, so the results
+    there are those of before (0 + p turns a -0.0 product into +0.0)."""
+    return ((0.0 + ax * bx) + az * bz) + (0.0 + ay * by)
+
+
+def _newell_sums(terms, starts, sizes):
+    """Per face, the sum of its corners' terms (c, 3) in corner order,
+    ((t0 + t1) + t2) + ...; faces are taken largest first, so each step adds one corner
+    to the faces that have one more (sum(sizes) additions, max(sizes) steps)."""
+    total = terms[starts]  # a copy: the first corner's term of every face
+    order = np.argsort(-sizes, kind="stable")
+    neg_sorted = -sizes[order]
+    for c in range(1, int(sizes.max(initial=0))):
+        faces = order[:int(np.searchsorted(neg_sorted, -c, side="left"))]  # size > c
+        total[faces] += terms[starts[faces] + c]
+    return total
+
+
 def _accumulate(out, sets, sizes, corners, group):
     """Add one block of whole faces' corner contributions into each ``out`` (g, 3)."""
     keep = sizes >= 3  # points and edges (and empty 'f' lines) have no normal to give
@@ -136,7 +177,7 @@ def _accumulate(out, sets, sizes, corners, group):
     nxt[starts + sizes - 1] = starts  # the last corner of a face wraps to its first
     prv = np.arange(-1, n_c - 1)
     prv[starts] = starts + sizes - 1
-    use = (group >= 0) & np.repeat(sizes >= 3, sizes)
+    use = group >= 0
     g = group[use]
     v, v_next, v_prev = corners, corners[nxt], corners[prv]
     origin_v = np.repeat(corners[starts], sizes)
@@ -144,78 +185,117 @@ def _accumulate(out, sets, sizes, corners, group):
         p, p_next = pts[v], pts[v_next]
         origin = pts[origin_v]
         # Newell's normal of each polygon (relative to its first corner), normalised
-        face_n = _unit(np.add.reduceat(_cross(p - origin, p_next - origin), starts, axis=0))
+        s = _newell_sums(_cross(p - origin, p_next - origin), starts, sizes)
+        length = _length(s[:, 0], s[:, 1], s[:, 2])[:, None]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            face_n = np.where(length > 1e-300, s / length, 0.0)
         e1, e2 = p_next - p, pts[v_prev] - p
-        angle = np.arctan2(np.linalg.norm(_cross(e1, e2), axis=1), np.einsum("ij,ij->i", e1, e2))
+        k = _cross(e1, e2)
+        angle = np.arctan2(_length(k[:, 0], k[:, 1], k[:, 2]),
+                           _dot3(e1[:, 0], e1[:, 1], e1[:, 2], e2[:, 0], e2[:, 1], e2[:, 2]))
         contrib = np.repeat(face_n, sizes, axis=0)[use] * angle[use, None]
-        for axis in range(3):
+        for axis in range(3):  # bincount adds in corner order, from 0.0
             acc[:, axis] += np.bincount(g, weights=contrib[:, axis], minlength=len(acc))
 
 
-def _accumulate_one(pts, sizes, corners, group, temp):
-    """Compiled :func:`_accumulate` for one point set: temp (g, 3) += each used corner's
-    face unit normal × corner angle, with numpy's operations in numpy's order (Newell sum
-    over the face's corners in order, norms as ((x² + y²) + z²), einsum's dot, sums per
-    group in corner order), so the results are the same floats (checked at load)."""
+def _corner_terms(pts, sizes, corners, group, face_n, y, x):
+    """Compiled first half of :func:`_accumulate` for one point set and block: each
+    face's unit Newell normal into face_n (f, 3) (zero for faces of < 3 corners or no
+    area), and for each corner in a group the arguments of its angle,
+    y = |e1 × e2| and x = e1 · e2, into y, x (c,) (0 elsewhere), in the numpy path's
+    order."""
+    start = 0
+    for f in range(len(sizes)):
+        m = sizes[f]
+        face_n[f, 0] = face_n[f, 1] = face_n[f, 2] = 0.0
+        if m < 3:
+            for c in range(m):
+                y[start + c] = x[start + c] = 0.0
+            start += m
+            continue
+        o = corners[start]
+        ox, oy, oz = pts[o, 0], pts[o, 1], pts[o, 2]
+        sx = sy = sz = 0.0
+        for c in range(m):
+            a = corners[start + c]
+            b = corners[start + (c + 1 if c + 1 < m else 0)]
+            ax, ay, az = pts[a, 0] - ox, pts[a, 1] - oy, pts[a, 2] - oz
+            bx, by, bz = pts[b, 0] - ox, pts[b, 1] - oy, pts[b, 2] - oz
+            cx, cy, cz = ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx
+            if c == 0:
+                sx, sy, sz = cx, cy, cz
+            else:
+                sx, sy, sz = sx + cx, sy + cy, sz + cz
+        length = math.sqrt((sx * sx + sy * sy) + sz * sz)
+        if length > 1e-300:
+            face_n[f, 0], face_n[f, 1], face_n[f, 2] = sx / length, sy / length, sz / length
+        for c in range(m):
+            y[start + c] = x[start + c] = 0.0
+            if group[start + c] < 0:
+                continue
+            v = corners[start + c]
+            nxt = corners[start + (c + 1 if c + 1 < m else 0)]
+            prv = corners[start + (c - 1 if c > 0 else m - 1)]
+            px, py, pz = pts[v, 0], pts[v, 1], pts[v, 2]
+            e1x, e1y, e1z = pts[nxt, 0] - px, pts[nxt, 1] - py, pts[nxt, 2] - pz
+            e2x, e2y, e2z = pts[prv, 0] - px, pts[prv, 1] - py, pts[prv, 2] - pz
+            kx = e1y * e2z - e1z * e2y
+            ky = e1z * e2x - e1x * e2z
+            kz = e1x * e2y - e1y * e2x
+            y[start + c] = math.sqrt((kx * kx + ky * ky) + kz * kz)
+            x[start + c] = ((0.0 + e1x * e2x) + e1z * e2z) + (0.0 + e1y * e2y)
+        start += m
+
+
+def _add_terms(sizes, group, face_n, angle, temp):
+    """Compiled second half: temp (g, 3) += face unit normal × angle (c,) for each corner
+    in a group, in corner order (as the numpy path's bincounts add them)."""
     start = 0
     for f in range(len(sizes)):
         m = sizes[f]
         if m >= 3:
-            o = corners[start]
-            ox, oy, oz = pts[o, 0], pts[o, 1], pts[o, 2]
-            sx = sy = sz = 0.0
-            for c in range(m):
-                a = corners[start + c]
-                b = corners[start + (c + 1 if c + 1 < m else 0)]
-                ax, ay, az = pts[a, 0] - ox, pts[a, 1] - oy, pts[a, 2] - oz
-                bx, by, bz = pts[b, 0] - ox, pts[b, 1] - oy, pts[b, 2] - oz
-                cx, cy, cz = ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx
-                if c == 0:
-                    sx, sy, sz = cx, cy, cz
-                else:
-                    sx, sy, sz = sx + cx, sy + cy, sz + cz
-            length = math.sqrt(sx * sx + sy * sy + sz * sz)
-            if length > 1e-300:
-                nx, ny, nz = sx / length, sy / length, sz / length
-            else:
-                nx = ny = nz = 0.0
+            nx, ny, nz = face_n[f, 0], face_n[f, 1], face_n[f, 2]
             for c in range(m):
                 g = group[start + c]
-                if g < 0:
-                    continue
-                v = corners[start + c]
-                nxt = corners[start + (c + 1 if c + 1 < m else 0)]
-                prv = corners[start + (c - 1 if c > 0 else m - 1)]
-                px, py, pz = pts[v, 0], pts[v, 1], pts[v, 2]
-                e1x, e1y, e1z = pts[nxt, 0] - px, pts[nxt, 1] - py, pts[nxt, 2] - pz
-                e2x, e2y, e2z = pts[prv, 0] - px, pts[prv, 1] - py, pts[prv, 2] - pz
-                kx = e1y * e2z - e1z * e2y
-                ky = e1z * e2x - e1x * e2z
-                kz = e1x * e2y - e1y * e2x
-                # numpy's einsum dot of 3: two lanes from +0, ((0 + x) + z) + (0 + y)
-                dot = ((0.0 + e1x * e2x) + e1z * e2z) + (0.0 + e1y * e2y)
-                angle = math.atan2(math.sqrt(kx * kx + ky * ky + kz * kz), dot)
-                temp[g, 0] += nx * angle
-                temp[g, 1] += ny * angle
-                temp[g, 2] += nz * angle
+                if g >= 0:
+                    a = angle[start + c]
+                    temp[g, 0] += nx * a
+                    temp[g, 1] += ny * a
+                    temp[g, 2] += nz * a
         start += m
 
 
+def self_test_inputs(seed=0, n=500, faces=1000):
+    """A polygon soup (points (n, 3), sizes (f,), corners, groups) on which any change of
+    summation order shows: coordinates over 40 orders of magnitude, signed zeros,
+    repeated vertices, faces of 1 to 6 and of 7 to 40 corners (past numpy's 8-wide
+    pairwise blocks), groups used by many corners."""
+    rng = np.random.default_rng(seed)
+    pts = rng.normal(size=(n, 3)) * 10.0 ** rng.integers(-20, 20, size=(n, 1))
+    pts[:n // 10] = 0.0
+    pts[n // 10:n // 5] *= -0.0
+    sizes = rng.integers(1, 7, size=faces)
+    sizes[::25] = rng.integers(7, 41, size=len(sizes[::25]))
+    corners = rng.integers(0, n, size=int(sizes.sum()))
+    group = rng.integers(-1, n // 4, size=len(corners))
+    return pts, sizes, corners, group
+
+
 def _self_test(found):
-    """Compile now and check against the numpy path, bit for bit, on a random polygon soup
-    (repeated vertices, signed zeros and all): a platform whose numpy orders its sums
-    differently keeps the numpy path."""
-    rng = np.random.default_rng(0)
-    pts = rng.normal(size=(500, 3))
-    pts[:50] = 0.0
-    sizes = rng.integers(1, 7, size=1000)
-    corners = rng.integers(0, 500, size=int(sizes.sum()))
-    group = rng.integers(-1, 500, size=len(corners))
-    want = [np.zeros((500, 3))]
+    """Compile now (both index widths: an OBJ's tables are int32) and check against the
+    numpy path, bit for bit, on :func:`self_test_inputs`. Both paths do the same
+    operations in one written order, so this holds on every CPU; a failure means the
+    compiler reordered something, and the numpy path is kept."""
+    pts, sizes, corners, group = self_test_inputs()
+    want = [np.zeros((len(pts), 3))]
     _accumulate(want, [pts], sizes, corners, group)
-    for kind in (np.int64, np.int32):  # both index widths (an OBJ's tables are int32)
-        got = np.zeros((500, 3))
-        found["accumulate"](pts, sizes, corners.astype(kind), group.astype(kind), got)
+    for kind in (np.int64, np.int32):
+        got = np.zeros((len(pts), 3))
+        c, g = corners.astype(kind), group.astype(kind)
+        face_n, y, x = np.empty((len(sizes), 3)), np.empty(len(c)), np.empty(len(c))
+        found["terms"](pts, sizes, c, g, face_n, y, x)
+        np.arctan2(y, x, out=y)
+        found["add"](sizes, g, face_n, y, got)
         if not np.array_equal(got, want[0]):
             raise RuntimeError("normals kernel self-test: results differ from numpy's")
 
@@ -330,4 +410,5 @@ def difference_step(points):
     return 1e-3 * diag if diag > 0 else 1e-3
 
 
-_KERNELS = Kernels(globals(), {"accumulate": _accumulate_one}, self_test=_self_test)
+_KERNELS = Kernels(globals(), {"terms": _corner_terms, "add": _add_terms},
+                   self_test=_self_test)

@@ -191,6 +191,9 @@ def test_bench_command_runs_end_to_end(teapot_rig, tmp_path, capsys):
     assert e2e["engine"] == "piecewise" and e2e["warm_s"] > 0 and e2e["cold_s"] > 0  # no timing asserts
     assert e2e["max_abs_difference_to_reference"] < 1e-4
     assert report["memory"]["peak_rss_mb"] > 0
+    kernels = {k["name"]: k for k in report["machine"]["compiled_kernels"]}
+    assert sorted(kernels) == ["mls", "normals", "text"]
+    assert all(k["active"] == k["status"].startswith("compiled") for k in kernels.values())
 
 
 def test_a_large_asset_starts_loading_the_mls_kernel(tmp_path):

@@ -53,6 +53,11 @@ def prefetch(path):
         _KERNELS.prefetch()
 
 
+def status():
+    """'compiled (numba X)', or why the numpy/Python readers and writers are used."""
+    return _KERNELS.status()
+
+
 def kernels():
     """{name: compiled function}, or None when numba is missing or cannot compile
     (``_KERNELS.error`` says why)."""
