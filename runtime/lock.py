@@ -69,7 +69,10 @@ def check_lock_radius(value, k):
     if not isinstance(value, list) or len(value) != k or not all(
             isinstance(r, (int, float)) and not isinstance(r, bool) for r in value):
         return None
-    radii = np.asarray(value, dtype=np.float64)
+    try:
+        radii = np.asarray(value, dtype=np.float64)
+    except OverflowError:  # an integer beyond float range
+        return None
     if not (np.isfinite(radii) & (radii >= 0) & (radii <= MAX_LOCK_RADIUS)).all():
         return None
     return radii

@@ -28,8 +28,8 @@ import math
 import numpy as np
 
 from .errors import RigError, UsageError
-from .rig_format import (MLS_MODES, manifest_lock_radius, package_digest, points_fingerprint,
-                         read_rig)
+from .rig_format import (MLS_MODES, TEMPERATURE_RANGE, manifest_lock_radius, package_digest,
+                         points_fingerprint, read_rig)
 
 from . import mls
 from .engines import DEFAULT_CHUNK, ENGINES, PIECEWISE_MIN_POINTS, WeightEngines  # noqa: F401
@@ -61,9 +61,6 @@ def softmax(logits, temperature, lock=None):
         z[exact_rows] = 0.0
         z[exact_rows, exact_cols] = 1.0
     return z
-
-
-TEMPERATURE_RANGE = (1e-6, 1e6)  # logits / T stays far inside float32 at both ends
 
 
 def check_temperature(temperature):

@@ -34,6 +34,7 @@ import numpy as np
 
 from .atomic_io import atomic_path
 from .bounded_read import read_regular_file
+from .control_points import MAX_COORDINATE
 from .errors import RigError, UsageError
 from .lock import MAX_LOCK_RADIUS, check_lock_radius
 
@@ -49,6 +50,7 @@ MAX_MODEL_BYTES = 256 << 20     # ~60x the default model (a 16384-wide layer doe
 MAX_RIG_BYTES = MAX_MANIFEST_BYTES + MAX_MODEL_BYTES + (1 << 16)
 MAX_CONTROL_POINTS = 1024
 MLS_MODES = ("rigid", "similarity", "affine")
+TEMPERATURE_RANGE = (1e-6, 1e6)  # logits / T stays far inside float32 at both ends
 _LOCAL_HEADER = struct.Struct("<4s2B4HL2L2H")  # zip local file header (30 bytes)
 _END_RECORD = struct.Struct("<4s4H2LH")  # zip end of central directory record (22 bytes)
 
@@ -135,49 +137,211 @@ def _require(cond, path, msg):
         raise RigError(f"{path}: {msg}")
 
 
+# --------------------------------------------------------------------------- manifest fields
+# Every field a reader uses is checked here, before anything reads it: one row per field,
+# in order (a container before its fields). A row's check takes the value (and the
+# manifest, whose earlier rows hold) and returns None, or what is wrong as a phrase that
+# follows the field's name ("must be a positive number"). A required field missing is
+# "rig.json has no <field>"; an optional one may be absent (or null where the check
+# allows it). Fields of a row whose container is absent are not looked at. Fields not
+# listed are free-form records (e.g. ``training``'s contents, ``model.inputs``) or fields
+# of later versions, which readers ignore; the summary prints them defensively. A new
+# field is one more row.
+
+def _number(value, lo=-math.inf, hi=math.inf):
+    """value as a float if it is a JSON number (not a boolean) in [lo, hi], else None."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        return None
+    try:
+        x = float(value)
+    except OverflowError:  # an integer beyond float range
+        return None
+    return x if math.isfinite(x) and lo <= x <= hi else None
+
+
+def _integer(value, lo, hi):
+    return (isinstance(value, int) and not isinstance(value, bool) and lo <= value <= hi)
+
+
+def _is_object(value, manifest=None):
+    return None if isinstance(value, dict) else "must be a JSON object"
+
+
+def _is_string(value, manifest=None):
+    return None if isinstance(value, str) else "must be a string"
+
+
+def _is_hex64(value, manifest=None):
+    ok = isinstance(value, str) and len(value) == 64 and all(c in "0123456789abcdef" for c in value)
+    return None if ok else "must be 64 lower-case hexadecimal digits"
+
+
+def _one_of(*choices):
+    def check(value, manifest=None):
+        return None if isinstance(value, str) and value in choices else \
+            f"must be one of {', '.join(choices)}"
+    return check
+
+
+def _count(hi):
+    def check(value, manifest=None):
+        return None if _integer(value, 0, hi) else f"must be an integer in [0, {hi}]"
+    return check
+
+
+def _vectors(rows, what):
+    """A check: ``rows`` (int, or callable manifest -> int; None: one vector) lists of 3
+    finite numbers of magnitude <= MAX_COORDINATE."""
+    def check(value, manifest=None):
+        n = rows(manifest) if callable(rows) else rows
+        items = [value] if n is None else value
+        ok = isinstance(items, list) and (n is None or len(items) == n) and all(
+            isinstance(v, list) and len(v) == 3
+            and all(_number(c, -MAX_COORDINATE, MAX_COORDINATE) is not None for c in v)
+            for v in items)
+        return None if ok else f"must be {what} (|x| <= {MAX_COORDINATE:g})"
+    return check
+
+
+def _k(manifest):
+    return len(manifest["control_points"]["names"])
+
+
+def _names(value, manifest=None):
+    if not (isinstance(value, list) and value and all(isinstance(n, str) for n in value)):
+        return "must be a non-empty list of strings"
+    if len(value) > MAX_CONTROL_POINTS:
+        return f"has {len(value)} control points (at most {MAX_CONTROL_POINTS})"
+    return "has duplicates" if len(set(value)) != len(value) else None
+
+
+def _temperature(value, manifest=None):
+    lo, hi = TEMPERATURE_RANGE
+    return None if _number(value, lo, hi) is not None else \
+        f"must be a positive number in [{lo:g}, {hi:g}]"
+
+
+def _scale(value, manifest=None):
+    return None if (_number(value, 0.0, MAX_COORDINATE) or 0.0) > 0.0 else \
+        f"must be a positive number (at most {MAX_COORDINATE:g})"
+
+
+def _lock_radius(value, manifest):
+    if value is None or check_lock_radius(value, _k(manifest)) is not None:
+        return None  # null (or absent): no lock, as rigs written before it
+    return f"must be {_k(manifest)} numbers in [0, {MAX_LOCK_RADIUS:g}], one per control point"
+
+
+def _encoding(value, manifest=None):
+    if not isinstance(value, dict) or value.get("type") not in ENCODINGS:
+        return f"must be an object whose type is one of {', '.join(ENCODINGS)}"
+    if value["type"] == "fourier" and not (
+            _number(value.get("sigma"), 0.0) is not None and value["sigma"] > 0
+            and _integer(value.get("frequencies"), 1, 1 << 20)):
+        return "of type fourier needs a positive sigma and an integer number of frequencies"
+    return None
+
+
+def _ratio(value, manifest=None):
+    return None if _number(value, 0.0) is not None else "must be a non-negative number"
+
+
+class Field:
+    """One manifest field: its dotted path, its check, whether it must be there (bool,
+    or callable manifest -> bool), and the message when it is missing."""
+
+    def __init__(self, path, check, required=True, missing=None):
+        self.path, self.check, self.required, self.missing = path, check, required, missing
+
+    def must_be_there(self, manifest):
+        return self.required(manifest) if callable(self.required) else self.required
+
+
+ENCODINGS = ("none", "fourier")
+SPACES = ("asset", "world")
+
+MANIFEST_FIELDS = (
+    Field("created_by", _is_string, required=False),
+    Field("space", _one_of(*SPACES), required=False),
+    Field("control_points", _is_object),
+    Field("control_points.names", _names),
+    Field("control_points.positions",
+          _vectors(_k, "k finite [x, y, z] triples, one per name")),
+    Field("normalization", _is_object),
+    Field("normalization.center", _vectors(None, "a 3-vector of finite numbers")),
+    Field("normalization.scale", _scale),
+    Field("defaults", _is_object),
+    Field("defaults.temperature", _temperature),
+    Field("defaults.mode", _one_of(*MLS_MODES)),
+    Field("defaults.lock_radius", _lock_radius, required=False),
+    Field("model", _is_object),
+    Field("model.sha256", _is_hex64, missing="rig.json has no model sha256"),
+    Field("model.bytes", _count(MAX_MODEL_BYTES), required=False),
+    Field("model.architecture", _is_string, required=False),
+    Field("model.opset", _count(1 << 16), required=False),
+    Field("model.encoding", _encoding, required=False),
+    Field("model.quantization", _is_object, required=False),
+    Field("model.quantization.type", _is_string),
+    Field("model.quantization.speedup", _ratio),
+    Field("model.quantization.max_abs_weight_difference", _ratio),
+    Field("model.quantization.max_deformation_difference_over_bbox_diagonal", _ratio),
+    Field("training", _is_object, required=False),  # its contents are a free-form record
+    Field("asset", _is_object, required=False),
+    Field("asset.path", lambda v, m=None: None if v is None or isinstance(v, str)
+          else "must be a string or null", required=False),
+    Field("asset.vertex_count", _count(1 << 62)),
+    Field("asset.bounds", _vectors(2, "two [x, y, z] triples (min, max)")),
+    Field("asset.points_sha256", _is_hex64),
+    Field(DIGEST_FIELD, _is_hex64, required=lambda m: m["format_version"] >= 2,
+          missing=f"rig.json has no {DIGEST_FIELD}"),
+)
+
+
+def _lookup(manifest, path):
+    """(container or None, key): the object holding the field ``path``, None when a
+    container on the way is absent."""
+    *parents, key = path.split(".")
+    node = manifest
+    for part in parents:
+        node = node.get(part)
+        if node is None:
+            return None, key
+    return node, key
+
+
 def validate_manifest(manifest, path):
-    """Check the manifest's structure; raise :class:`RigError` naming the first problem."""
+    """Check the manifest's structure; raise :class:`RigError` naming the first problem
+    (one line). The envelope first (an object, the format, a supported version), then
+    every row of MANIFEST_FIELDS."""
     _require(isinstance(manifest, dict), path, "rig.json is not a JSON object")
     _require(manifest.get("format") == FORMAT_NAME, path,
-             f"not a NeuralMLS rig (format is {manifest.get('format')!r})")
+             f"not a NeuralMLS rig (format is {_short(manifest.get('format'))})")
     version = manifest.get("format_version")
-    _require(isinstance(version, int), path, "rig.json has no integer format_version")
+    _require(isinstance(version, int) and not isinstance(version, bool), path,
+             "rig.json has no integer format_version")
     _require(version <= FORMAT_VERSION, path,
-             f"rig format version {version} is newer than this runtime supports "
+             f"rig format version {_short(version)} is newer than this runtime supports "
              f"({FORMAT_VERSION}); upgrade neuralmls")
-    _require(version >= 1, path, f"invalid rig format version {version}")
-    cps = manifest.get("control_points")
-    _require(isinstance(cps, dict), path, "rig.json has no control_points")
-    names, positions = cps.get("names"), cps.get("positions")
-    _require(isinstance(names, list) and all(isinstance(n, str) for n in names) and names,
-             path, "control_points.names must be a non-empty list of strings")
-    _require(len(names) <= MAX_CONTROL_POINTS, path,
-             f"rig has {len(names)} control points (at most {MAX_CONTROL_POINTS})")
-    _require(len(set(names)) == len(names), path, "control_points.names has duplicates")
-    try:
-        pos = np.asarray(positions, dtype=np.float64)
-    except (TypeError, ValueError):
-        pos = None
-    _require(pos is not None and pos.shape == (len(names), 3) and np.isfinite(pos).all(), path,
-             "control_points.positions must be k finite [x, y, z] triples, one per name")
-    norm = manifest.get("normalization", {})
-    _require(isinstance(norm, dict) and len(norm.get("center", [])) == 3
-             and isinstance(norm.get("scale"), (int, float)) and norm["scale"] > 0, path,
-             "normalization needs a 3-vector center and a positive scale")
-    defaults = manifest.get("defaults", {})
-    t = defaults.get("temperature")
-    _require(isinstance(t, (int, float)) and math.isfinite(t) and t > 0, path,
-             "defaults.temperature must be a positive number")
-    _require(defaults.get("mode") in MLS_MODES, path,
-             f"defaults.mode must be one of {', '.join(MLS_MODES)}")
-    manifest_lock_radius(manifest, path)
-    model = manifest.get("model", {})
-    _require(isinstance(model, dict) and isinstance(model.get("sha256"), str), path,
-             "rig.json has no model sha256")
-    if version >= 2:
-        digest = manifest.get(DIGEST_FIELD)
-        _require(isinstance(digest, str) and len(digest) == 64, path,
-                 f"rig.json has no {DIGEST_FIELD} (format version {version} records one)")
+    _require(version >= 1, path, f"invalid rig format version {_short(version)}")
+    for field in MANIFEST_FIELDS:
+        container, key = _lookup(manifest, field.path)
+        if container is None:
+            continue
+        if key not in container:
+            if field.must_be_there(manifest):
+                raise RigError(f"{path}: {field.missing or 'rig.json has no ' + field.path}"
+                               + (f" (format version {version} records one)"
+                                  if field.path == DIGEST_FIELD else ""))
+            continue
+        problem = field.check(container[key], manifest)
+        if problem is not None:
+            raise RigError(f"{path}: {field.path} {problem}")
+
+
+def _short(value):
+    """repr of a manifest value for an error message, at most 80 characters."""
+    text = repr(value)
+    return text if len(text) <= 80 else text[:77] + "..."
 
 
 def manifest_lock_radius(manifest, path):
@@ -350,24 +514,50 @@ def manifest_summary(manifest, digest=None):
                      f"difference {100 * quant['max_deformation_difference_over_bbox_diagonal']:.3g}% "
                      "of the bounding-box diagonal")
     tr = manifest.get("training")
-    if tr:
-        lines.append(f"  training       {tr.get('objective', 'paper')} objective, "
-                     f"{tr.get('steps')} steps (max {tr.get('max_steps')}), "
-                     f"lr {tr.get('lr'):g}, seed {tr.get('seed')}, final loss "
-                     f"{tr.get('final_loss'):.3g}, min confidence {min(tr.get('confidence', [0])):.3f}, "
-                     f"{tr.get('seconds', 0):.1f} s"
-                     + (" (stopped early)" if tr.get("stopped_early") else ""))
+    if tr:  # a free-form record: each value shown only if it is what the trainer writes
+        conf = _numbers(tr.get("confidence", [0]))
+        lines.append(f"  training       {_shown(tr.get('objective', 'paper'))} objective, "
+                     f"{_shown(tr.get('steps'))} steps (max {_shown(tr.get('max_steps'))}), "
+                     f"lr {_shown(tr.get('lr'), 'g')}, seed {_shown(tr.get('seed'))}, final loss "
+                     f"{_shown(tr.get('final_loss'), '.3g')}, min confidence "
+                     f"{_shown(min(conf) if conf else None, '.3f')}, "
+                     f"{_shown(tr.get('seconds', 0), '.1f')} s"
+                     + (" (stopped early)" if tr.get("stopped_early") is True else ""))
     asset = manifest.get("asset")
     if asset:
         lines.append(f"  source asset   {asset.get('path')}: {asset.get('vertex_count')} points, "
                      f"bounds {_fmt(asset['bounds'][0])} .. {_fmt(asset['bounds'][1])}")
     lines.append(f"  control points ({len(cps['names'])}):")
-    conf = (tr or {}).get("confidence")
+    conf = _numbers((tr or {}).get("confidence")) or []
     width = max(len(n) for n in cps["names"])
     for i, (n, pos) in enumerate(zip(cps["names"], cps["positions"], strict=True)):
         extra = f"  confidence {conf[i]:.3f}" if conf and i < len(conf) else ""
         lines.append(f"    {i:3d} {n:<{width}}  {_fmt(pos)}{extra}")
     return "\n".join(lines)
+
+
+def _shown(value, spec=None):
+    """A free-form manifest value for the summary: with ``spec``, a number formatted by it
+    (else '?'); without, a number, boolean, null or one-line string of <= 80 characters
+    as Python prints it (else '?')."""
+    if spec is not None:
+        number = _number(value)
+        return "?" if number is None else format(number, spec)
+    if value is None or isinstance(value, bool):
+        return str(value)
+    if isinstance(value, (int, float)):
+        return str(value) if _number(value) is not None else "?"
+    if isinstance(value, str) and len(value) <= 80 and value.isprintable():
+        return value
+    return "?"
+
+
+def _numbers(value):
+    """value as a list of floats if it is a list of finite JSON numbers, else None."""
+    if not isinstance(value, list):
+        return None
+    out = [_number(v) for v in value]
+    return None if any(v is None for v in out) else out
 
 
 def _lock_text(defaults):
