@@ -150,7 +150,7 @@ def test_wrong_types_in_a_manifest_field(small_rig, teapot_paths, tmp_path, monk
     for value in WRONG:
         if value == real and type(value) is type(real):
             continue
-        rewrite_rig(small_rig, tmp_path / "bad.rig", manifest=lambda m: _set(m, path, value))
+        rewrite_rig(small_rig, tmp_path / "bad.rig", manifest=lambda m, v=value: _set(m, path, v))
         rc, out, lines = _run(tmp_path, capsys, ["inspect", "bad.rig"])
         case = f"{path} = {json.dumps(value)[:60]}"
         if free:
