@@ -119,18 +119,14 @@ def _link_dependencies(folder):
     pytest.importorskip("packaging", reason="resolving the dependencies needs packaging")
     folder.mkdir()
     dists = _requirements_closure()
-    for dist in dists.values():
+    for dist in dists.values():  # packages, modules, bundled libraries and metadata
         for f in dist.files or []:
             top = f.parts[0]
-            if top in ("..", "__pycache__") or top.endswith(".dist-info") or top.endswith(".pth"):
+            if top in ("..", "__pycache__") or top.endswith(".pth"):  # scripts, start-up hooks
                 continue
             target = Path(dist.locate_file(top))
             if not (folder / top).exists() and target.exists():
                 (folder / top).symlink_to(target)
-    for dist in dists.values():  # their metadata too (some read their own version)
-        info = Path(dist._path) if hasattr(dist, "_path") else None
-        if info is not None and info.exists() and not (folder / info.name).exists():
-            (folder / info.name).symlink_to(info)
     return sorted(dists)
 
 
