@@ -284,9 +284,14 @@ def _load():
     return _compiled
 
 
+SELF_TEST_TOLERANCE = 1e-9  # |error| of a unit-sized rotation: rounding is ~1e-16
+
+
 def _warm_up(fn):
     """Compile (or load) both weight dtypes, writable and read-only (a rig's shared
-    weights), now, on a tiny input, and check one result."""
+    weights), now, on a tiny input, and check one result against the exact rotation
+    within SELF_TEST_TOLERANCE (the kernel's arithmetic differs from numpy's solver, so
+    the check is a stated tolerance, never bit equality: it holds on every CPU)."""
     x = np.array([[0.2, 0.1, 0.3]])
     p = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
     turn = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])  # about z
@@ -297,7 +302,7 @@ def _warm_up(fn):
         w = np.array([[0.1, 0.2, 0.3, 0.4]], dtype=dtype)
         w.setflags(write=writable)
         fn(x, zero, zero, w, p, q, False, 1.0, out, lin, flagged)
-        if flagged[0] or not np.allclose(out, x @ turn.T):
+        if flagged[0] or not np.abs(out - x @ turn.T).max() <= SELF_TEST_TOLERANCE:
             raise RuntimeError(f"kernel self-test failed: {out.tolist()}")
 
 

@@ -10,6 +10,7 @@ shows, and the self-test notices a difference of one unit in the last place.
 """
 
 import math
+import os
 import subprocess
 import sys
 
@@ -124,6 +125,8 @@ def test_every_compiled_kernel_passes_its_self_test_where_numba_is_installed():
     """With numba there, no kernel is off: on a CPU whose numpy orders sums differently
     the normal sums' self-test used to fail and the slow path ran without a word."""
     pytest.importorskip("numba")
+    if os.environ.get("NEURALMLS_NO_NUMBA"):
+        pytest.skip("NEURALMLS_NO_NUMBA is set")
     from neuralmls.service import compiled_kernels
     kernels = compiled_kernels()
     assert [k["name"] for k in kernels] == ["mls", "normals", "text"]
@@ -153,7 +156,6 @@ def test_version(capsys):
 
 
 def _version_verbose(no_numba):
-    import os
     env = {k: v for k, v in os.environ.items() if k != "NEURALMLS_NO_NUMBA"}
     if no_numba:
         env["NEURALMLS_NO_NUMBA"] = "1"

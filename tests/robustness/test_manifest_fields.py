@@ -102,60 +102,70 @@ def _run(ws, capsys, argv):
     return rc, out, lines
 
 
-FIELDS = None
+# The checked fields of a real manifest (the coverage test below keeps this list whole)
+FIELDS = [
+    "created_by", "space", "control_points", "control_points.names",
+    "control_points.names[0]", "control_points.positions", "control_points.positions[0]",
+    "control_points.positions[0][0]", "normalization", "normalization.center",
+    "normalization.center[0]", "normalization.scale", "defaults", "defaults.temperature",
+    "defaults.mode", "defaults.lock_radius", "defaults.lock_radius[0]", "model",
+    "model.architecture", "model.encoding", "model.encoding.type", "model.opset",
+    "model.sha256", "model.bytes", "training", "asset", "asset.path", "asset.vertex_count",
+    "asset.bounds", "asset.bounds[0]", "asset.bounds[0][0]", "asset.points_sha256", "format",
+    "format_version",
+]
+# ... and those of a Fourier-feature, quantised rig (its records, on the same graph: the
+# manifest is read before the graph)
+FOURIER_QUANTISED = ["model.encoding.sigma", "model.encoding.frequencies", "model.quantization",
+                     "model.quantization.type", "model.quantization.speedup",
+                     "model.quantization.max_abs_weight_difference",
+                     "model.quantization.max_deformation_difference_over_bbox_diagonal"]
 
 
-def _field_paths():
-    """The real manifest's field paths, from the exporter's record of a rig (all but the
-    digest, which the writer recomputes)."""
-    global FIELDS
-    if FIELDS is None:
-        FIELDS = [
-            "created_by", "space", "control_points", "control_points.names",
-            "control_points.names[0]", "control_points.positions", "control_points.positions[0]",
-            "control_points.positions[0][0]", "normalization", "normalization.center",
-            "normalization.center[0]", "normalization.scale", "defaults",
-            "defaults.temperature", "defaults.mode", "defaults.lock_radius",
-            "defaults.lock_radius[0]", "model", "model.architecture", "model.encoding",
-            "model.encoding.type", "model.opset", "model.sha256", "model.bytes", "training",
-            "asset", "asset.path", "asset.vertex_count", "asset.bounds", "asset.bounds[0]",
-            "asset.bounds[0][0]", "asset.points_sha256", "format", "format_version",
-        ]
-    return FIELDS
+def _fourier_quantised(m):
+    model = dict(m["model"], encoding={"type": "fourier", "sigma": 2.0, "frequencies": 16},
+                 quantization={"type": "int8-dynamic", "speedup": 3.5,
+                               "max_abs_weight_difference": 0.03,
+                               "max_deformation_difference_over_bbox_diagonal": 0.001,
+                               "measured_on": "test"})
+    return dict(m, model=model)
 
 
 def test_the_field_list_covers_a_real_manifest(small_rig):
-    """Every field of a freshly trained rig is either in the list the cases are built
-    from or free-form (so a field added by the exporters is not forgotten here)."""
+    """Every field of a freshly trained rig is either in the list the strict cases are
+    built from or free-form (so a field added by the exporters is not forgotten here)."""
     seen = {p for p, _ in _paths(_manifest(small_rig))} - {"package_sha256"}
-    uncovered = sorted(p for p in seen - set(_field_paths())
-                       if not p.startswith(FREE_FORM))
+    uncovered = sorted(p for p in seen - set(FIELDS) if not p.startswith(FREE_FORM))
     assert not uncovered, f"add these manifest fields to the test: {uncovered}"
 
 
-@pytest.mark.parametrize("path", _field_paths() + ["training.steps", "training.confidence",
-                                                    "training.confidence[0]",
-                                                    "training.loss_curve[0]", "training.lr",
-                                                    "model.inputs", "model.parity_error"])
-def test_wrong_types_in_a_manifest_field(small_rig, teapot_paths, tmp_path, monkeypatch, capsys,
-                                         path):
+def _workspace(tmp_path, teapot_paths, monkeypatch):
     import shutil
     shutil.copy(teapot_paths[0], tmp_path / "teapot.obj")
     shutil.copy(teapot_paths[1], tmp_path / "cp.json")
     monkeypatch.chdir(tmp_path)
+
+
+@pytest.mark.parametrize("path", FIELDS + FOURIER_QUANTISED)
+def test_wrong_types_in_a_manifest_field(small_rig, teapot_paths, tmp_path, monkeypatch, capsys,
+                                         path):
+    _workspace(tmp_path, teapot_paths, monkeypatch)
     manifest = _manifest(small_rig)
+    if path in FOURIER_QUANTISED:
+        manifest = _fourier_quantised(manifest)
+        rewrite_rig(small_rig, tmp_path / "base.rig", manifest=_fourier_quantised)
+        rc, out, lines = _run(tmp_path, capsys, ["inspect", "base.rig"])
+        assert rc == 0 and "quantised      int8-dynamic" in out and "fourier (sigma 2" in out
     real = dict(_paths(manifest))[path]
-    free = path.startswith(FREE_FORM)
     refused = 0
     for value in WRONG:
         if value == real and type(value) is type(real):
             continue
-        rewrite_rig(small_rig, tmp_path / "bad.rig", manifest=lambda m, v=value: _set(m, path, v))
+        rewrite_rig(small_rig, tmp_path / "bad.rig",
+                    manifest=lambda m, v=value: _set(_fourier_quantised(m) if path in
+                                                     FOURIER_QUANTISED else m, path, v))
         rc, out, lines = _run(tmp_path, capsys, ["inspect", "bad.rig"])
         case = f"{path} = {json.dumps(value)[:60]}"
-        if free:
-            assert rc == 0 and "NeuralMLS rig" in out, (case, lines)
-            continue
         other_type = _json_type(value) != _json_type(real) and not (
             value is None and path in NULLABLE)
         if other_type:
@@ -175,7 +185,25 @@ def test_wrong_types_in_a_manifest_field(small_rig, teapot_paths, tmp_path, monk
             (tmp_path / "o.obj").unlink()  # point, the deformation file no longer fits it)
         else:
             assert len(lines2) == 1 and rc2 == 4, (case, rc2, lines2)
-    assert free or refused, f"no wrong value of {path} was refused"
+    assert refused, f"no wrong value of {path} was refused"
+
+
+def test_free_form_fields_take_anything(small_rig, teapot_paths, tmp_path, monkeypatch, capsys):
+    """Every free-form field of a real manifest (the training record's contents, the
+    model's informational fields), set to values of every type: inspect still prints the
+    summary, and the rig deforms."""
+    _workspace(tmp_path, teapot_paths, monkeypatch)
+    paths = [p for p, _ in _paths(_manifest(small_rig)) if p.startswith(FREE_FORM)]
+    assert "training.loss_curve[0][0]" in paths and "model.inputs.points[0]" in paths
+    for path in paths:
+        for value in (None, True, HUGE, -1e308, "x\ny", [], {"a": 1}, NESTED):
+            rewrite_rig(small_rig, tmp_path / "odd.rig",
+                        manifest=lambda m, v=value, p=path: _set(m, p, v))
+            rc, out, lines = _run(tmp_path, capsys, ["inspect", "odd.rig"])
+            assert rc == 0 and "NeuralMLS rig" in out and not lines, (path, value, lines)
+    rc, _, lines = _run(tmp_path, capsys, ["deform", "odd.rig", "teapot.obj", "-d",
+                                           "cp.json:long_spout", "-o", "o.obj", "-q"])
+    assert rc == 0, lines
 
 
 def test_defaults_as_a_list_is_a_rig_error(small_rig, tmp_path, monkeypatch, capsys):
