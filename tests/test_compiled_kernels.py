@@ -77,9 +77,9 @@ def test_numpy_normal_sums_follow_the_written_order_exactly():
 
 
 def test_self_test_inputs_expose_any_other_summation_order():
-    """On the self-test's inputs, numpy's own reductions (reduceat's pairwise Newell sums,
-    a dot of 3 added left to right, corners summed in reverse) change the floats: a
-    kernel or a numpy build that reordered anything would fail the self-test."""
+    """On the self-test's inputs, other orders (reduceat's pairwise Newell sums, a dot of
+    3 added left to right, the groups' sums taken over the faces in reverse) change the
+    floats: a kernel or a numpy build that reordered anything would fail the self-test."""
     pts, sizes, corners, group = normals.self_test_inputs()
     ours = _numpy_sums(pts, sizes, corners, group, len(pts))
     starts = np.cumsum(sizes) - sizes
@@ -98,8 +98,13 @@ def test_self_test_inputs_expose_any_other_summation_order():
     written = normals._dot3(*e1.T, *e2.T)
     left_to_right = (e1[:, 0] * e2[:, 0] + e1[:, 1] * e2[:, 1]) + e1[:, 2] * e2[:, 2]
     assert not np.array_equal(written, left_to_right)
-    flipped = _numpy_sums(pts, sizes, corners[::-1].copy(), group[::-1].copy(), len(pts))
-    assert not np.array_equal(flipped, ours)  # (the soup differs too; sums certainly do)
+    # the same faces listed in reverse: the same contributions, added to each group in
+    # another order
+    faces = np.split(np.arange(len(corners)), np.cumsum(sizes)[:-1])[::-1]
+    order = np.concatenate(faces)
+    reversed_sums = _numpy_sums(pts, sizes[::-1].copy(), corners[order], group[order], len(pts))
+    assert not np.array_equal(reversed_sums, ours)
+    np.testing.assert_allclose(reversed_sums, ours, rtol=1e-9, atol=1e-12)
 
 
 def test_self_test_notices_one_unit_in_the_last_place(monkeypatch):
