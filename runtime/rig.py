@@ -29,7 +29,7 @@ import numpy as np
 
 from .errors import RigError, UsageError
 from .rig_format import (MLS_MODES, TEMPERATURE_RANGE, manifest_lock_radius, package_digest,
-                         points_fingerprint, read_rig)
+                         points_fingerprint, read_rig, validate_manifest)
 
 from . import mls
 from .engines import DEFAULT_CHUNK, ENGINES, PIECEWISE_MIN_POINTS, WeightEngines  # noqa: F401
@@ -96,8 +96,9 @@ class Rig:
 
     def __init__(self, manifest, model_bytes, path=None, threads=0, chunk_size=DEFAULT_CHUNK,
                  cache=DEFAULT_CACHE, engine="auto"):
-        self.manifest = manifest
         self.path = str(path) if path is not None else None
+        validate_manifest(manifest, self.path or "<rig>")  # (read_rig did; a caller's dict too)
+        self.manifest = manifest
         self.model_sha256 = manifest["model"]["sha256"]
         self.sha256 = package_digest(manifest, model_bytes)  # the whole package: manifest + model
         cps = manifest["control_points"]
