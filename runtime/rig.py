@@ -28,8 +28,8 @@ import math
 import numpy as np
 
 from .errors import RigError, UsageError
-from .rig_format import (MLS_MODES, manifest_lock, manifest_lock_radius, package_digest,
-                         points_fingerprint, read_rig)
+from .rig_format import (MLS_MODES, TEMPERATURE_RANGE, manifest_lock, manifest_lock_radius,
+                         package_digest, points_fingerprint, read_rig, validate_manifest)
 
 from . import mls
 from .engines import DEFAULT_CHUNK, ENGINES, PIECEWISE_MIN_POINTS, WeightEngines  # noqa: F401
@@ -61,9 +61,6 @@ def softmax(logits, temperature, lock=None):
         z[exact_rows] = 0.0
         z[exact_rows, exact_cols] = 1.0
     return z
-
-
-TEMPERATURE_RANGE = (1e-6, 1e6)  # logits / T stays far inside float32 at both ends
 
 
 def check_temperature(temperature):
@@ -99,8 +96,9 @@ class Rig:
 
     def __init__(self, manifest, model_bytes, path=None, threads=0, chunk_size=DEFAULT_CHUNK,
                  cache=DEFAULT_CACHE, engine="auto"):
-        self.manifest = manifest
         self.path = str(path) if path is not None else None
+        validate_manifest(manifest, self.path or "<rig>")  # (read_rig did; a caller's dict too)
+        self.manifest = manifest
         self.model_sha256 = manifest["model"]["sha256"]
         self.sha256 = package_digest(manifest, model_bytes)  # the whole package: manifest + model
         cps = manifest["control_points"]
