@@ -31,7 +31,7 @@ WRONG = [None, True, False, 0, -1, 0.5, 1e308, -1e308, HUGE, "", "x", [], [1], [
 FREE_FORM = ("training.", "model.inputs", "model.outputs", "model.parity_error",
              "model.parity_max_abs", "model.parity_points", "model.file")
 # Fields where null is a valid value (it means: none)
-NULLABLE = ("defaults.lock_radius", "asset.path")
+NULLABLE = ("defaults.lock_radius", "defaults.lock", "asset.path")
 
 
 @pytest.fixture(scope="module")
@@ -108,7 +108,8 @@ FIELDS = [
     "control_points.names[0]", "control_points.positions", "control_points.positions[0]",
     "control_points.positions[0][0]", "normalization", "normalization.center",
     "normalization.center[0]", "normalization.scale", "defaults", "defaults.temperature",
-    "defaults.mode", "defaults.lock_radius", "defaults.lock_radius[0]", "model",
+    "defaults.mode", "defaults.lock", "defaults.lock.form", "defaults.lock.radius",
+    "defaults.lock.radius[0]", "model",
     "model.architecture", "model.encoding", "model.encoding.type", "model.opset",
     "model.sha256", "model.bytes", "training", "asset", "asset.path", "asset.vertex_count",
     "asset.bounds", "asset.bounds[0]", "asset.bounds[0][0]", "asset.points_sha256", "format",
