@@ -230,4 +230,4 @@ def test_free_form_training_record_is_summarised_defensively(small_rig, tmp_path
     assert rc == 0 and not lines
     line = next(ln for ln in out.splitlines() if ln.strip().startswith("training"))
     assert line.strip() == ("training       ? objective, ? steps (max None), lr ?, seed None, "
-                            "final loss ?, min confidence ?, ? s")
+                            "final loss ?, min confidence ? at T = 1, ? s")
