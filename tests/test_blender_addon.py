@@ -24,7 +24,13 @@ DRIVER = ROOT / "tests" / "blender" / "drive_addon.py"
 NEURALMLS = Path(sys.executable).parent / "neuralmls"  # the project's CLI, for Train
 SEDAN = USD / "mini_car_kit" / "assets" / "vehicles" / "sedan" / "asset" / "sedanFullAsset.usda"
 SEDAN_CPS = ROOT / "tests" / "data" / "sedan_control_points.json"
-TOL = 1e-6  # relative to the bounding-box diagonal
+# Relative to the bounding-box diagonal. Blender's process runs other numpy and onnxruntime
+# builds; the two agree to float rounding everywhere but at a vertex a few 1e-6 from a
+# control point, where the blend lock makes the weights one-hot to within ~1e-9: there the
+# rotation of rigid MLS is set by rounding-level weights, and any rotation moves such a
+# point by at most 2 |x - c_i| (measured: 1.3e-6 of the diagonal at the teapot's spout tip,
+# 3e-6 from its control point).
+TOL = 2e-6
 
 pytestmark = pytest.mark.skipif(
     not BLENDER_PYTHON.exists(),

@@ -37,7 +37,7 @@ def test_train_inspect_deform(capsys, work):
     assert info["objective"] == "surface" and info["parity_max_abs"] <= 1e-5
     assert 0.1 <= info["default_temperature"] <= 10
     code, out, _ = run(capsys, "inspect", work / "t.rig")
-    assert code == 0 and "spout_tip" in out and "format 2" in out
+    assert code == 0 and "spout_tip" in out and "format 3" in out and "blend lock radius" in out
     assert "weight engine: piecewise" in out
     code, out, _ = run(capsys, "inspect", work / "t.rig", "--json")
     assert json.loads(out)["control_points"]["names"][0] == "spout_tip"

@@ -10,7 +10,6 @@ import pytest
 from neuralmls.bench import numpy_mls_svd
 from neuralmls.runtime import Rig, WeightCache, mls
 from neuralmls.runtime.rig import SPOT_CHECK_ROWS
-from neuralmls.runtime.rig import softmax
 
 
 @pytest.fixture
@@ -43,7 +42,7 @@ def test_weights_cached_across_temperatures_and_targets(counted):
     rig.deform(x, rig.control_points - 0.02, temperature=2.0)
     assert calls == [3000]  # one network pass for all of it
     assert rig.cache.hits >= 3 and rig.cache.misses == 1
-    np.testing.assert_allclose(w2, softmax(rig.logits(x), 0.3), atol=1e-7)
+    np.testing.assert_allclose(w2, rig.weights_from_logits(x, rig.logits(x), 0.3), atol=1e-7)
     assert not np.allclose(w1, w2)
 
 
@@ -66,12 +65,14 @@ def test_last_weights_are_reused_but_never_shared_or_stale(counted):
     assert calls == [3000, 3000]
     y = x.copy()
     y[0] += 0.1  # other points: other weights
-    np.testing.assert_allclose(rig.weights(y, 0.7), softmax(rig.logits(y), 0.7), atol=1e-7)
+    np.testing.assert_allclose(rig.weights(y, 0.7), rig.weights_from_logits(y, rig.logits(y), 0.7),
+                               atol=1e-7)
     assert rig._memo[0] != memo[0]  # keyed by the points' hash
 
 
 def test_cached_weights_equal_graph_weights(teapot_rig):
-    """The runtime's softmax over cached logits equals the ONNX graph's own weights output."""
+    """The runtime's softmax over cached logits equals the ONNX graph's own weights output
+    (with the rig's lock applied to it: the graph's ``weights`` are the plain softmax)."""
     import onnxruntime as ort
     from neuralmls.runtime.rig_format import read_rig
     rig = Rig.load(teapot_rig, cache=WeightCache())
@@ -80,7 +81,9 @@ def test_cached_weights_equal_graph_weights(teapot_rig):
     x = _points(rig, 500).astype(np.float32)
     for t in (0.2, 1.0, 7.0):
         graph = sess.run(["weights"], {"points": x, "temperature": np.array(t, np.float32)})[0]
-        np.testing.assert_allclose(rig.weights(x, temperature=t), graph, atol=2e-6)
+        locked = rig.weight_lock.apply(x, graph.copy(), t)
+        assert np.abs(locked - graph).max() > 1e-3  # the probe reaches into the locks
+        np.testing.assert_allclose(rig.weights(x, temperature=t), locked, atol=2e-6)
 
 
 def test_changed_points_or_rig_never_hit_a_stale_entry(counted, tmp_path, teapot_paths):
