@@ -15,7 +15,9 @@ Candidates: every combination of
 Each candidate is scored on a set of categories by the geometric means, over their
 deformations, of its mean-curvature and Laplacian distortion relative to plain rigid MLS
 (1/d²), times a penalty of 1.10 for each deformation worse than 1.10x MLS on either
-measure. For each category the candidate that scores best on the *other* categories is
+measure; a candidate with a needle (``neuralmls.evaluation.needle_spike`` above 0.1 at
+any T in NEEDLE_TEMPERATURES) on any of those deformations is ruled out. For each
+category the candidate that scores best on the *other* categories is
 reported on the left-out one, next to T = 1 with the same lock and width; the candidate
 best on all categories is what training ships. Output: a markdown report (stdout) and the
 raw rows (``--json``).
@@ -38,6 +40,8 @@ CATEGORIES = {"chairs": ("chair_a", "chair_b", "shapenet_chair_1", "shapenet_cha
               "airplanes": ("airplane_a", "shapenet_plane_2", "shapenet_plane_3"),
               "teapot": ("teapot",), "generated": ("hand", "fork")}
 LIMIT = 1.10
+NEEDLE_LIMIT = 0.1
+NEEDLE_TEMPERATURES = (0.05, 0.1, 0.3, 1.0, 2.0, 4.0, 10.0)
 
 
 def rule_temperature(anchors, confidence, lo=0.1, hi=10.0, iterations=40):
@@ -80,7 +84,7 @@ def candidate_rig(rig, temperature, fraction):
 def measure_shape(name, shapes, work):
     """Rows {shape, deformation, candidate..., dH, dL} of every candidate on one shape."""
     from neuralmls.evaluation import (check_triangles, curvature_and_laplacian, distortion,
-                                      euclidean_weights)
+                                      euclidean_weights, needle_probes, needle_spike)
     from neuralmls.runtime import Rig, mls
     from neuralmls.runtime.control_points import load_control_points
     from neuralmls.service import load_surface, train_rig
@@ -90,6 +94,7 @@ def measure_shape(name, shapes, work):
     v0 = surface.points
     tris = check_triangles(surface.triangles(), len(v0), obj)
     m0 = curvature_and_laplacian(v0, tris)
+    probes, groups = None, None
     deformations = load_control_points(cps).deformations
     rows = []
     for softening in SOFTENINGS:
@@ -98,6 +103,8 @@ def measure_shape(name, shapes, work):
             train_rig(obj, cps, path, TrainConfig(softening=softening))
         base = Rig.load(path, cache=False)
         w_mls = euclidean_weights(v0, base.control_points)
+        if probes is None:
+            probes, groups = needle_probes(v0, tris, base.control_points)
         rules = [(f"rule c={c}", rule_temperature(base.anchor_logits, c)) for c in RULE_CONFIDENCES]
         rules += [(f"T={t:g}", t) for t in FIXED_TEMPERATURES]
         for d in deformations:
@@ -106,9 +113,12 @@ def measure_shape(name, shapes, work):
             for (rule, t), fraction in product(rules, LOCK_FRACTIONS):
                 rig = candidate_rig(base, t, fraction)
                 h, lap, _ = distortion(v0, rig.deform(v0, q), tris, m0)
+                needle = max(float(np.nanmax(needle_spike(
+                    probes, rig.deform(probes, q, temperature=tn), groups, rig.control_points, q)))
+                    for tn in NEEDLE_TEMPERATURES)
                 rows.append({"shape": name, "deformation": d.name, "rule": rule, "T": t,
                              "lock": fraction, "softening": softening,
-                             "dH": h / h_mls, "dL": lap / l_mls})
+                             "dH": h / h_mls, "dL": lap / l_mls, "needle": needle})
     return rows
 
 
@@ -121,7 +131,8 @@ def score(rows):
     dh = np.array([r["dH"] for r in rows])
     dl = np.array([r["dL"] for r in rows])
     bad = int(((dh > LIMIT) | (dl > LIMIT)).sum())
-    return float(np.exp(np.log(dh).mean() + np.log(dl).mean())) * LIMIT ** bad
+    needles = max(r["needle"] for r in rows) > NEEDLE_LIMIT
+    return float(np.exp(np.log(dh).mean() + np.log(dl).mean())) * LIMIT ** bad * (1e6 if needles else 1)
 
 
 def summary(rows):
@@ -129,7 +140,7 @@ def summary(rows):
     dl = np.array([r["dL"] for r in rows])
     return {"deformations": len(rows), "median dH": float(np.median(dh)),
             "median dL": float(np.median(dl)), "worst dH": float(dh.max()),
-            "worst dL": float(dl.max())}
+            "worst dL": float(dl.max()), "needle": max(r["needle"] for r in rows)}
 
 
 def select(rows, categories):
@@ -144,8 +155,9 @@ def select(rows, categories):
 
 def report(rows):
     lines = ["| left out | chosen on the others (rule, lock, softening) | median dH / MLS | "
-             "median dL / MLS | worst dH | worst dL | T = 1 (same lock, softening): median dH | "
-             "median dL | worst dH | worst dL |", "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
+             "median dL / MLS | worst dH | worst dL | needle | T = 1 (same lock, softening): "
+             "median dH | median dL | worst dH | worst dL | needle |",
+             "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for left in CATEGORIES:
         chosen = select(rows, [c for c in CATEGORIES if c != left])
         mine = [r for r in rows if r["shape"] in CATEGORIES[left] and key(r) == chosen]
@@ -154,14 +166,16 @@ def report(rows):
         a, b = summary(mine), summary(plain)
         lines.append(f"| {left} ({a['deformations']}) | {chosen[0]}, {chosen[1]}, {chosen[2]} | "
                      f"{a['median dH']:.3f} | {a['median dL']:.3f} | {a['worst dH']:.3f} | "
-                     f"{a['worst dL']:.3f} | {b['median dH']:.3f} | {b['median dL']:.3f} | "
-                     f"{b['worst dH']:.3f} | {b['worst dL']:.3f} |")
+                     f"{a['worst dL']:.3f} | {a['needle']:.3f} | {b['median dH']:.3f} | "
+                     f"{b['median dL']:.3f} | {b['worst dH']:.3f} | {b['worst dL']:.3f} | "
+                     f"{b['needle']:.3f} |")
     shipped = select(rows, list(CATEGORIES))
     every = summary([r for r in rows if key(r) == shipped])
     lines += ["", f"Chosen on all categories (what training ships): {shipped[0]}, lock "
               f"{shipped[1]}, softening {shipped[2]}: median dH {every['median dH']:.3f}, "
               f"median dL {every['median dL']:.3f}, worst {every['worst dH']:.3f} / "
-              f"{every['worst dL']:.3f} over {every['deformations']} deformations."]
+              f"{every['worst dL']:.3f}, needle {every['needle']:.3f} over "
+              f"{every['deformations']} deformations."]
     return "\n".join(lines)
 
 
