@@ -44,21 +44,12 @@ NEEDLE_LIMIT = 0.1
 NEEDLE_TEMPERATURES = (0.05, 0.1, 0.3, 1.0, 2.0, 4.0, 10.0)
 
 
-def rule_temperature(anchors, confidence, lo=0.1, hi=10.0, iterations=40):
-    """The rule's T from the (k, k) logits at the control points (as training chooses it)."""
-    from neuralmls.runtime.lock import self_weights
+def rule_temperature(anchors, confidence):
+    """The rule's T from the (k, k) logits at the control points, as training chooses it."""
+    import torch
 
-    def ok(t):
-        return self_weights(anchors, t).min() >= confidence
-    if ok(hi):
-        return hi
-    if not ok(lo):
-        return lo
-    a, b = np.log(lo), np.log(hi)
-    for _ in range(iterations):
-        mid = 0.5 * (a + b)
-        a, b = (mid, b) if ok(np.exp(mid)) else (a, mid)
-    return round(float(np.exp(a)), 4)
+    from neuralmls.training.trainer import choose_temperature
+    return choose_temperature(torch.as_tensor(anchors), confidence)
 
 
 def shape_paths(name, shapes, work):
