@@ -17,6 +17,7 @@ from neuralmls.runtime.engines import PIECEWISE_MIN_POINTS
 from neuralmls.runtime.lock import BlendLock, lock_terms, nearest_distances, self_weights
 from neuralmls.runtime.rig import softmax
 from neuralmls.runtime.weight_cache import WeightCache
+from neuralmls.training.temperature_rule import DEFAULT_CONFIDENCE
 
 ROOT = Path(__file__).resolve().parents[1]
 TEMPERATURES = (0.05, 0.5, 1.0, 4.0, 50.0)
@@ -74,7 +75,7 @@ def test_surface_rigs_record_a_blend_lock_and_paper_rigs_none(locked_rig, tmp_pa
     assert isinstance(rig.weight_lock, BlendLock)
     np.testing.assert_allclose(rig.lock_radius, 0.5 * d.min(axis=1))
     assert rig.manifest["training"]["lock"] == 0.5
-    assert rig.manifest["training"]["target_confidence"] == 0.9
+    assert rig.manifest["training"]["target_confidence"] == DEFAULT_CONFIDENCE["surface"]
     assert lock_radii(cps[:1], 0.5).tolist() == [0.0]
     paper = Rig.load(train_rig(teapot_paths[0], teapot_paths[1], tmp_path / "p.rig",
                                TrainConfig(objective="paper", max_steps=5)).path)
@@ -103,7 +104,7 @@ def test_above_the_default_temperature_the_lift_is_the_deficit_at_it(locked_rig)
     anchors = rig.logits(rig.control_points)
     np.testing.assert_allclose(lock.anchor_logits, anchors, atol=1e-5)
     deficit = 1 - self_weights(anchors, td)
-    assert (deficit > 0).all() and (deficit <= 0.1 + 1e-6).all()  # the 0.9 rule
+    assert (deficit > 0).all() and (deficit <= 1 - DEFAULT_CONFIDENCE["surface"] + 1e-6).all()
     rng = np.random.default_rng(2)
     targets = rig.control_points + rng.normal(0, 0.05, (rig.k, 3))
     errors = []

@@ -314,20 +314,22 @@ def _min_confidence(line):
 def test_train_summary_says_which_temperature_rule_applied(capsys, tmp_path, teapot_paths):
     """The summary names the rule and what it chose; the min confidence it prints is the
     one at that temperature, never below the rule's without saying why."""
+    from neuralmls.training import DEFAULT_CONFIDENCE
+    c = DEFAULT_CONFIDENCE["surface"]
     line, record, _ = _train_line(capsys, tmp_path, teapot_paths, "--steps", "20")
     t = record["temperature"]
-    assert (f"temperature {t:g} (rule: largest T in [0.1, 10] with self-weight >= 0.9; "
+    assert (f"temperature {t:g} (rule: largest T in [0.1, 10] with self-weight >= {c:g}; "
             f"min confidence ") in line and f" at T = {t:g})" in line
-    assert _min_confidence(line) >= 0.9 and record["default_min_confidence"] >= 0.9
-    assert record["temperature_rule"] == "largest T in [0.1, 10] with self-weight >= 0.9"
+    assert _min_confidence(line) >= c and record["default_min_confidence"] >= c
+    assert record["temperature_rule"] == f"largest T in [0.1, 10] with self-weight >= {c:g}"
     assert record["temperature_rule_met"] is True and record["temperature_given"] is False
 
     line, record, _ = _train_line(capsys, tmp_path, teapot_paths, "--steps", "20", "-t", "1")
     assert "temperature 1 (given with -t; min confidence " in line and record["temperature_given"]
 
     line, record, _ = _train_line(capsys, tmp_path, teapot_paths, "--steps", "0")
-    assert _min_confidence(line) < 0.9 and record["temperature_rule_met"] is False
-    assert ("temperature 0.1 (rule: largest T in [0.1, 10] with self-weight >= 0.9: not met "
+    assert _min_confidence(line) < c and record["temperature_rule_met"] is False
+    assert (f"temperature 0.1 (rule: largest T in [0.1, 10] with self-weight >= {c:g}: not met "
             "even at T = 0.1, the lowest allowed") in line
 
     line, record, _ = _train_line(capsys, tmp_path, teapot_paths, "--objective", "paper",

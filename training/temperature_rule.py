@@ -17,7 +17,9 @@ No torch here (the CLI's ``--help`` imports this module); the bisection itself i
 
 import numpy as np
 
-DEFAULT_CONFIDENCE = {"surface": 0.9, "paper": 0.99}  # surface: the T rule; paper: early stop
+# surface: the T rule, chosen out of sample (EVALUATION.md, docs/select_defaults.py: the
+# leave-one-category-out selection run on all categories); paper: the early stop
+DEFAULT_CONFIDENCE = {"surface": 0.8, "paper": 0.99}
 RULE_RANGE = (0.1, 10.0)  # the temperatures the surface rule may choose
 
 
@@ -27,7 +29,7 @@ def default_confidence(objective):
 
 
 def defaults_text():
-    """'0.9 for the surface objective, 0.99 for the paper objective' (help and docs)."""
+    """'0.8 for the surface objective, 0.99 for the paper objective' (help and docs)."""
     return ", ".join(f"{value:g} for the {objective} objective"
                      for objective, value in DEFAULT_CONFIDENCE.items())
 
