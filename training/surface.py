@@ -100,7 +100,7 @@ def surface_distances(queries, points, triangles=None, count=16384, seed=0, cell
     """Distance from each query to the nearest of the asset's ``points`` and ``count``
     area-weighted samples of its triangles (:func:`sample_surface`): the distance to the
     surface, overestimated by at most the samples' spacing. Numpy only, in blocks of
-    ``block`` surface points (memory: block × q).
+    ``cells`` // q surface points (memory: about ``cells`` float64).
 
     queries : (q, 3) float (control points); points : (n, 3) float
     triangles : (t, 3) int indices into points, or None/empty (a point cloud)
