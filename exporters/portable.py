@@ -225,7 +225,7 @@ def export_portable(rig_path, folder, anchors=None, modes=MODES, expect_sha256=N
     blobs, entries = {}, {}
     for key, proto in graphs.items():
         data = proto.SerializeToString()
-        _check(key, data, k) if 0 else None
+        _check(key, data, k)
         blobs[key] = data
         entries[key] = {"file": files[key], "sha256": hashlib.sha256(data).hexdigest(),
                         "bytes": len(data), "nodes": len(proto.graph.node),

@@ -172,6 +172,11 @@ def _cache_warnings(rig, console):
 # --------------------------------------------------------------------------- inspect
 def cmd_inspect(args, console):
     from neuralmls.runtime.rig_format import manifest_summary
+    if Path(args.rig).is_dir():  # a portable export (neuralmls export)
+        portable = _portable()
+        meta = portable.read_metadata(args.rig)
+        print(json.dumps(meta, indent=2) if args.json else "\n".join(portable.describe(meta)))
+        return 0
     rig = _load_rig(args, console, cache=False)  # verifies the package and the graph too
     if args.json:
         print(json.dumps(dict(rig.manifest, package_sha256=rig.sha256), indent=2))
@@ -179,6 +184,37 @@ def cmd_inspect(args, console):
     print(manifest_summary(rig.manifest, digest=rig.sha256))
     print(f"weight engine: {rig.engine_note}")
     return 0
+
+
+# --------------------------------------------------------------------------- export
+def _portable():
+    try:
+        import onnx  # noqa: F401
+    except ImportError:
+        raise DependencyError("export needs onnx (the 'train' extra)") from None
+    from neuralmls.exporters import portable
+    return portable
+
+
+def cmd_export(args, console):
+    portable = _portable()
+    rig = _load_rig(args, console, cache=False)  # verifies the package and its graph
+    meta = portable.export_portable(args.rig, args.output, anchors=rig.anchor_logits,
+                                    modes=args.modes, expect_sha256=args.expect_sha256)
+    graphs = meta["graphs"]
+    console.result({"folder": args.output, **meta},
+                   f"wrote {len(graphs)} ONNX graphs (opset {meta['opset']}) and "
+                   f"{portable.METADATA} to {args.output}: "
+                   + ", ".join(f"{g['file']} ({g['nodes']} nodes)" for g in graphs.values()))
+    return 0
+
+
+def _modes(text):
+    names = tuple(t.strip() for t in text.split(",") if t.strip())
+    bad = sorted(set(names) - set(MLS_MODES))
+    if bad or not names:
+        raise argparse.ArgumentTypeError(f"modes are {', '.join(MLS_MODES)}, got {text!r}")
+    return tuple(m for m in MLS_MODES if m in names)
 
 
 # --------------------------------------------------------------------------- demo
@@ -313,6 +349,7 @@ VERB_FILES = {
     "deform": lambda a: ([a.rig, a.asset, _spec_file(a.deformation)], [a.output],
                          [a.asset] if a.force else []),
     "inspect": lambda a: ([a.rig], [], []),
+    "export": lambda a: ([a.rig], [], []),  # the folder's files: checked by the exporter
     "preview": lambda a: ([a.rig, a.asset, _spec_file(a.deformation)], [a.output], []),
     "batch": lambda a: ([a.manifest], [a.report], []),  # jobs: checked by the manifest compiler
     "evaluate": lambda a: (_evaluate_inputs(a), [a.output], []),
@@ -450,13 +487,32 @@ def build_parser():
     common(p)
     p.set_defaults(func=cmd_deform)
 
-    p = sub.add_parser("inspect", help="describe a rig",
+    p = sub.add_parser("inspect", help="describe a rig (or a folder written by 'export')",
                        description="Verify a rig (archive layout, format version, package "
-                                   "checksum, graph) and print what it holds and its digest.")
+                                   "checksum, graph) and print what it holds and its digest; "
+                                   "for a folder written by 'export', check its graphs' "
+                                   "sha256 and list their inputs and outputs.")
     p.add_argument("rig")
     p.add_argument("--json", action="store_true", help="print the manifest as JSON")
     _expect_sha256(p)
     p.set_defaults(func=cmd_inspect)
+
+    p = sub.add_parser("export", help="write a rig as standard ONNX graphs for any ONNX host",
+                       description="Write the rig's whole deformation as self-contained "
+                                   "ONNX graphs (opset 17, standard operators only): weights "
+                                   "(with the rig's lock), MLS from logits and the composed "
+                                   "deformation, for each mode, plus portable.json (control "
+                                   "points, defaults, each graph's signature, the rig's "
+                                   "digest). See README: using a rig without this package. "
+                                   "Needs the 'train' extra (onnx).")
+    p.add_argument("rig")
+    p.add_argument("--output", "-o", required=True, metavar="DIR",
+                   help="folder to write (created if missing; its parent must exist)")
+    p.add_argument("--modes", type=_modes, default=MLS_MODES, metavar="M1,M2",
+                   help="MLS modes to export (default rigid,similarity,affine)")
+    _expect_sha256(p)
+    common(p)
+    p.set_defaults(func=cmd_export)
 
     p = sub.add_parser("preview", help="render a PNG of a deformation or a weight field",
                        description="Render headless PNG pictures: rest vs deformed side by side "

@@ -17,17 +17,35 @@ the int8 dynamically quantised variant, at any depth and width within limits:
   (MAX_ACTIVATIONS_PER_POINT, MAX_MACS_PER_POINT), so memory per chunk and time per point
   are bounded by constants known before anything runs.
 
+Two profiles share these rules (:class:`Profile`):
+
+- ``WEIGHTS`` (:func:`check_graph`, a rig's ``model.onnx`` and an export's
+  ``weights.onnx``): the ops above plus only the lock's (LOCK_OPS: ``Split`` of the points
+  into columns, ``Exp``, ``Log``, ``Min``, ``Max``, comparisons, ``Or``, ``Where``, a
+  2-D ``Transpose``). Tensors that depend on the temperature alone (the blend lock's
+  k×k anchor matrix) may hold up to k² values and count once, not per point; a matrix
+  product still multiplies by an initializer, never batch by batch.
+- ``PORTABLE`` (:func:`check_portable_graph`, an export's ``mls_*`` and ``deform_*``
+  graphs): the weights profile's ops plus the per-point algebra of MLS (PORTABLE_OPS),
+  float64 and int64/bool constants, products of a batch tensor with a matrix that
+  depends on the targets only (never batch by batch), every tensor of rank <= 2 except
+  the one ``Reshape`` to the output ``linear`` [N, 3, 3], and at most
+  MAX_PORTABLE_NODES nodes; the inputs ``points`` [N, 3] (, ``logits`` [N, k]),
+  ``targets`` [k, 3], ``temperature`` [], the outputs ``deformed`` [N, 3] and ``linear``
+  [N, 3, 3], all float32.
+
 The check reads structure only: nothing is evaluated and no initializer is copied.
 """
 
 from dataclasses import dataclass
 
-from .onnx_reader import OnnxReadError, read_model
-from .signature import INPUT_NAMES, INPUT_POINTS, INPUT_TEMPERATURE, OUTPUT_LOGITS, OUTPUT_WEIGHTS
+from .onnx_reader import PORTABLE_ITEMSIZE, OnnxReadError, read_model
+from .signature import INPUT_POINTS, INPUT_TEMPERATURE, OUTPUT_LOGITS, OUTPUT_WEIGHTS
 
 N = "N"  # the symbolic batch dimension
-FLOAT, UINT8, INT8, INT32 = 1, 2, 3, 6
-TYPE_NAMES = {FLOAT: "float32", UINT8: "uint8", INT8: "int8", INT32: "int32"}
+FLOAT, UINT8, INT8, INT32, INT64, BOOL, DOUBLE = 1, 2, 3, 6, 7, 9, 11
+TYPE_NAMES = {FLOAT: "float32", UINT8: "uint8", INT8: "int8", INT32: "int32", INT64: "int64",
+              BOOL: "bool", DOUBLE: "float64"}
 OPSET_RANGE = (13, 21)        # default-domain opsets onnxruntime >= 1.17 runs; we write 17
 IR_RANGE = (7, 10)
 MAX_NODES = 512
@@ -48,6 +66,39 @@ OPS = {
     "DynamicQuantizeLinear": ((), 1, 1, 3),
     "MatMulInteger": ((), 2, 4, 1),
 }
+# the locks' ops (runtime/lock.py as a graph: exporters/portable_graph.py)
+LOCK_OPS = {
+    "Split": (("axis",), 1, 1, None), "Exp": ((), 1, 1, 1), "Log": ((), 1, 1, 1),
+    "Min": ((), 2, 2, 1), "Max": ((), 2, 2, 1), "LessOrEqual": ((), 2, 2, 1),
+    "Equal": ((), 2, 2, 1), "Or": ((), 2, 2, 1), "Where": ((), 3, 3, 1),
+    "Transpose": ((), 1, 1, 1),
+}
+# MLS as a graph (per-point 3×3 and 4×4 algebra on [N, 1] columns)
+PORTABLE_OPS = {
+    "Neg": ((), 1, 1, 1), "Abs": ((), 1, 1, 1), "Sqrt": ((), 1, 1, 1), "Acos": ((), 1, 1, 1),
+    "Less": ((), 2, 2, 1), "Greater": ((), 2, 2, 1), "GreaterOrEqual": ((), 2, 2, 1),
+    "And": ((), 2, 2, 1), "ArgMax": (("axis", "keepdims", "select_last_index"), 1, 1, 1),
+    "ReduceMax": (("keepdims",), 1, 1, 1), "Reshape": ((), 2, 2, 1),
+}
+MAX_SPLIT = 16  # outputs of one Split
+MAX_PORTABLE_NODES = 1536  # the rigid composed graph has ~950, similarity ~1020
+
+
+@dataclass(frozen=True)
+class Profile:
+    """What one family of graphs may hold (see the module docstring)."""
+
+    name: str
+    ops: dict
+    floats: tuple      # element types arithmetic may run on
+    max_nodes: int
+    portable: bool     # targets-only matrices, rank-3 Reshape, int64 / float64 constants
+
+
+WEIGHTS = Profile("weights", {**OPS, **LOCK_OPS}, (FLOAT,), MAX_NODES, False)
+PORTABLE = Profile("portable", {**OPS, **LOCK_OPS, **PORTABLE_OPS}, (FLOAT, DOUBLE),
+                   MAX_PORTABLE_NODES, True)
+COMPARISONS = ("Less", "Greater", "LessOrEqual", "GreaterOrEqual", "Equal")
 
 
 class GraphRejected(ValueError):
@@ -59,6 +110,7 @@ class Value:
     dtype: int
     shape: tuple     # ints and N (first axis only)
     constant: bool   # an initializer (or a product of initializers only)
+    fixed: bool = False  # depends on the temperature or the targets alone (no batch axis)
 
     @property
     def batch(self):
@@ -115,25 +167,88 @@ def _matrix(v, op, what):
     return v.shape
 
 
-def _infer(node, args):
+def _same_float(args, op, profile):
+    types = {a.dtype for a in args}
+    if len(types) != 1 or not types <= set(profile.floats):
+        _fail(f"{op} on {' and '.join(TYPE_NAMES.get(a.dtype, str(a.dtype)) for a in args)}")
+    return types.pop()
+
+
+def _derived(args):
+    """constant / fixed flags of an elementwise result."""
+    constant = all(a.constant for a in args)
+    return constant, not constant and not any(a.batch for a in args)
+
+
+def _infer(node, args, profile):
     """Output Values of one allowed node from its input Values; GraphRejected otherwise."""
     op, at = node.op_type, node.attributes
-    if op in ("Sub", "Mul", "Add", "Div"):
+    if op in ("Sub", "Mul", "Add", "Div", "Min", "Max"):
         a, b = args
-        if a.dtype != FLOAT or b.dtype != FLOAT:
-            _fail(f"{op} on {TYPE_NAMES[a.dtype]} and {TYPE_NAMES[b.dtype]}")
-        return [Value(FLOAT, _broadcast(a, b, op), a.constant and b.constant)]
-    if op in ("Relu", "Cos", "Sin", "Softmax"):
+        dtype = _same_float(args, op, profile)
+        return [Value(dtype, _broadcast(a, b, op), *_derived(args))]
+    if op in COMPARISONS:
+        a, b = args
+        if op == "Equal" and a.dtype == b.dtype == INT64 and profile.portable:
+            pass
+        else:
+            _same_float(args, op, profile)
+        return [Value(BOOL, _broadcast(a, b, op), *_derived(args))]
+    if op in ("Or", "And"):
+        a, b = args
+        if a.dtype != BOOL or b.dtype != BOOL:
+            _fail(f"{op} on {TYPE_NAMES.get(a.dtype)} and {TYPE_NAMES.get(b.dtype)}")
+        return [Value(BOOL, _broadcast(a, b, op), *_derived(args))]
+    if op == "Where":
+        c, a, b = args
+        if c.dtype != BOOL:
+            _fail("Where needs a bool condition")
+        dtype = _same_float([a, b], op, profile)
+        shape = _broadcast(Value(FLOAT, _broadcast(c, a, op), False), b, op)
+        return [Value(dtype, shape, *_derived(args))]
+    if op in ("Relu", "Cos", "Sin", "Softmax", "Exp", "Log", "Neg", "Abs", "Sqrt", "Acos"):
         (a,) = args
-        if a.dtype != FLOAT:
-            _fail(f"{op} on {TYPE_NAMES[a.dtype]}")
+        dtype = _same_float(args, op, profile)
         if op == "Softmax" and (not a.batch or len(a.shape) != 2 or at.get("axis", -1) not in (1, -1)):
             _fail("Softmax must run along the second axis of an [N, k] tensor")
-        return [Value(FLOAT, a.shape, a.constant)]
+        return [Value(dtype, a.shape, a.constant, a.fixed)]
     if op == "Cast":
-        if at.get("to") != FLOAT:
-            _fail(f"Cast to data type {at.get('to')} (only float32 is exported)")
-        return [Value(FLOAT, args[0].shape, args[0].constant)]
+        allowed = (FLOAT, DOUBLE) if profile.portable else (FLOAT,)
+        if at.get("to") not in allowed:
+            _fail(f"Cast to data type {at.get('to')} (only "
+                  f"{' or '.join(TYPE_NAMES[t] for t in allowed)} is exported)")
+        return [Value(at["to"], args[0].shape, args[0].constant, args[0].fixed)]
+    if op == "Transpose":
+        (a,) = args
+        if a.batch or len(a.shape) != 2:
+            _fail("Transpose only of a 2-D tensor without the batch axis")
+        return [Value(a.dtype, a.shape[::-1], a.constant, a.fixed)]
+    if op == "Split":
+        (a,) = args
+        n = len(node.outputs)
+        if not (a.batch and len(a.shape) == 2 and at.get("axis") in (1, -1)):
+            _fail("Split must cut an [N, d] tensor along its second axis")
+        if not 1 <= n <= MAX_SPLIT or a.shape[1] % n:
+            _fail(f"Split of width {a.shape[1]} into {n} equal parts")
+        return [Value(a.dtype, (N, a.shape[1] // n), False) for _ in range(n)]
+    if op == "ArgMax":
+        (a,) = args
+        if not (a.batch and len(a.shape) == 2 and at.get("axis") in (1, -1)
+                and at.get("keepdims", 1) == 1):
+            _fail("ArgMax only along the second axis of an [N, k] tensor, keeping it")
+        return [Value(INT64, (N, 1), False)]
+    if op == "ReduceMax":
+        (a,) = args
+        if a.batch or at.get("keepdims", 1) != 0:
+            _fail("ReduceMax only of a tensor without the batch axis, to a scalar")
+        _same_float(args, op, profile)
+        return [Value(a.dtype, (), a.constant, not a.constant)]
+    if op == "Reshape":
+        a, shape = args
+        if not (a.batch and len(a.shape) == 2 and a.shape[1] == 9 and shape.constant
+                and shape.dtype == INT64 and shape.shape == (3,)):
+            _fail("Reshape only of [N, 9] to [N, 3, 3] (a constant int64 shape)")
+        return [Value(a.dtype, (N, 3, 3), False)]
     if op == "Gemm":
         a, b = args[0], args[1]
         if at.get("transA", 0) != 0 or at.get("transB", 0) not in (0, 1):
@@ -151,12 +266,21 @@ def _infer(node, args):
         return [Value(FLOAT, (N, d_out), False)], d_in * d_out
     if op == "MatMul":
         a, b = args
-        if not (a.batch and len(a.shape) == 2 and a.dtype == FLOAT and b.dtype == FLOAT):
+        if len(a.shape) != 2 or len(b.shape) != 2 or a.dtype != b.dtype \
+                or a.dtype not in profile.floats:
+            _fail(f"MatMul needs a {' or '.join(TYPE_NAMES[t] for t in profile.floats)} "
+                  "[N, d] input")
+        if b.batch or not (b.constant or (profile.portable and b.fixed)):
+            _fail("MatMul weight must be a 2-D initializer")
+        if not (a.batch or a.fixed or (profile.portable and a.constant)):
             _fail("MatMul needs a float32 [N, d] input")
-        rows, cols = _matrix(b, op, "weight")
+        rows, cols = b.shape
         if rows != a.shape[1]:
             _fail(f"MatMul weight {_fmt(b.shape)} does not fit an input of width {a.shape[1]}")
-        return [Value(FLOAT, (N, cols), False)], rows * cols
+        if a.batch:
+            return [Value(a.dtype, (N, cols), False)], rows * cols
+        return [Value(a.dtype, (a.shape[0], cols), a.constant and b.constant,
+                      not (a.constant and b.constant))], 0
     if op == "Concat":
         if at.get("axis") not in (1, -1):
             _fail("Concat must join along the second axis")
@@ -180,7 +304,7 @@ def _infer(node, args):
             if zp.shape not in allowed or zp.dtype not in (UINT8, INT8, INT32) or zp.batch:
                 _fail(f"MatMulInteger zero point of shape {_fmt(zp.shape)}")
         return [Value(INT32, (N, cols), False)], rows * cols
-    raise AssertionError(op)  # pragma: no cover - OPS and _infer list the same ops
+    raise AssertionError(op)  # pragma: no cover - the profiles and _infer list the same ops
 
 
 def _check_declared(info, expected, what):
@@ -193,16 +317,9 @@ def _check_declared(info, expected, what):
             _fail(f"{what} {info.name!r} is declared {_fmt(info.dims)}, expected {_fmt(expected)}")
 
 
-def check_graph(model_bytes, k):
-    """Raise :class:`GraphRejected` unless ``model_bytes`` is an exported weighting graph
-    ``points[N, 3], temperature[] -> weights[N, k] (, logits[N, k])``.
-
-    returns : GraphSummary
-    """
-    try:
-        model = read_model(model_bytes)
-    except OnnxReadError as exc:
-        raise GraphRejected(str(exc)) from None
+def _walk(model, k, profile, inputs):
+    """Infer every node's outputs (GraphRejected on the first problem) -> (values, ops,
+    macs, activations)."""
     if model.ir_version is None or not IR_RANGE[0] <= model.ir_version <= IR_RANGE[1]:
         _fail(f"ONNX IR version {model.ir_version} (accepted: {IR_RANGE[0]}-{IR_RANGE[1]})")
     default = [v for d, v in model.opsets if d in ("", "ai.onnx")]
@@ -212,64 +329,121 @@ def check_graph(model_bytes, k):
     other = sorted({d for d, _ in model.opsets} - set(ALLOWED_DOMAINS))
     if other:
         _fail(f"imports operator domain {other[0]!r}")
-    if len(model.nodes) > MAX_NODES:
-        _fail(f"{len(model.nodes)} nodes (at most {MAX_NODES})")
-    if tuple(i.name for i in model.inputs) != INPUT_NAMES:
+    if len(model.nodes) > profile.max_nodes:
+        _fail(f"{len(model.nodes)} nodes (at most {profile.max_nodes})")
+    names = tuple(name for name, _, _ in inputs)
+    if tuple(i.name for i in model.inputs) != names:
         _fail(f"inputs are ({', '.join(i.name for i in model.inputs)}), expected "
-              f"({', '.join(INPUT_NAMES)})")
-    _check_declared(model.inputs[0], (N, 3), "input")
-    _check_declared(model.inputs[1], (), "input")
+              f"({', '.join(names)})")
+    for info, (_name, shape, _) in zip(model.inputs, inputs, strict=True):
+        _check_declared(info, shape, "input")
     values = {name: Value(t.data_type, t.dims, True) for name, t in model.initializers.items()}
-    for name in INPUT_NAMES:
+    for name, shape, fixed in inputs:
         if name in values:
             _fail(f"an initializer shadows the input {name!r}")
-    values[INPUT_POINTS] = Value(FLOAT, (N, 3), False)
-    values[INPUT_TEMPERATURE] = Value(FLOAT, (), False)
+        values[name] = Value(FLOAT, shape, False, fixed)
     ops, macs, acts = {}, 0, 0
+    fixed_limit = max(MAX_WIDTH, k * k)  # the blend lock's k×k anchor matrix
     for node in model.nodes:
         op = node.op_type
-        spec = OPS.get(op)
+        spec = profile.ops.get(op)
         if spec is None:
             _fail(f"operator {op or '(none)'!r} is not one this project exports")
         if node.domain not in ("", "ai.onnx"):
             _fail(f"{op} node in operator domain {node.domain!r}")
-        names, lo, hi, n_out = spec
-        extra = sorted(set(node.attributes) - set(names))
+        allowed, lo, hi, n_out = spec
+        extra = sorted(set(node.attributes) - set(allowed))
         if extra:
             _fail(f"{op} node has attribute {extra[0]!r}")
-        if not lo <= len(node.inputs) <= hi or len(node.outputs) != n_out:
+        if not lo <= len(node.inputs) <= hi or (n_out is not None and len(node.outputs) != n_out):
             _fail(f"{op} node with {len(node.inputs)} inputs and {len(node.outputs)} outputs")
         args = []
         for name in node.inputs:
             if name not in values:
                 _fail(f"{op} node reads {name!r} before anything defines it")
             args.append(values[name])
-        result = _infer(node, args)
+        result = _infer(node, args, profile)
         outs, cost = (result if isinstance(result, tuple) else (result, 0))
         for name, value in zip(node.outputs, outs, strict=True):
             if not name or name in values:
                 _fail(f"{op} node output {name!r} is empty or defined twice")
-            if value.per_point > MAX_WIDTH:
-                _fail(f"{op} node output {name!r} has {value.per_point} features per point "
-                      f"(at most {MAX_WIDTH})")
+            if value.fixed:  # no batch axis: held once, not per point
+                if value.per_point > fixed_limit:
+                    _fail(f"{op} node output {name!r} has {value.per_point} values "
+                          f"(at most {fixed_limit})")
+            else:
+                if value.per_point > MAX_WIDTH:
+                    _fail(f"{op} node output {name!r} has {value.per_point} features per "
+                          f"point (at most {MAX_WIDTH})")
+                acts += value.per_point
             values[name] = value
-            acts += value.per_point
         macs += cost
         ops[op] = ops.get(op, 0) + 1
     if acts > MAX_ACTIVATIONS_PER_POINT:
         _fail(f"{acts} intermediate values per point (at most {MAX_ACTIVATIONS_PER_POINT})")
     if macs > MAX_MACS_PER_POINT:
         _fail(f"{macs} multiply-adds per point (at most {MAX_MACS_PER_POINT})")
+    return values, ops, macs, acts
+
+
+def _check_outputs(model, values, expected):
+    for info, (_name, shape) in zip(model.outputs, expected, strict=True):
+        value = values.get(info.name)
+        if value is None:
+            _fail(f"output {info.name!r} is not computed by any node")
+        if value.dtype != FLOAT or value.shape != shape:
+            _fail(f"output {info.name!r} is {TYPE_NAMES.get(value.dtype)} {_fmt(value.shape)}, "
+                  f"expected float32 {_fmt(shape)}"
+                  + (" (one column per control point)" if shape[-1] != 3 else ""))
+        _check_declared(info, shape, "output")
+
+
+def _read(model_bytes, itemsize=None):
+    try:
+        return read_model(model_bytes) if itemsize is None else read_model(model_bytes, itemsize)
+    except OnnxReadError as exc:
+        raise GraphRejected(str(exc)) from None
+
+
+def check_graph(model_bytes, k):
+    """Raise :class:`GraphRejected` unless ``model_bytes`` is an exported weighting graph
+    ``points[N, 3], temperature[] -> weights[N, k] (, logits[N, k])`` (the WEIGHTS profile).
+
+    returns : GraphSummary
+    """
+    model = _read(model_bytes)
+    inputs = ((INPUT_POINTS, (N, 3), False), (INPUT_TEMPERATURE, (), True))
+    values, ops, macs, acts = _walk(model, k, WEIGHTS, inputs)
     names = tuple(o.name for o in model.outputs)
     if names not in ((OUTPUT_WEIGHTS,), (OUTPUT_WEIGHTS, OUTPUT_LOGITS),
                      (OUTPUT_LOGITS, OUTPUT_WEIGHTS)):
         _fail(f"outputs are ({', '.join(names)}), expected ({OUTPUT_WEIGHTS}, {OUTPUT_LOGITS})")
-    for info in model.outputs:
-        value = values.get(info.name)
-        if value is None:
-            _fail(f"output {info.name!r} is not computed by any node")
-        if value.dtype != FLOAT or value.shape != (N, k):
-            _fail(f"output {info.name!r} is {TYPE_NAMES[value.dtype]} {_fmt(value.shape)}, "
-                  f"expected float32 [N, {k}] (one column per control point)")
-        _check_declared(info, (N, k), "output")
+    _check_outputs(model, values, [(name, (N, k)) for name in names])
     return GraphSummary(ops, macs, acts, names)
+
+
+PORTABLE_INPUTS = ("points", "logits", "targets", "temperature")
+PORTABLE_OUTPUTS = ("deformed", "linear")
+
+
+def check_portable_graph(model_bytes, k):
+    """Raise :class:`GraphRejected` unless ``model_bytes`` is an exported portable MLS
+    graph: ``points[N, 3], (logits[N, k],) targets[k, 3], temperature[] ->
+    deformed[N, 3], linear[N, 3, 3]`` (the PORTABLE profile).
+
+    returns : GraphSummary (outputs: the output names)
+    """
+    model = _read(model_bytes, PORTABLE_ITEMSIZE)
+    shapes = {"points": ((N, 3), False), "logits": ((N, k), False),
+              "targets": ((k, 3), True), "temperature": ((), True)}
+    names = tuple(i.name for i in model.inputs)
+    if names not in (PORTABLE_INPUTS, tuple(n for n in PORTABLE_INPUTS if n != "logits")):
+        _fail(f"inputs are ({', '.join(names)}), expected ({', '.join(PORTABLE_INPUTS)}) "
+              "or the same without logits")
+    values, ops, macs, acts = _walk(model, k, PORTABLE,
+                                    [(n, *shapes[n]) for n in names])
+    outputs = tuple(o.name for o in model.outputs)
+    if outputs != PORTABLE_OUTPUTS:
+        _fail(f"outputs are ({', '.join(outputs)}), expected ({', '.join(PORTABLE_OUTPUTS)})")
+    _check_outputs(model, values, [("deformed", (N, 3)), ("linear", (N, 3, 3))])
+    return GraphSummary(ops, macs, acts, outputs)

@@ -170,6 +170,8 @@ def read_graph(model_bytes):
 # info, sparse or external tensors, subgraph or tensor attributes, a repeated singular
 # field that protobuf would silently merge) is refused by read_model.
 ITEMSIZE = {1: 4, 2: 1, 3: 1, 6: 4}  # FLOAT, UINT8, INT8, INT32
+# the portable graphs' constants add INT64 (a Reshape's shape), BOOL and DOUBLE (MLS)
+PORTABLE_ITEMSIZE = {**ITEMSIZE, 7: 8, 9: 1, 11: 8}
 MODEL_FIELDS = {1: "ir_version", 2: "producer_name", 3: "producer_version", 4: "domain",
                 5: "model_version", 6: "doc_string", 7: "graph", 8: "opset_import",
                 14: "metadata_props"}
@@ -274,7 +276,7 @@ def _strict_node(buf):
     return node
 
 
-def _strict_tensor(buf):
+def _strict_tensor(buf, itemsize=ITEMSIZE):
     dims, dtype, name, size, values, floats = [], None, "", None, 0, []
     for field_name, wire, value in _strict_fields(buf, TENSOR_FIELDS, "an initializer"):
         if field_name == "dims":
@@ -293,17 +295,20 @@ def _strict_tensor(buf):
             values += len(_packed_varints(value, wire))
         elif field_name == "external_data" or (field_name == "data_location" and value != 0):
             raise OnnxReadError(f"initializer {name!r} is stored outside the model")
-    if dtype not in ITEMSIZE:
+    if dtype not in itemsize:
         raise OnnxReadError(f"initializer {name!r} has data type {dtype}, which this project "
                             "never writes")
     if len(dims) > 2 or any(d >= 1 << 40 for d in dims):
         raise OnnxReadError(f"initializer {name!r} has shape {dims}")
     count = int(np.prod(dims, dtype=np.int64)) if dims else 1
-    held = size // ITEMSIZE[dtype] if size is not None else values
-    if (size is not None and (values or size % ITEMSIZE[dtype])) or held != count:
+    held = size // itemsize[dtype] if size is not None else values
+    if (size is not None and (values or size % itemsize[dtype])) or held != count:
         raise OnnxReadError(f"initializer {name!r} holds {held} values for shape {dims}")
     if dtype == FLOAT and not all(np.isfinite(np.frombuffer(v, dtype="<f4")).all()
                                   for v in floats if len(v) % 4 == 0):
+        raise OnnxReadError(f"initializer {name!r} holds NaN or infinite values")
+    if dtype == 11 and not all(np.isfinite(np.frombuffer(v, dtype="<f8")).all()
+                               for v in floats if len(v) % 8 == 0):
         raise OnnxReadError(f"initializer {name!r} holds NaN or infinite values")
     return TensorInfo(name, dtype, tuple(dims))
 
@@ -349,10 +354,11 @@ def _opset(buf):
     return domain, version
 
 
-def read_model(model_bytes):
+def read_model(model_bytes, itemsize=ITEMSIZE):
     """Decode an ONNX model strictly -> :class:`Model` (nothing is evaluated or allocated
     beyond the structure itself). Raises OnnxReadError for anything outside the fields
-    this project writes."""
+    this project writes. itemsize : {initializer data type: bytes} accepted (the
+    weighting graphs' ITEMSIZE by default; PORTABLE_ITEMSIZE for the portable graphs)."""
     buf = memoryview(model_bytes)
     ir_version, opsets, graph = None, [], None
     for field_name, wire, value in _strict_fields(buf, MODEL_FIELDS, "the model"):
@@ -371,7 +377,7 @@ def read_model(model_bytes):
         if field_name == "node":
             model.nodes.append(_strict_node(value))
         elif field_name == "initializer":
-            tensor = _strict_tensor(value)
+            tensor = _strict_tensor(value, itemsize)
             if tensor.name in model.initializers:
                 raise OnnxReadError(f"initializer {tensor.name!r} is defined twice")
             model.initializers[tensor.name] = tensor
