@@ -5,6 +5,10 @@
 # make blender-addon : build the Blender extension dist/neuralmls_blender-<version>.zip
 # make gltf-validator : the Khronos glTF-Validator (npm package gltf-validator) in .node/,
 #               for the tests that validate our glTF outputs (they skip without node)
+# make onnxruntime-node : onnxruntime-node in .node/, for the tests that run the portable
+#               graphs (neuralmls export) in a second language (they skip without node).
+#               --ignore-scripts: its install script fetches GPU binaries from a host that
+#               may be unreachable; the CPU binaries ship inside the package.
 PYTHON ?= python3
 VENV   := .venv
 BIN    := $(VENV)/bin
@@ -15,8 +19,9 @@ BLENDER_STAMP := $(BLENDER_VENV)/.installed
 BLENDER_LOG   := .venv-blender.log
 NODE_DIR      := .node
 GLTF_VALIDATOR := $(NODE_DIR)/node_modules/gltf-validator/package.json
+ORT_NODE      := $(NODE_DIR)/node_modules/onnxruntime-node/package.json
 
-.PHONY: demo test setup blender bench clean blender-addon gltf-validator
+.PHONY: demo test setup blender bench clean blender-addon gltf-validator onnxruntime-node
 
 SETUP_LOG := .venv-setup.log
 
@@ -63,10 +68,21 @@ $(GLTF_VALIDATOR):
 
 gltf-validator: $(GLTF_VALIDATOR)
 
+$(ORT_NODE):
+	@if ! command -v npm >/dev/null 2>&1; then \
+	  echo "make: npm not found; the onnxruntime-node tests will be skipped"; \
+	else \
+	  mkdir -p $(NODE_DIR) && npm install --silent --no-audit --no-fund --ignore-scripts \
+	    --prefix $(NODE_DIR) onnxruntime-node@1.30.0 >/dev/null 2>&1 \
+	  || echo "make: could not install onnxruntime-node into $(NODE_DIR); the onnxruntime-node tests will be skipped"; \
+	fi
+
+onnxruntime-node: $(ORT_NODE)
+
 demo: $(STAMP)
 	$(BIN)/neuralmls demo
 
-test: $(STAMP) $(BLENDER_STAMP) $(GLTF_VALIDATOR)
+test: $(STAMP) $(BLENDER_STAMP) $(GLTF_VALIDATOR) $(ORT_NODE)
 	$(BIN)/python -m pytest -q
 
 blender-addon: $(STAMP)
