@@ -16,7 +16,12 @@
    bounding-box diagonal);
 7. the large asset through files (OBJ, PLY, XYZ, USD; :mod:`neuralmls.bench_files`): a
    fresh ``neuralmls deform`` process cold and warm, its stages and peak memory, against
-   Blender's import + export of the same file (or reading and writing its bytes).
+   Blender's import + export of the same file (or reading and writing its bytes);
+8. the portable graphs (``neuralmls export``) under plain onnxruntime on a 1M-point
+   asset fed in chunks of PORTABLE_CHUNK points: the composed graph against this
+   runtime's in-memory deform with its onnxruntime engine (and with the piecewise engine),
+   the MLS-from-logits graph against the numpy MLS solver (and the compiled kernel), with
+   each graph's node count and file size.
 
 Timings are the best of ``--repeat`` runs. Nothing here is asserted: the numbers are
 printed (``--json`` for tools) and recorded in BENCHMARKS.md.
@@ -291,6 +296,87 @@ def bench_end_to_end(rig, torch, points, faces, tmp, repeat, console, manifest, 
     return result
 
 
+PORTABLE_CHUNK = 4096  # points per run (README's examples feed the same)
+
+
+def _run_chunked(session, feed, points, chunk=PORTABLE_CHUNK, logits=None):
+    out = np.empty((len(points), 3), dtype=np.float32)
+    for lo in range(0, len(points), chunk):
+        part = dict(feed, points=points[lo:lo + chunk])
+        if logits is not None:
+            part["logits"] = logits[lo:lo + chunk]
+        out[lo:lo + chunk] = session.run(["deformed"], part)[0]
+    return out
+
+
+def bench_portable(rig_path, points, repeat, console, tmp, n=1_000_000):
+    """The exported graphs under onnxruntime against the runtime (section 8)."""
+    try:
+        import onnx  # noqa: F401
+    except ImportError:
+        _log(console, "8. portable graphs: skipped (needs onnx, the 'train' extra)")
+        return None
+    import onnxruntime as ort
+
+    from neuralmls.exporters.portable import export_portable
+    from neuralmls.runtime import Rig, mls
+    pts = np.ascontiguousarray(points[:n], dtype=np.float32)
+    x = pts.astype(np.float64)
+    rig_ort = Rig.load(rig_path, cache=False, engine="onnxruntime")
+    rig_auto = Rig.load(rig_path, cache=False)
+    folder = Path(tmp) / "portable"
+    meta = export_portable(rig_path, folder, anchors=rig_ort.anchor_logits, modes=("rigid",))
+    rng = np.random.default_rng(3)
+    q = rig_ort.control_points + rng.normal(scale=0.02, size=(rig_ort.k, 3))
+    t = rig_ort.default_temperature
+    opts = ort.SessionOptions()
+    opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
+    sessions = {key: ort.InferenceSession(str(folder / g["file"]), sess_options=opts,
+                                          providers=["CPUExecutionProvider"])
+                for key, g in meta["graphs"].items()}
+    feed = {"targets": q.astype(np.float32), "temperature": np.array(t, dtype=np.float32)}
+    t_comp, out = _best(lambda: _run_chunked(sessions["deform_rigid"], feed, pts), repeat)
+    t_ort, ref = _best(lambda: rig_ort.deform(x, q, temperature=t), repeat)
+    t_auto, _ = _best(lambda: rig_auto.deform(x, q, temperature=t), repeat)
+    logits = rig_ort.logits(x)
+    weights = rig_ort.weights_from_logits(x, logits, t)
+    t_mls, out_mls = _best(lambda: _run_chunked(sessions["mls_rigid"], feed, pts, logits=logits),
+                           repeat)
+    t_np, ref_mls = _best(lambda: mls.rigid(x, weights, rig_ort.control_points, q,
+                                            solver="numpy"), repeat)
+    t_kernel = None
+    if mls.backend(len(x)).startswith("compiled"):
+        t_kernel, _ = _best(lambda: mls.rigid(x, weights, rig_ort.control_points, q,
+                                              solver="compiled"), repeat)
+    diag = float(np.linalg.norm(x.max(axis=0) - x.min(axis=0)))
+    graphs = {key: {"nodes": g["nodes"], "bytes": g["bytes"]} for key, g in meta["graphs"].items()}
+    result = {
+        "points": len(pts), "chunk": PORTABLE_CHUNK, "graphs": graphs,
+        "composed_s": t_comp, "runtime_onnxruntime_s": t_ort, "runtime_default_s": t_auto,
+        "runtime_default_engine": rig_auto.engine,
+        "composed_over_runtime_onnxruntime": t_comp / t_ort,
+        "composed_over_runtime_default": t_comp / t_auto,
+        "mls_graph_s": t_mls, "numpy_mls_s": t_np, "compiled_mls_s": t_kernel,
+        "mls_graph_over_numpy": t_mls / t_np,
+        "max_difference_over_diagonal": float(np.linalg.norm(out - ref, axis=1).max()) / diag,
+        "mls_max_difference_over_diagonal":
+            float(np.linalg.norm(out_mls - ref_mls, axis=1).max()) / diag,
+    }
+    g = graphs
+    _log(console, f"8. portable graphs ({len(pts):,} points in chunks of {PORTABLE_CHUNK}, "
+                  f"plain onnxruntime): composed deform_rigid ({g['deform_rigid']['nodes']} "
+                  f"nodes, {g['deform_rigid']['bytes'] / 1e6:.1f} MB) {t_comp:.2f} s vs this "
+                  f"runtime with onnxruntime {t_ort:.2f} s -> {t_comp / t_ort:.2f}x (with its "
+                  f"default {rig_auto.engine} engine {t_auto:.2f} s -> {t_comp / t_auto:.1f}x); "
+                  f"mls_rigid ({g['mls_rigid']['nodes']} nodes, "
+                  f"{g['mls_rigid']['bytes'] / 1e3:.0f} kB) {t_mls:.2f} s vs numpy MLS "
+                  f"{t_np:.2f} s -> {t_mls / t_np:.2f}x"
+                  + (f" (compiled kernel {t_kernel:.2f} s)" if t_kernel else "")
+                  + f"; max difference {result['max_difference_over_diagonal']:.1e} of the "
+                  "diagonal")
+    return result
+
+
 def _write_obj(path, points, faces):
     with open(path, "w") as fh:
         np.savetxt(fh, points, fmt="v %.7g %.7g %.7g")
@@ -347,7 +433,8 @@ def bench_int8(rig_path, points, reference_s, tmp, console):
 
 
 def run_bench(rig_path=None, subdivisions=5, repeat=2, memory_points=1_000_000, int8=False,
-              console=None, files=("obj", "ply", "xyz", "usd"), anchor="auto"):
+              console=None, files=("obj", "ply", "xyz", "usd"), anchor="auto",
+              portable_points=1_000_000):
     """Run every section; returns a JSON-ready dict."""
     try:
         import torch
@@ -389,6 +476,9 @@ def run_bench(rig_path=None, subdivisions=5, repeat=2, memory_points=1_000_000, 
                           "deform, cold then warm; ratio = deform / anchor)")
             report["files"] = bench_files(rig_path, points, faces, tmp, console=console,
                                           log=_log, formats=files, anchor=anchor)
+        if portable_points:
+            report["portable"] = bench_portable(rig_path, points, repeat, console, tmp,
+                                                n=portable_points)
         if int8:
             report["int8"] = bench_int8(rig_path, points, report["end_to_end"].get("reference_s"),
                                         tmp, console)
@@ -417,7 +507,7 @@ def cmd_bench(args, console):
     report = run_bench(rig_path=args.rig, subdivisions=args.subdivisions, repeat=args.repeat,
                        memory_points=args.memory_points, int8=args.int8,
                        console=None if console.quiet else console, files=args.files,
-                       anchor=args.anchor)
+                       anchor=args.anchor, portable_points=args.portable_points)
     if args.output:
         from neuralmls.runtime.atomic_io import atomic_write_text
         atomic_write_text(args.output, json.dumps(report, indent=2))

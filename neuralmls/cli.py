@@ -602,6 +602,9 @@ def build_parser():
                    help="points in the peak-memory run (0 = skip; default 1,000,000)")
     p.add_argument("--int8", action="store_true",
                    help="also measure an int8 dynamically quantised weight network")
+    p.add_argument("--portable-points", type=int, default=1_000_000, metavar="N",
+                   help="points of the portable-graph run (neuralmls export's graphs under "
+                        "onnxruntime against this runtime; 0 = skip; default 1,000,000)")
     p.add_argument("--files", type=_file_formats, default=("obj", "ply", "xyz", "usd"),
                    metavar="F1,F2", help="formats deformed through files, each in a fresh "
                    "process, cold and warm (default obj,ply,xyz,usd; 'none' to skip)")

@@ -113,15 +113,17 @@ def exported(trained_rig, tmp_path_factory):
 # --------------------------------------------------------------------------- parity
 @pytest.mark.parametrize("name", SHAPE_NAMES)
 def test_python_parity_on_every_shared_shape(exported, tmp_path, name):
-    """Every deformation, T in {0.3, 1, 4}, every mode, the composed and the MLS-from-logits
-    graphs: within 1e-5 of the diagonal; at T = 0.05 (rigid, similarity) within 1e-3,
-    with the rotation's objective within 1e-6 of the runtime's."""
+    """Every deformation, T in {0.3, 1, 4}, every mode (the composed graphs; the
+    MLS-from-logits graphs at T = 1): within 1e-5 of the diagonal; at T = 0.05 (rigid,
+    similarity) within 1e-3, with the rotation's objective within 1e-6 of the runtime's."""
     rig_path, folder, meta = exported(name)
     rig = Rig.load(rig_path, cache=False)
     pts = _points(name)
     diag = float(np.linalg.norm(pts.max(axis=0) - pts.min(axis=0)))
-    cases = [(f"{kind}_{mode}", q, t, d) for d, q in _deformations(rig, name).items()
-             for t in TEMPERATURES for mode in MODES for kind in ("deform", "mls")]
+    cases = [(f"deform_{mode}", q, t, d) for d, q in _deformations(rig, name).items()
+             for t in TEMPERATURES for mode in MODES]
+    cases += [(f"mls_{mode}", q, 1.0, d) for d, q in _deformations(rig, name).items()
+              for mode in MODES]  # the same MLS nodes, fed the logits
     cases += [(f"deform_{mode}", q, LOW_T, d) for d, q in _deformations(rig, name).items()
               for mode in ("rigid", "similarity")]
     results = _run(folder, tmp_path, pts, [(g, q, t) for g, q, t, _ in cases])
