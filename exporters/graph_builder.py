@@ -3,7 +3,7 @@
 The portable graphs (:mod:`neuralmls.exporters.portable_graph`) are long chains of
 elementwise operations on per-point columns ``[N, 1]``; writing each as a helper call
 keeps their code next to the numpy it mirrors (``runtime/mls.py``, ``runtime/lock.py``).
-Python numbers passed as operands become constants of the builder's current dtype.
+Python numbers passed as operands become [1, 1] constants of the builder's current dtype.
 """
 
 import numpy as np
@@ -40,7 +40,11 @@ class GraphBuilder:
         return self._constants[key]
 
     def _operand(self, x):
-        return self.const(x) if isinstance(x, (int, float, np.floating, np.integer)) else x
+        # a number becomes a [1, 1] constant: onnxruntime broadcasts a rank-0 operand
+        # against an [N, 1] column through a generic path ~10-40x slower (measured)
+        if isinstance(x, (int, float, np.floating, np.integer)):
+            return self.const(np.full((1, 1), x))
+        return x
 
     def op(self, op_type, inputs, outputs=1, hint=None, **attributes):
         """Append a node; returns its output name (or the list of names, outputs > 1)."""

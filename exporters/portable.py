@@ -46,7 +46,8 @@ INPUT_TARGETS = "targets"
 OUTPUT_DEFORMED = "deformed"
 OUTPUT_LINEAR = "linear"
 MODES = MLS_MODES
-CHUNK_POINTS = 4096  # points per run a host should feed (the hidden layers stay in cache)
+CHUNK_POINTS = 4096  # points per run of weights / deform graphs (the hidden layers stay in cache)
+MLS_CHUNK_POINTS = 16384  # points per run of an mls graph (no network: larger runs pay less per node)
 _TYPE_NAMES = {TensorProto.FLOAT: "float32", TensorProto.DOUBLE: "float64"}
 
 
@@ -246,6 +247,7 @@ def export_portable(rig_path, folder, anchors=None, modes=MODES, expect_sha256=N
                          "form": lock["form"], "radius": [float(r) for r in lock["radius"]]}},
         "opset": OPSET,
         "chunk_points": CHUNK_POINTS,
+        "mls_chunk_points": MLS_CHUNK_POINTS,
         "graphs": entries,
     }
     try:
@@ -289,7 +291,8 @@ def describe(meta):
              f"  defaults       temperature {meta['defaults']['temperature']:g}, mode "
              f"{meta['defaults']['mode']}, {lock['form'] + ' lock' if lock else 'no lock'}",
              f"  control points {', '.join(meta['control_points']['names'])}",
-             f"  feed points in chunks of {meta['chunk_points']}"]
+             f"  feed points in chunks of {meta['chunk_points']} (mls graphs: "
+             f"{meta.get('mls_chunk_points', meta['chunk_points'])})"]
 
     def fmt(v):
         return f"{v['name']} {v['dtype']} [{', '.join(str(d) for d in v['shape'])}]"

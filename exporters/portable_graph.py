@@ -126,14 +126,15 @@ def _sym_matvec(b, m, v):
     return [b.dot([_sym(m, r, c) for c in range(4)], v) for r in range(4)]
 
 
-def _tie_rule(b, columns, scale):
+def _tie_rule(b, columns, scale2):
     """The runtime's pick in a tied top eigenspace: the projection (columns of the
-    projector, times ``scale``) of e0 if its norm is >= 1e-6, else of e1, e2 (>= 1e-3),
-    else e3."""
-    norms = [b.mul(b.sqrt(_norm2(b, c)), scale) for c in columns]
+    projector, whose squared norms are ``scale2`` times those of ``columns``) of e0 if its
+    norm is >= 1e-6, else of e1, e2 (>= 1e-3), else e3."""
+    norms2 = [b.mul(_norm2(b, c), scale2) for c in columns]
     v = columns[3]
     for axis, threshold in ((2, 1e-3), (1, 1e-3), (0, 1e-6)):
-        v = _pick(b, b.op("GreaterOrEqual", [norms[axis], threshold]), columns[axis], v)
+        v = _pick(b, b.op("GreaterOrEqual", [norms2[axis], threshold * threshold]),
+                  columns[axis], v)
     return v
 
 
@@ -233,8 +234,9 @@ def rotation_nodes(b, s, tiny):
     v = [b.add(b.mul(c1, p), b.mul(c2, r)) for p, r in zip(u1, u2, strict=True)]
     # tied top eigenvalue: the runtime's tie rule on the projector
     pair = _tie_rule(b, [_column(q, i) for i in range(4)],
-                     b.div(1.0, b.maximum(b.mul(g3, g4), 1e-300)))
-    triple = _tie_rule(b, [_column(a4, i) for i in range(4)], b.div(1.0, b.maximum(g4, 1e-300)))
+                     b.div(1.0, b.maximum(b.square(b.mul(g3, g4)), 1e-300)))
+    triple = _tie_rule(b, [_column(a4, i) for i in range(4)],
+                       b.div(1.0, b.maximum(b.square(g4), 1e-300)))
     v = _pick(b, b.less_equal(g3, tie), triple,
               _pick(b, b.less_equal(b.mul(2.0, radius), tie), pair, v))
     n2 = _norm2(b, v)
@@ -336,7 +338,7 @@ def mls_nodes(b, points, weights, targets, control_points, mode):
         mom_pq, _outer(b, wp, [b.add(wq[j], b.mul(e, qr[j])) for j in range(3)]),
         _outer(b, epr, dq), strict=True)]
     p_extent = max(float(np.einsum("ij,ij->i", pc, pc).max()), 1e-300)
-    q_extent = b.op("ReduceMax", [b.matmul(b.square(qc), b.const(np.ones((3, 1))))], keepdims=0)
+    q_extent = b.op("ReduceMax", [b.matmul(b.square(qc), b.const(np.ones((3, 1))))], keepdims=1)
     tiny = b.mul(b.mul(1e-12, c), b.maximum(q_extent, p_extent))
     if mode == "affine":
         a = [b.sub(b.sub(m_, u), v) for m_, u, v in zip(

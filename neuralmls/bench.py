@@ -296,7 +296,8 @@ def bench_end_to_end(rig, torch, points, faces, tmp, repeat, console, manifest, 
     return result
 
 
-PORTABLE_CHUNK = 4096  # points per run (README's examples feed the same)
+PORTABLE_CHUNK = 4096  # points per run of the composed graph (README's examples feed the same)
+PORTABLE_MLS_CHUNK = 16384  # points per run of the MLS-from-logits graph (portable.json says so)
 
 
 def _run_chunked(session, feed, points, chunk=PORTABLE_CHUNK, logits=None):
@@ -340,8 +341,8 @@ def bench_portable(rig_path, points, repeat, console, tmp, n=1_000_000):
     t_auto, _ = _best(lambda: rig_auto.deform(x, q, temperature=t), repeat)
     logits = rig_ort.logits(x)
     weights = rig_ort.weights_from_logits(x, logits, t)
-    t_mls, out_mls = _best(lambda: _run_chunked(sessions["mls_rigid"], feed, pts, logits=logits),
-                           repeat)
+    t_mls, out_mls = _best(lambda: _run_chunked(sessions["mls_rigid"], feed, pts,
+                                                PORTABLE_MLS_CHUNK, logits=logits), repeat)
     t_np, ref_mls = _best(lambda: mls.rigid(x, weights, rig_ort.control_points, q,
                                             solver="numpy"), repeat)
     t_kernel = None
@@ -351,7 +352,8 @@ def bench_portable(rig_path, points, repeat, console, tmp, n=1_000_000):
     diag = float(np.linalg.norm(x.max(axis=0) - x.min(axis=0)))
     graphs = {key: {"nodes": g["nodes"], "bytes": g["bytes"]} for key, g in meta["graphs"].items()}
     result = {
-        "points": len(pts), "chunk": PORTABLE_CHUNK, "graphs": graphs,
+        "points": len(pts), "chunk": PORTABLE_CHUNK, "mls_chunk": PORTABLE_MLS_CHUNK,
+        "graphs": graphs,
         "composed_s": t_comp, "runtime_onnxruntime_s": t_ort, "runtime_default_s": t_auto,
         "runtime_default_engine": rig_auto.engine,
         "composed_over_runtime_onnxruntime": t_comp / t_ort,
@@ -364,8 +366,9 @@ def bench_portable(rig_path, points, repeat, console, tmp, n=1_000_000):
     }
     g = graphs
     _log(console, f"8. portable graphs ({len(pts):,} points in chunks of {PORTABLE_CHUNK}, "
-                  f"plain onnxruntime): composed deform_rigid ({g['deform_rigid']['nodes']} "
-                  f"nodes, {g['deform_rigid']['bytes'] / 1e6:.1f} MB) {t_comp:.2f} s vs this "
+                  f"MLS graph {PORTABLE_MLS_CHUNK}; plain onnxruntime): composed deform_rigid "
+                  f"({g['deform_rigid']['nodes']} nodes, {g['deform_rigid']['bytes'] / 1e6:.1f} MB) "
+                  f"{t_comp:.2f} s vs this "
                   f"runtime with onnxruntime {t_ort:.2f} s -> {t_comp / t_ort:.2f}x (with its "
                   f"default {rig_auto.engine} engine {t_auto:.2f} s -> {t_comp / t_auto:.1f}x); "
                   f"mls_rigid ({g['mls_rigid']['nodes']} nodes, "

@@ -239,10 +239,10 @@ def _infer(node, args, profile):
         return [Value(INT64, (N, 1), False)]
     if op == "ReduceMax":
         (a,) = args
-        if a.batch or at.get("keepdims", 1) != 0:
-            _fail("ReduceMax only of a tensor without the batch axis, to a scalar")
+        if a.batch or at.get("keepdims", 1) != 1 or len(a.shape) != 2:
+            _fail("ReduceMax only of a 2-D tensor without the batch axis, to [1, 1]")
         _same_float(args, op, profile)
-        return [Value(a.dtype, (), a.constant, not a.constant)]
+        return [Value(a.dtype, (1, 1), a.constant, not a.constant)]
     if op == "Reshape":
         a, shape = args
         if not (a.batch and len(a.shape) == 2 and a.shape[1] == 9 and shape.constant

@@ -24,6 +24,7 @@ def main(folder, job_path):
     base = os.path.dirname(os.path.abspath(job_path))
     points = np.fromfile(os.path.join(base, job["points"]), dtype="<f4").reshape(-1, 3)
     chunk = int(meta["chunk_points"])
+    mls_chunk = int(meta["mls_chunk_points"])
     sessions = {}
 
     def session(key):
@@ -42,11 +43,12 @@ def main(folder, job_path):
                 for i in range(0, len(points), chunk)])
         out = np.empty((len(points), 3), np.float32)
         lin = np.empty((len(points), 3, 3), np.float32)
-        for i in range(0, len(points), chunk):
-            feed = {"points": points[i:i + chunk], "targets": targets, "temperature": t}
+        step = mls_chunk if run["graph"].startswith("mls_") else chunk
+        for i in range(0, len(points), step):
+            feed = {"points": points[i:i + step], "targets": targets, "temperature": t}
             if run["graph"].startswith("mls_"):
-                feed["logits"] = logits[i:i + chunk]
-            out[i:i + chunk], lin[i:i + chunk] = session(run["graph"]).run(
+                feed["logits"] = logits[i:i + step]
+            out[i:i + step], lin[i:i + step] = session(run["graph"]).run(
                 ["deformed", "linear"], feed)
         out.tofile(os.path.join(base, run["out"]))
         lin.tofile(os.path.join(base, run["linear"]))
