@@ -232,13 +232,13 @@ def rotation_nodes(b, s, tiny):
     c1 = b.where(upper, b.add(half, radius), m12)
     c2 = b.where(upper, m12, b.sub(radius, half))
     v = [b.add(b.mul(c1, p), b.mul(c2, r)) for p, r in zip(u1, u2, strict=True)]
-    # tied top eigenvalue: the runtime's tie rule on the projector
-    pair = _tie_rule(b, [_column(q, i) for i in range(4)],
-                     b.div(1.0, b.maximum(b.square(b.mul(g3, g4)), 1e-300)))
-    triple = _tie_rule(b, [_column(a4, i) for i in range(4)],
-                       b.div(1.0, b.maximum(b.square(g4), 1e-300)))
-    v = _pick(b, b.less_equal(g3, tie), triple,
-              _pick(b, b.less_equal(b.mul(2.0, radius), tie), pair, v))
+    # tied top eigenvalue: the runtime's tie rule on the projector onto the tied space,
+    # (K - λ3)(K - λ4) / (g3 g4) for two, (K - λ4) / g4 for three
+    triple = b.less_equal(g3, tie)
+    projector = {ij: b.where(triple, a4[ij], q[ij]) for ij in SYM}
+    scale2 = b.div(1.0, b.maximum(b.square(b.where(triple, g4, b.mul(g3, g4))), 1e-300))
+    tied = _tie_rule(b, [_column(projector, i) for i in range(4)], scale2)
+    v = _pick(b, b.either(triple, b.less_equal(b.mul(2.0, radius), tie)), tied, v)
     n2 = _norm2(b, v)
     usable = b.both(nonzero, b.greater(n2, 0.0))
     scale = b.where(usable, b.div(1.0, b.sqrt(b.maximum(n2, 1e-300))), 0.0)

@@ -175,6 +175,12 @@ def cmd_inspect(args, console):
     if Path(args.rig).is_dir():  # a portable export (neuralmls export)
         portable = _portable()
         meta = portable.read_metadata(args.rig)
+        if args.expect_sha256 is not None:
+            from neuralmls.runtime.errors import RigError
+            from neuralmls.runtime.rig_format import check_expected_digest
+            if check_expected_digest(args.expect_sha256) != meta["rig"]["sha256"]:
+                raise RigError(f"{args.rig}: exported from rig {meta['rig']['sha256']}, not "
+                               f"the expected {args.expect_sha256}")
         print(json.dumps(meta, indent=2) if args.json else "\n".join(portable.describe(meta)))
         return 0
     rig = _load_rig(args, console, cache=False)  # verifies the package and the graph too

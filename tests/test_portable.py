@@ -420,6 +420,10 @@ def test_inspect_lists_the_graphs(exported, capsys):
     assert "targets float32 [8, 3]" in out and "linear float32 [N, 3, 3]" in out
     assert main(["inspect", str(folder), "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["graphs"]["weights"]["outputs"][0]["name"] == "weights"
+    assert main(["inspect", str(folder), "--expect-sha256", meta["rig"]["sha256"]]) == 0
+    capsys.readouterr()
+    _one_line_error(capsys, ["inspect", str(folder), "--expect-sha256", "0" * 64], 5,
+                    "not the expected")
 
 
 def _one_line_error(capsys, argv, code, text):
