@@ -81,6 +81,7 @@ PORTABLE_OPS = {
     "ReduceMax": (("keepdims",), 1, 1, 1), "Reshape": ((), 2, 2, 1),
 }
 MAX_SPLIT = 16  # outputs of one Split
+MAX_FIXED_MACS = 1 << 24  # a product without the batch axis (the lock's k×k by k×1: k² <= 2^20)
 MAX_PORTABLE_NODES = 1536  # the rigid composed graph has ~950, similarity ~1020
 
 
@@ -279,6 +280,9 @@ def _infer(node, args, profile):
             _fail(f"MatMul weight {_fmt(b.shape)} does not fit an input of width {a.shape[1]}")
         if a.batch:
             return [Value(a.dtype, (N, cols), False)], rows * cols
+        if a.shape[0] * rows * cols > MAX_FIXED_MACS:
+            _fail(f"MatMul of {_fmt(a.shape)} by {_fmt(b.shape)} without the batch axis "
+                  f"(at most {MAX_FIXED_MACS} multiply-adds)")
         return [Value(a.dtype, (a.shape[0], cols), a.constant and b.constant,
                       not (a.constant and b.constant))], 0
     if op == "Concat":
