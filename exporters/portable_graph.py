@@ -11,18 +11,21 @@ computes what ``Rig.deform`` computes:
 
 The rotation needs no SVD and no iteration over the points: with ||S||_F = 1, the
 eigenvalues of K are a ± t1 and -a ± t2 with a = σ1 and t1, t2 = σ2 ± σ3 (signs by
-det S), all from the invariants of SᵀS exactly as the runtime computes its top
-eigenvalue (σ1² by the trigonometric cubic - acos in float32, then Newton steps in
-float64 - and σ2 ± σ3 from det S and the 2×2 minors). The spectral projector onto the
-top eigenvector is then a product of shifted copies of K,
+det S), from the invariants of SᵀS as the runtime computes its top eigenvalue (σ1² by
+the trigonometric cubic - acos in float32, then Newton steps in float64 - and σ2 ± σ3
+from det S and the 2×2 minors; 2σ2σ3 is clamped to σ2² + σ3², which det S's round-off
+would otherwise exceed for a rank-1 S). Then
 
-    (K - λ2 I)(K - λ3 I)(K - λ4 I) = g2 g3 g4 · v vᵀ,   g_j = λ1 - λ_j,
+    (K - λ3 I)(K - λ4 I) = g3 g4 · P12 (+ a v2 term that vanishes as λ2 -> λ1),
 
-whose column with the largest diagonal is the quaternion. Where the top eigenvalue is
-tied (g2 <= 1e-9 of the spectrum, the runtime's threshold), (K - λ3)(K - λ4) / (g3 g4)
-projects onto the tied plane (and (K - λ4) / g4 onto a tied space of three), and the
-runtime's tie rule picks the projection of the identity quaternion, or of e1, e2, e3 in
-turn where it vanishes (half turns). A unit quaternion is always a proper rotation.
+g_j = λ1 - λ_j, spans the top two eigenvectors; the top one is found exactly by
+Rayleigh-Ritz in that plane (its column u1 of largest diagonal, u2 the largest of its
+images of the quaternion units J_m u1, then the 2×2 problem), which stays accurate
+where the top two eigenvalues nearly tie and the invariants lose digits. Where they
+tie (the 2×2 gap <= 1e-9 of the spectrum, the runtime's threshold), or three tie
+((K - λ4) / g4 projects then), the runtime's tie rule picks the projection of the
+identity quaternion, or of e1, e2, e3 in turn where it vanishes (half turns). A unit
+quaternion is always a proper rotation. About 720 elementwise nodes on [N, 1] columns.
 """
 
 import numpy as np
