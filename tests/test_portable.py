@@ -495,3 +495,21 @@ def test_readme_examples_run_as_written(exported, tmp_path):
     assert proc.returncode == 0, proc.stderr[-2000:]
     out = np.fromfile(tmp_path / "deformed.f32", "<f4").reshape(-1, 3)
     assert np.linalg.norm(out - ref, axis=1).max() / diag <= 1e-5
+
+
+def test_export_needs_onnx_not_torch(exported, tmp_path):
+    """The export runs where torch cannot be imported; without onnx it is exit 8."""
+    rig_path, _, _ = exported("teapot")
+    block = ("import sys\nclass B:\n    def find_spec(self, name, path=None, target=None):\n"
+             "        if name.split('.')[0] in BLOCKED:\n"
+             "            raise ImportError(f'No module named {name!r} (blocked by test)')\n"
+             "sys.meta_path.insert(0, B())\nfrom neuralmls.cli import main\n")
+    for blocked, code in ((("torch",), 0), (("torch", "onnx"), 8)):
+        out = tmp_path / "-".join(blocked)
+        script = (f"BLOCKED = {blocked!r}\n" + block
+                  + f"rc = main(['export', {str(rig_path)!r}, '-o', {str(out)!r}, '-q'])\n"
+                  "print(rc, 'torch' in sys.modules)\n")
+        proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                              timeout=300)
+        assert proc.stdout.split() == [str(code), "False"], proc.stdout + proc.stderr[-2000:]
+        assert (out / "portable.json").exists() == (code == 0)
