@@ -489,7 +489,7 @@ def test_batch_rig_sha256(ws, capsys, monkeypatch):
     assert main(["batch", "jobs.yaml", "--workers", "1", "-q"]) == 1
     assert (ws / "good.obj").exists() and not (ws / "bad.obj").exists()
     report = [json.loads(ln) for ln in (ws / "jobs.report.jsonl").read_text().splitlines()]
-    failed = [r for r in report if r.get("status") != "succeeded"]
+    failed = [r for r in report if "job" in r and r.get("status") != "succeeded"]  # not the summary
     assert len(failed) == 1 and "does not match the expected" in json.dumps(failed[0])
     (ws / "jobs2.yaml").write_text(yaml.safe_dump({"jobs": [
         {"deform": dict(job, output="x.obj", rig_sha256="not-hex")}]}))
