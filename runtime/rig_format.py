@@ -564,10 +564,10 @@ def manifest_summary(manifest, digest=None):
             lines.append("  temperature    " + ("given (-t)" if tr.get("temperature_given") is True
                                               else f"rule: {_shown(tr['temperature_rule'])}"))
         if isinstance(tr.get("pose"), str):
-            lines.append(f"  pose           {_shown(tr['pose'])}")
+            lines.append(f"  pose           {_line(tr['pose'])}")
         warnings = tr.get("warnings")
-        lines.extend(f"  warning        {_shown(w)}" for w in
-                     (warnings if isinstance(warnings, list) else [])[:20])
+        lines.extend(f"  warning        {_line(w)}" for w in
+                     (warnings if isinstance(warnings, list) else [])[:20] if isinstance(w, str))
     asset = manifest.get("asset")
     if asset:
         lines.append(f"  source asset   {asset.get('path')}: {asset.get('vertex_count')} points, "
@@ -595,6 +595,12 @@ def _shown(value, spec=None):
     if isinstance(value, str) and len(value) <= 80 and value.isprintable():
         return value
     return "?"
+
+
+def _line(text, limit=300):
+    """A free-form string of the record as one line of at most ``limit`` characters."""
+    text = " ".join(str(text).split())
+    return text if len(text) <= limit else text[:limit - 3] + "..."
 
 
 def _numbers(value):

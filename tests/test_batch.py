@@ -367,11 +367,15 @@ def test_require_source_asset_in_a_deform_job(tmp_path, teapot_rig):
         {"deform": dict(deform, asset="other.obj", output="lenient.obj")},
         {"deform": dict(deform, asset="teapot/model.obj", output="own.obj",
                         require_source_asset=True)}]})
-    results = {r["output"]: r for job in load_jobs(manifest) for r in run_task([payload_of(job)])}
+    records = ws / ".neuralmls-batch"  # as run_batch makes it
+    records.mkdir()
+    results = {r["output"]: r for job in load_jobs(manifest)
+               for r in run_task([payload_of(job, records)])}
     strict = results[str(ws / "strict.obj")]
     assert strict["status"] == "failed" and strict["exit_code"] == 3
     assert "not the rig's source asset" in strict["error"] and not (ws / "strict.obj").exists()
-    assert results[str(ws / "lenient.obj")]["status"] == "succeeded"
+    lenient = results[str(ws / "lenient.obj")]
+    assert lenient["status"] == "succeeded", lenient.get("error")
     assert results[str(ws / "own.obj")]["status"] == "succeeded"
     _write(manifest, {"jobs": [{"deform": dict(deform, asset="other.obj", output="x.obj",
                                                require_source_asset="yes")}]})

@@ -29,8 +29,29 @@ def test_the_docs_hold_python_examples():
     assert len(python_blocks()) >= 2
 
 
+# README's "Using a rig without this package" examples use onnxruntime and numpy only, so
+# they cannot make their own export: tests/test_portable.py runs them as printed in a
+# folder holding one (teapot_portable/ and points.f32).
+PORTABLE_SECTION = "## Using a rig without this package"
+
+
+def _in_portable_section(label):
+    doc, line = label.split(":")
+    if doc != "README.md":
+        return False
+    text = (ROOT / "README.md").read_text()
+    start = text.find(PORTABLE_SECTION)
+    end = text.find("\n## ", start + 1)
+    before = text.count("\n", 0, start) + 1
+    after = text.count("\n", 0, end) + 1 if end >= 0 else float("inf")
+    return start >= 0 and before <= int(line) <= after
+
+
 @pytest.mark.parametrize("label,code", python_blocks(), ids=[b[0] for b in python_blocks()])
 def test_python_example_runs_as_printed(label, code, tmp_path):
+    if _in_portable_section(label):
+        assert "portable.json" in code
+        pytest.skip("run as printed, in a folder with an export, by tests/test_portable.py")
     if "neuralmls.training" in code or "train_rig" in code:
         pytest.importorskip("torch")
     proc = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True,

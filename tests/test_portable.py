@@ -466,12 +466,12 @@ def _readme_blocks():
 
 def test_readme_examples_run_as_written(exported, tmp_path):
     """README's Python (onnxruntime + numpy) and Node examples, in a folder holding the
-    export as chair_portable/ and the asset's points as points.f32."""
+    export as teapot_portable/ and the asset's points as points.f32."""
     rig_path, folder, _ = exported("teapot")
     blocks = _readme_blocks()
     assert set(blocks) == {"python", "js"}
     assert len(blocks["python"].strip().splitlines()) <= 20
-    shutil.copytree(folder, tmp_path / "chair_portable")
+    shutil.copytree(folder, tmp_path / "teapot_portable")
     rig = Rig.load(rig_path, cache=False)
     pts = _points("teapot")
     pts.astype("<f4").tofile(tmp_path / "points.f32")
