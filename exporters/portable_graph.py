@@ -30,7 +30,7 @@ quaternion is always a proper rotation. About 720 elementwise nodes on [N, 1] co
 
 import numpy as np
 
-from neuralmls.runtime.lock import self_weights
+from neuralmls.runtime.lock import deficits
 
 from .graph_builder import GraphBuilder
 
@@ -72,7 +72,7 @@ def weights_nodes(b, points, logits, temperature, lock):
     w0 = b.op("Softmax", [scaled], axis=1, hint="softmax")
     anchors = np.asarray(lock["anchor_logits"], dtype=F64)
     t_d = float(lock["default_temperature"])
-    deficit = 1.0 - self_weights(anchors, t_d)  # δ_i = 1 - s_i(T_d), as the runtime has it
+    deficit = deficits(anchors, t_d)  # δ_i = 1 - s_i(T_d), as the runtime has it
     gaps = anchors - np.diagonal(anchors)[:, None]  # L_ij - L_ii
     e = b.mul(b.op("Exp", [b.minimum(b.div(b.const(gaps, F32, "anchor_gaps"), temperature),
                                       EXP_CLAMP)]),

@@ -83,6 +83,21 @@ def self_weights(anchor_logits, temperature):
     return np.diagonal(e) / e.sum(axis=1)
 
 
+def deficits(anchor_logits, temperature):
+    """(k,) float64: 1 - softmax(L / T)[i, i], how far each control point's own weight at
+    itself falls short of 1, summed from the other entries of its row (no cancellation
+    when that weight is close to 1; the portable graphs compute it the same way).
+
+    anchor_logits : (k, k) float, the network's logits at the control points
+    """
+    z = np.asarray(anchor_logits, dtype=np.float64) / float(temperature)
+    e = np.exp(z - z.max(axis=1, keepdims=True))
+    own = np.diagonal(e).copy()
+    np.fill_diagonal(e, 0.0)
+    others = e.sum(axis=1)
+    return others / (others + own)
+
+
 def _profile(u):
     """φ as a function of u = (d / r)² in [0, 1): (1 - u)²."""
     return (1.0 - u) ** 2
@@ -103,14 +118,14 @@ class BlendLock:
         self.radius = np.asarray(radius, dtype=np.float64).reshape(-1)
         self.anchor_logits = np.asarray(anchor_logits, dtype=np.float64)
         self.default_temperature = float(default_temperature)
-        self.deficit = 1.0 - self_weights(self.anchor_logits, self.default_temperature)
+        self.deficit = deficits(self.anchor_logits, self.default_temperature)
 
     def strengths(self, temperature):
         """(k,) float64 λ_i(T) in [0, 1]."""
         t = float(temperature)
         if t <= self.default_temperature:
             return np.ones(len(self.radius))
-        lack = 1.0 - self_weights(self.anchor_logits, t)
+        lack = deficits(self.anchor_logits, t)
         with np.errstate(divide="ignore", invalid="ignore"):
             return np.where(lack <= self.deficit, 1.0, self.deficit / lack)
 
@@ -139,10 +154,6 @@ class BlendLock:
         """The locked weights (n, k) float32 of ``logits`` at ``points``."""
         return self.apply(points, softmax(logits, temperature), temperature)
 
-    def describe(self):
-        """A few words for ``inspect``."""
-        return "blend lock" + _radius_text(self.radius)
-
 
 class SingularLock:
     """The singular lock of a format-2 rig (``defaults.lock_radius``)."""
@@ -159,17 +170,6 @@ class SingularLock:
 
     def weights(self, points, logits, temperature, softmax):
         return softmax(logits, temperature, self.terms(points))
-
-    def describe(self):
-        return "singular lock" + _radius_text(self.radius)
-
-
-def _radius_text(radius):
-    radii = [float(r) for r in radius if r > 0]
-    if not radii:
-        return ""
-    lo, hi = min(radii), max(radii)
-    return f", radius {lo:.4g}" + (f"-{hi:.4g}" if hi > lo else "")
 
 
 def lock_terms(points, control_points, radii):

@@ -236,12 +236,17 @@ def test_a_malformed_lock_is_refused_in_one_line(locked_rig, tmp_path, capsys, c
         else:
             m["format_version"] = 2
         return m
-    bad = rewrite_rig(locked_rig, tmp_path / "bad.rig", edit)
+    _refused_in_one_line(rewrite_rig(locked_rig, tmp_path / "bad.rig", edit), capsys,
+                         "defaults.lock")
+
+
+def _refused_in_one_line(bad, capsys, field):
+    """inspect refuses the rig with exit 5 and one line naming ``field``."""
     code = main(["inspect", str(bad)])
     out, err = capsys.readouterr()
     assert code == 5
     lines = err.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith(f"neuralmls: error: {bad}: defaults.lock")
+    assert len(lines) == 1 and lines[0].startswith(f"neuralmls: error: {bad}: {field}")
 
 
 @pytest.mark.parametrize("radius", [
@@ -255,12 +260,8 @@ def test_a_malformed_singular_lock_is_refused_in_one_line(locked_rig, tmp_path, 
             "string": ["0.01"] * k, "bool": [True] * k, "huge": [1e300] * k,
             "nested": [[0.01]] * k}[radius]
         return m
-    bad = rewrite_rig(locked_rig, tmp_path / "bad.rig", edit)
-    code = main(["inspect", str(bad)])
-    out, err = capsys.readouterr()
-    assert code == 5
-    lines = err.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith(f"neuralmls: error: {bad}: defaults.lock_radius")
+    _refused_in_one_line(rewrite_rig(locked_rig, tmp_path / "bad.rig", edit), capsys,
+                         "defaults.lock_radius")
 
 
 def test_rigs_without_a_lock_give_the_plain_softmax(locked_rig, tmp_path):
