@@ -34,7 +34,7 @@ $(STAMP): pyproject.toml
 	  && $(BIN)/python -m pip install --disable-pip-version-check -e '.[train,preview,evaluate,batch,fast,dev]' >>$(SETUP_LOG) 2>&1 \
 	  || { tail -n 40 $(SETUP_LOG); echo "make: set-up failed (see $(SETUP_LOG))"; exit 1; }
 	@echo "make: compiling the optional numba kernels once (MLS, large-file reader/writer, normal sums)"
-	@$(BIN)/python -c "from neuralmls.runtime import mls_kernel, normals; from neuralmls.runtime.formats import text_kernel; mls_kernel.kernel(); text_kernel.kernels(); normals.kernels()" >>$(SETUP_LOG) 2>&1 || true
+	@$(BIN)/python -c "from neuralmls.runtime import mls_kernel, normals; from neuralmls.runtime.formats import text_io_kernel; from neuralmls.runtime.formats.obj import kernel as o; from neuralmls.runtime.formats.ply import kernel as p; from neuralmls.runtime.formats.xyz import kernel as x; mls_kernel.kernel(); normals.kernels(); [k.kernels() for k in (text_io_kernel, o, p, x)]" >>$(SETUP_LOG) 2>&1 || true
 	@touch $(STAMP)
 
 setup: $(STAMP)

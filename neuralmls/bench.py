@@ -118,7 +118,7 @@ def large_teapot(subdivisions=5):
     returns (vertices (n, 3), triangles (t, 3)); 5 gives ~1.27M vertices."""
     import trimesh
 
-    from neuralmls.runtime.formats.obj_document import parse_obj
+    from neuralmls.runtime.formats.obj.document import parse_obj
     from .service import demo_paths
     doc = parse_obj(demo_paths()[0])
     v, f = doc.positions, doc.triangles()

@@ -184,8 +184,12 @@ def deform(rig, asset, spec, output, temperature=None, mode=None, animate=False,
 COMPILED_KERNELS = (
     ("mls", "rigid/similarity MLS solver (>= 100k points)", "neuralmls.runtime.mls_kernel"),
     ("normals", "normal refit sums (>= 1M face corners)", "neuralmls.runtime.normals"),
-    ("text", "large OBJ/PLY/.xyz readers and writers (>= 16 MiB)",
-     "neuralmls.runtime.formats.text_kernel"),
+    ("text", "large OBJ/PLY/.xyz number writer and splicer (>= 16 MiB)",
+     "neuralmls.runtime.formats.text_io_kernel"),
+    ("obj", "large OBJ reader (>= 16 MiB)", "neuralmls.runtime.formats.obj.kernel"),
+    ("ply", "ASCII PLY row reader (>= 16 MiB, or many list rows)",
+     "neuralmls.runtime.formats.ply.kernel"),
+    ("xyz", "large .xyz reader and writer (>= 16 MiB)", "neuralmls.runtime.formats.xyz.kernel"),
 )
 
 

@@ -87,7 +87,7 @@ def test_stage_conversion_finds_the_importers_axis_change(binding_module):
 
 
 def test_write_obj_round_trips_float32_positions_and_faces(binding_module, tmp_path):
-    from neuralmls.runtime.formats.obj_document import parse_obj
+    from neuralmls.runtime.formats.obj.document import parse_obj
 
     pts = np.random.default_rng(2).normal(size=(6, 3)).astype(np.float32)
     sizes = np.array([3, 4, 3])

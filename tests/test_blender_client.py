@@ -20,7 +20,7 @@ from conftest import lift_targets
 from test_normals import CUBE, CUBE_FACES, _usd_mesh_stage, degrees, newell
 
 from neuralmls.runtime import deform_obj
-from neuralmls.runtime.formats.obj_document import parse_obj
+from neuralmls.runtime.formats.obj.document import parse_obj
 
 ROOT = Path(__file__).resolve().parents[1]
 CLIENT = Path(__file__).with_name("blender_client.py")
@@ -87,7 +87,7 @@ def test_blenders_ply_of_quads_and_triangles_deforms_and_opens_in_blender(ball, 
     ASCII: it is read from its bytes, deformed, written in its own layout, and Blender
     opens it."""
     from neuralmls.runtime import deform_file
-    from neuralmls.runtime.formats.ply_document import read_ply
+    from neuralmls.runtime.formats.ply.document import read_ply
     _, rig, obj, *_ = ball
     src, out = tmp_path / "ball.ply", tmp_path / "out.ply"
     flag = "--to-ply" if encoding == "binary" else "--to-ply-ascii"

@@ -10,7 +10,7 @@ import pytest
 
 from neuralmls.runtime import deform_file, deform_obj
 from neuralmls.runtime.mls import transform_normals
-from neuralmls.runtime.formats.obj_document import parse_obj
+from neuralmls.runtime.formats.obj.document import parse_obj
 
 trimesh = pytest.importorskip("trimesh")
 from conftest import lift_targets, vertex_normals, write_smooth_obj  # noqa: E402
@@ -115,7 +115,7 @@ def test_point_cloud_normals_follow_the_jacobian(ball, tmp_path):
     ply.write_text(header + "".join("%.9g %.9g %.9g %.7g %.7g %.7g\n" % tuple(r)
                                     for r in np.hstack([v, vn])))
     deform_file(rig, ply, q, tmp_path / "cloud_out.ply")
-    from neuralmls.runtime.formats.ply_document import read_ply
+    from neuralmls.runtime.formats.ply.document import read_ply
     back = read_ply(tmp_path / "cloud_out.ply")
     pts, got = back.positions, back.normals
     np.testing.assert_allclose(pts, expected_points, atol=1e-5)
@@ -148,7 +148,7 @@ def test_ply_mesh_vertex_normals_kept_and_refitted(ball, tmp_path):
     src.write_bytes(trimesh.Trimesh(v, f, vertex_normals=vn, process=False)
                     .export(file_type="ply", encoding="binary", vertex_normal=True))
     deform_file(rig, src, q, tmp_path / "ball_out.ply")
-    from neuralmls.runtime.formats.ply_document import read_ply
+    from neuralmls.runtime.formats.ply.document import read_ply
     back = read_ply(tmp_path / "ball_out.ply")
     pts, got = back.positions, back.normals
     assert got is not None, "the PLY's normals were dropped"

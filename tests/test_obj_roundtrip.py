@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from conftest import SHAPES, file_sha, shape_dir
 from neuralmls.runtime import Rig, deform_obj
-from neuralmls.runtime.formats.obj_document import parse_obj
+from neuralmls.runtime.formats.obj.document import parse_obj
 
 from neuralmls.runtime.control_points import load_control_points
 
@@ -113,7 +113,7 @@ def test_shared_shapes_present_or_skipped():
 
 @pytest.mark.parametrize("name", ["chair_a", "shapenet_chair_1", "teapot"])
 def test_bulk_parser_equals_line_by_line_parser(name):
-    from neuralmls.runtime.formats.obj_document import _parse_lines
+    from neuralmls.runtime.formats.obj.document import _parse_lines
     path = shape_dir(name) / "model.obj"
     fast = parse_obj(path)
     slow = _parse_lines(str(path), fast.lines)
@@ -161,8 +161,8 @@ def test_bulk_writer_equals_line_by_line_writer(layout, tmp_path, rng):
 
 def _reader_paths(monkeypatch):
     """Run a test on the numpy/Python reader whatever the file size (and numba)."""
-    from neuralmls.runtime.formats import text_kernel
-    monkeypatch.setattr(text_kernel, "MIN_BYTES", 1 << 62)
+    from neuralmls.runtime.formats import text_io_kernel
+    monkeypatch.setattr(text_io_kernel, "MIN_BYTES", 1 << 62)
 
 
 def test_eight_bit_names_and_comments_come_back_byte_for_byte(teapot_rig, tmp_path, monkeypatch):
@@ -245,8 +245,8 @@ def test_a_byte_order_mark_keeps_the_first_vertex(teapot_rig, tmp_path, monkeypa
     """A UTF-8 BOM (Windows tools) before the first ``v`` line: that vertex is read (faces
     keep their meaning), and the output starts with the BOM, every other byte as read."""
     from neuralmls.cli import main
-    from neuralmls.runtime.formats import open_asset, text_kernel
-    monkeypatch.setattr(text_kernel, "MIN_BYTES", 0 if compiled else 1 << 62)
+    from neuralmls.runtime.formats import open_asset, text_io_kernel
+    monkeypatch.setattr(text_io_kernel, "MIN_BYTES", 0 if compiled else 1 << 62)
     bom = b"\xef\xbb\xbf"
     if suffix == ".obj":
         body = b"v 0 0 0\nv 1 0 0\nv 0 1 0\nv 0 0 1\nf 1 2 3\nf 1 3 4\n"

@@ -252,7 +252,7 @@ def test_usd_stage_triangles_index_the_stage_points(tmp_path):
     from pxr import Usd, UsdGeom
 
     from neuralmls.runtime.formats.usd import load_stage_points
-    from neuralmls.runtime.formats.usd_stage import stage_triangles
+    from neuralmls.runtime.formats.usd.stage import stage_triangles
     path = tmp_path / "two.usda"
     stage = Usd.Stage.CreateNew(str(path))
     quad = [(0, 0, 0), (1, 0, 0), (1, 1, 0), (0, 1, 0)]

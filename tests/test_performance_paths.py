@@ -195,7 +195,7 @@ def test_bench_command_runs_end_to_end(teapot_rig, tmp_path, capsys):
     assert e2e["max_abs_difference_to_reference"] < 1e-4
     assert report["memory"]["peak_rss_mb"] > 0
     kernels = {k["name"]: k for k in report["machine"]["compiled_kernels"]}
-    assert sorted(kernels) == ["mls", "normals", "text"]
+    assert sorted(kernels) == ["mls", "normals", "obj", "ply", "text", "xyz"]
     assert all(k["active"] == k["status"].startswith("compiled") for k in kernels.values())
 
 

@@ -81,7 +81,7 @@ def test_z_order_boxes_are_compact(rng):
 
 def test_same_logits_as_onnxruntime_on_assets(teapot, teapot_paths, rng):
     _, model, ort_rig = teapot
-    from neuralmls.runtime.formats.obj_document import parse_obj
+    from neuralmls.runtime.formats.obj.document import parse_obj
     pts = parse_obj(teapot_paths[0]).positions
     # dense surface samples (many small boxes) plus points well outside the shape
     lo, hi = pts.min(0), pts.max(0)
@@ -96,7 +96,7 @@ def test_same_logits_as_onnxruntime_on_assets(teapot, teapot_paths, rng):
 def test_second_layer_units_are_dropped_or_folded_exactly(teapot, teapot_paths, rng):
     """On a surface, most second-layer units keep one sign over a box: only the others run."""
     _, model, ort_rig = teapot
-    from neuralmls.runtime.formats.obj_document import parse_obj
+    from neuralmls.runtime.formats.obj.document import parse_obj
     pts = parse_obj(teapot_paths[0]).positions
     x = np.concatenate([pts] * 32) + rng.normal(scale=1e-3, size=(32 * len(pts), 3))  # dense
     pw = PiecewiseMLP.from_model(model, leaf=256)
@@ -162,7 +162,7 @@ def test_self_check_failure_falls_back(teapot, rng):
 
 @pytest.mark.parametrize("shape", ["chair_a", "airplane_a"])
 def test_shared_shapes(trained_rig, shape, rng):
-    from neuralmls.runtime.formats.obj_document import parse_obj
+    from neuralmls.runtime.formats.obj.document import parse_obj
 
     from conftest import shape_dir
     manifest, model = read_rig(trained_rig(shape))

@@ -7,7 +7,7 @@ import pytest
 from neuralmls.cli import main
 from neuralmls.runtime import Rig
 from neuralmls.runtime.formats import open_asset
-from neuralmls.runtime.formats.ply_document import read_ply
+from neuralmls.runtime.formats.ply.document import read_ply
 
 VERTEX = [("x", "f4"), ("y", "f4"), ("z", "f4"), ("nx", "f4"), ("ny", "f4"), ("nz", "f4"),
           ("red", "u1"), ("green", "u1"), ("blue", "u1"), ("quality", "f8")]

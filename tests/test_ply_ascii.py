@@ -6,8 +6,9 @@ read; deformed the same."""
 import numpy as np
 import pytest
 from neuralmls.cli import main
-from neuralmls.runtime.formats import text_kernel
-from neuralmls.runtime.formats.ply_document import read_ply
+from neuralmls.runtime.formats import text_io, text_io_kernel
+from neuralmls.runtime.formats.ply import kernel as ply_kernel
+from neuralmls.runtime.formats.ply.document import read_ply
 from test_ply import VERTEX, _binary_ply, _mesh, assert_refused_in_one_line
 
 PLY_NAMES = {"f4": "float", "f8": "double", "u1": "uchar", "i4": "int"}
@@ -41,17 +42,17 @@ def _ascii_twin(pts, normals, faces, crlf=False, messy=False):
 def reader(request, monkeypatch):
     """Both readers: the numpy one, and the compiled scanner (numba) for any size."""
     if request.param == "compiled":
-        if text_kernel.kernels() is None:
-            pytest.skip(f"numba kernels unavailable: {text_kernel._KERNELS.error}")
-        monkeypatch.setattr(text_kernel, "MIN_BYTES", 0)
+        if ply_kernel.kernels() is None:
+            pytest.skip(f"numba kernels unavailable: {ply_kernel._KERNELS.error}")
+        monkeypatch.setattr(text_io_kernel, "MIN_BYTES", 0)
     used = []
-    scan = text_kernel.scan_ply_rows
+    scan = ply_kernel.scan_ply_rows
 
     def spy(*args, **kwargs):
         got = scan(*args, **kwargs)
         used.append(got is not None)
         return got
-    monkeypatch.setattr(text_kernel, "scan_ply_rows", spy)
+    monkeypatch.setattr(ply_kernel, "scan_ply_rows", spy)
     return request.param, used
 
 
@@ -94,7 +95,8 @@ def test_ascii_ply_deforms_like_its_binary_twin_and_keeps_its_layout(teapot_rig,
         assert old[i].split()[6:] == new[i].split()[6:]  # colours, quality as written
         assert old[i][-1:] == new[i][-1:]  # a trailing space too
     # the same bytes without numba (numpy splice, Python's formatting)
-    monkeypatch.setattr(text_kernel, "kernels", lambda: None)
+    monkeypatch.setattr(ply_kernel, "kernels", lambda: None)
+    monkeypatch.setattr(text_io_kernel, "kernels", lambda: None)
     again = tmp_path / "again.ply"
     assert main(["deform", str(teapot_rig), str(src), "-d", f"{cp}:lift", "-o", str(again),
                  "-q"]) == 0
@@ -137,9 +139,9 @@ def test_faces_with_more_lists_are_walked(tmp_path, reader):
 
 def test_many_rows_with_several_lists_take_the_compiled_scanner(tmp_path, monkeypatch):
     """In a small file too: a Python walk over many such rows costs more than numba."""
-    from neuralmls.runtime.formats import ply_ascii
-    if text_kernel.kernels() is None:
-        pytest.skip(f"numba kernels unavailable: {text_kernel._KERNELS.error}")
+    from neuralmls.runtime.formats.ply import ascii as ply_ascii
+    if ply_kernel.kernels() is None:
+        pytest.skip(f"numba kernels unavailable: {ply_kernel._KERNELS.error}")
     head = ["ply", "format ascii 1.0", "element vertex 4", "property float x",
             "property float y", "property float z", "element face 3",
             "property list uchar int vertex_indices", "property list uchar float texcoord",
@@ -150,8 +152,8 @@ def test_many_rows_with_several_lists_take_the_compiled_scanner(tmp_path, monkey
     path.write_text("\n".join(head + rows) + "\n")
     walked = read_ply(path).triangles.tolist()
     used = []
-    scan = text_kernel.scan_ply_rows
-    monkeypatch.setattr(text_kernel, "scan_ply_rows",
+    scan = ply_kernel.scan_ply_rows
+    monkeypatch.setattr(ply_kernel, "scan_ply_rows",
                         lambda *a, **k: used.append(1) or scan(*a, **k))
     monkeypatch.setattr(ply_ascii, "WALK_ROWS", 2)
     assert read_ply(path).triangles.tolist() == walked == [[0, 1, 2], [0, 2, 3], [0, 1, 2],
@@ -248,7 +250,7 @@ def test_small_ascii_writes_do_not_load_numba(tmp_path):
     import sys
     path = tmp_path / "s.ply"
     path.write_bytes(_ascii(*QUAD))
-    code = ("import sys; from neuralmls.runtime.formats.ply_document import read_ply; "
+    code = ("import sys; from neuralmls.runtime.formats.ply.document import read_ply; "
             f"d = read_ply({str(path)!r}); d.render_bytes(d.positions + 1.0); "
             "print('numba' in sys.modules)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
@@ -257,7 +259,7 @@ def test_small_ascii_writes_do_not_load_numba(tmp_path):
 
 
 def test_errors_name_the_right_line_past_the_first_block(tmp_path, monkeypatch, reader):
-    from neuralmls.runtime.formats import ply_ascii
+    from neuralmls.runtime.formats.ply import ascii as ply_ascii
     monkeypatch.setattr(ply_ascii, "CHUNK_LINES", 3)
     rows = ["%d 0 0" % i for i in range(20)]
     rows[13] = "0 zz 0"
@@ -282,7 +284,7 @@ def test_float_values_beyond_float32_become_inf_quietly(teapot_rig, tmp_path, ca
 
 def test_a_large_ascii_cloud_is_read_in_blocks(tmp_path, rng, monkeypatch):
     """Blocks of a few rows give the same document and bytes as one block."""
-    from neuralmls.runtime.formats import ply_ascii
+    from neuralmls.runtime.formats.ply import ascii as ply_ascii
     pts = rng.normal(size=(1000, 3)).astype(np.float32)
     path = tmp_path / "c.ply"
     path.write_bytes(_ascii(*["%.9g %.9g %.9g" % tuple(p) for p in pts.tolist()], vertex=1000))
@@ -290,9 +292,9 @@ def test_a_large_ascii_cloud_is_read_in_blocks(tmp_path, rng, monkeypatch):
     moved = whole.positions * 2.0
     want = whole.render_bytes(moved)
     monkeypatch.setattr(ply_ascii, "CHUNK_LINES", 7)
-    monkeypatch.setattr(text_kernel, "SPLICE_LINES", 13)
-    monkeypatch.setattr(text_kernel, "SPLICE_LINES_NUMPY", 11)
-    monkeypatch.setattr(text_kernel, "SPLICE_BYTES", 100)
+    monkeypatch.setattr(text_io, "SPLICE_LINES", 13)
+    monkeypatch.setattr(text_io, "SPLICE_LINES_NUMPY", 11)
+    monkeypatch.setattr(text_io, "SPLICE_BYTES", 100)
     doc = read_ply(path)
     assert np.array_equal(doc.positions, pts.astype(np.float64))
     assert doc.render_bytes(moved) == want

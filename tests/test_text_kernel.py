@@ -5,10 +5,13 @@ import numpy as np
 import pytest
 
 from neuralmls.runtime.errors import AssetError
-from neuralmls.runtime.formats import obj_document, text_kernel
+from neuralmls.runtime.formats import text_io, text_io_kernel
+from neuralmls.runtime.formats.obj import document as obj_document
+from neuralmls.runtime.formats.obj import kernel as obj_kernel
 
-pytestmark = pytest.mark.skipif(text_kernel.kernels() is None,
-                                reason=f"compiled kernels unavailable ({text_kernel._KERNELS.error})")
+pytestmark = pytest.mark.skipif(
+    text_io_kernel.kernels() is None or obj_kernel.kernels() is None,
+    reason=f"compiled kernels unavailable ({text_io_kernel._KERNELS.error or obj_kernel._KERNELS.error})")
 
 FIELDS = ("positions", "normals", "v_line", "vn_line", "vn_vertex", "face_sizes",
           "face_vertices", "face_normal_index", "mtllib_line", "face_count", "has_cr")
@@ -16,11 +19,11 @@ FIELDS = ("positions", "normals", "v_line", "vn_line", "vn_vertex", "face_sizes"
 
 def _both(path, monkeypatch):
     """(compiled document or None, numpy/Python document)."""
-    monkeypatch.setattr(text_kernel, "MIN_BYTES", 0)
+    monkeypatch.setattr(text_io_kernel, "MIN_BYTES", 0)
     fast = obj_document.parse_obj(path)
-    monkeypatch.setattr(text_kernel, "MIN_BYTES", 1 << 62)
+    monkeypatch.setattr(text_io_kernel, "MIN_BYTES", 1 << 62)
     slow = obj_document.parse_obj(path)
-    monkeypatch.setattr(text_kernel, "MIN_BYTES", 0)
+    monkeypatch.setattr(text_io_kernel, "MIN_BYTES", 0)
     return (fast if fast.raw is not None else None), slow
 
 
@@ -34,7 +37,7 @@ def test_numbers_are_written_exactly_as_percent_g(prec):
         [0.5, 1.5, 2.5, 0.125, -0.0, 0.0, 1e-5, 1e-4, 99999999.5, 999999999.5, 1e9, 1e16,
          123456789.0, 5e-324, 1.7e308, 0.1, 0.3, 1 / 3, 9.9999999995, 0.00012345678949]])
     values = values[: len(values) // 3 * 3].reshape(-1, 3)
-    text, offsets = text_kernel.format_lines(values, b"v ", prec, threads=2)
+    text, offsets = text_io.format_lines(values, b"v ", prec, threads=2)
     fmt = "v " + " ".join([f"%.{prec}g"] * 3)
     got = bytes(text).decode()
     want = "".join(fmt % tuple(row) for row in values.tolist())
@@ -97,9 +100,9 @@ def test_reading_and_writing_match_the_numpy_path(tmp_path, monkeypatch, seed):
         # pieces end mid-file, before a replaced line's ending, after ``per_piece`` replaced
         # lines or ``budget`` input bytes; untouched stretches of at least ``gap`` bytes go
         # out as views of the input (the rest as spliced copies)
-        monkeypatch.setattr(text_kernel, "SPLICE_LINES", per_piece)
-        monkeypatch.setattr(text_kernel, "SPLICE_GAP", gap)
-        monkeypatch.setattr(text_kernel, "SPLICE_BYTES", budget)
+        monkeypatch.setattr(text_io, "SPLICE_LINES", per_piece)
+        monkeypatch.setattr(text_io, "SPLICE_GAP", gap)
+        monkeypatch.setattr(text_io, "SPLICE_BYTES", budget)
         pieces = list(fast.render_pieces(moved, normals, replaced))
         assert len(pieces) > 1
         assert b"".join(bytes(p) for p in pieces) == want
@@ -113,9 +116,9 @@ def test_reading_and_writing_match_the_numpy_path(tmp_path, monkeypatch, seed):
 
 def test_splicing_without_replaced_lines_gives_the_input(monkeypatch):
     raw = b"vt 0 1\nf 1 2 3\n"
-    empty = (np.zeros(0, np.int64), text_kernel.given([]))
+    empty = (np.zeros(0, np.int64), text_io.given([]))
     starts, ends = np.array([0, 7]), np.array([6, 13])
-    assert b"".join(bytes(p) for p in text_kernel.splice_pieces(raw, starts, ends, [empty])) \
+    assert b"".join(bytes(p) for p in text_io.splice_pieces(raw, starts, ends, [empty])) \
         == raw
 
 
@@ -129,7 +132,7 @@ def test_splicing_without_replaced_lines_gives_the_input(monkeypatch):
 def test_irregular_files_get_the_numpy_paths_errors(tmp_path, monkeypatch, text, needle):
     path = tmp_path / "bad.obj"
     path.write_text(text)
-    monkeypatch.setattr(text_kernel, "MIN_BYTES", 0)
+    monkeypatch.setattr(text_io_kernel, "MIN_BYTES", 0)
     with pytest.raises(AssetError, match=needle):
         obj_document.parse_obj(path)
 
@@ -137,7 +140,7 @@ def test_irregular_files_get_the_numpy_paths_errors(tmp_path, monkeypatch, text,
 def test_tails_and_unusual_numbers_fall_back_or_stay_exact(tmp_path, monkeypatch):
     path = tmp_path / "t.obj"
     path.write_text("v 1 2 3 1.0\nv 0.1234567890123456789 2e400 3\nf 1 2 1\n")
-    monkeypatch.setattr(text_kernel, "MIN_BYTES", 0)
+    monkeypatch.setattr(text_io_kernel, "MIN_BYTES", 0)
     with pytest.raises(AssetError, match="not finite"):  # 2e400 overflows: the error stays
         obj_document.parse_obj(path)
     path.write_text("v 0.12345678901234567890 1e-30 -3.5E+2\nv 1 1 1\nf 1 2 1\n")
@@ -152,7 +155,7 @@ def test_large_deform_through_the_cli_is_byte_identical(tmp_path, monkeypatch, t
     asset, cp = teapot_paths
     outs = []
     for limit, name in ((0, "fast.obj"), (1 << 62, "slow.obj")):
-        monkeypatch.setattr(text_kernel, "MIN_BYTES", limit)
+        monkeypatch.setattr(text_io_kernel, "MIN_BYTES", limit)
         assert main(["deform", str(teapot_rig), str(asset), "-d", f"{cp}:tall_lid", "-o",
                      str(tmp_path / name), "-q"]) == 0
         outs.append((tmp_path / name).read_bytes())
@@ -161,10 +164,10 @@ def test_large_deform_through_the_cli_is_byte_identical(tmp_path, monkeypatch, t
 
 def test_without_numba_the_numpy_path_is_used(monkeypatch):
     from neuralmls.runtime.compiled import Kernels
-    fresh = Kernels(vars(text_kernel), {"format": text_kernel._format_rows})
-    monkeypatch.setattr(text_kernel, "_KERNELS", fresh)
+    fresh = Kernels(vars(text_io_kernel), {"format": text_io_kernel._format_rows})
+    monkeypatch.setattr(text_io_kernel, "_KERNELS", fresh)
     monkeypatch.setenv("NEURALMLS_NO_NUMBA", "1")
-    assert text_kernel.kernels() is None and not text_kernel.worth_it(1 << 40)
+    assert text_io_kernel.kernels() is None and not text_io_kernel.worth_it(1 << 40)
     assert "NEURALMLS_NO_NUMBA" in fresh.error
 
 
@@ -209,13 +212,13 @@ def _write_random_xyz(path, rng, normals, extra, crlf, last_newline):
 
 @pytest.mark.parametrize("seed", range(8))
 def test_xyz_reading_and_writing_match_the_python_path(tmp_path, monkeypatch, seed):
-    from neuralmls.runtime.formats import point_cloud
+    from neuralmls.runtime.formats.xyz import document as point_cloud
     rng = np.random.default_rng(100 + seed)
     path = _write_random_xyz(tmp_path / "c.xyz", rng, normals=seed % 2 == 0,
                              extra=seed % 4 < 2, crlf=seed % 3 == 0, last_newline=seed % 5 != 0)
-    monkeypatch.setattr(text_kernel, "MIN_BYTES", 0)
+    monkeypatch.setattr(text_io_kernel, "MIN_BYTES", 0)
     fast = point_cloud.parse_xyz(path)
-    monkeypatch.setattr(text_kernel, "MIN_BYTES", 1 << 62)
+    monkeypatch.setattr(text_io_kernel, "MIN_BYTES", 1 << 62)
     slow = point_cloud.parse_xyz(path)
     assert fast.raw is not None and slow.raw is None
     assert np.array_equal(fast.positions, slow.positions)
@@ -229,8 +232,8 @@ def test_xyz_reading_and_writing_match_the_python_path(tmp_path, monkeypatch, se
 
 
 def test_xyz_outside_the_fast_path_is_read_by_python(tmp_path, monkeypatch):
-    from neuralmls.runtime.formats import point_cloud
-    monkeypatch.setattr(text_kernel, "MIN_BYTES", 0)
+    from neuralmls.runtime.formats.xyz import document as point_cloud
+    monkeypatch.setattr(text_io_kernel, "MIN_BYTES", 0)
     for text in ("1,2,3\n4,5,6\n", "1 2 3 label\n", "1 2 3\x0b\n", "1 2 3 é\n", "1 2 nan\n"):
         (tmp_path / "c.xyz").write_bytes(text.encode())
         doc = point_cloud.parse_xyz(tmp_path / "c.xyz")

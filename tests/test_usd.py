@@ -174,7 +174,7 @@ def test_teapot_payload_variants_match_the_obj_path(teapot_rig, teapot_paths, tm
     rest = world_points(teapot, path)
     np.testing.assert_allclose(world_points(out, path), rig.deform(rest, q), atol=1e-5)
     # the OBJ export of the same teapot deforms to the same positions
-    from neuralmls.runtime.formats.obj_document import parse_obj
+    from neuralmls.runtime.formats.obj.document import parse_obj
     obj = parse_obj(teapot_paths[0]).positions
     np.testing.assert_allclose(obj, rest, atol=1e-5)  # same points, same order
     np.testing.assert_allclose(world_points(out, path), rig.deform(obj, q), atol=1e-4)
@@ -500,7 +500,7 @@ def test_animated_transform_with_static_points(box_rig, box_cp, tmp_path):
 
 _PREFETCH_DRIVER = """
 import sys, threading
-import neuralmls.runtime.formats.usd as usd
+import neuralmls.runtime.formats.usd.format as usd
 seen, start = [], threading.Thread.start
 def recording_start(self):
     seen.append((self.name, all(m in sys.modules for m in

@@ -241,7 +241,7 @@ def test_animate_time_samples_skinned_points_and_keeps_the_skeleton(character, t
 def test_maps_to_bind_of_some_rows_equals_those_rows_of_all():
     """The lazy normal fallback takes the maps of a few points to bind space: rows=
     gives those points' rows of the full conversion (a singular row stays identity)."""
-    from neuralmls.runtime.formats.usd_skel import SkinBinding
+    from neuralmls.runtime.formats.usd.skel import SkinBinding
     rng = np.random.default_rng(5)
     lin = rng.normal(size=(40, 3, 3))
     lin[7] = 0.0  # singular skinning matrix

@@ -333,7 +333,7 @@ def _train(ws, positions, name="deg"):
 
 
 def _pts(ws):
-    from neuralmls.runtime.formats.obj_document import parse_obj
+    from neuralmls.runtime.formats.obj.document import parse_obj
     return parse_obj(ws / "teapot.obj").positions
 
 

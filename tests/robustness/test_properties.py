@@ -12,7 +12,7 @@ from hypothesis.extra.numpy import arrays
 from neuralmls.runtime.control_points import parse_control_points
 from neuralmls.runtime.errors import AssetError, ControlPointError
 from neuralmls.runtime import mls
-from neuralmls.runtime.formats.obj_document import parse_obj
+from neuralmls.runtime.formats.obj.document import parse_obj
 
 # derandomize: CI runs exactly the examples that were run here (no flaky new seeds).
 FAST = settings(max_examples=60, deadline=None, derandomize=True,

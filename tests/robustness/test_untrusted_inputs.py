@@ -373,7 +373,7 @@ def test_full_disk_while_writing(ws, out):
     no output and no temporary left."""
     from pxr import Usd, UsdGeom
 
-    from neuralmls.runtime.formats.obj_document import parse_obj
+    from neuralmls.runtime.formats.obj.document import parse_obj
     stage = Usd.Stage.CreateNew(str(ws / "tp.usda"))
     UsdGeom.Points.Define(stage, "/tp").GetPointsAttr().Set(
         parse_obj(ws / "teapot.obj").positions.astype(np.float32).tolist())
@@ -431,7 +431,7 @@ def test_sigterm_during_a_write_removes_the_temporary(ws):
     """SIGTERM mid-write ends the CLI with 128 + 15 after removing its temporary."""
     script = textwrap.dedent("""
         import contextlib, os, signal, sys, time
-        import neuralmls.runtime.formats.obj as assets
+        import neuralmls.runtime.formats.obj.format as assets
         from neuralmls.cli import main
         real = assets.atomic_path
         @contextlib.contextmanager
@@ -533,7 +533,7 @@ def test_temperature_range_is_one_definition():
 
 def test_extreme_temperatures_in_range_give_finite_weights(teapot_rig, teapot_paths):
     from neuralmls.runtime import Rig
-    from neuralmls.runtime.formats.obj_document import parse_obj
+    from neuralmls.runtime.formats.obj.document import parse_obj
     from neuralmls.runtime.rig import TEMPERATURE_RANGE
     pts = parse_obj(teapot_paths[0]).positions
     for engine in ("onnxruntime", "piecewise"):

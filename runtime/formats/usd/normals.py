@@ -11,9 +11,9 @@ and a note says so.
 
 import numpy as np
 
-from ..mls import transform_normals
-from ..normals import fitted_mesh_normals, value_groups
-from .usd_stage import _rest_time, _usd_time, _vec3_array
+from ...mls import transform_normals
+from ...normals import fitted_mesh_normals, value_groups
+from .stage import _rest_time, _usd_time, _vec3_array
 
 def _as_vt(template, array):
     """A Vt array of the same type as ``template`` holding ``array``."""

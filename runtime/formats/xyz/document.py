@@ -11,10 +11,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..bounded_read import read_regular_file
-from ..errors import AssetError
-from . import text_kernel
-from .base import split_bom
+from ...bounded_read import read_regular_file
+from ...errors import AssetError
+from . import kernel
+from ..base import split_bom
 
 
 def _read_bytes(path, what):
@@ -36,11 +36,11 @@ class XyzDocument:
 
     def render_bytes(self, positions, normals=None):
         """:meth:`render` as UTF-8 bytes; files read by the compiled scanner are rebuilt
-        by it (:mod:`.text_kernel`: the same bytes, without Python strings)."""
+        by it (:mod:`.kernel`: the same bytes, without Python strings)."""
         if self.raw is None:
             return self.bom + self.render(positions, normals).encode("utf-8")
         use = normals is not None and self.normals is not None
-        out = text_kernel.render_xyz(self.raw, self.scan, positions,
+        out = kernel.render_xyz(self.raw, self.scan, positions,
                                      normals if use else None, use)
         return self.bom + out.tobytes() if self.bom else out
 
@@ -72,8 +72,8 @@ def parse_xyz(path):
 def _parse_xyz_body(path, raw):
     if b"\x00" in raw[:65536]:
         raise AssetError(f"{path}: not a text .xyz file (binary data)")
-    if text_kernel.worth_it(len(raw)) and text_kernel.xyz_fast_path(raw):
-        scan = text_kernel.scan_xyz(raw)
+    if kernel.worth_it(len(raw)) and kernel.xyz_fast_path(raw):
+        scan = kernel.scan_xyz(raw)
         if scan is not None and np.isfinite(scan["positions"]).all():
             doc = XyzDocument(path=str(path), lines=None, positions=scan["positions"],
                               point_line=scan["point_line"], tails=None, raw=raw, scan=scan)

@@ -13,11 +13,12 @@ comment and element stays as read. A ``float`` value is written as ``%.9g`` of t
 float32 it stands for (it reads back as that float), a ``double`` as ``%.17g``; three
 replaced values in a row (``x y z``) are joined by single spaces.
 
-Large files (``text_kernel.worth_it``) are read by a compiled row scanner
-(:func:`.text_kernel.scan_ply_rows`); anything it finds irregular, and every smaller file
-or an install without numba, is read by numpy in blocks of CHUNK_LINES rows (bounded
-temporaries), which owns every error message. The output is spliced piece by piece
-(:func:`.text_kernel.splice_pieces`).
+The compiled row scanner (:func:`.kernel.scan_ply_rows`) reads large files
+(``kernel.worth_it``) and, in a file of any size, at least WALK_ROWS rows that numpy cannot
+split (several lists, which Python would walk row by row: :func:`_compiled_rows`).
+Anything it finds irregular, the other rows, and every file on an install without numba
+are read by numpy in blocks of CHUNK_LINES rows (bounded temporaries), which owns every
+error message. The output is spliced piece by piece (:func:`..text_io.splice_pieces`).
 """
 
 import math
@@ -26,8 +27,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..errors import AssetError
-from . import text_kernel
+from ...errors import AssetError
+from .. import text_io
+from . import kernel
 
 CHUNK_LINES = 1 << 17  # element rows tokenised at once
 WALK_ROWS = 1 << 16  # rows from which the compiled scanner reads what Python would walk
@@ -98,7 +100,7 @@ def render_ascii_ply(raw, layout, positions, normals=None):
     for j, (which, axes, precs, _, _) in enumerate(runs):
         spans = np.arange(n, dtype=np.int64) * len(runs) + j
         parts.append((spans, _values_text(values[which][:, list(axes)], precs)))
-    yield from text_kernel.splice_pieces(raw, span_starts, span_ends, parts)
+    yield from text_io.splice_pieces(raw, span_starts, span_ends, parts)
 
 
 # --------------------------------------------------------------------------- reading
@@ -234,7 +236,7 @@ def _read_vertices(path, buf, starts, ends, vertex, columns, numbers, row0):
     n, p = len(starts), len(vertex.properties)
     order = sorted(columns, key=lambda k: columns[k][0])
     groups = _run_groups(order, columns)
-    if text_kernel.worth_it(len(buf)):
+    if kernel.worth_it(len(buf)):
         fast = _scan_vertices(buf, starts, ends, p, columns, order, groups)
         if fast is not None:
             return fast
@@ -291,7 +293,7 @@ def _scan_vertices(buf, starts, ends, p, columns, order, groups):
     for name in order:
         want[columns[name][0]] = slot[name]
     runs = [(slot[g[0]], slot[g[-1]]) for g in groups]
-    got = text_kernel.scan_ply_rows(buf, starts, ends, [0] * p, want=want, runs=runs)
+    got = kernel.scan_ply_rows(buf, starts, ends, [0] * p, want=want, runs=runs)
     if got is None:
         return None
     values = got["values"]
@@ -332,7 +334,7 @@ def _read_faces(path, buf, starts, ends, element, numbers, row0, vertex_count):
     """(sizes (f,), corners (sum,)) int64 of the face element's corner lists."""
     where = _list_position(path, element)
     if len(starts) and _compiled_rows(buf, starts, walked=where is None):
-        got = text_kernel.scan_ply_rows(buf, starts, ends, _kinds(element, FACE_LISTS))
+        got = kernel.scan_ply_rows(buf, starts, ends, _kinds(element, FACE_LISTS))
         if got is not None:
             return _checked_corners(path, got["sizes"], got["items"], vertex_count, numbers,
                                     row0)
@@ -377,12 +379,12 @@ def _compiled_rows(buf, starts, walked=False):
     """Whether the compiled scanner should read these rows: a large file, or rows that
     numpy cannot split (several lists: a Python walk, ~10 us a row) numerous enough that
     loading numba costs less (WALK_ROWS)."""
-    return text_kernel.worth_it(len(buf)) or (
-        walked and len(starts) >= WALK_ROWS and text_kernel.kernels() is not None)
+    return kernel.worth_it(len(buf)) or (
+        walked and len(starts) >= WALK_ROWS and kernel.kernels() is not None)
 
 
 def _kinds(element, collected=()):
-    """Per property of ``element``, for :func:`.text_kernel.scan_ply_rows`: 0 scalar, 1 a
+    """Per property of ``element``, for :func:`.kernel.scan_ply_rows`: 0 scalar, 1 a
     list named in ``collected``, 2 another list."""
     return [0 if kind == "scalar" else 1 if name in collected else 2
             for name, kind, _ in element.properties]
@@ -445,7 +447,7 @@ def _check_rows(path, buf, starts, ends, element, numbers, row0):
     if not len(starts):
         return
     lists = any(kind == "list" for _, kind, _ in element.properties)
-    if _compiled_rows(buf, starts, walked=lists) and text_kernel.scan_ply_rows(
+    if _compiled_rows(buf, starts, walked=lists) and kernel.scan_ply_rows(
             buf, starts, ends, _kinds(element)) is not None:
         return
     if lists:
@@ -470,7 +472,7 @@ def _scalar_rows(path, buf, starts, ends, element, numbers, first):
 
 # --------------------------------------------------------------------------- writing
 def _values_text(values, precs):
-    """A replacement's text maker (:func:`.text_kernel.splice_pieces`) for the rows of
+    """A replacement's text maker (:func:`..text_io.splice_pieces`) for the rows of
     ``values`` (n, m): each row's m numbers, single spaces between them."""
     m = values.shape[1]
     stored = values.copy()
@@ -478,9 +480,9 @@ def _values_text(values, precs):
         if prec == 9:  # a float property: the float32 it will read back as
             stored[:, c] = _float32(stored[:, c])
     if m == 3 and len(set(precs)) == 1:
-        return text_kernel.formatted(stored, b"", precs[0])
+        return text_io.formatted(stored, b"", precs[0])
     fmt = " ".join(f"%.{p}g" for p in precs)
 
     def make(rows):
-        return text_kernel.python_lines(stored[rows], fmt)
+        return text_io.python_lines(stored[rows], fmt)
     return make

@@ -16,11 +16,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..bounded_read import read_regular_file
-from ..errors import AssetError
-from .base import fan_triangulate
-from .ply_ascii import FACE_LISTS, read_ascii_ply, render_ascii_ply
-from .ply_header import PLY_TYPES, parse_ply_header
+from ...bounded_read import read_regular_file
+from ...errors import AssetError
+from ..base import fan_triangulate
+from .ascii import FACE_LISTS, read_ascii_ply, render_ascii_ply
+from .header import PLY_TYPES, parse_ply_header
 
 
 @dataclass

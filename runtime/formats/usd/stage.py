@@ -7,17 +7,17 @@ skinned prims (at the skeleton's rest pose, :mod:`.usd_skel`). Points go to the 
 space (the stage's world space) through each prim's local-to-world transform.
 """
 
-import fnmatch
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from ..bounded_read import check_regular_file
-from ..errors import AssetError
-from ..transforms import invertible, is_affine, np_matrix, to_world
-from .base import check_asset_points, fan_triangulate
-from .usd_skel import resolve_rest, skin_bindings
+from ...bounded_read import check_regular_file
+from ...errors import AssetError
+from ...transforms import invertible, is_affine, np_matrix, to_world
+from ..base import check_asset_points, fan_triangulate
+from ..scene_common import selected as _selected
+from .skel import resolve_rest, skin_bindings
 
 def _pxr():
     from pxr import Gf, Sdf, Tf, Usd, UsdGeom, Vt
@@ -54,13 +54,13 @@ def open_stage(path):
     try:
         stage = Usd.Stage.Open(str(p), Usd.Stage.LoadAll)
     except Tf.ErrorException as exc:
-        raise AssetError(f"{p}: cannot open USD stage ({_first_line(exc)})") from None
+        raise AssetError(f"{p}: cannot open USD stage ({_pxr_first_line(exc)})") from None
     if stage is None:
         raise AssetError(f"{p}: cannot open USD stage")
     return stage
 
 
-def _first_line(exc):
+def _pxr_first_line(exc):
     for line in str(exc).splitlines():
         line = line.strip()
         if line and not line.startswith(("Error in", "Failed", "--")):
@@ -71,14 +71,6 @@ def _first_line(exc):
 def composition_warnings(stage):
     errors = stage.GetCompositionErrors() if hasattr(stage, "GetCompositionErrors") else []
     return [f"composition: {str(e).strip().splitlines()[0][:200]}" for e in errors]
-
-
-def _selected(path, patterns):
-    if not patterns:
-        return True
-    parts = path.split("/")
-    prefixes = ["/".join(parts[:i]) for i in range(2, len(parts) + 1)]
-    return any(fnmatch.fnmatchcase(pre, pat) for pat in patterns for pre in prefixes)
 
 
 def _vec3_array(value):
@@ -272,15 +264,6 @@ def _nothing_to_deform(path, geo, filtered):
     return (f"{path}: no deformable geometry (no PointBased prims with points"
             + (" matching the filters" if filtered else "") + ")"
             + (f"; skipped {why}{more}" if why else ""))
-
-
-def load_stage_points(path, prims=None, purposes=None, instancing="transform"):
-    """Open a stage and collect its geometry (training and fingerprints use ``.points``)."""
-    stage = open_stage(path)
-    geo = collect_geometry(stage, path, prims=prims, purposes=purposes, instancing=instancing)
-    if not len(geo.points):
-        raise AssetError(_nothing_to_deform(path, geo, prims or purposes))
-    return geo
 
 
 def stage_triangles(geo):

@@ -1,11 +1,11 @@
 """``.xyz`` point clouds as a one-piece asset: ``x y z`` then any columns, kept verbatim
 (:mod:`.point_cloud`); unit normals in columns 4-6 follow the deformation's Jacobian."""
 
-from ..atomic_io import atomic_write_bytes
-from ..mls import transform_normals
-from .base import Format, OnePieceAsset, check_asset_points, prefetch_mls
-from . import text_kernel
-from .point_cloud import parse_xyz
+from ...atomic_io import atomic_write_bytes
+from ...mls import transform_normals
+from ..base import Format, OnePieceAsset, check_asset_points, prefetch_mls
+from . import kernel
+from .document import parse_xyz
 
 
 class XyzAsset(OnePieceAsset):
@@ -32,7 +32,7 @@ class XyzAsset(OnePieceAsset):
 
 def prefetch(path):
     """The compiled reader (a large file) and MLS kernel, in the background."""
-    text_kernel.prefetch(path)
+    kernel.prefetch(path)
     prefetch_mls(path)
 
 

@@ -20,8 +20,8 @@ from urllib.parse import unquote
 
 import numpy as np
 
-from ..bounded_read import read_regular_file
-from ..errors import AssetError, DependencyError
+from ...bounded_read import read_regular_file
+from ...errors import AssetError, DependencyError
 
 MAX_FILE_BYTES = 2 << 30  # a .glb, a .gltf or one external buffer (GLB lengths are 32-bit)
 MAX_JSON_BYTES = 256 << 20

@@ -15,10 +15,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..bounded_read import read_regular_file
-from ..errors import AssetError
-from . import text_kernel
-from .base import fan_triangulate, split_bom
+from ...bounded_read import read_regular_file
+from ...errors import AssetError
+from .. import text_io
+from . import kernel
+from ..base import fan_triangulate, split_bom
 
 
 @dataclass
@@ -79,22 +80,22 @@ class ObjDocument:
 
     def render_pieces(self, positions, normals=None, replaced=None):
         """:meth:`render_bytes` in consecutive pieces: large files read by the compiled
-        scanner are spliced piece by piece without building text (:mod:`.text_kernel`),
+        scanner are spliced piece by piece without building text (:mod:`..text_io`),
         so their output never exists whole in memory; the bytes are the same."""
         if self.raw is None:
             yield self.bom + self.render(positions, normals, replaced).encode(
                 "utf-8", "surrogateescape")
             return
-        parts = [(self.v_line, text_kernel.formatted(positions, b"v ", 9))]
+        parts = [(self.v_line, text_io.formatted(positions, b"v ", 9))]
         if normals is not None and len(self.vn_line):
-            parts.append((self.vn_line, text_kernel.formatted(normals, b"vn ", 7)))
+            parts.append((self.vn_line, text_io.formatted(normals, b"vn ", 7)))
         if replaced:
             idx = sorted(replaced)
-            parts.append((np.array(idx, dtype=np.int64), text_kernel.given(
+            parts.append((np.array(idx, dtype=np.int64), text_io.given(
                 [replaced[i].rstrip("\r\n").encode("utf-8", "surrogateescape") for i in idx])))
         if self.bom:
             yield self.bom
-        yield from text_kernel.splice_pieces(self.raw, self.line_starts, self.line_ends, parts)
+        yield from text_io.splice_pieces(self.raw, self.line_starts, self.line_ends, parts)
 
     def render(self, positions, normals=None, replaced=None):
         """The file's text with ``positions`` (n, 3), optionally ``normals`` (m, 3) and
@@ -389,7 +390,7 @@ def _parse_obj(path):
 
 
 def _parse_body(path, raw):
-    if text_kernel.worth_it(len(raw)):
+    if kernel.worth_it(len(raw)):
         doc = _parse_compiled(path, raw)
         if doc is not None:
             return doc
@@ -431,7 +432,7 @@ def _parse_body(path, raw):
 def _parse_compiled(path, raw):
     """The compiled scanner's document, or None when the file needs the numpy/Python
     reader (anything irregular: that reader owns every error message)."""
-    scan = text_kernel.scan_obj(raw)
+    scan = kernel.scan_obj(raw)
     if scan is None or not len(scan["positions"]) or not np.isfinite(scan["positions"]).all():
         return None
     sizes, is_face = scan["sizes"], scan["is_face"]
@@ -439,7 +440,7 @@ def _parse_compiled(path, raw):
     normals = scan["normals"]
     vn_vertex = np.full(len(normals), -1, dtype=np.int64)
     if ni is not None:  # as _assemble's np.unique, without its sorted copies
-        text_kernel.kernels()["first_use"](ni, vi, vn_vertex)
+        kernel.kernels()["first_use"](ni, vi, vn_vertex)
     if max(len(scan["positions"]), len(normals)) < 2 ** 31:  # the corner tables kept: half
         vi = vi.astype(np.int32)
         ni = None if ni is None else ni.astype(np.int32)
@@ -456,7 +457,7 @@ def _parse_compiled(path, raw):
                        vn_line=scan["vn_line"], vn_vertex=vn_vertex, face_count=len(sizes),
                        face_sizes=face_sizes, face_vertices=face_vertices,
                        face_normal_index=face_ni,
-                       mtllib_line=np.flatnonzero(scan["kind"] == text_kernel.MTLLIB),
+                       mtllib_line=np.flatnonzero(scan["kind"] == kernel.MTLLIB),
                        has_cr=b"\r" in raw, raw=raw, line_starts=scan["starts"],
                        line_ends=scan["ends"])
 

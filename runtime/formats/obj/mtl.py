@@ -13,7 +13,7 @@ same files; nothing else in either file changes.
 import os
 from pathlib import Path
 
-from ..errors import AssetError
+from ...errors import AssetError
 
 # statements of an .mtl whose last argument(s) name a file
 FILE_STATEMENTS = ("bump", "disp", "decal", "refl", "norm")

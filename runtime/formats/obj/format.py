@@ -10,13 +10,13 @@ import contextlib
 
 import numpy as np
 
-from ..atomic_io import atomic_path, check_not_input
-from ..mls import transform_normals
-from ..normals import fitted_mesh_normals
-from .base import Format, OnePieceAsset, check_asset_points, maps_at, prefetch_mls
+from ...atomic_io import atomic_path, check_not_input
+from ...mls import transform_normals
+from ...normals import fitted_mesh_normals
+from ..base import Format, OnePieceAsset, check_asset_points, maps_at, prefetch_mls
 from .mtl import material_libraries
-from . import text_kernel
-from .obj_document import parse_obj
+from . import kernel
+from .document import parse_obj
 
 
 class ObjAsset(OnePieceAsset):
@@ -72,7 +72,7 @@ class ObjAsset(OnePieceAsset):
 
 def prefetch(path):
     """The compiled reader (a large file) and MLS kernel, in the background."""
-    text_kernel.prefetch(path)
+    kernel.prefetch(path)
     prefetch_mls(path)
 
 

@@ -5,11 +5,11 @@ follow the deformation's Jacobian on a cloud without faces."""
 
 import numpy as np
 
-from ..atomic_io import atomic_path
-from ..mls import transform_normals
-from ..normals import fitted_mesh_normals
-from .base import Format, OnePieceAsset, check_asset_points, maps_at, prefetch_mls
-from .ply_document import read_ply
+from ...atomic_io import atomic_path
+from ...mls import transform_normals
+from ...normals import fitted_mesh_normals
+from ..base import Format, OnePieceAsset, check_asset_points, maps_at, prefetch_mls
+from .document import read_ply
 
 
 class PlyAsset(OnePieceAsset):

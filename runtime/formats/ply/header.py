@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..errors import AssetError
+from ...errors import AssetError
 
 PLY_HEADER_MAX = 65536  # bytes searched for 'end_header'
 PLY_TYPES = {"char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "i2",

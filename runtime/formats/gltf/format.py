@@ -54,15 +54,15 @@ from pathlib import Path
 
 import numpy as np
 
-from ..atomic_io import atomic_path, check_not_input
-from ..errors import OutputError
-from ..mls import transform_normals
-from ..normals import _unit, fitted_mesh_normals, minimal_rotation_apply, value_groups
-from ..transforms import maps_to_local, nearest_rotation, to_local
-from .base import Asset, Format, Sample
-from .gltf_document import ARRAY_BUFFER, FLOAT, data_uri, glb_bytes, load_document
-from .gltf_scene import collect_pieces
-from .usd_skel import invertible_rows
+from ...atomic_io import atomic_path, check_not_input
+from ...errors import OutputError
+from ...mls import transform_normals
+from ...normals import _unit, fitted_mesh_normals, minimal_rotation_apply, value_groups
+from ...transforms import maps_to_local, nearest_rotation, to_local
+from ..base import Asset, Format, Sample
+from .document import ARRAY_BUFFER, FLOAT, data_uri, glb_bytes, load_document
+from .scene import collect_pieces
+from ..scene_common import invertible_rows
 
 SUFFIXES = (".gltf", ".glb")
 

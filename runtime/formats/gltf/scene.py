@@ -17,7 +17,7 @@ ignores the mesh node's own transform::
 x the mesh's (bind-space) point, IBM_j joint j's inverse bind matrix, J_j its node's
 world matrix at rest (the nodes' own TRS, no animation), w_k the point's normalised
 weights over every JOINTS_n/WEIGHTS_n set. The rig sees that rest display; results go
-back through each point's blended matrix (:class:`.usd_skel.SkinBinding`, the same math
+back through each point's blended matrix (:class:`..scene_common.SkinBinding`, the same math
 as UsdSkel), so the written mesh, skinned at rest, is exactly the deformed one. Joints
 and inverse bind matrices are kept: under an animation the deformation rides on the
 bones.
@@ -27,11 +27,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..transforms import invertible, is_affine, to_world
-from .base import check_asset_points, fan_triangulate
-from .gltf_document import FLOAT, WIDTHS
-from .usd_skel import SkinBinding
-from .usd_stage import _selected
+from ...transforms import invertible, is_affine, to_world
+from ..base import check_asset_points, fan_triangulate
+from .document import FLOAT, WIDTHS
+from ..scene_common import SkinBinding, selected as _selected
 
 TRIANGLES, TRIANGLE_STRIP, TRIANGLE_FAN = 4, 5, 6
 GPU_INSTANCING = "EXT_mesh_gpu_instancing"

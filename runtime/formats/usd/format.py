@@ -52,16 +52,16 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import mls
-from ..atomic_io import atomic_path
-from ..errors import AssetError, OutputError
-from ..normals import prefetch as prefetch_normal_sums
-from ..transforms import (invertible, linear_invertible, maps_to_local, matrix_to_quaternion,
+from ... import mls
+from ...atomic_io import atomic_path
+from ...errors import AssetError, OutputError
+from ...normals import prefetch as prefetch_normal_sums
+from ...transforms import (invertible, linear_invertible, maps_to_local, matrix_to_quaternion,
                           nearest_rotation, np_matrix, quat_multiply, to_local, to_world)
-from .base import Asset, AssetOptions, Format, Sample, check_asset_points
-from .usd_normals import _as_vt, _normals_target, _write_normals
-from .usd_skel import joint_frames, moved_skeleton, rigid_motion
-from .usd_stage import (_first_line, _nothing_to_deform, _pxr, _rest_time, _selected,
+from ..base import Asset, AssetOptions, Format, Sample, check_asset_points
+from .normals import _as_vt, _normals_target, _write_normals
+from .skel import joint_frames, moved_skeleton, rigid_motion
+from .stage import (_nothing_to_deform, _pxr_first_line, _pxr, _rest_time, _selected,
                         _time_codes, _usd_time, _vec3_array, collect_geometry, open_stage,
                         stage_triangles)
 
@@ -400,7 +400,7 @@ def _pxr_reason(exc):
         m = re.search(r"^\s*Error in .* : '(.*)'\s*$", line)
         if m:
             return m.group(1)[:200]
-    return _first_line(exc)
+    return _pxr_first_line(exc)
 
 
 def relative_asset_paths(flat, source, folder):

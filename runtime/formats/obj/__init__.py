@@ -1,0 +1,6 @@
+"""OBJ (+ MTL): the format (:mod:`.format`), the document (:mod:`.document`), its compiled
+scanner (:mod:`.kernel`) and material libraries (:mod:`.mtl`)."""
+
+from .format import FORMAT
+
+__all__ = ["FORMAT"]

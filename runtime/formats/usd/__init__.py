@@ -1,0 +1,6 @@
+"""USD stages (pxr): the format (:mod:`.format`), the stage walk (:mod:`.stage`), normals
+(:mod:`.normals`) and UsdSkel (:mod:`.skel`). pxr is imported only when a stage is opened."""
+
+from .format import FORMAT
+
+__all__ = ["FORMAT"]

@@ -1,0 +1,253 @@
+"""Prove that two revisions write the same bytes: every shared asset and deformation in
+../shared/data, deformed by the CLI of a base revision and of another one (default HEAD),
+on this machine with the same Python and the same compiled kernels, then compared by
+sha256.
+
+    .venv/bin/python tools/prove_identical.py --base 361e690 [--head HEAD] [--work DIR]
+        [--data ../shared/data] [--steps 40] [--bench]
+
+Each revision is taken with ``git archive`` (committed code only) and installed with
+``pip install --no-deps --no-build-isolation --target`` into its own folder, then run with
+PYTHONPATH pointing at that folder (the runner checks that ``neuralmls`` is imported from
+there). The rigs are trained once, by the base revision, and used by both; the inputs in
+other formats (ASCII and binary PLY, .xyz with normals, .glb and .gltf) are made once from
+each OBJ with trimesh/pygltflib. USD stages are deformed as override layers and flattened,
+and animated (``--animate``). Exit 0 when every output (and every exit code) is the same,
+1 otherwise. ``--bench`` also runs ``neuralmls bench --quick`` of both revisions, one
+after the other, and prints the ratios of their timings.
+"""
+
+import argparse
+import hashlib
+import json
+import os
+import shutil
+import subprocess
+import sys
+import tarfile
+import tempfile
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+RUNNER = r"""
+import json, sys, traceback
+import neuralmls
+site = sys.argv[3]
+if not neuralmls.__file__.startswith(site):
+    sys.exit(f"neuralmls imported from {neuralmls.__file__}, not {site}")
+from neuralmls.cli import main
+jobs = json.load(open(sys.argv[1]))
+codes = {}
+for job in jobs:
+    try:
+        codes[job["id"]] = main(job["argv"])
+    except SystemExit as exc:
+        codes[job["id"]] = exc.code
+    except Exception:
+        codes[job["id"]] = "crash: " + traceback.format_exc().splitlines()[-1]
+json.dump(codes, open(sys.argv[2], "w"), indent=1)
+"""
+
+
+def run(cmd, **kw):
+    return subprocess.run(cmd, check=True, **kw)
+
+
+def install(rev, work):
+    """The folder holding revision ``rev`` installed (cached by its commit)."""
+    sha = run(["git", "-C", str(ROOT), "rev-parse", rev], capture_output=True,
+              text=True).stdout.strip()
+    site = work / f"site-{sha[:12]}"
+    if (site / ".installed").exists():
+        return sha, site
+    src = work / f"src-{sha[:12]}"
+    shutil.rmtree(src, ignore_errors=True)
+    shutil.rmtree(site, ignore_errors=True)
+    src.mkdir(parents=True)
+    archive = work / f"{sha[:12]}.tar"
+    run(["git", "-C", str(ROOT), "archive", "-o", str(archive), sha])
+    with tarfile.open(archive) as tar:
+        tar.extractall(src)
+    archive.unlink()
+    run([sys.executable, "-m", "pip", "install", "-q", "--disable-pip-version-check",
+         "--no-deps", "--no-build-isolation", "--target", str(site), str(src)])
+    (site / ".installed").write_text(sha)
+    return sha, site
+
+
+def cli(site, argv, **kw):
+    env = dict(os.environ, PYTHONPATH=str(site))
+    return subprocess.run([sys.executable, "-m", "neuralmls", *argv], env=env, **kw)
+
+
+def train_rigs(site, data, work, steps):
+    """{name: (rig, asset, control points)} trained once by ``site``'s revision."""
+    rigs, folder = {}, work / "rigs"
+    folder.mkdir(exist_ok=True)
+    shapes = sorted(p for p in (data / "shapes").iterdir() if (p / "model.obj").exists())
+    todo = [(s.name, s / "model.obj", s / "control_points.json") for s in shapes]
+    sedan = data / "usd/mini_car_kit/assets/vehicles/sedan/asset/sedanFullAsset.usda"
+    if sedan.exists():
+        todo.append(("sedan", sedan, ROOT / "tests/data/sedan_control_points.json"))
+    for name, asset, cps in todo:
+        rig = folder / f"{name}.rig"
+        if not rig.exists():
+            print(f"training {name} ({steps} steps)", flush=True)
+            cli(site, ["train", str(asset), "-c", str(cps), "-o", str(rig), "--steps",
+                       str(steps), "-q"], check=True)
+        rigs[name] = (rig, asset, cps)
+    return rigs
+
+
+def derived_inputs(obj, folder):
+    """The OBJ as ASCII and binary PLY, .xyz with normals, .glb and .gltf (made once)."""
+    import numpy as np
+    import trimesh
+    folder.mkdir(parents=True, exist_ok=True)
+    out = {k: folder / f"model{k}" for k in ("_ascii.ply", "_binary.ply", ".xyz", ".glb",
+                                                 ".gltf")}
+    if all(p.exists() for p in out.values()):
+        return list(out.values())
+    mesh = trimesh.load(obj, force="mesh", process=False)
+    out["_ascii.ply"].write_bytes(trimesh.exchange.ply.export_ply(mesh, encoding="ascii"))
+    out["_binary.ply"].write_bytes(trimesh.exchange.ply.export_ply(mesh, encoding="binary"))
+    rows = np.hstack([mesh.vertices, mesh.vertex_normals])
+    out[".xyz"].write_text("".join("%.9g %.9g %.9g %.7g %.7g %.7g\n" % tuple(r)
+                                   for r in rows.tolist()))
+    plain = trimesh.Trimesh(mesh.vertices, mesh.faces, process=False)  # no textures
+    out[".glb"].write_bytes(trimesh.exchange.gltf.export_glb(plain))
+    from pygltflib import GLTF2, BufferFormat
+    doc = GLTF2().load(str(out[".glb"]))
+    doc.convert_buffers(BufferFormat.DATAURI)
+    doc.save(str(out[".gltf"]))
+    return list(out.values())
+
+
+def deformations(cps):
+    return [d["name"] for d in json.loads(Path(cps).read_text()).get("deformations", [])]
+
+
+def jobs_for(rigs, data, work):
+    """[{"id", "argv", "output"}] relative to an output folder placeholder ``{out}``."""
+    jobs = []
+
+    def add(ident, rig, asset, spec, suffix, *extra):
+        jobs.append({"id": ident, "argv": ["deform", str(rig), str(asset), "-d", spec, "-o",
+                                            "{out}/" + ident + suffix, "-q", *extra],
+                     "output": ident + suffix})
+    for name, (rig, asset, cps) in rigs.items():
+        names = deformations(cps)
+        if name == "sedan":
+            for d in names:
+                add(f"sedan-{d}", rig, asset, f"{cps}:{d}", ".usda")
+                add(f"sedan-{d}-flat", rig, asset, f"{cps}:{d}", ".usda", "--flatten")
+            anim = work / "sedan_anim.json"
+            anim.write_text(json.dumps({"deformations": [
+                {"name": "rest", "time": 1, "offsets": {}},
+                {"name": "up", "time": 24, "offsets": {"roof": [0, 40, 0]}}]}))
+            add("sedan-animate", rig, asset, str(anim), ".usda", "--animate")
+            continue
+        for d in names:
+            add(f"{name}-{d}", rig, asset, f"{cps}:{d}", ".obj")
+        for src in derived_inputs(asset, work / "inputs" / name):
+            suffix = "_" + src.name.split("_", 1)[1] if "_" in src.name else src.suffix
+            add(f"{name}-{names[0]}-{src.stem}", rig, src, f"{cps}:{names[0]}", suffix)
+    teapot = rigs.get("teapot")
+    if teapot:
+        rig, _, cps = teapot
+        usd = [ROOT / "neuralmls/data/teapot/teapot.usda", data / "usd/teapot/Teapot.usd",
+               data / "usd/teapot/DrawModes.usd"]
+        for stage in (s for s in usd if s.exists()):
+            for d in deformations(cps):
+                add(f"usd-{stage.stem}-{d}", rig, stage, f"{cps}:{d}", ".usda")
+            add(f"usd-{stage.stem}-flat", rig, stage, f"{cps}:{deformations(cps)[0]}",
+                ".usdc", "--flatten")
+    return jobs
+
+
+def deform_all(site, jobs, out, work):
+    out.mkdir(parents=True, exist_ok=True)
+    concrete = [dict(j, argv=[a.replace("{out}", str(out)) for a in j["argv"]]) for j in jobs]
+    spec, codes = work / f"jobs-{out.name}.json", work / f"codes-{out.name}.json"
+    spec.write_text(json.dumps(concrete))
+    env = dict(os.environ, PYTHONPATH=str(site))
+    subprocess.run([sys.executable, "-c", RUNNER, str(spec), str(codes), str(site)], env=env,
+                   check=True)
+    codes = json.loads(codes.read_text())
+    result = {}
+    for j in jobs:
+        path = out / j["output"]
+        digest = hashlib.sha256(path.read_bytes()).hexdigest() if path.exists() else None
+        extra = sorted(p.name for p in out.glob(j["id"] + "*") if p.name != j["output"])
+        result[j["id"]] = {"code": codes.get(j["id"]), "sha256": digest, "extra": {
+            e: hashlib.sha256((out / e).read_bytes()).hexdigest() for e in extra}}
+    return result
+
+
+def bench(site, work, tag):
+    path = work / f"bench-{tag}.json"
+    cli(site, ["bench", "--quick", "--json", str(path)], check=True, stdout=subprocess.DEVNULL)
+    return json.loads(path.read_text())
+
+
+def timings(report, prefix=""):
+    """{dotted key: seconds} of every number under a key ending in _s."""
+    out = {}
+    if isinstance(report, dict):
+        for k, v in report.items():
+            key = f"{prefix}.{k}" if prefix else k
+            if isinstance(v, (int, float)) and not isinstance(v, bool) and k.endswith("_s"):
+                out[key] = float(v)
+            else:
+                out.update(timings(v, key))
+    return out
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--base", default="361e690")
+    ap.add_argument("--head", default="HEAD")
+    ap.add_argument("--work", default=None, help="work folder (kept; default: a temp one)")
+    ap.add_argument("--data", default=str(ROOT.parent / "shared/data"))
+    ap.add_argument("--steps", type=int, default=40, help="training steps of the rigs")
+    ap.add_argument("--bench", action="store_true", help="also compare bench --quick")
+    args = ap.parse_args(argv)
+    data = Path(args.data)
+    if not (data / "shapes").is_dir():
+        sys.exit(f"prove_identical: no shared data at {data}")
+    work = Path(args.work or tempfile.mkdtemp(prefix="prove_identical_")).resolve()
+    work.mkdir(parents=True, exist_ok=True)
+    base_sha, base_site = install(args.base, work)
+    head_sha, head_site = install(args.head, work)
+    print(f"base {base_sha[:12]}  head {head_sha[:12]}  work {work}", flush=True)
+    rigs = train_rigs(base_site, data, work, args.steps)
+    jobs = jobs_for(rigs, data, work)
+    results = {}
+    for tag, site in (("base", base_site), ("head", head_site)):
+        out = work / f"out-{tag}"
+        shutil.rmtree(out, ignore_errors=True)
+        print(f"deforming {len(jobs)} outputs with {tag}", flush=True)
+        results[tag] = deform_all(site, jobs, out, work)
+    differ = [j for j in results["base"] if results["base"][j] != results["head"][j]]
+    failed = [j for j, r in results["base"].items() if r["code"] != 0]
+    for j in sorted(results["base"]):
+        b, h = results["base"][j], results["head"][j]
+        mark = "same" if b == h else "DIFFERENT"
+        print(f"{mark:9} {j:48} exit {b['code']}/{h['code']} {str(b['sha256'])[:16]}")
+    (work / "proof.json").write_text(json.dumps({"base": base_sha, "head": head_sha,
+                                                 "results": results}, indent=1))
+    print(f"{len(jobs) - len(differ)}/{len(jobs)} outputs byte-identical"
+          f" ({len(failed)} refused by both)" if failed else
+          f"{len(jobs) - len(differ)}/{len(jobs)} outputs byte-identical")
+    if args.bench:
+        tb, th = (timings(bench(s, work, t)) for t, s in (("base", base_site),
+                                                          ("head", head_site)))
+        for k in sorted(set(tb) & set(th)):
+            if tb[k] > 0:
+                print(f"bench {k:60} head/base {th[k] / tb[k]:.3f}")
+    return 1 if differ else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
