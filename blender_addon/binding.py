@@ -162,13 +162,6 @@ def write_obj(path, points, face_sizes, face_vertices):
 
     points : (n, 3); face_sizes : (f,) corners per face; face_vertices : (sum sizes,) 0-based
     """
-    pts = np.asarray(points, dtype=np.float32).astype(np.float64)
-    sizes = np.asarray(face_sizes, dtype=np.int64)
-    corners = np.asarray(face_vertices, dtype=np.int64) + 1
-    ends = np.cumsum(sizes)
-    with open(path, "w", encoding="ascii") as fh:
-        np.savetxt(fh, pts, fmt="v %.17g %.17g %.17g")  # the float32 values exactly
-        for size in np.unique(sizes):  # faces grouped by size (their order does not matter)
-            rows = np.flatnonzero(sizes == size)
-            idx = (ends[rows] - size)[:, None] + np.arange(size)
-            np.savetxt(fh, corners[idx], fmt="f" + " %d" * int(size))
+    from neuralmls.runtime.formats.obj import write_mesh
+    # the float32 values exactly (17 digits), faces grouped by size
+    write_mesh(path, np.asarray(points, dtype=np.float32), face_vertices, face_sizes, digits=17)

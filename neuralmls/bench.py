@@ -380,13 +380,6 @@ def bench_portable(rig_path, points, repeat, console, tmp, n=1_000_000):
     return result
 
 
-def _write_obj(path, points, faces):
-    with open(path, "w") as fh:
-        np.savetxt(fh, points, fmt="v %.7g %.7g %.7g")
-        if faces is not None:
-            np.savetxt(fh, np.asarray(faces) + 1, fmt="f %d %d %d")
-
-
 def bench_memory(rig_path, n, console):
     """Peak RSS of a fresh process that deforms n points (runtime only, no torch)."""
     # VmHWM, not getrusage: ru_maxrss survives exec and would report the parent's peak.

@@ -72,10 +72,9 @@ def write_assets(points, faces, folder, formats):
     folder = Path(folder)
     out = {}
     if "obj" in formats:
+        from neuralmls.runtime.formats.obj import write_mesh
         out["obj"] = folder / "large.obj"
-        with open(out["obj"], "w") as fh:
-            np.savetxt(fh, points, fmt="v %.7g %.7g %.7g")
-            np.savetxt(fh, np.asarray(faces) + 1, fmt="f %d %d %d")
+        write_mesh(out["obj"], points, faces, digits=7)
     if "ply" in formats:
         import trimesh
         out["ply"] = folder / "large.ply"

@@ -295,7 +295,7 @@ def _resolve_job(kind, v, where, base, out_root, allow_outside, outputs):
 def _check_format(kind, spec, where):
     """ManifestError unless the asset's format is known, a deform output has a suffix it
     writes, and the scene options given are ones the format understands."""
-    from neuralmls.runtime.formats import format_for
+    from neuralmls.runtime.formats import check_options, format_for
 
     from .service import asset_options
     try:
@@ -304,14 +304,7 @@ def _check_format(kind, spec, where):
             fmt.check_output(spec["output"])
         options = asset_options(spec.get("prim"), spec.get("purpose"),
                                 spec.get("instancing", "transform"), spec.get("flatten"))
-        unknown = [o for o in options.given() if o not in fmt.options]
-        if unknown:
-            fields = {"prims": "prim", "purposes": "purpose"}
-            raise UsageError(f"{', '.join(fields.get(o, o) for o in unknown)} cannot be used "
-                             f"with {fmt.name} files")
-        if spec.get("animate") and not fmt.animates:
-            raise UsageError(f"{fmt.name} files hold one pose: animate needs a format with "
-                             "time samples")
+        check_options(fmt, options, animate=bool(spec.get("animate")))
     except UsageError as exc:
         raise ManifestError(f"{where}: {exc}") from None
 

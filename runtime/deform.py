@@ -10,6 +10,7 @@ done beyond positions, and the format's own facts).
 
 import os
 import time
+import warnings
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
@@ -17,7 +18,7 @@ import numpy as np
 from . import mls
 from .atomic_io import check_outputs
 from .errors import AssetError, ControlPointError, UsageError
-from .formats import AssetOptions, format_for
+from .formats import AssetOptions, check_options, format_for
 from .normals import difference_step, jacobian_maps
 from .rig import check_temperature
 
@@ -97,6 +98,25 @@ def _frame_list(rig, targets, frames, path):
     return frame_list
 
 
+def _solve(rig, sample, w, q, t, mode):
+    """(moved, maps) of one sample, the maps as its ``needs`` says (:class:`.formats.Needs`)."""
+    needs, threads = sample.needs.what, rig.threads or None
+    if needs == "points":  # solved in accept, for the points it asks for (the weights stay)
+        moved = mls.deform(sample.points, w, rig.control_points, q, mode=mode, threads=threads)
+        return moved, mls.PointMaps(sample.points, w, rig.control_points, q, mode=mode,
+                                    threads=threads)
+    if needs == "nothing":
+        return mls.deform(sample.points, w, rig.control_points, q, mode=mode,
+                          threads=threads), None
+    moved, maps = mls.deform(sample.points, w, rig.control_points, q, mode=mode,
+                             return_transforms=True, threads=threads)
+    if needs == "jacobian":  # no faces to refit from: follow the Jacobian
+        maps = jacobian_maps(sample.points, sample.needs.normals,
+                             lambda x: rig.deform(x, q, temperature=t, mode=mode),
+                             maps, difference_step(sample.points))
+    return moved, maps
+
+
 def deform_asset(rig, asset, output, targets=None, frames=None, temperature=None, mode=None,
                  force=False, read_seconds=0.0, require_source_asset=False):
     """Deform an opened asset (:func:`neuralmls.runtime.formats.open_asset`) and write
@@ -114,11 +134,9 @@ def deform_asset(rig, asset, output, targets=None, frames=None, temperature=None
         writing)
     """
     start = time.perf_counter()
-    fmt = format_for(asset.path)
+    fmt = asset.format
     fmt.check_output(output)
-    if frames is not None and not fmt.animates:
-        raise UsageError(f"{asset.path}: {fmt.name} files hold one pose; frames (--animate) "
-                         "need a format with time samples")
+    check_options(fmt, None, path=asset.path, animate=frames is not None)
     t = check_temperature(rig.default_temperature if temperature is None else temperature)
     mode = rig.default_mode if mode is None else mode
     if mode not in mls.MODES:
@@ -149,19 +167,8 @@ def deform_asset(rig, asset, output, targets=None, frames=None, temperature=None
                 break
             w = rig.weights(sample.points, t, shared=True)  # read only: MLS does not write it
             t2 = clock()
-            lazy = sample.wants_maps and sample.lazy_maps and sample.normals is None
-            maps_wanted = (sample.wants_maps or sample.normals is not None) and not lazy
-            result = mls.deform(sample.points, w, rig.control_points, q, mode=mode,
-                                return_transforms=maps_wanted, threads=rig.threads or None)
-            moved, maps = result if maps_wanted else (result, None)
-            if lazy:  # solved in accept, for the points it asks for (the weights stay)
-                maps = mls.PointMaps(sample.points, w, rig.control_points, q, mode=mode,
-                                     threads=rig.threads or None)
+            moved, maps = _solve(rig, sample, w, q, t, mode)
             del w
-            if sample.normals is not None:  # no faces to refit from: follow the Jacobian
-                maps = jacobian_maps(sample.points, sample.normals,
-                                     lambda x, q=q: rig.deform(x, q, temperature=t, mode=mode),
-                                     maps, difference_step(sample.points))
             t3 = clock()
             sample.accept(moved, maps)
             if len(moved):
@@ -190,13 +197,20 @@ def deform_asset(rig, asset, output, targets=None, frames=None, temperature=None
         stages={k: round(v, 4) for k, v in stages.items()})
 
 
-def deform_file(rig, asset_path, targets, output, temperature=None, mode=None, force=False,
-                frames=None, options=None, require_source_asset=False):
-    """Open ``asset_path`` (any registered format) and :func:`deform_asset` it.
+def deform(rig, asset_path, targets=None, output=None, temperature=None, mode=None,
+           force=False, frames=None, options=None, require_source_asset=False):
+    """Open ``asset_path`` (any registered format) and :func:`deform_asset` it: the one way
+    to deform a file.
 
-    options : AssetOptions (USD/glTF scene options: prims, purposes, instancing, flatten)
+    targets : (k, 3) or {name: xyz} - one static deformation; or
+    frames : [(time code, targets)] - one time sample per frame (formats that animate)
+    options : AssetOptions (the scene options the asset's format declares: prims,
+        purposes, instancing, flatten)
     require_source_asset : refuse an asset that is not the rig's source asset
+    returns : DeformReport
     """
+    if output is None:
+        raise UsageError("deform: an output path is needed")
     fmt = format_for(asset_path)
     fmt.check_output(output)
     # before anything is read: the output may be neither the asset nor the rig
@@ -210,29 +224,25 @@ def deform_file(rig, asset_path, targets, output, temperature=None, mode=None, f
                         require_source_asset=require_source_asset)
 
 
+deform_file = deform  # the name services and scripts have used
+
+
 def deform_obj(rig, path, targets, output, temperature=None, mode=None, force=False):
-    """Deform an OBJ file (see :func:`deform_file`); the output keeps every line but
-    ``v``/``vn`` byte for byte."""
-    if format_for(path).name != "obj":
-        raise UsageError(f"{path}: deform_obj expects an .obj file")
-    return deform_file(rig, path, targets, output, temperature=temperature, mode=mode,
-                       force=force)
+    """Deprecated alias of :func:`deform` (which takes every format)."""
+    warnings.warn("deform_obj is deprecated; use deform (every format)", DeprecationWarning,
+                  stacklevel=2)
+    return deform(rig, path, targets, output, temperature=temperature, mode=mode, force=force)
 
 
 def deform_usd(rig, path, targets=None, output=None, temperature=None, mode=None,
                frames=None, flatten=False, prims=None, purposes=None, instancing="transform",
                force=False):
-    """Deform a USD stage with ``rig`` and write an override layer (or a flattened stage):
-    :func:`deform_file` with the stage's options.
-
-    targets : (k, 3) or {name: xyz} - one static deformation; or
-    frames : list of (time code, targets) - one time sample per frame (``--animate``)
-    prims : fnmatch patterns of prim paths; purposes : subset of PURPOSES
-    instancing : "transform" (move native instances rigidly) or "deinstance"
-    returns : DeformReport
-    """
+    """Deprecated alias of :func:`deform` with the stage's options given one by one
+    (``options=AssetOptions(prims=..., purposes=..., instancing=..., flatten=...)``)."""
+    warnings.warn("deform_usd is deprecated; use deform(..., options=AssetOptions(...))",
+                  DeprecationWarning, stacklevel=2)
     options = AssetOptions(prims=tuple(prims) if prims else None,
                            purposes=tuple(purposes) if purposes else None,
                            instancing=instancing, flatten=bool(flatten))
-    return deform_file(rig, path, targets, output, temperature=temperature, mode=mode,
-                       force=force, frames=frames, options=options)
+    return deform(rig, path, targets, output, temperature=temperature, mode=mode,
+                  force=force, frames=frames, options=options)

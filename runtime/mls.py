@@ -32,7 +32,7 @@ rotation, so no reflection can come out. Blocks run in parallel threads.
 import numpy as np
 
 from . import mls_kernel
-from .rig_format import MLS_MODES
+from .modes import MLS_MODES
 from .cpu import default_threads, run_blocks
 
 # Rigid and similarity MLS of large inputs use the compiled kernel (mls_kernel, needs
@@ -43,7 +43,7 @@ use_kernel = "auto"
 KERNEL_MIN_POINTS = 100_000
 
 CHUNK = 16384  # points per block: keeps the per-component temporaries in cache (measured)
-MODES = MLS_MODES  # the modes a rig may name (runtime.rig_format)
+MODES = MLS_MODES  # the modes a rig may name (runtime.modes)
 
 
 def backend(n=None):

@@ -37,6 +37,7 @@ from .bounded_read import read_regular_file
 from .control_points import MAX_COORDINATE
 from .errors import RigError, UsageError
 from .lock import LOCK_FORMS, MAX_LOCK_RADIUS, check_lock_radius, radii_overlap
+from .modes import MLS_MODES  # noqa: F401 (re-exported: the exporters name it from here)
 
 FORMAT_NAME = "neuralmls-rig"
 FORMAT_VERSION = 3
@@ -49,7 +50,7 @@ MAX_MANIFEST_BYTES = 16 << 20   # ~100x the manifest of a 1024-control-point rig
 MAX_MODEL_BYTES = 256 << 20     # ~60x the default model (a 16384-wide layer does not fit)
 MAX_RIG_BYTES = MAX_MANIFEST_BYTES + MAX_MODEL_BYTES + (1 << 16)
 MAX_CONTROL_POINTS = 1024
-MLS_MODES = ("rigid", "similarity", "affine")
+
 TEMPERATURE_RANGE = (1e-6, 1e6)  # logits / T stays far inside float32 at both ends
 _LOCAL_HEADER = struct.Struct("<4s2B4HL2L2H")  # zip local file header (30 bytes)
 _END_RECORD = struct.Struct("<4s4H2LH")  # zip end of central directory record (22 bytes)

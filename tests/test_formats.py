@@ -2,6 +2,7 @@
 callers (CLI, batch manifests, preview, training) reaching every format the same way."""
 
 import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -46,9 +47,10 @@ def test_one_piece_files_and_stages_answer_the_same_interface(teapot_paths):
 
 
 def test_scene_options_are_refused_by_formats_without_scenes(teapot_paths):
-    with pytest.raises(UsageError, match="--flatten cannot be used with obj files"):
+    with pytest.raises(UsageError, match=r"flatten cannot be used with obj files \(only usd\)$"):
         open_asset(teapot_paths[0], AssetOptions(flatten=True))
-    with pytest.raises(UsageError, match="--prim, --purpose cannot be used with obj"):
+    with pytest.raises(UsageError,
+                       match=r"prim, purpose cannot be used with obj files \(only usd, gltf\)$"):
         open_asset(teapot_paths[0], AssetOptions(prims=("/a",), purposes=("render",)))
     with pytest.raises(UsageError, match="unknown purpose"):
         open_asset(_need(TEAPOT_USD), AssetOptions(purposes=("nope",)))
@@ -59,7 +61,7 @@ def test_cli_refuses_scene_flags_and_frames_for_an_obj(teapot_rig, teapot_paths,
     out = tmp_path / "o.obj"
     assert main(["deform", str(teapot_rig), str(asset), "-d", f"{cp}:tall_lid", "-o", str(out),
                  "--flatten"]) == 2
-    assert "--flatten cannot be used with obj files" in capsys.readouterr().err
+    assert "flatten cannot be used with obj files (only usd)" in capsys.readouterr().err
     frames = write_json(tmp_path / "frames.json", {"deformations": [
         {"name": "a", "time": 1, "offsets": {}}, {"name": "b", "time": 2, "offsets": {}}]})
     assert main(["deform", str(teapot_rig), str(asset), "-d", str(frames), "-o", str(out),
@@ -124,13 +126,13 @@ def test_manifest_refuses_scene_fields_for_an_obj_before_running(teapot_paths, t
     from neuralmls.manifest import ManifestError, load_jobs
     asset, cp = teapot_paths
     (tmp_path / "r.rig").write_bytes(b"x")
-    cases = [({"prim": ["/a"]}, "prim cannot be used with obj files"),
-             ({"flatten": True}, "flatten cannot be used with obj files"),
+    cases = [({"prim": ["/a"]}, "prim cannot be used with obj files (only usd, gltf)"),
+             ({"flatten": True}, "flatten cannot be used with obj files (only usd)"),
              ({"animate": True}, "obj files hold one pose"),
              ({"output": "o.usda"}, "output must be the same format as the input (obj")]
     for extra, text in cases:
         job = dict({"rig": "r.rig", "asset": str(asset), "deformation": f"{cp}:tall_lid",
                     "output": "o.obj"}, **extra)
         manifest = write_json(tmp_path / "m.json", {"jobs": [{"deform": job}]})
-        with pytest.raises(ManifestError, match="jobs\\[0\\].*" + text.replace("(", "\\(")):
+        with pytest.raises(ManifestError, match="jobs\\[0\\].*" + re.escape(text)):
             load_jobs(manifest, allow_outside=True)

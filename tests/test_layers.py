@@ -49,6 +49,21 @@ def test_the_import_contracts_hold(tmp_path):
     ("neuralmls/training/weightnet.py", "import neuralmls.runtime.errors", "Training imports"),
     ("neuralmls/exporters/onnx_graph.py", "import neuralmls.runtime.rig", "Exporters use only"),
     ("neuralmls/runtime/deform.py", "import torch", "The runtime never imports"),
+    ("neuralmls/runtime/normals.py", "import scipy", "The runtime never imports"),
+    # the exporters' allow-list: a runtime module not on it (bounded_read is harmless) breaks it
+    ("neuralmls/exporters/onnx_graph.py", "import neuralmls.runtime.bounded_read",
+     "Exporters use only"),
+    # the formats' allow-list: a runtime module not on it breaks it, in any room
+    ("neuralmls/runtime/formats/obj/format.py", "import neuralmls.runtime.signature",
+     "Formats import only"),
+    ("neuralmls/runtime/formats/text_io.py", "import neuralmls.runtime.graph_check",
+     "Formats import only"),
+    ("neuralmls/runtime/formats/gltf/scene.py", "import neuralmls.runtime.engines",
+     "Formats never import the rig"),
+    ("neuralmls/runtime/formats/usd/stage.py", "import neuralmls.runtime.rig",
+     "Formats never import the rig"),
+    ("neuralmls/runtime/mls.py", "import neuralmls.runtime.rig_format", "The maths imports no"),
+    ("neuralmls/runtime/piecewise.py", "import neuralmls.runtime.formats", "The maths imports no"),
 ])
 def test_an_upward_import_breaks_a_contract(tmp_path, module, line, contract):
     tree = _installed_layout(tmp_path / "src")

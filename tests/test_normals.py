@@ -377,7 +377,8 @@ def test_mesh_files_solve_no_per_point_maps_where_the_refit_is_defined(ball, tmp
     monkeypatch.setattr(mls, "deform", spy)
     deform_file(rig, src, q, tmp_path / f"lazy{suffix}")
     assert solved == []
-    monkeypatch.setattr(format_for(src).opener, "refits_normals", lambda self: False)
+    from neuralmls.runtime.formats import ALL_MAPS
+    monkeypatch.setattr(format_for(src).opener, "needs", lambda self: ALL_MAPS)
     deform_file(rig, src, q, tmp_path / f"eager{suffix}")
     assert solved == [len(v)]
     assert (tmp_path / f"lazy{suffix}").read_bytes() == (tmp_path / f"eager{suffix}").read_bytes()

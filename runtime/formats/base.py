@@ -14,16 +14,22 @@ file of its own format, keeping everything else as it was::
 A *piece* is something deformable with its own map back to its file: an OBJ is one piece,
 a USD stage one per prim, a glTF scene one per mesh primitive under its node. A *sample*
 is one piece at one time: its rest points in the rig's space (through the piece's
-transforms), and, for pieces without faces whose normals must follow the deformation,
-those normals in the rig's space (the deform loop then turns the maps into the
-deformation's Jacobian). ``accept`` maps the result back into the piece's own space.
+transforms) and what else it needs (:class:`Needs`: nothing, the linear maps at a few
+points, every point's map, or - for pieces without faces whose normals must follow the
+deformation - the deformation's Jacobian at its normals). ``accept`` maps the result back
+into the piece's own space.
+
+A format declares the options it understands (:class:`FormatOption`: a key, the
+:class:`AssetOptions` field it sets, one line of help, the verbs that take it); the CLI and
+the batch manifest are built on those declarations and check them with
+:func:`neuralmls.runtime.formats.check_options`.
 
 Formats register in :mod:`neuralmls.runtime.formats`; callers never branch on them. The
 deform loop is :func:`neuralmls.runtime.deform.deform_asset`.
 """
 
 import os
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 
 import numpy as np
@@ -51,15 +57,77 @@ class AssetOptions:
     instancing: str = "transform"
     flatten: bool = False
 
+    FIELDS = ("prims", "purposes", "instancing", "flatten")
+
     def given(self):
-        """Names of the options that differ from their defaults."""
-        return [name for name, default in (("prims", None), ("purposes", None),
-                                           ("instancing", "transform"), ("flatten", False))
-                if getattr(self, name) not in (default, (), [])]
+        """Names of the fields that differ from their defaults."""
+        return [f.name for f in fields(self)
+                if getattr(self, f.name) not in (f.default, (), [])]
 
 
-OPTION_FLAGS = {"prims": "--prim", "purposes": "--purpose", "instancing": "--instancing",
-                "flatten": "--flatten"}
+@dataclass(frozen=True)
+class FormatOption:
+    """One option a format understands, declared by the format (``Format.declares``).
+
+    key : the user-facing name: the CLI flag is ``--<key>``, the batch-manifest key ``<key>``
+    field : the :class:`AssetOptions` field it sets
+    help : one line, shown by ``--help``
+    verbs : the verbs that take it, e.g. ("train", "deform")
+    kind : "multi" (repeatable: a tuple), "choice" (one of ``choices``), "flag" (bool)
+    choices : the values allowed ("multi" and "choice"; empty: any)
+    default : the value when not given
+    """
+
+    key: str
+    field: str
+    help: str
+    verbs: tuple
+    kind: str
+    choices: tuple = ()
+    default: object = None
+
+    def check(self, value):
+        """UsageError unless ``value`` (the field's value) is allowed."""
+        if not self.choices or value in (None, self.default):
+            return
+        if self.kind == "choice" and value not in self.choices:
+            raise UsageError(f"{self.key} must be one of {', '.join(self.choices)}")
+        if self.kind == "multi":
+            bad = sorted(set(value) - set(self.choices))
+            if bad:
+                raise UsageError(f"unknown {self.key}(s) {', '.join(bad)} "
+                                 f"(one of {', '.join(self.choices)})")
+
+
+@dataclass(frozen=True)
+class Needs:
+    """What a sample needs besides its moved points (one explicit value per sample).
+
+    what : "nothing" (positions only: no maps are solved, ``accept`` gets None), "points"
+        (the maps at a few points at most, e.g. where a mesh's refitted normals are
+        undefined: ``accept`` gets a callable ``maps(index) -> (len(index), 3, 3)``,
+        :class:`neuralmls.runtime.mls.PointMaps`, and MLS solves only those), "all" (every
+        point's (m, 3, 3) map: normals turned by it, orientations), or "jacobian" (a piece
+        without faces whose ``normals`` must follow the deformed surface: the maps passed
+        are the deformation's Jacobian there)
+    normals : (m, 3) float64 rig-space normals ("jacobian" only)
+    """
+
+    what: str
+    normals: np.ndarray = None
+
+    def __post_init__(self):
+        if self.what not in ("nothing", "points", "all", "jacobian"):
+            raise ValueError(f"Needs: unknown {self.what!r}")
+        if (self.what == "jacobian") != (self.normals is not None):
+            raise ValueError("Needs: normals go with 'jacobian', and only with it")
+
+    @staticmethod
+    def jacobian(normals):
+        return Needs("jacobian", np.asarray(normals))
+
+
+NOTHING, MAPS_AT_POINTS, ALL_MAPS = Needs("nothing"), Needs("points"), Needs("all")
 
 
 @dataclass
@@ -69,24 +137,16 @@ class Sample:
     piece : str, the piece's name ("" for a one-piece file)
     time : float or None, the time code (None: the static/default value)
     points : (m, 3) float64 rest points in the rig's space
-    accept : callable(moved (m, 3), maps (m, 3, 3)) handing the result back to the asset
-    normals : (m, 3) float64 or None: rig-space normals of a piece without faces; the loop
-        then passes maps whose normal transform follows the deformed surface (Jacobian)
-    wants_maps : False when the piece has nothing the maps would change (no normals,
-        no orientations): ``accept`` then gets None for them, and MLS skips them
-    lazy_maps : True when the piece needs the maps at a few points at most (a mesh whose
-        normals are refitted from its faces): ``accept`` then gets a callable
-        ``maps(index) -> (len(index), 3, 3)`` (:class:`neuralmls.runtime.mls.PointMaps`)
-        instead of the array, and MLS solves maps only for the points asked for
+    accept : callable(moved (m, 3), maps) handing the result back to the asset; maps as
+        ``needs`` says: None, a callable of point indices, or (m, 3, 3)
+    needs : :class:`Needs`, what the piece needs besides its moved points
     """
 
     piece: str
     time: object
     points: np.ndarray
     accept: object
-    normals: np.ndarray = None
-    wants_maps: bool = True
-    lazy_maps: bool = False
+    needs: Needs = ALL_MAPS
 
 
 @dataclass
@@ -99,6 +159,7 @@ class Asset:
     warnings : [str] found while reading (composition errors, ...)
     skipped : [(name, reason)] what could have deformed and will not
     empty_reason : why nothing deforms (one line), when ``pieces`` is empty
+    format : the :class:`Format` that opened it (set by :meth:`Format.open`)
     """
 
     path: str
@@ -107,6 +168,7 @@ class Asset:
     warnings: list = field(default_factory=list)
     skipped: list = field(default_factory=list)
     empty_reason: str = None
+    format: object = None
 
     def triangles(self):
         """(t, 3) int64 triangles indexing ``points``; empty for point clouds."""
@@ -150,31 +212,24 @@ def maps_at(maps, index):
 
 class OnePieceAsset(Asset):
     """An asset that deforms as one piece: the whole file, in its own coordinates.
-    Subclasses set ``points`` and may override :meth:`point_normals`,
-    :meth:`has_normals` and :meth:`refits_normals`; ``result`` holds the accepted
-    (moved (n, 3), maps) for ``write``: maps (n, 3, 3), a callable index (m,) -> (m, 3, 3)
-    (:class:`neuralmls.runtime.mls.PointMaps`, when :meth:`refits_normals`), or None."""
+    Subclasses set ``points`` and may override :meth:`needs`; ``result`` holds the accepted
+    (moved (n, 3), maps) for ``write``: maps as :meth:`needs` says (None, a callable index
+    (m,) -> (m, 3, 3), :class:`neuralmls.runtime.mls.PointMaps`, or (n, 3, 3))."""
 
-    def __init__(self, path):
+    def __init__(self, path, doc=None):
+        """doc : the file's document (bytes <-> arrays): its ``positions`` are the points."""
         super().__init__(path=str(path), pieces=[""])
         self.result = None
+        self.doc = doc
+        if doc is not None:
+            self.points = check_asset_points(doc.positions, path)
 
-    def point_normals(self):
-        """(n, 3) normals that follow the Jacobian (a point cloud's), or None."""
-        return None
-
-    def has_normals(self):
-        """Whether the file holds normals (else the deformation's maps are not needed)."""
-        return True
-
-    def refits_normals(self):
-        """Whether the file's normals are refitted from its faces (then the maps are needed
-        only where the refit is undefined, and are solved lazily)."""
-        return False
+    def needs(self):
+        """:class:`Needs` of the file's one piece (default: every point's map)."""
+        return ALL_MAPS
 
     def samples(self, time=None):
-        yield Sample("", None, self.points, self._accept, normals=self.point_normals(),
-                     wants_maps=self.has_normals(), lazy_maps=self.refits_normals())
+        yield Sample("", None, self.points, self._accept, needs=self.needs())
 
     def _accept(self, moved, maps):
         self.result = (moved, maps)
@@ -187,7 +242,7 @@ class Format:
     name : short name ("obj", "usd", ...)
     suffixes : lower-case suffixes it reads; writable : those it writes (default: same)
     opener : callable(path, AssetOptions) -> Asset
-    options : AssetOptions fields it understands
+    declares : the :class:`FormatOption` s it understands
     animates : whether it can hold several frames of targets (``--animate``)
     space : "asset" (the file's coordinates) or "world" (a scene's world space)
     prefetch : optional callable(path): start loading what reading ``path`` will need
@@ -198,25 +253,25 @@ class Format:
     suffixes: tuple
     opener: object
     writable: tuple = None
-    options: tuple = ()
+    declares: tuple = ()
     animates: bool = False
     space: str = "asset"
     prefetch: object = None
 
+    @property
+    def options(self):
+        """The AssetOptions fields it understands."""
+        return tuple(o.field for o in self.declares)
+
     def open(self, path, options=None):
+        """The asset at ``path`` (``options`` checked first: see
+        :func:`neuralmls.runtime.formats.check_options`); the asset knows its format."""
+        from . import check_options
         options = options or AssetOptions()
-        unknown = [o for o in options.given() if o not in self.options]
-        if unknown:
-            flags = ", ".join(OPTION_FLAGS[o] for o in unknown)
-            raise UsageError(f"{path}: {flags} cannot be used with {self.name} files")
-        if options.instancing not in INSTANCING:
-            raise UsageError(f"instancing must be one of {', '.join(INSTANCING)}")
-        if options.purposes:
-            bad = sorted(set(options.purposes) - set(PURPOSES))
-            if bad:
-                raise UsageError(f"unknown purpose(s) {', '.join(bad)} "
-                                 f"(one of {', '.join(PURPOSES)})")
-        return self.opener(path, options)
+        check_options(self, options, path=path)
+        asset = self.opener(path, options)
+        asset.format = self
+        return asset
 
     def check_output(self, output):
         """UsageError unless ``output`` has a suffix this format writes."""
@@ -243,6 +298,15 @@ def prefetch_mls(path):
     if size >= LARGE_ASSET_BYTES:
         from .. import mls
         mls.prefetch()
+
+
+def prefetch_reader_and_mls(reader_prefetch):
+    """A Format's ``prefetch``: a room's compiled reader (``reader_prefetch(path)``) and the
+    MLS kernel, in the background, for a large file."""
+    def prefetch(path):
+        reader_prefetch(path)
+        prefetch_mls(path)
+    return prefetch
 
 
 def split_bom(raw):

@@ -8,6 +8,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .base import FormatOption
+
+# the option both scene formats declare (fnmatch patterns of piece paths)
+PRIM = FormatOption("prim", "prims", "use only prims (glTF: nodes) whose path (or an "
+                    "ancestor's) matches this fnmatch pattern (repeatable)",
+                    ("train", "deform"), "multi")
+
 
 @dataclass
 class SkinBinding:

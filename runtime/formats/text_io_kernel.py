@@ -23,7 +23,7 @@ import os
 
 import numpy as np
 
-from ..compiled import Kernels
+from ..compiled import Kernels, start_background
 
 MIN_BYTES = 16 << 20  # measured break-even ~12 MiB: below it numba's import and loading dominate
 
@@ -61,7 +61,35 @@ def kernels():
     return _KERNELS.get()
 
 
-# ----------------------------------------------------------------------------- reading numbers
+class TextKernels(Kernels):
+    """The compiled half of a text format's room (``obj/kernel.py``, ...): its own kernels
+    and self-test, used for files of at least MIN_BYTES."""
+
+    def worth_it(self, size):
+        """Whether a file of ``size`` bytes should take this compiled path (it compiled)."""
+        return size >= MIN_BYTES and self.get() is not None
+
+    def prefetch_for(self, path):
+        """Start loading these kernels and the shared writers' in the background when
+        ``path`` is large enough to use them."""
+        try:
+            size = os.stat(path).st_size
+        except OSError:
+            return
+        if size >= MIN_BYTES:
+            start_background(lambda: (self.get(), kernels()), "neuralmls-kernels")
+
+
+# ----------------------------------------------------------------------------- reading lines, numbers
+def _line_span(buf, i, n):
+    """(end, content end) of the line starting at buf[i]: the index of its newline (n when
+    the last line has none) and of its content's end (before a CR)."""
+    e = i
+    while e < n and buf[e] != 10:
+        e += 1
+    return e, (e - 1 if e > i and buf[e - 1] == 13 else e)
+
+
 def _number(buf, i, end, out, row, col, unsure):
     """Parse one decimal number at buf[i:] (after whitespace). Returns the index after it,
     or -1 when the token is not a number. Sets unsure[row] when the exact fast path does

@@ -59,10 +59,10 @@ from ...errors import OutputError
 from ...mls import transform_normals
 from ...normals import _unit, fitted_mesh_normals, minimal_rotation_apply, value_groups
 from ...transforms import maps_to_local, nearest_rotation, to_local
-from ..base import Asset, Format, Sample
+from ..base import ALL_MAPS, NOTHING, Asset, Format, Needs, Sample
 from .document import ARRAY_BUFFER, FLOAT, data_uri, glb_bytes, load_document
 from .scene import collect_pieces
-from ..scene_common import invertible_rows
+from ..scene_common import PRIM, invertible_rows
 
 SUFFIXES = (".gltf", ".glb")
 
@@ -96,19 +96,19 @@ class GltfAsset(Asset):
     def samples(self, time=None):
         for part in self.parts:
             world = part.world()
-            normals = None
-            if part.faces is None and part.normals is not None:
-                normals = _world_normals(part)
-            wants = part.normals is not None or part.tangents is not None
+            # maps turn normals and tangents; a primitive without faces: the Jacobian's
+            maps = ALL_MAPS if part.normals is not None or part.tangents is not None else NOTHING
+            needs = (Needs.jacobian(_world_normals(part))
+                     if part.faces is None and part.normals is not None else maps)
             yield Sample(part.name, None, world, lambda m, lin, part=part: self._accept(
-                part, part, part.local, m, lin), normals=normals, wants_maps=wants)
+                part, part, part.local, m, lin), needs=needs)
             for t, target in enumerate(part.targets):
                 if "POSITION" not in target.deltas:
                     continue  # the target moves no point: the base result serves
                 morphed = part.local + target.deltas["POSITION"][1]
                 yield Sample(f"{part.name}/target{t}", None, part.world(morphed),
                              lambda m, lin, part=part, target=target, morphed=morphed:
-                             self._accept(part, target, morphed, m, lin), wants_maps=wants)
+                             self._accept(part, target, morphed, m, lin), needs=maps)
 
     def _accept(self, part, into, rest, moved, maps):
         """Results back into the mesh's space, set as ``into.result``: through the node's
@@ -422,4 +422,4 @@ def _set_bounds(acc, values, required):
         acc["max"] = [float(v) for v in values.max(axis=0)]
 
 
-FORMAT = Format("gltf", SUFFIXES, GltfAsset, options=("prims",), space="world")
+FORMAT = Format("gltf", SUFFIXES, GltfAsset, declares=(PRIM,), space="world")

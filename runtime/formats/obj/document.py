@@ -15,6 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ...atomic_io import atomic_path
 from ...bounded_read import read_regular_file
 from ...errors import AssetError
 from .. import text_io
@@ -514,3 +515,31 @@ def _assemble(path, lines, pos, v_tail, normals, v_idx, vt_idx, vn_idx, el_idx, 
                        vn_line=np.asarray(vn_idx, dtype=np.int64), vn_vertex=vn_vertex,
                        face_count=len(el_idx), face_sizes=sizes[is_face],
                        face_vertices=vi[corner_face], face_normal_index=ni[corner_face])
+
+
+def write_mesh(path, points, faces=None, face_sizes=None, digits=17):
+    """Write a mesh as a plain OBJ, atomically: ``v`` lines, then ``f`` lines (nothing else).
+
+    points : (n, 3) positions, each written with ``digits`` significant digits (17: every
+        float64 - and so every float32 - reads back exactly; 7: compact, float32 to about
+        its rounding)
+    faces : (t, k) 0-based corner indices of faces of one size k (e.g. triangles); or,
+        with ``face_sizes`` (f,) corners per face, the flat (sum of sizes,) corners, written
+        grouped by size (their order does not matter); None: a point cloud (no ``f`` lines)
+    """
+    fmt = f"v %.{int(digits)}g %.{int(digits)}g %.{int(digits)}g"
+    with atomic_path(path) as tmp, open(tmp, "w", encoding="ascii") as fh:
+        np.savetxt(fh, np.asarray(points), fmt=fmt)
+        if faces is None:
+            return
+        corners = np.asarray(faces, dtype=np.int64) + 1
+        if face_sizes is None:
+            np.savetxt(fh, corners.reshape(len(corners), -1),
+                       fmt="f" + " %d" * corners.reshape(len(corners), -1).shape[1])
+            return
+        sizes = np.asarray(face_sizes, dtype=np.int64)
+        ends = np.cumsum(sizes)
+        for size in np.unique(sizes):
+            rows = np.flatnonzero(sizes == size)
+            idx = (ends[rows] - size)[:, None] + np.arange(size)
+            np.savetxt(fh, corners[idx], fmt="f" + " %d" * int(size))

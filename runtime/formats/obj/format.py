@@ -13,7 +13,8 @@ import numpy as np
 from ...atomic_io import atomic_path, check_not_input
 from ...mls import transform_normals
 from ...normals import fitted_mesh_normals
-from ..base import Format, OnePieceAsset, check_asset_points, maps_at, prefetch_mls
+from ..base import (ALL_MAPS, MAPS_AT_POINTS, NOTHING, Format, OnePieceAsset,
+                    maps_at, prefetch_reader_and_mls)
 from .mtl import material_libraries
 from . import kernel
 from .document import parse_obj
@@ -21,18 +22,17 @@ from .document import parse_obj
 
 class ObjAsset(OnePieceAsset):
     def __init__(self, path, options=None):
-        super().__init__(path)
-        self.doc = parse_obj(path)
-        self.points = check_asset_points(self.doc.positions, path)
+        super().__init__(path, parse_obj(path))
 
     def triangles(self):
         return self.doc.triangles()
 
-    def has_normals(self):
-        return bool(len(self.doc.normals))
-
-    def refits_normals(self):
-        return bool(len(self.doc.normals)) and bool(len(self.doc.face_sizes))
+    def needs(self):
+        """Normals refitted from the faces need the maps at a few points; ``vn`` lines
+        without faces are turned by every map; no normals need none."""
+        if not len(self.doc.normals):
+            return NOTHING
+        return MAPS_AT_POINTS if len(self.doc.face_sizes) else ALL_MAPS
 
     def write(self, output, info=None):
         moved, maps = self.result
@@ -70,10 +70,4 @@ class ObjAsset(OnePieceAsset):
         return notes
 
 
-def prefetch(path):
-    """The compiled reader (a large file) and MLS kernel, in the background."""
-    kernel.prefetch(path)
-    prefetch_mls(path)
-
-
-FORMAT = Format("obj", (".obj",), ObjAsset, prefetch=prefetch)
+FORMAT = Format("obj", (".obj",), ObjAsset, prefetch=prefetch_reader_and_mls(kernel.prefetch))

@@ -7,44 +7,15 @@ take this path; its own self-test runs when it is compiled, and a failure turns 
 this scanner.
 """
 
-import os
 
 import numpy as np
 
-from ...compiled import Kernels, start_background
-from .. import text_io_kernel
-from ..text_io_kernel import IRREGULAR, OK, _index, _number  # noqa: F401 (inlined helpers)
+from ..text_io_kernel import (IRREGULAR, OK, TextKernels, _index, _line_span,  # noqa: F401
+                              _number)
 
 V, VN, VT, ELEMENT, MTLLIB, OTHER = 1, 2, 3, 4, 6, 0  # line kinds, as document's
 
-_HELPERS = ("_number", "_index")
-
-
-def worth_it(size):
-    """Whether a file of ``size`` bytes should take this compiled path (and it compiled)."""
-    return size >= text_io_kernel.MIN_BYTES and kernels() is not None
-
-
-def prefetch(path):
-    """Start loading this room's kernels and the shared writers' (:mod:`..text_io_kernel`)
-    in the background when ``path`` is large enough to use them."""
-    try:
-        size = os.stat(path).st_size
-    except OSError:
-        return
-    if size >= text_io_kernel.MIN_BYTES:
-        start_background(lambda: (kernels(), text_io_kernel.kernels()), "neuralmls-kernels")
-
-
-def status():
-    """'compiled (numba X)', or why the numpy/Python reader is used."""
-    return _KERNELS.status()
-
-
-def kernels():
-    """{name: compiled function}, or None when numba is missing or this room's kernels did
-    not compile or pass their self-test (``_KERNELS.error`` says why)."""
-    return _KERNELS.get()
+_HELPERS = ("_number", "_index", "_line_span")
 
 
 def _scan(buf, starts, ends, kind, pos, nrm, unsure_v, unsure_n, sizes, is_face, corner_v,
@@ -60,11 +31,8 @@ def _scan(buf, starts, ends, kind, pos, nrm, unsure_v, unsure_n, sizes, is_face,
     i = 0
     while i < n:
         s = i
-        while i < n and buf[i] != 10:
-            i += 1
-        e = i
-        i += 1  # past the newline
-        ce = e - 1 if e > s and buf[e - 1] == 13 else e  # content end (before a CR)
+        e, ce = _line_span(buf, s, n)  # ce: the content's end (before a CR)
+        i = e + 1  # past the newline
         c0 = buf[s] if s < ce else 0
         c1 = buf[s + 1] if s + 1 < ce else 0
         c2 = buf[s + 2] if s + 2 < ce else 0
@@ -224,5 +192,8 @@ def _self_test(found):
         raise RuntimeError("first-use self-test failed")
 
 
-_KERNELS = Kernels(globals(), {"scan": _scan, "first_use": _first_use},
+_KERNELS = TextKernels(globals(), {"scan": _scan, "first_use": _first_use},
                    helpers=_HELPERS, self_test=_self_test)
+# worth_it(size), prefetch(path), status(), kernels(): see text_io_kernel.TextKernels
+worth_it, prefetch, status, kernels = (_KERNELS.worth_it, _KERNELS.prefetch_for, _KERNELS.status,
+                                       _KERNELS.get)

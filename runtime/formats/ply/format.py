@@ -8,29 +8,26 @@ import numpy as np
 from ...atomic_io import atomic_path
 from ...mls import transform_normals
 from ...normals import fitted_mesh_normals
-from ..base import Format, OnePieceAsset, check_asset_points, maps_at, prefetch_mls
+from ..base import (MAPS_AT_POINTS, NOTHING, Format, Needs, OnePieceAsset,
+                    maps_at, prefetch_mls)
 from .document import read_ply
 
 
 class PlyAsset(OnePieceAsset):
     def __init__(self, path, options=None):
-        super().__init__(path)
-        self.doc = read_ply(path)
-        self.points = check_asset_points(self.doc.positions, path)
+        super().__init__(path, read_ply(path))
         self.normals = self.doc.normals
         self.warnings.extend(self.doc.warnings)
 
     def triangles(self):
         return self.doc.triangles
 
-    def point_normals(self):
-        return self.normals if not len(self.triangles()) else None
-
-    def has_normals(self):
-        return self.normals is not None
-
-    def refits_normals(self):
-        return self.normals is not None and bool(len(self.triangles()))
+    def needs(self):
+        """Normals refitted from the faces need the maps at a few points; a cloud's normals
+        follow the Jacobian; no normals need nothing."""
+        if self.normals is None:
+            return NOTHING
+        return MAPS_AT_POINTS if len(self.triangles()) else Needs.jacobian(self.normals)
 
     def write(self, output, info=None):
         moved, maps = self.result

@@ -6,42 +6,12 @@ failure turns off only this scanner.
 """
 
 import math
-import os
 
 import numpy as np
 
-from ...compiled import Kernels, start_background
-from .. import text_io_kernel
-from ..text_io_kernel import IRREGULAR, OK, _index, _number  # noqa: F401 (inlined helpers)
+from ..text_io_kernel import IRREGULAR, OK, TextKernels, _index, _number  # noqa: F401 (helpers)
 
 _HELPERS = ("_number", "_index")
-
-
-def worth_it(size):
-    """Whether a file of ``size`` bytes should take this compiled path (and it compiled)."""
-    return size >= text_io_kernel.MIN_BYTES and kernels() is not None
-
-
-def prefetch(path):
-    """Start loading this room's kernels and the shared writers' (:mod:`..text_io_kernel`)
-    in the background when ``path`` is large enough to use them."""
-    try:
-        size = os.stat(path).st_size
-    except OSError:
-        return
-    if size >= text_io_kernel.MIN_BYTES:
-        start_background(lambda: (kernels(), text_io_kernel.kernels()), "neuralmls-kernels")
-
-
-def status():
-    """'compiled (numba X)', or why the numpy/Python reader is used."""
-    return _KERNELS.status()
-
-
-def kernels():
-    """{name: compiled function}, or None when numba is missing or this room's kernels did
-    not compile or pass their self-test (``_KERNELS.error`` says why)."""
-    return _KERNELS.get()
 
 
 def _scan_ply(buf, starts, ends, kinds, want, run_first, run_last, out, spans, unsure, sizes,
@@ -167,4 +137,7 @@ def _self_test(found):
         raise RuntimeError("PLY row scanner self-test failed")
 
 
-_KERNELS = Kernels(globals(), {"scan_ply": _scan_ply}, helpers=_HELPERS, self_test=_self_test)
+_KERNELS = TextKernels(globals(), {"scan_ply": _scan_ply}, helpers=_HELPERS, self_test=_self_test)
+# worth_it(size), prefetch(path), status(), kernels(): see text_io_kernel.TextKernels
+worth_it, prefetch, status, kernels = (_KERNELS.worth_it, _KERNELS.prefetch_for, _KERNELS.status,
+                                       _KERNELS.get)

@@ -58,7 +58,9 @@ from ...errors import AssetError, OutputError
 from ...normals import prefetch as prefetch_normal_sums
 from ...transforms import (invertible, linear_invertible, maps_to_local, matrix_to_quaternion,
                           nearest_rotation, np_matrix, quat_multiply, to_local, to_world)
-from ..base import Asset, AssetOptions, Format, Sample, check_asset_points
+from ..base import (ALL_MAPS, INSTANCING, MAPS_AT_POINTS, NOTHING, PURPOSES, Asset, AssetOptions,
+                    Format, FormatOption, Needs, Sample, check_asset_points)
+from ..scene_common import PRIM
 from .normals import _as_vt, _normals_target, _write_normals
 from .skel import joint_frames, moved_skeleton, rigid_motion
 from .stage import (_nothing_to_deform, _pxr_first_line, _pxr, _rest_time, _selected,
@@ -172,7 +174,7 @@ class UsdAsset(Asset):
                     _write_normals(prim, dst, tc, _maps_in(lin, pg.skin.maps_to_bind),
                                    (local, bind), UsdGeom, self.warnings)
             return Sample(pg.path, tc, pg.skin.to_world(local), accept_skinned,
-                          wants_maps=has_normals, lazy_maps=is_mesh)
+                          needs=_needs(has_normals, is_mesh))
         m = np_matrix(self._xform(tc).GetLocalToWorldTransform(prim))
         if not invertible(m):
             self.warnings.append(f"{pg.path}: non-invertible transform at time {tc}; skipped")
@@ -215,8 +217,7 @@ class UsdAsset(Asset):
                     maps, m)), (local, moved_local), UsdGeom, self.warnings)
                 self._normals_done.add(pg.path)
         normals = None if is_mesh else _world_point_normals(prim, m, rest_t, len(world))
-        return Sample(pg.path, tc, world, accept_points, normals=normals,
-                      wants_maps=has_normals, lazy_maps=is_mesh)
+        return Sample(pg.path, tc, world, accept_points, needs=_needs(has_normals, is_mesh, normals))
 
     def _skeleton_samples(self, time):
         """Joint origins of each skeleton of the skinned prims (static deformations only:
@@ -393,6 +394,17 @@ def _set_instancer(dst, value, moved_local, local_maps, lin, orient, ut):
     _set_extent(dst, ut, UsdGeom)
 
 
+def _needs(has_normals, is_mesh, normals=None):
+    """What a prim's sample needs: the Jacobian at the world ``normals`` of a prim without
+    faces, the maps at a few points of a mesh whose normals are refitted, every map of
+    other prims with normals, nothing without them."""
+    if normals is not None:
+        return Needs.jacobian(normals)
+    if not has_normals:
+        return NOTHING
+    return MAPS_AT_POINTS if is_mesh else ALL_MAPS
+
+
 def _pxr_reason(exc):
     """The first diagnostic of a pxr ErrorException, without pxr's source locations."""
     import re
@@ -499,6 +511,15 @@ def load_stage_points(path, prims=None, purposes=None, instancing="transform"):
     return asset.geo
 
 
+PURPOSE = FormatOption("purpose", "purposes", "use only prims of this purpose (repeatable)",
+                       ("train", "deform"), "multi", choices=PURPOSES)
+INSTANCING_OPTION = FormatOption(
+    "instancing", "instancing", "move native instances rigidly at their root (default) or "
+    "de-instance them and deform their points", ("deform",), "choice", choices=INSTANCING,
+    default="transform")
+FLATTEN = FormatOption("flatten", "flatten", "write one self-contained flattened layer",
+                       ("deform",), "flag", default=False)
+
 FORMAT = Format("usd", SUFFIXES, UsdAsset, writable=WRITABLE_SUFFIXES,
-                options=("prims", "purposes", "instancing", "flatten"), animates=True,
+                declares=(PRIM, PURPOSE, INSTANCING_OPTION, FLATTEN), animates=True,
                 space="world", prefetch=prefetch)

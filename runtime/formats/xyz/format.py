@@ -3,22 +3,18 @@
 
 from ...atomic_io import atomic_write_bytes
 from ...mls import transform_normals
-from ..base import Format, OnePieceAsset, check_asset_points, prefetch_mls
+from ..base import NOTHING, Format, Needs, OnePieceAsset, prefetch_reader_and_mls
 from . import kernel
 from .document import parse_xyz
 
 
 class XyzAsset(OnePieceAsset):
     def __init__(self, path, options=None):
-        super().__init__(path)
-        self.doc = parse_xyz(path)
-        self.points = check_asset_points(self.doc.positions, path)
+        super().__init__(path, parse_xyz(path))
 
-    def point_normals(self):
-        return self.doc.normals
-
-    def has_normals(self):
-        return self.doc.normals is not None
+    def needs(self):
+        """A cloud's normals follow the deformation's Jacobian; none: nothing."""
+        return NOTHING if self.doc.normals is None else Needs.jacobian(self.doc.normals)
 
     def write(self, output, info=None):
         moved, maps = self.result
@@ -30,10 +26,4 @@ class XyzAsset(OnePieceAsset):
             f"{len(normals)} point normal(s) turned by the deformation's Jacobian"]
 
 
-def prefetch(path):
-    """The compiled reader (a large file) and MLS kernel, in the background."""
-    kernel.prefetch(path)
-    prefetch_mls(path)
-
-
-FORMAT = Format("xyz", (".xyz",), XyzAsset, prefetch=prefetch)
+FORMAT = Format("xyz", (".xyz",), XyzAsset, prefetch=prefetch_reader_and_mls(kernel.prefetch))

@@ -5,43 +5,14 @@ the Python path, which owns every message, is used. Its own self-test runs when 
 compiled, and a failure turns off only this room's kernels.
 """
 
-import os
 
 import numpy as np
 
-from ...compiled import Kernels, start_background
-from .. import text_io_kernel
-from ..text_io_kernel import IRREGULAR, OK, _index, _number  # noqa: F401 (inlined helpers)
+from ..text_io_kernel import (IRREGULAR, OK, TextKernels, _index, _line_span,  # noqa: F401
+                              _number)
 from ..text_io import format_lines
 
-_HELPERS = ("_number", "_tokens_into")
-
-
-def worth_it(size):
-    """Whether a file of ``size`` bytes should take this compiled path (and it compiled)."""
-    return size >= text_io_kernel.MIN_BYTES and kernels() is not None
-
-
-def prefetch(path):
-    """Start loading this room's kernels and the shared writers' (:mod:`..text_io_kernel`)
-    in the background when ``path`` is large enough to use them."""
-    try:
-        size = os.stat(path).st_size
-    except OSError:
-        return
-    if size >= text_io_kernel.MIN_BYTES:
-        start_background(lambda: (kernels(), text_io_kernel.kernels()), "neuralmls-kernels")
-
-
-def status():
-    """'compiled (numba X)', or why the numpy/Python reader is used."""
-    return _KERNELS.status()
-
-
-def kernels():
-    """{name: compiled function}, or None when numba is missing or this room's kernels did
-    not compile or pass their self-test (``_KERNELS.error`` says why)."""
-    return _KERNELS.get()
+_HELPERS = ("_number", "_tokens_into", "_line_span")
 
 
 def _scan_xyz(buf, starts, ends, point_line, pos, nrm, has6, tail3, tail6, unsure, counts):
@@ -55,11 +26,8 @@ def _scan_xyz(buf, starts, ends, point_line, pos, nrm, has6, tail3, tail6, unsur
     i = 0
     while i < n:
         s = i
-        while i < n and buf[i] != 10:
-            i += 1
-        e = i
-        i += 1
-        ce = e - 1 if e > s and buf[e - 1] == 13 else e
+        e, ce = _line_span(buf, s, n)
+        i = e + 1
         starts[line] = s
         ends[line] = e
         j = s
@@ -229,5 +197,8 @@ def _self_test(found):
         raise RuntimeError(f".xyz writer self-test failed: {bytes(out[:n])!r}")
 
 
-_KERNELS = Kernels(globals(), {"scan_xyz": _scan_xyz, "render_xyz": _render_xyz},
+_KERNELS = TextKernels(globals(), {"scan_xyz": _scan_xyz, "render_xyz": _render_xyz},
                    helpers=_HELPERS, self_test=_self_test)
+# worth_it(size), prefetch(path), status(), kernels(): see text_io_kernel.TextKernels
+worth_it, prefetch, status, kernels = (_KERNELS.worth_it, _KERNELS.prefetch_for, _KERNELS.status,
+                                       _KERNELS.get)
