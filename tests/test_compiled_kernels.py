@@ -134,7 +134,7 @@ def test_every_compiled_kernel_passes_its_self_test_where_numba_is_installed():
         pytest.skip("NEURALMLS_NO_NUMBA is set")
     from neuralmls.service import compiled_kernels
     kernels = compiled_kernels()
-    assert [k["name"] for k in kernels] == ["mls", "normals", "text"]
+    assert [k["name"] for k in kernels] == ["mls", "normals", "text", "obj", "ply", "xyz"]
     for k in kernels:
         assert k["active"] and k["status"].startswith("compiled (numba "), k
 

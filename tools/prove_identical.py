@@ -78,7 +78,8 @@ def install(rev, work):
 
 def cli(site, argv, **kw):
     env = dict(os.environ, PYTHONPATH=str(site))
-    return subprocess.run([sys.executable, "-m", "neuralmls", *argv], env=env, **kw)
+    code = "import sys; from neuralmls.cli import main; sys.exit(main(sys.argv[1:]))"
+    return subprocess.run([sys.executable, "-c", code, *argv], env=env, **kw)
 
 
 def train_rigs(site, data, work, steps):
