@@ -77,9 +77,12 @@ def install(rev, work):
 
 
 def cli(site, argv, **kw):
+    """The CLI of the revision installed in ``site`` (run from the site's parent folder:
+    ``python -c`` puts its working folder first on the path, and a checkout's ``neuralmls/``
+    there would shadow the site)."""
     env = dict(os.environ, PYTHONPATH=str(site))
     code = "import sys; from neuralmls.cli import main; sys.exit(main(sys.argv[1:]))"
-    return subprocess.run([sys.executable, "-c", code, *argv], env=env, **kw)
+    return subprocess.run([sys.executable, "-c", code, *argv], env=env, cwd=site.parent, **kw)
 
 
 def train_rigs(site, data, work, steps):
@@ -174,7 +177,7 @@ def deform_all(site, jobs, out, work):
     spec.write_text(json.dumps(concrete))
     env = dict(os.environ, PYTHONPATH=str(site))
     subprocess.run([sys.executable, "-c", RUNNER, str(spec), str(codes), str(site)], env=env,
-                   check=True)
+                   cwd=site.parent, check=True)
     codes = json.loads(codes.read_text())
     result = {}
     for j in jobs:
