@@ -318,6 +318,33 @@ class Rig:
         return mls.deform(pts, w, self.control_points, q, mode=mode,
                           return_transforms=return_transforms, threads=self.threads or None)
 
+    def deform_mesh(self, mesh, targets, temperature=None, mode=None):
+        """A deformed copy of ``mesh`` (a ``trimesh.Trimesh``): its vertices moved so the
+        control points reach ``targets``, its vertex normals refitted to the deformed faces
+        as an OBJ's ``vn`` are (turned by the linear maps where the refit is undefined);
+        faces, visuals and metadata as they were. Needs trimesh."""
+        from .formats.base import check_asset_points
+        from .normals import fitted_mesh_normals
+        mode = self.default_mode if mode is None else mode
+        if mode not in MLS_MODES:
+            raise UsageError(f"unknown mode {mode!r} (one of {', '.join(MLS_MODES)})")
+        pts = check_asset_points(mesh.vertices, "mesh")
+        faces = np.asarray(mesh.faces, dtype=np.int64).reshape(-1, 3)
+        q = self.targets(targets)
+        t = check_temperature(self.default_temperature if temperature is None else temperature)
+        w = self.weights(pts, t, shared=True)
+        threads = self.threads or None
+        moved = mls.deform(pts, w, self.control_points, q, mode=mode, threads=threads)
+        maps = mls.PointMaps(pts, w, self.control_points, q, mode=mode, threads=threads)
+        rest = np.asarray(mesh.vertex_normals, dtype=np.float64)
+        normals = fitted_mesh_normals(  # vertex normals: one group per vertex
+            rest, np.arange(len(rest)), faces.ravel(), np.full(len(faces), 3), faces.ravel(),
+            pts, moved, lambda rows: mls.transform_normals(rest[rows], maps(rows)))
+        out = mesh.copy()
+        out.vertices = moved
+        out.vertex_normals = normals
+        return out
+
     def source_mismatch(self, points):
         """Why ``points`` (n, 3) are not the rig's source asset (its fingerprint), in a few
         words, or None when they are (or the rig records no fingerprint)."""

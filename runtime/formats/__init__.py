@@ -20,13 +20,15 @@ from ..errors import UsageError
 from .base import (ALL_MAPS, INSTANCING, MAPS_AT_POINTS, NOTHING, PURPOSES, Asset,
                    AssetOptions, Format, FormatOption, Needs, Sample, check_asset_points)
 
-FORMAT_MODULES = ("obj", "ply", "xyz", "usd", "gltf")
+FORMAT_MODULES = ("obj", "ply", "xyz", "usd", "gltf", "mesh")
 
 
 @lru_cache(maxsize=1)
 def formats():
-    """The registered formats, in FORMAT_MODULES order."""
-    return tuple(importlib.import_module(f"{__name__}.{m}").FORMAT for m in FORMAT_MODULES)
+    """The registered formats, in FORMAT_MODULES order (a room exports ``FORMAT``, or
+    ``FORMATS`` when it reads several: mesh/ reads STL and OFF)."""
+    rooms = [importlib.import_module(f"{__name__}.{m}") for m in FORMAT_MODULES]
+    return tuple(f for room in rooms for f in getattr(room, "FORMATS", None) or (room.FORMAT,))
 
 
 def suffixes():
