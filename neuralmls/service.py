@@ -180,6 +180,34 @@ def deform(rig, asset, spec, output, temperature=None, mode=None, animate=False,
     return name, report
 
 
+def deformations(rig, control_points):
+    """[(name, targets (k, 3))] of every deformation in the control-point file
+    ``control_points``, resolved against the rig's control points."""
+    from neuralmls.runtime.control_points import load_control_points
+    cpf = load_control_points(control_points)
+    return [(d.name, d.resolve(rig.names, rig.control_points, source=str(control_points)))
+            for d in cpf.deformations]
+
+
+def deform_to(rig, asset, targets, output, temperature=None, mode=None, options=None):
+    """Deform ``asset`` so the rig's control points reach ``targets`` (k, 3) and write
+    ``output``; the DeformReport."""
+    from neuralmls.runtime.deform import deform_file
+    return deform_file(rig, asset, targets, output, temperature=temperature, mode=mode,
+                       options=options)
+
+
+def make_folder(path):
+    """``path`` as a folder (created with its parents if missing), or OutputError."""
+    from neuralmls.runtime.errors import OutputError
+    out = Path(path)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise OutputError(f"{out}: cannot create the folder ({exc.strerror or exc})") from None
+    return out
+
+
 # The optional compiled kernels (the 'fast' extra): what each does, and its module.
 COMPILED_KERNELS = (
     ("mls", "rigid/similarity MLS solver (>= 100k points)", "neuralmls.runtime.mls_kernel"),
@@ -232,5 +260,6 @@ def demo_stage():
 
 
 __all__ = ["FAR_FROM_SURFACE", "asset_options", "check_train_config", "compiled_kernels",
-           "deform", "demo_paths", "demo_stage", "far_control_points", "installation", "prefetch",
-           "load_rig", "load_surface", "require_training", "targets_of", "train_rig"]
+           "deform", "deform_to", "deformations", "demo_paths", "demo_stage",
+           "far_control_points", "installation", "load_rig", "load_surface", "make_folder",
+           "prefetch", "require_training", "targets_of", "train_rig"]

@@ -7,7 +7,7 @@ import sys
 import numpy as np
 import pytest
 
-from neuralmls.bench import numpy_mls_svd
+from neuralmls.bench_reference import numpy_mls_svd
 from neuralmls.runtime import Rig, WeightCache, mls
 from neuralmls.runtime.rig import SPOT_CHECK_ROWS
 

@@ -62,6 +62,40 @@ OPTION_FLAGS = {"prims": "--prim", "purposes": "--purpose", "instancing": "--ins
                 "flatten": "--flatten"}
 
 
+@dataclass(frozen=True)
+class FormatOption:
+    """An option a format declares: the CLI makes the flag ``--<key>``, the batch manifest
+    the job key ``<key>``; both check it with :func:`neuralmls.runtime.formats.check_options`.
+
+    key : user-facing name ("prim"); field : the AssetOptions field it sets ("prims")
+    help : one line for --help; verbs : the verbs that take it ("train", "deform")
+    kind : "multi" (repeatable -> tuple), "choice" (one of ``choices``) or "flag" (bool)
+    """
+
+    key: str
+    field: str
+    help: str
+    verbs: tuple
+    kind: str
+    choices: tuple = ()
+    default: object = None
+
+
+# Today's scene options (USD declares all four, glTF ``prim``).
+SCENE_OPTIONS = (
+    FormatOption("prim", "prims", "scenes (USD, glTF) only: use only prims (glTF: nodes) whose "
+                 "path (or an ancestor's) matches this fnmatch pattern (repeatable)",
+                 ("train", "deform"), "multi"),
+    FormatOption("purpose", "purposes", "scenes (USD) only: use only prims of this purpose "
+                 "(repeatable)", ("train", "deform"), "multi", choices=PURPOSES),
+    FormatOption("instancing", "instancing", "scenes (USD) only: move native instances "
+                 "rigidly at their root (default) or de-instance them and deform their points",
+                 ("deform",), "choice", choices=INSTANCING, default="transform"),
+    FormatOption("flatten", "flatten", "scenes (USD) only: write one self-contained "
+                 "flattened layer", ("deform",), "flag", default=False),
+)
+
+
 @dataclass
 class Sample:
     """One piece at one time, to be deformed as a whole.
@@ -192,6 +226,7 @@ class Format:
     space : "asset" (the file's coordinates) or "world" (a scene's world space)
     prefetch : optional callable(path): start loading what reading ``path`` will need
         (compiled kernels for a large file) in the background
+    declares : the FormatOption objects it understands (default: those of ``options``)
     """
 
     name: str
@@ -202,6 +237,12 @@ class Format:
     animates: bool = False
     space: str = "asset"
     prefetch: object = None
+    declares: tuple = ()
+
+    def __post_init__(self):
+        if not self.declares:
+            object.__setattr__(self, "declares",
+                               tuple(o for o in SCENE_OPTIONS if o.field in self.options))
 
     def open(self, path, options=None):
         options = options or AssetOptions()
