@@ -63,7 +63,7 @@ bm.to_mesh(obj.data)
 bm.free()
 n = len(obj.data.vertices)
 print(f"vertices: {n}  numpy {np.__version__}")
-mod = sys.modules[type(obj.neuralmls).__module__]
+mod = sys.modules[type(obj.neuralmls).__module__.rsplit(".", 1)[0] + ".live"]  # the live binding
 print(f"runtime imported before bind: {'neuralmls.runtime' in sys.modules}")
 
 t0 = time.perf_counter()
@@ -102,7 +102,7 @@ for _ in range(6):
     out = b.deform(q, obj.neuralmls.temperature, obj.neuralmls.mode)
     mls_only.append(time.perf_counter() - t0)
     t0 = time.perf_counter()
-    mod._set_mesh_points(obj.data, out, bound.pieces[0][3])
+    mod.set_mesh_points(obj.data, out, bound.pieces[0][3])
     write.append(time.perf_counter() - t0)
 med = lambda xs: 1e3 * float(np.median(xs[1:]))  # noqa: E731  (the first is warm-up)
 print(f"live update (move one empty -> mesh written), median of 5: {med(live):.0f} ms "

@@ -20,7 +20,8 @@ from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
-ADDON_FILES = ("__init__.py", "binding.py", "train_job.py")
+ADDON_FILES = ("__init__.py", "state.py", "live.py", "properties.py", "operators.py", "training.py",
+               "panel.py", "binding.py", "train_job.py")
 TARGET = ["--only-binary=:all:", "--no-deps", "--python-version", "3.11", "--implementation", "cp",
           "--platform", "manylinux_2_27_x86_64", "--platform", "manylinux_2_28_x86_64",
           "--platform", "manylinux2014_x86_64"]

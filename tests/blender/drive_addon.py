@@ -173,9 +173,9 @@ except RuntimeError as exc:
     result["train_without_executable"] = str(exc)
 bpy.context.preferences.addons[ADDON].preferences.executable = NEURALMLS
 result["train"] = sorted(bpy.ops.neuralmls.train())
-result["train_state_after_operator"] = addon._TRAIN["job"].state  # the UI is not blocked
+result["train_state_after_operator"] = addon.STATE.train_job.state  # the UI is not blocked
 result["train_timer_registered"] = bpy.app.timers.is_registered(addon.train_tick)
-progress, job = [], addon._TRAIN["job"]
+progress, job = [], addon.STATE.train_job
 while True:  # bpy as a module runs no event loop: call the timer as Blender would
     if job.step is not None:
         progress.append([job.step, job.total])
@@ -184,24 +184,24 @@ while True:  # bpy as a module runs no event loop: call the timer as Blender wou
     time.sleep(0.1)
 result["train_progress"] = progress + [[job.step, job.total]]
 result["train_final_state"] = job.state
-result["train_message"] = addon._TRAIN["last"]
+result["train_message"] = addon.STATE.train_last
 result["train_bound"] = [fresh.neuralmls.bound, bpy.path.abspath(fresh.neuralmls.rig_path)]
 result["train_empties"] = sorted(c["neuralmls_cp"] for c in fresh.children if "neuralmls_cp" in c)
 fresh.neuralmls.train_output = str(OUT / "cancelled.rig")
 fresh.neuralmls.train_steps = 100000
 bpy.ops.neuralmls.train()
-while addon._TRAIN["job"] is not None and addon._TRAIN["job"].step is None:
-    addon._TRAIN["job"].poll()
+while addon.STATE.train_job is not None and addon.STATE.train_job.step is None:
+    addon.STATE.train_job.poll()
     time.sleep(0.05)
 result["train_cancel"] = sorted(bpy.ops.neuralmls.train_cancel())
-result["train_cancel_message"] = addon._TRAIN["last"]
+result["train_cancel_message"] = addon.STATE.train_last
 result["train_cancelled_output_exists"] = (OUT / "cancelled.rig").exists()
 fresh.neuralmls.train_control_points = str(OUT / "missing.json")
 fresh.neuralmls.train_steps = 5
 bpy.ops.neuralmls.train()
 while addon.train_tick() is not None:
     time.sleep(0.1)
-result["train_error_message"] = addon._TRAIN["last"]
+result["train_error_message"] = addon.STATE.train_last
 
 bpy.ops.preferences.addon_disable(module=ADDON)
 result["handlers_after_disable"] = our_handlers()
