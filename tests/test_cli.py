@@ -321,14 +321,14 @@ def test_known_names_are_listed_in_full_and_sorted(capsys, tmp_path):
 
 def test_argument_errors_have_the_documented_form(capsys, rig_and_inputs):
     """argparse's errors read like every other error: 'neuralmls: error: <verb>: ...', as
-    README's exit-code section shows."""
+    the exit-code section of docs/cli.md shows."""
     from conftest import ROOT
     w = rig_and_inputs
     _expect_error(capsys, w, 2, "neuralmls: error: deform: argument --temperature/-t: ",
                   *_deform(w, "--temperature", "0"))
-    readme = (ROOT / "README.md").read_text()
-    assert "`neuralmls: error: deform: argument --temperature/-t: " in readme
-    assert "`neuralmls: error: <file>: <problem>`" in readme
+    page = (ROOT / "docs" / "cli.md").read_text()
+    assert "`neuralmls: error: deform: argument --temperature/-t: " in page
+    assert "`neuralmls: error: <file>: <problem>`" in page
     code, _, err = run(capsys, "bogus-verb")
     assert code == 2 and err.startswith("neuralmls: error: argument COMMAND: invalid choice")
     code, _, err = run(capsys, "train", w / "teapot.obj")  # a required option missing
@@ -365,3 +365,63 @@ def test_deformation_for_another_rig_says_which_may_be_wrong(capsys, rig_and_inp
                   *_deform(w, deformation=str(w / "five.json")))
     write_json(w / "list.json", {"name": "l", "targets": [[0, 0, 0]] * 3})
     _expect_error(capsys, w, 4, "may be the wrong one", *_deform(w, deformation=str(w / "list.json")))
+
+
+# --------------------------------------------------- one module per verb (issue 22)
+def test_every_verb_is_a_module_of_the_one_shape():
+    """Each verb of neuralmls.commands.VERBS is a module with NAME, add_parser and run, and
+    the parser it adds runs that module's run; `python -m neuralmls` is the same CLI."""
+    import argparse
+
+    from neuralmls.commands import VERBS, build_parser, verb_module
+    sub = argparse.ArgumentParser().add_subparsers(dest="command")
+    for name in VERBS:
+        module = verb_module(name)
+        assert module.NAME == name
+        assert module.add_parser(sub).get_default("func") is module.run
+    choices = next(a for a in build_parser()._actions
+                   if isinstance(a, argparse._SubParsersAction)).choices
+    assert tuple(choices) == VERBS
+    proc = subprocess.run([sys.executable, "-m", "neuralmls", "--help"], capture_output=True,
+                          text=True, timeout=120)
+    assert proc.returncode == 0 and all(v in proc.stdout for v in VERBS)
+
+
+def test_scene_flags_are_the_formats_declarations(capsys):
+    """--prim/--purpose/--instancing/--flatten are built from declared_options(verb): a verb
+    has exactly the flags its declarations name, with their choices."""
+    from neuralmls.runtime.formats import declared_options
+    for verb in ("train", "deform", "preview"):
+        assert main([verb, "--help"]) == 0
+        text = capsys.readouterr().out
+        keys = {o.key for o in declared_options(verb)}
+        for option in declared_options():
+            assert (f"--{option.key}" in text) == (option.key in keys), (verb, option.key)
+    assert {o.key for o in declared_options("train")} == {"prim", "purpose"}
+    assert [o.key for o in declared_options("deform")] == ["prim", "purpose", "instancing",
+                                                           "flatten"]
+
+
+def test_check_options_names_the_keys_and_who_takes_them():
+    from neuralmls.runtime.errors import UsageError
+    from neuralmls.runtime.formats import (AssetOptions, check_options, format_for,
+                                           formats_taking)
+    assert formats_taking("prim") == ["usd", "gltf"] and formats_taking("flatten") == ["usd"]
+    with pytest.raises(UsageError, match=r"^prim, flatten cannot be used with obj files "
+                                         r"\(only usd, gltf\)$"):
+        check_options(format_for("a.obj"), AssetOptions(prims=("/a",), flatten=True))
+    with pytest.raises(UsageError, match=r"^flatten cannot be used with gltf files \(only usd\)$"):
+        check_options(format_for("a.glb"), AssetOptions(flatten=True))
+    with pytest.raises(UsageError, match="unknown purpose"):
+        check_options(format_for("a.usda"), AssetOptions(purposes=("nope",)))
+    check_options(format_for("a.usda"), AssetOptions(prims=("/a",), instancing="deinstance"))
+    check_options(format_for("a.obj"), AssetOptions())
+
+
+def test_cli_names_the_refused_flags(capsys, work):
+    """The CLI words check_options' refusal with its own flags, before the rig is read."""
+    code, _, err = run(capsys, "deform", work / "missing.rig", work / "teapot.obj", "-d",
+                       f"{work / 'cp.json'}:tall_lid", "-o", work / "o.obj", "--prim", "/a",
+                       "--flatten")
+    assert code == 2 and err.strip().endswith("--prim, --flatten cannot be used with obj files")
+    assert len(err.strip().splitlines()) == 1 and not (work / "o.obj").exists()

@@ -30,3 +30,43 @@ def test_relative_links_resolve(doc):
 
 def test_the_pages_link_their_pictures():
     assert sum(1 for d in DOCS for t in _links(d) if t.endswith(".png")) >= 5
+
+
+# The pages a user reads first: README and docs/. Every repository path they name in
+# `code` exists, and none points outside the repository (../shared/..., /abs/...; devices
+# such as /dev/zero are not folders).
+USER_PAGES = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
+TOP_FOLDERS = ("runtime", "neuralmls", "training", "exporters", "tests", "docs", "blender_addon")
+ROOT_FILES = ("README.md", "CHANGELOG.md", "EVALUATION.md", "BENCHMARKS.md", "pyproject.toml",
+              "Makefile")
+CODE = re.compile(r"`([^`\n]+)`")
+
+
+def _named_paths(doc):
+    """Repository paths a page names in inline code (``runtime/lock.py``, ``docs/``, ...):
+    a span of one word whose first part is a top-level folder, or a root file's name."""
+    for span in CODE.findall(doc.read_text()):
+        span = span.strip().rstrip(":,.")
+        if " " in span or any(c in span for c in "*<>{}$()"):
+            continue
+        first = span.split("/", 1)[0]
+        if (first in TOP_FOLDERS and "/" in span) or span in ROOT_FILES:
+            yield span
+
+
+def test_the_pages_have_named_paths():
+    assert sum(1 for d in USER_PAGES for _ in _named_paths(d)) >= 20
+
+
+@pytest.mark.parametrize("doc", USER_PAGES, ids=[d.name for d in USER_PAGES])
+def test_named_repository_paths_exist(doc):
+    missing = [p for p in _named_paths(doc) if not (ROOT / p).exists()]
+    assert not missing, f"{doc.name} names paths the repository does not hold: {missing}"
+
+
+@pytest.mark.parametrize("doc", USER_PAGES, ids=[d.name for d in USER_PAGES])
+def test_no_page_points_outside_the_repository(doc):
+    text = doc.read_text()
+    outside = [s for s in CODE.findall(text) if re.match(r"\s*(\.\./|/(?!dev/)[a-z])", s)]
+    outside += re.findall(r"\S*\.\./shared\S*", text)
+    assert not outside, f"{doc.name} points outside the repository: {outside}"

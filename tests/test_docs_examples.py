@@ -29,9 +29,9 @@ def test_the_docs_hold_python_examples():
     assert len(python_blocks()) >= 2
 
 
-# README's "Using a rig without this package" examples use onnxruntime and numpy only, so
-# they cannot make their own export: tests/test_portable.py runs them as printed in a
-# folder holding one (teapot_portable/ and points.f32).
+# README's "Using a rig without this package" example (and docs/portable.md's Node one) use
+# onnxruntime and numpy only, so they cannot make their own export: tests/test_portable.py
+# runs them as printed in a folder holding one (teapot_portable/ and points.f32).
 PORTABLE_SECTION = "## Using a rig without this package"
 
 
@@ -64,12 +64,20 @@ def _command_blocks(text):
 
 
 def test_cli_examples_deform_the_asset_they_trained_on():
-    """In each example block, a rig trained on ASSET deforms that same path (README's USD
-    example once trained on sedan/asset/sedanFullAsset.usda and deformed sedanFullAsset.usda)."""
+    """In each example block of README and docs/, a rig trained on ASSET deforms that same
+    path (README's USD example once trained on sedan/asset/sedanFullAsset.usda and deformed
+    sedanFullAsset.usda); a block may go on from an earlier one of its page (its rigs)."""
     checked = 0
-    for block in _command_blocks((ROOT / "README.md").read_text()):
+    for doc in DOCS:
+        checked += _check_trained_assets(doc.read_text())
+    assert checked >= 3
+
+
+def _check_trained_assets(text):
+    checked = 0
+    trained = {}
+    for block in _command_blocks(text):
         lines = block.replace("\\\n", " ").splitlines()
-        trained = {}
         for ln in lines:
             words = ln.split()
             if words[:2] == ["neuralmls", "train"] and "-o" in words:
@@ -77,16 +85,20 @@ def test_cli_examples_deform_the_asset_they_trained_on():
             elif words[:2] == ["neuralmls", "deform"] and len(words) > 3 and words[2] in trained:
                 assert words[3] == trained[words[2]], ln
                 checked += 1
-    assert checked >= 3
+    return checked
 
 
 def test_paper_the_deformation_is_told_from_paper_the_objective():
     """`:paper` (the shared shapes' deformation named paper) is said to be a deformation's
-    name wherever an example uses it, and --objective paper is said to be unrelated."""
-    readme = (ROOT / "README.md").read_text()
-    flat = " ".join(readme.split())
-    assert "the shared shapes' deformation named `paper`" in flat
-    assert "not the `paper` objective" in flat
-    for match in re.finditer(r":paper\b", readme):
-        near = " ".join(readme[max(0, match.start() - 900):match.end() + 900].split())
-        assert "deformation named `paper`" in near, readme[match.start() - 80:match.end() + 80]
+    name wherever an example uses it, and --objective paper is said to be unrelated, on
+    every page that uses it (docs/cli.md, where the examples' names are explained, does)."""
+    using = [doc for doc in DOCS if re.search(r":paper\b", doc.read_text())]
+    assert ROOT / "docs" / "cli.md" in using
+    for doc in using:
+        text = doc.read_text()
+        flat = " ".join(text.split())
+        assert "the shared shapes' deformation named `paper`" in flat, doc.name
+        assert "not the `paper` objective" in flat, doc.name
+        for match in re.finditer(r":paper\b", text):
+            near = " ".join(text[max(0, match.start() - 900):match.end() + 900].split())
+            assert "deformation named `paper`" in near, text[match.start() - 80:match.end() + 80]

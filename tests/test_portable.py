@@ -459,14 +459,19 @@ def test_export_errors_are_one_line_and_write_nothing(exported, tmp_path, capsys
 
 # --------------------------------------------------------------------------- README
 def _readme_blocks():
+    """README's Python example (its section "Using a rig without this package") and the
+    Node one of docs/portable.md, the page that section links to."""
     text = (ROOT / "README.md").read_text()
     section = text.split("## Using a rig without this package", 1)[1].split("\n## ", 1)[0]
-    return dict(re.findall(r"```(python|js)\n(.*?)```", section, re.S))
+    assert "(docs/portable.md)" in section
+    page = (ROOT / "docs" / "portable.md").read_text()
+    return {**dict(re.findall(r"```(js)\n(.*?)```", page, re.S)),
+            **dict(re.findall(r"```(python)\n(.*?)```", section, re.S))}
 
 
 def test_readme_examples_run_as_written(exported, tmp_path):
-    """README's Python (onnxruntime + numpy) and Node examples, in a folder holding the
-    export as teapot_portable/ and the asset's points as points.f32."""
+    """README's Python (onnxruntime + numpy) and docs/portable.md's Node examples, in a
+    folder holding the export as teapot_portable/ and the asset's points as points.f32."""
     rig_path, folder, _ = exported("teapot")
     blocks = _readme_blocks()
     assert set(blocks) == {"python", "js"}

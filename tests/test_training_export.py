@@ -338,8 +338,9 @@ def test_train_summary_says_which_temperature_rule_applied(capsys, tmp_path, tea
 
 
 def test_confidence_default_is_one_number_in_one_place(capsys):
-    """DEFAULT_CONFIDENCE is what TrainConfig uses, what train --help says and what README
-    says (no other number next to --confidence)."""
+    """DEFAULT_CONFIDENCE is what TrainConfig uses, what train --help says and what the
+    docs say (docs/cli.md's synopsis, docs/how-it-works.md; no other number next to
+    --confidence in README or any page of docs/)."""
     import re
 
     from conftest import ROOT
@@ -351,12 +352,14 @@ def test_confidence_default_is_one_number_in_one_place(capsys):
     assert main(["train", "--help"]) == 0
     help_text = " ".join(capsys.readouterr().out.split())
     assert defaults_text() in help_text
-    readme = ROOT.joinpath("README.md").read_text()
-    flat = " ".join(readme.split())
-    assert defaults_text() in flat and "[--confidence C]" in readme
+    pages = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
+    text = "\n".join(p.read_text() for p in pages)
+    flat = " ".join(text.split())
+    assert defaults_text() in " ".join(ROOT.joinpath("docs", "how-it-works.md").read_text().split())
+    assert "[--confidence C]" in ROOT.joinpath("docs", "cli.md").read_text()
     for match in re.finditer(r"(?<!min )confidence\W{0,6}(0\.\d+)", flat):  # a stale copy
         assert float(match.group(1)) in DEFAULT_CONFIDENCE.values(), match.group(0)
-    assert not re.search(r"--confidence \d", readme)
+    assert not re.search(r"--confidence \d", text)
 
 
 # ------------------------------------------- control points far from the surface (issue 26)
