@@ -22,6 +22,7 @@ HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
 ADDON_FILES = ("__init__.py", "state.py", "live.py", "properties.py", "operators.py", "training.py",
                "panel.py", "binding.py", "train_job.py")
+SCRIPTS = ("build_extension.py", "bench_blender.py", "render_docs.py")  # not in the extension
 TARGET = ["--only-binary=:all:", "--no-deps", "--python-version", "3.11", "--implementation", "cp",
           "--platform", "manylinux_2_27_x86_64", "--platform", "manylinux_2_28_x86_64",
           "--platform", "manylinux2014_x86_64"]
@@ -51,6 +52,9 @@ def project_wheel(out):
 
 
 def build(dist, cache):
+    unlisted = sorted({p.name for p in HERE.glob("*.py")} - set(ADDON_FILES) - set(SCRIPTS))
+    if unlisted:  # a new module of the add-on would be missing from the extension
+        raise SystemExit(f"build_extension: add {', '.join(unlisted)} to ADDON_FILES or SCRIPTS")
     manifest = (HERE / "blender_manifest.toml").read_text()
     version = tomllib.loads(manifest)["version"]
     with tempfile.TemporaryDirectory() as tmp:
