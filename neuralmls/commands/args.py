@@ -71,21 +71,24 @@ def expect_sha256(p):
 
 # ------------------------------------------------------------------ format options
 METAVARS = {"prim": "PATTERN"}  # how --help names an option's value, where not by choices
+TITLES = {"usd": "USD", "gltf": "glTF"}  # how --help names a format (default: upper case)
 
 
 def add_format_options(p, verb):
-    """``--<key>`` for every option the formats declare for ``verb``."""
-    from neuralmls.runtime.formats import declared_options
+    """``--<key>`` for every option the formats declare for ``verb``; its help says which
+    formats take it ("scenes (USD, glTF) only: ...")."""
+    from neuralmls.runtime.formats import declared_options, formats_taking
     for option in declared_options(verb):
         flag = "--" + option.key
+        takers = ", ".join(TITLES.get(n, n.upper()) for n in formats_taking(option.key))
+        text = f"scenes ({takers}) only: {option.help}"
         if option.kind == "multi":
-            p.add_argument(flag, action="append", default=None, help=option.help,
+            p.add_argument(flag, action="append", default=None, help=text,
                            choices=option.choices or None, metavar=METAVARS.get(option.key))
         elif option.kind == "choice":
-            p.add_argument(flag, choices=option.choices, default=option.default,
-                           help=option.help)
+            p.add_argument(flag, choices=option.choices, default=option.default, help=text)
         else:
-            p.add_argument(flag, action="store_true", help=option.help)
+            p.add_argument(flag, action="store_true", help=text)
 
 
 def format_options(args, verb, path):

@@ -81,18 +81,19 @@ class FormatOption:
     default: object = None
 
 
-# Today's scene options (USD declares all four, glTF ``prim``).
+# Today's scene options (USD declares all four, glTF ``prim``); the CLI's help says which
+# formats take each ("scenes (USD, glTF) only: ...").
 SCENE_OPTIONS = (
-    FormatOption("prim", "prims", "scenes (USD, glTF) only: use only prims (glTF: nodes) whose "
-                 "path (or an ancestor's) matches this fnmatch pattern (repeatable)",
+    FormatOption("prim", "prims", "use only prims (glTF: nodes) whose path (or an ancestor's) "
+                 "matches this fnmatch pattern (repeatable)",
                  ("train", "deform"), "multi"),
-    FormatOption("purpose", "purposes", "scenes (USD) only: use only prims of this purpose "
-                 "(repeatable)", ("train", "deform"), "multi", choices=PURPOSES),
-    FormatOption("instancing", "instancing", "scenes (USD) only: move native instances "
-                 "rigidly at their root (default) or de-instance them and deform their points",
+    FormatOption("purpose", "purposes", "use only prims of this purpose (repeatable)",
+                 ("train", "deform"), "multi", choices=PURPOSES),
+    FormatOption("instancing", "instancing", "move native instances rigidly at their root (default) or "
+                 "de-instance them and deform their points",
                  ("deform",), "choice", choices=INSTANCING, default="transform"),
-    FormatOption("flatten", "flatten", "scenes (USD) only: write one self-contained "
-                 "flattened layer", ("deform",), "flag", default=False),
+    FormatOption("flatten", "flatten", "write one self-contained flattened layer",
+                 ("deform",), "flag", default=False),
 )
 
 
