@@ -423,5 +423,6 @@ def test_cli_names_the_refused_flags(capsys, work):
     code, _, err = run(capsys, "deform", work / "missing.rig", work / "teapot.obj", "-d",
                        f"{work / 'cp.json'}:tall_lid", "-o", work / "o.obj", "--prim", "/a",
                        "--flatten")
-    assert code == 2 and err.strip().endswith("--prim, --flatten cannot be used with obj files")
+    assert code == 2 and err.strip().endswith("--prim, --flatten cannot be used with obj files "
+                                              "(only usd, gltf)")
     assert len(err.strip().splitlines()) == 1 and not (work / "o.obj").exists()

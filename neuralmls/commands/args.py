@@ -94,9 +94,9 @@ def add_format_options(p, verb):
 def format_options(args, verb, path):
     """The AssetOptions the verb was given for the asset ``path``, checked against its
     format (:func:`neuralmls.runtime.formats.check_options`); UsageError naming the flags
-    its format does not take."""
+    its format does not take and the formats that do."""
     from neuralmls.runtime.formats import (AssetOptions, check_options, declared_options,
-                                           format_for)
+                                           format_for, formats_taking)
     declared = declared_options(verb)
     values = {}
     for option in declared:
@@ -117,8 +117,9 @@ def format_options(args, verb, path):
         refused = [o for o in declared if o.field in given and o not in fmt.declares]
         if not refused:
             raise
+        takers = list(dict.fromkeys(n for o in refused for n in formats_taking(o.key)))
         raise UsageError(f"{path}: {', '.join('--' + o.key for o in refused)} cannot be "
-                         f"used with {fmt.name} files") from None
+                         f"used with {fmt.name} files (only {', '.join(takers)})") from None
     return options
 
 
