@@ -214,9 +214,9 @@ def test_output_folder_missing(capsys, rig_and_inputs):
 
 def test_unsupported_format(capsys, rig_and_inputs):
     w = rig_and_inputs
-    (w / "a.stl").write_text("solid")
-    _expect_error(capsys, w, 2, "unsupported asset type", *_deform(w, asset=w / "a.stl",
-                                                                   output=w / "o.stl"))
+    (w / "a.blend").write_text("BLENDER")
+    _expect_error(capsys, w, 2, "unsupported asset type", *_deform(w, asset=w / "a.blend",
+                                                                   output=w / "o.blend"))
 
 
 def test_output_format_must_match(capsys, rig_and_inputs):
