@@ -183,6 +183,15 @@ def _derived(args):
 
 def _infer(node, args, profile):
     """Output Values of one allowed node from its input Values; GraphRejected otherwise."""
+    for infer in (_infer_elementwise, _infer_layout, _infer_products):
+        out = infer(node, args, profile)
+        if out is not None:
+            return out
+    raise AssertionError(node.op_type)  # pragma: no cover - the profiles and _infer list the same ops
+
+
+def _infer_elementwise(node, args, profile):
+    """Arithmetic, comparisons, logic, Where, unary functions and Cast (None: another op)."""
     op, at = node.op_type, node.attributes
     if op in ("Sub", "Mul", "Add", "Div", "Min", "Max"):
         a, b = args
@@ -219,6 +228,12 @@ def _infer(node, args, profile):
             _fail(f"Cast to data type {at.get('to')} (only "
                   f"{' or '.join(TYPE_NAMES[t] for t in allowed)} is exported)")
         return [Value(at["to"], args[0].shape, args[0].constant, args[0].fixed)]
+    return None
+
+
+def _infer_layout(node, args, profile):
+    """Transpose, Split, ArgMax, ReduceMax, Reshape and Concat (None: another op)."""
+    op, at = node.op_type, node.attributes
     if op == "Transpose":
         (a,) = args
         if a.batch or len(a.shape) != 2:
@@ -250,6 +265,18 @@ def _infer(node, args, profile):
                 and shape.dtype == INT64 and shape.shape == (3,)):
             _fail("Reshape only of [N, 9] to [N, 3, 3] (a constant int64 shape)")
         return [Value(a.dtype, (N, 3, 3), False)]
+    if op == "Concat":
+        if at.get("axis") not in (1, -1):
+            _fail("Concat must join along the second axis")
+        if not all(v.batch and len(v.shape) == 2 and v.dtype == args[0].dtype for v in args):
+            _fail("Concat joins only [N, d] tensors of one type")
+        return [Value(args[0].dtype, (N, sum(v.shape[1] for v in args)), False)]
+    return None
+
+
+def _infer_products(node, args, profile):
+    """Gemm, MatMul and the 8-bit products (None: another op)."""
+    op, at = node.op_type, node.attributes
     if op == "Gemm":
         a, b = args[0], args[1]
         if at.get("transA", 0) != 0 or at.get("transB", 0) not in (0, 1):
@@ -285,12 +312,6 @@ def _infer(node, args, profile):
                   f"(at most {MAX_FIXED_MACS} multiply-adds)")
         return [Value(a.dtype, (a.shape[0], cols), a.constant and b.constant,
                       not (a.constant and b.constant))], 0
-    if op == "Concat":
-        if at.get("axis") not in (1, -1):
-            _fail("Concat must join along the second axis")
-        if not all(v.batch and len(v.shape) == 2 and v.dtype == args[0].dtype for v in args):
-            _fail("Concat joins only [N, d] tensors of one type")
-        return [Value(args[0].dtype, (N, sum(v.shape[1] for v in args)), False)]
     if op == "DynamicQuantizeLinear":
         (a,) = args
         if a.dtype != FLOAT or not a.batch:
@@ -308,7 +329,7 @@ def _infer(node, args, profile):
             if zp.shape not in allowed or zp.dtype not in (UINT8, INT8, INT32) or zp.batch:
                 _fail(f"MatMulInteger zero point of shape {_fmt(zp.shape)}")
         return [Value(INT32, (N, cols), False)], rows * cols
-    raise AssertionError(op)  # pragma: no cover - the profiles and _infer list the same ops
+    return None
 
 
 def _check_declared(info, expected, what):

@@ -8,7 +8,7 @@ the MLS solvers return them. Quaternions are (w, x, y, z).
 
 import numpy as np
 
-from .mls import _horn_matrix, _quaternion_eigh, best_rotation
+from .rotations import _horn_matrix, _quaternion_eigh, best_rotation
 
 
 def np_matrix(gf_matrix):

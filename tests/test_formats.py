@@ -136,3 +136,58 @@ def test_manifest_refuses_scene_fields_for_an_obj_before_running(teapot_paths, t
         manifest = write_json(tmp_path / "m.json", {"jobs": [{"deform": job}]})
         with pytest.raises(ManifestError, match="jobs\\[0\\].*" + re.escape(text)):
             load_jobs(manifest, allow_outside=True)
+
+
+def test_formats_declare_their_options_and_one_check_refuses_the_rest():
+    from neuralmls.runtime.formats import check_options, declared_options, formats_taking
+    assert [o.key for o in declared_options()] == ["prim", "purpose", "instancing", "flatten"]
+    assert [o.key for o in declared_options("train")] == ["prim", "purpose"]
+    assert formats_taking("prim") == ["usd", "gltf"] and formats_taking("flatten") == ["usd"]
+    by_key = {o.key: o for o in declared_options()}
+    assert by_key["prim"].field == "prims" and by_key["prim"].kind == "multi"
+    assert by_key["instancing"].choices == ("transform", "deinstance")
+    usd, gltf, obj = format_for("a.usda"), format_for("a.glb"), format_for("a.obj")
+    check_options(usd, AssetOptions(prims=("/a",), flatten=True, instancing="deinstance"))
+    check_options(gltf, AssetOptions(prims=("/a",)))
+    with pytest.raises(UsageError, match=r"^flatten cannot be used with gltf files \(only usd\)$"):
+        check_options(gltf, AssetOptions(flatten=True))
+    with pytest.raises(UsageError, match=r"^instancing must be one of transform, deinstance$"):
+        check_options(usd, AssetOptions(instancing="nope"))
+    with pytest.raises(UsageError, match=r"^x\.obj: obj files hold one pose: animate needs"):
+        check_options(obj, None, path="x.obj", animate=True)
+    check_options(usd, None, animate=True)
+
+
+def test_needs_is_one_explicit_value():
+    from neuralmls.runtime.formats import ALL_MAPS, MAPS_AT_POINTS, NOTHING, Needs
+    assert [n.what for n in (NOTHING, MAPS_AT_POINTS, ALL_MAPS)] == ["nothing", "points", "all"]
+    assert Needs.jacobian(np.zeros((2, 3))).what == "jacobian"
+    with pytest.raises(ValueError):
+        Needs("some")
+    with pytest.raises(ValueError):
+        Needs("all", np.zeros((2, 3)))  # normals go with the Jacobian only
+    with pytest.raises(ValueError):
+        Needs("jacobian")
+
+
+def test_an_opened_asset_knows_its_format(teapot_paths):
+    asset = open_asset(teapot_paths[0])
+    assert asset.format is format_for(teapot_paths[0])
+
+
+def test_deform_obj_and_deform_usd_are_deprecated_aliases_of_deform(teapot_rig, teapot_paths,
+                                                                   tmp_path):
+    from neuralmls.runtime.deform import deform, deform_obj, deform_usd
+    rig = Rig.load(teapot_rig)
+    asset, _ = teapot_paths
+    deform(rig, asset, rig.control_points, tmp_path / "a.obj")
+    with pytest.warns(DeprecationWarning, match="deform_obj is deprecated"):
+        deform_obj(rig, asset, rig.control_points, tmp_path / "b.obj")
+    assert (tmp_path / "a.obj").read_bytes() == (tmp_path / "b.obj").read_bytes()
+    stage = _need(TEAPOT_USD)
+    deform(rig, stage, rig.control_points, tmp_path / "a.usda",
+           options=AssetOptions(flatten=True))
+    with pytest.warns(DeprecationWarning, match="deform_usd is deprecated"):
+        deform_usd(rig, stage, targets=rig.control_points, output=tmp_path / "b.usda",
+                   flatten=True)
+    assert (tmp_path / "a.usda").read_bytes() == (tmp_path / "b.usda").read_bytes()

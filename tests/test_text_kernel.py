@@ -241,3 +241,19 @@ def test_xyz_outside_the_fast_path_is_read_by_python(tmp_path, monkeypatch):
     (tmp_path / "c.xyz").write_text("1 2 x\n")
     with pytest.raises(AssetError, match="expected 'x y z"):
         point_cloud.parse_xyz(tmp_path / "c.xyz")
+
+
+def test_a_room_whose_kernel_fails_its_self_test_turns_off_only_its_own(monkeypatch):
+    """Each compiled half has its own self-test: a PLY scanner that fails it leaves the OBJ
+    and .xyz scanners and the shared writers compiled."""
+    from neuralmls.runtime.formats.ply import kernel as ply_kernel
+    from neuralmls.runtime.formats.xyz import kernel as xyz_kernel
+
+    def failing(found):
+        raise RuntimeError("PLY row scanner self-test failed")
+    broken = text_io_kernel.TextKernels(vars(ply_kernel), {"scan_ply": ply_kernel._scan_ply},
+                                        helpers=ply_kernel._HELPERS, self_test=failing)
+    assert broken.get() is None and "self-test failed" in broken.error
+    assert not broken.worth_it(1 << 40)
+    for other in (obj_kernel, xyz_kernel, text_io_kernel):
+        assert other.kernels() is not None and other.worth_it(1 << 40)

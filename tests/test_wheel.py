@@ -5,7 +5,7 @@ new subpackage could be left out of the wheel while every other test, run on the
 editable install, still passes. This test builds the wheel from a copy of the sources
 (pip, the project's setuptools, nothing downloaded), checks that every package folder
 and file of the source tree is in it, installs it into a fresh venv, and deforms one
-file of each format (OBJ, PLY, .xyz, USD, glTF and glb) with the installed ``neuralmls``
+file of each format (OBJ, PLY, .xyz, USD, glTF, glb, STL and OFF) with the installed ``neuralmls``
 command and a rig trained in this session.
 
 The fresh venv gets no dependencies from an index: it sees exactly the runtime
@@ -161,7 +161,8 @@ def installed(wheel, tmp_path_factory):
 
 
 def _assets(folder, teapot_paths):
-    """The teapot as OBJ, binary PLY, .xyz, USD (usda), glTF (+ .bin) and glb."""
+    """The teapot as OBJ, binary PLY, .xyz, USD (usda), glTF (+ .bin), glb, binary STL and
+    OFF."""
     trimesh = pytest.importorskip("trimesh")
     pxr = pytest.importorskip("pxr")
     pygltflib = pytest.importorskip("pygltflib")
@@ -190,7 +191,10 @@ def _assets(folder, teapot_paths):
     (folder / "teapot.bin").write_bytes(gltf.binary_blob())
     gltf.buffers[0].uri = "teapot.bin"
     (folder / "teapot.gltf").write_text(gltf.to_json())
-    return [folder / f"teapot.{ext}" for ext in ("obj", "ply", "xyz", "usda", "gltf", "glb")]
+    (folder / "teapot.stl").write_bytes(trimesh.exchange.stl.export_stl(mesh))  # binary
+    (folder / "teapot.off").write_text(trimesh.exchange.off.export_off(mesh))
+    return [folder / f"teapot.{ext}" for ext in ("obj", "ply", "xyz", "usda", "gltf", "glb",
+                                                 "stl", "off")]
 
 
 def test_installed_wheel_deforms_every_format_without_torch(installed, teapot_rig, teapot_paths,
@@ -209,7 +213,9 @@ def test_installed_wheel_deforms_every_format_without_torch(installed, teapot_ri
         report = json.loads(proc.stdout)
         assert report["deformation"] == "long_spout" and out.exists(), proc.stdout
         before, after = open_asset(asset).points, open_asset(out).points
-        assert before.shape == after.shape == (1286, 3), (asset.name, after.shape)
+        # an STL holds each triangle's corners (no shared vertices)
+        n = 3 * len(open_asset(assets[0]).triangles()) if asset.suffix == ".stl" else 1286
+        assert before.shape == after.shape == (n, 3), (asset.name, after.shape)
         assert np.abs(after - before).max() > 1e-2, asset.name  # the spout moved
     rc = subprocess.run([bin_dir / "neuralmls", "train", "teapot.obj", "-c", "cp.json", "-o",
                          "x.rig"], capture_output=True, text=True, env=env, cwd=work,

@@ -13,8 +13,8 @@ there). The rigs are trained once, by the base revision, and used by both; the i
 other formats (ASCII and binary PLY, .xyz with normals, .glb and .gltf) are made once from
 each OBJ with trimesh/pygltflib. USD stages are deformed as override layers and flattened,
 and animated (``--animate``). Exit 0 when every output (and every exit code) is the same,
-1 otherwise. ``--bench`` also runs ``neuralmls bench --quick`` of both revisions, one
-after the other, and prints the ratios of their timings.
+1 otherwise. ``--bench`` also runs a quick ``neuralmls bench`` of both revisions, one after the
+other, and prints the ratios of their timings (head / base).
 """
 
 import argparse
@@ -155,8 +155,8 @@ def jobs_for(rigs, data, work):
         for d in names:
             add(f"{name}-{d}", rig, asset, f"{cps}:{d}", ".obj")
         for src in derived_inputs(asset, work / "inputs" / name):
-            suffix = "_" + src.name.split("_", 1)[1] if "_" in src.name else src.suffix
-            add(f"{name}-{names[0]}-{src.stem}", rig, src, f"{cps}:{names[0]}", suffix)
+            add(f"{name}-{names[0]}-{src.name.replace('.', '_')}", rig, src,
+                f"{cps}:{names[0]}", src.suffix)
     teapot = rigs.get("teapot")
     if teapot:
         rig, _, cps = teapot
@@ -183,15 +183,20 @@ def deform_all(site, jobs, out, work):
     for j in jobs:
         path = out / j["output"]
         digest = hashlib.sha256(path.read_bytes()).hexdigest() if path.exists() else None
-        extra = sorted(p.name for p in out.glob(j["id"] + "*") if p.name != j["output"])
-        result[j["id"]] = {"code": codes.get(j["id"]), "sha256": digest, "extra": {
-            e: hashlib.sha256((out / e).read_bytes()).hexdigest() for e in extra}}
-    return result
+        result[j["id"]] = {"code": codes.get(j["id"]), "sha256": digest}
+    # every file written (material copies, buffers, ...), not only the outputs named
+    files = {str(p.relative_to(out)): hashlib.sha256(p.read_bytes()).hexdigest()
+             for p in sorted(out.rglob("*")) if p.is_file()}
+    return result, files
 
 
-def bench(site, work, tag):
+def bench(site, work, tag, rig):
+    """A quick ``neuralmls bench`` (a 4-times subdivided teapot, the file formats against
+    their bytes, no memory or portable runs) of one revision: its JSON report."""
     path = work / f"bench-{tag}.json"
-    cli(site, ["bench", "--quick", "--json", str(path)], check=True, stdout=subprocess.DEVNULL)
+    cli(site, ["bench", "--rig", str(rig), "--subdivisions", "4", "--memory-points", "0",
+               "--portable-points", "0", "--files", "obj,ply,xyz,usd", "--anchor", "bytes",
+               "-o", str(path), "-q"], check=True, stdout=subprocess.DEVNULL)
     return json.loads(path.read_text())
 
 
@@ -215,7 +220,7 @@ def main(argv=None):
     ap.add_argument("--work", default=None, help="work folder (kept; default: a temp one)")
     ap.add_argument("--data", default=str(ROOT.parent / "shared/data"))
     ap.add_argument("--steps", type=int, default=40, help="training steps of the rigs")
-    ap.add_argument("--bench", action="store_true", help="also compare bench --quick")
+    ap.add_argument("--bench", action="store_true", help="also compare a quick bench")
     args = ap.parse_args(argv)
     data = Path(args.data)
     if not (data / "shapes").is_dir():
@@ -233,20 +238,29 @@ def main(argv=None):
         shutil.rmtree(out, ignore_errors=True)
         print(f"deforming {len(jobs)} outputs with {tag}", flush=True)
         results[tag] = deform_all(site, jobs, out, work)
+    files = {tag: results[tag][1] for tag in results}
+    results = {tag: results[tag][0] for tag in results}
+    assert len(results["base"]) == len(jobs), "job ids must be unique"
     differ = [j for j in results["base"] if results["base"][j] != results["head"][j]]
+    differ += [f"file {f}" for f in sorted(set(files["base"]) | set(files["head"]))
+               if files["base"].get(f) != files["head"].get(f)]
     failed = [j for j, r in results["base"].items() if r["code"] != 0]
     for j in sorted(results["base"]):
         b, h = results["base"][j], results["head"][j]
         mark = "same" if b == h else "DIFFERENT"
         print(f"{mark:9} {j:48} exit {b['code']}/{h['code']} {str(b['sha256'])[:16]}")
+    for d in differ:
+        if d.startswith("file "):
+            print(f"DIFFERENT {d}")
     (work / "proof.json").write_text(json.dumps({"base": base_sha, "head": head_sha,
-                                                 "results": results}, indent=1))
-    print(f"{len(jobs) - len(differ)}/{len(jobs)} outputs byte-identical"
-          f" ({len(failed)} refused by both)" if failed else
-          f"{len(jobs) - len(differ)}/{len(jobs)} outputs byte-identical")
+                                                 "results": results, "files": files}, indent=1))
+    print(f"{len(jobs)} jobs, {len(files['base'])} files written by base, "
+          f"{len(files['head'])} by head: {len(differ)} difference(s)"
+          + (f"; {len(failed)} job(s) refused by both" if failed else ""))
     if args.bench:
-        tb, th = (timings(bench(s, work, t)) for t, s in (("base", base_site),
-                                                          ("head", head_site)))
+        rig = rigs["teapot"][0]
+        tb, th = (timings(bench(s, work, t, rig)) for t, s in (("base", base_site),
+                                                               ("head", head_site)))
         for k in sorted(set(tb) & set(th)):
             if tb[k] > 0:
                 print(f"bench {k:60} head/base {th[k] / tb[k]:.3f}")

@@ -15,7 +15,67 @@ from ..text_io_kernel import (IRREGULAR, OK, TextKernels, _index, _line_span,  #
 
 V, VN, VT, ELEMENT, MTLLIB, OTHER = 1, 2, 3, 4, 6, 0  # line kinds, as document's
 
-_HELPERS = ("_number", "_index", "_line_span")
+_HELPERS = ("_number", "_index", "_line_span", "_line_kind", "_element")
+
+
+def _line_kind(buf, s, ce):
+    """The kind of the line buf[s:ce] from its first bytes: V, VN, VT, ELEMENT (f, l, p),
+    MTLLIB or OTHER."""
+    c0 = buf[s] if s < ce else 0
+    c1 = buf[s + 1] if s + 1 < ce else 0
+    c2 = buf[s + 2] if s + 2 < ce else 0
+    if c0 == 118 and (c1 == 32 or c1 == 9):
+        return V
+    if c0 == 118 and c1 == 110 and (c2 == 32 or c2 == 9):
+        return VN
+    if c0 == 118 and c1 == 116 and (c2 == 32 or c2 == 9):
+        return VT
+    if (c0 == 102 or c0 == 108 or c0 == 112) and (c1 == 32 or c1 == 9):
+        return ELEMENT
+    if (ce - s > 6 and c0 == 109 and c1 == 116 and c2 == 108 and buf[s + 3] == 108
+            and buf[s + 4] == 105 and buf[s + 5] == 98 and (buf[s + 6] == 32 or buf[s + 6] == 9)):
+        return MTLLIB
+    return OTHER
+
+
+def _element(buf, j, ce, nv, nvt, nvn, corner_v, corner_n1, nc):
+    """The corners of an f/l/p line, buf[j:ce], into corner_v (vertex) and corner_n1
+    (normal + 1, 0: none) from index nc: the index after its last corner, or -1 for
+    anything irregular (a malformed or out-of-range index)."""
+    while True:
+        while j < ce and (buf[j] == 32 or buf[j] == 9):
+            j += 1
+        if j >= ce:
+            return nc
+        a, j = _index(buf, j, ce)
+        if j < 0 or a == 0:
+            return -1
+        b = 0
+        c = 0
+        if j < ce and buf[j] == 47:
+            b, j = _index(buf, j + 1, ce)
+            if j < 0:
+                return -1
+            if j < ce and buf[j] == 47:
+                c, j = _index(buf, j + 1, ce)
+                if j < 0 or c == 0:
+                    return -1
+        if j < ce and not (buf[j] == 32 or buf[j] == 9):
+            return -1
+        vi = a - 1 if a > 0 else a + nv
+        if vi < 0 or vi >= nv:
+            return -1
+        if b != 0:
+            ti = b - 1 if b > 0 else b + nvt
+            if ti < 0 or ti >= nvt:
+                return -1
+        if c != 0:
+            ni = c - 1 if c > 0 else c + nvn
+            if ni < 0 or ni >= nvn:
+                return -1
+            corner_n1[nc] = ni + 1
+        corner_v[nc] = vi
+        nc += 1
 
 
 def _scan(buf, starts, ends, kind, pos, nrm, unsure_v, unsure_n, sizes, is_face, corner_v,
@@ -33,21 +93,7 @@ def _scan(buf, starts, ends, kind, pos, nrm, unsure_v, unsure_n, sizes, is_face,
         s = i
         e, ce = _line_span(buf, s, n)  # ce: the content's end (before a CR)
         i = e + 1  # past the newline
-        c0 = buf[s] if s < ce else 0
-        c1 = buf[s + 1] if s + 1 < ce else 0
-        c2 = buf[s + 2] if s + 2 < ce else 0
-        k = OTHER
-        if c0 == 118 and (c1 == 32 or c1 == 9):
-            k = V
-        elif c0 == 118 and c1 == 110 and (c2 == 32 or c2 == 9):
-            k = VN
-        elif c0 == 118 and c1 == 116 and (c2 == 32 or c2 == 9):
-            k = VT
-        elif (c0 == 102 or c0 == 108 or c0 == 112) and (c1 == 32 or c1 == 9):
-            k = ELEMENT
-        elif (ce - s > 6 and c0 == 109 and c1 == 116 and c2 == 108 and buf[s + 3] == 108
-              and buf[s + 4] == 105 and buf[s + 5] == 98 and (buf[s + 6] == 32 or buf[s + 6] == 9)):
-            k = MTLLIB
+        k = _line_kind(buf, s, ce)
         starts[line] = s
         ends[line] = e
         kind[line] = k
@@ -71,45 +117,12 @@ def _scan(buf, starts, ends, kind, pos, nrm, unsure_v, unsure_n, sizes, is_face,
         elif k == VT:
             nvt += 1
         elif k == ELEMENT:
-            j = s + 1
-            corners = 0
-            while True:
-                while j < ce and (buf[j] == 32 or buf[j] == 9):
-                    j += 1
-                if j >= ce:
-                    break
-                a, j = _index(buf, j, ce)
-                if j < 0 or a == 0:
-                    return IRREGULAR
-                b = 0
-                c = 0
-                if j < ce and buf[j] == 47:
-                    b, j = _index(buf, j + 1, ce)
-                    if j < 0:
-                        return IRREGULAR
-                    if j < ce and buf[j] == 47:
-                        c, j = _index(buf, j + 1, ce)
-                        if j < 0 or c == 0:
-                            return IRREGULAR
-                if j < ce and not (buf[j] == 32 or buf[j] == 9):
-                    return IRREGULAR
-                vi = a - 1 if a > 0 else a + nv
-                if vi < 0 or vi >= nv:
-                    return IRREGULAR
-                if b != 0:
-                    ti = b - 1 if b > 0 else b + nvt
-                    if ti < 0 or ti >= nvt:
-                        return IRREGULAR
-                if c != 0:
-                    ni = c - 1 if c > 0 else c + nvn
-                    if ni < 0 or ni >= nvn:
-                        return IRREGULAR
-                    corner_n1[nc] = ni + 1
-                corner_v[nc] = vi
-                nc += 1
-                corners += 1
-            sizes[ne] = corners
-            is_face[ne] = c0 == 102
+            first = nc
+            nc = _element(buf, s + 1, ce, nv, nvt, nvn, corner_v, corner_n1, nc)
+            if nc < 0:
+                return IRREGULAR
+            sizes[ne] = nc - first
+            is_face[ne] = buf[s] == 102
             ne += 1
         line += 1
     counts[0] = line

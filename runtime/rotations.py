@@ -1,0 +1,238 @@
+"""The best rotation of rigid MLS, per point, in closed form (Horn's quaternion form).
+
+The rotation maximising tr(R S) for a 3×3 moment matrix S is the unit eigenvector of the
+largest eigenvalue of a 4×4 symmetric matrix K built from S. That eigenvalue is
+σ1 + σ2 + sign(det S)·σ3, computed in closed form from the invariants of SᵀS (accurate
+even when S is nearly rank 1); the eigenvector is a column of the adjugate of (K - λI).
+The rare points where the top eigenvalue is (nearly) repeated - a single dominant control
+point, collinear control points - go to ``numpy.linalg.eigh`` and take the optimal
+rotation closest to the identity. A unit quaternion is always a proper rotation, so no
+reflection can come out. Everything works on per-component ("SoA") arrays; the solvers
+are :mod:`.mls` (numpy) and :mod:`.mls_kernel` (compiled).
+"""
+
+import numpy as np
+
+
+def quaternion_to_matrix(q):
+    """Unit quaternions (n, 4) as (w, x, y, z) -> rotation matrices (n, 3, 3)."""
+    return _soa_to_matrices(_quaternion_to_soa(*np.asarray(q, dtype=np.float64).T))
+
+
+def _quaternion_to_soa(w, x, y, z):
+    """Unit quaternion components (n,) each -> rotation entries (9, n), row-major."""
+    x2, y2, z2 = 2.0 * x, 2.0 * y, 2.0 * z  # products of these carry the factor 2
+    xx, yy, zz = x * x2, y * y2, z * z2
+    xy, xz, yz = x * y2, x * z2, y * z2
+    wx, wy, wz = w * x2, w * y2, w * z2
+    return np.stack([1 - (yy + zz), xy - wz, xz + wy,
+                     xy + wz, 1 - (xx + zz), yz - wx,
+                     xz - wy, yz + wx, 1 - (xx + yy)])
+
+
+def _soa_to_matrices(f):
+    """(9, n) row-major entries -> (n, 3, 3)."""
+    return np.ascontiguousarray(f.T).reshape(-1, 3, 3)
+
+
+def _matrices_to_soa(m):
+    """(n, 3, 3) -> (9, n) contiguous copy (never a view of the input)."""
+    return np.asarray(m, dtype=np.float64).reshape(-1, 9).T.copy()
+
+
+def _horn_matrix(s):
+    """S (n, 3, 3) -> Horn's symmetric traceless 4×4 key matrix K (n, 4, 4)."""
+    sxx, sxy, sxz = s[:, 0, 0], s[:, 0, 1], s[:, 0, 2]
+    syx, syy, syz = s[:, 1, 0], s[:, 1, 1], s[:, 1, 2]
+    szx, szy, szz = s[:, 2, 0], s[:, 2, 1], s[:, 2, 2]
+    k = np.empty((len(s), 4, 4), dtype=s.dtype)
+    k[:, 0, 0] = sxx + syy + szz
+    k[:, 1, 1] = sxx - syy - szz
+    k[:, 2, 2] = -sxx + syy - szz
+    k[:, 3, 3] = -sxx - syy + szz
+    k[:, 0, 1] = k[:, 1, 0] = syz - szy
+    k[:, 0, 2] = k[:, 2, 0] = szx - sxz
+    k[:, 0, 3] = k[:, 3, 0] = sxy - syx
+    k[:, 1, 2] = k[:, 2, 1] = sxy + syx
+    k[:, 1, 3] = k[:, 3, 1] = szx + sxz
+    k[:, 2, 3] = k[:, 3, 2] = syz + szy
+    return k
+
+
+def _quaternion_eigh(k):
+    """Fallback: top eigenvector of K (m, 4, 4) by eigh; on a (near) repeated top
+    eigenvalue, the unit quaternion of the top eigenspace closest to the identity."""
+    vals, vecs = np.linalg.eigh(k)
+    scale = np.maximum(np.abs(vals).max(axis=1), 1e-300)
+    top = vals >= (vals[:, -1] - 1e-9 * scale)[:, None]  # (m, 4) members of the top space
+    # Project the identity quaternion e0 onto the top eigenspace. Where e0 is orthogonal
+    # to it (every optimum is a half turn, e.g. a rank-1 S with a negative entry) all
+    # members are equally far from the identity: take the projection of the first of
+    # e1, e2, e3 (half turns about x, y, z) that is not orthogonal to it, so the choice
+    # depends on the space, not on round-off in eigh's basis of it (control-point order).
+    q = np.zeros((len(k), 4))
+    todo = np.ones(len(k), dtype=bool)
+    for axis, threshold in ((0, 1e-6), (1, 1e-3), (2, 1e-3), (3, 1e-3)):
+        coeff = vecs[:, axis, :] * top  # (m, 4): <e_axis, v_j> for top j
+        proj = np.einsum("mij,mj->mi", vecs, coeff)
+        take = todo & (np.linalg.norm(proj, axis=1) >= threshold)
+        q[take] = proj[take]
+        todo &= ~take
+    q[todo] = vecs[todo, :, -1]  # unreachable for a non-empty top space; kept for safety
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    return q
+
+
+def _sym4_minors(a00, a01, a02, a03, a11, a12, a13, a22, a23, a33):
+    """2×2 minors of a symmetric 4×4 matrix given by its upper triangle (arrays (n,))."""
+    s0 = a00 * a11 - a01 * a01
+    s1 = a00 * a12 - a01 * a02
+    s2 = a00 * a13 - a01 * a03
+    s3 = a01 * a12 - a11 * a02
+    s4 = a01 * a13 - a11 * a03
+    s5 = a02 * a13 - a12 * a03
+    c5 = a22 * a33 - a23 * a23
+    c4 = a12 * a33 - a13 * a23
+    c3 = a12 * a23 - a13 * a22
+    c2 = a02 * a33 - a03 * a23
+    c1 = a02 * a23 - a03 * a22
+    c0 = a02 * a13 - a03 * a12
+    return s0, s1, s2, s3, s4, s5, c0, c1, c2, c3, c4, c5
+
+
+def _adjugate_columns(upper, minors, cols):
+    """Columns ``cols`` (n,) of the adjugate of a symmetric 4×4 (upper triangle + minors)."""
+    a00, a01, a02, a03, a11, a12, a13, a22, a23, a33 = upper
+    s0, s1, s2, s3, s4, s5, c0, c1, c2, c3, c4, c5 = minors
+    adj = np.stack([
+        np.stack([a11 * c5 - a12 * c4 + a13 * c3, -a01 * c5 + a02 * c4 - a03 * c3,
+                  a13 * s5 - a23 * s4 + a33 * s3, -a12 * s5 + a22 * s4 - a23 * s3]),
+        np.stack([-a01 * c5 + a12 * c2 - a13 * c1, a00 * c5 - a02 * c2 + a03 * c1,
+                  -a03 * s5 + a23 * s2 - a33 * s1, a02 * s5 - a22 * s2 + a23 * s1]),
+        np.stack([a01 * c4 - a11 * c2 + a13 * c0, -a00 * c4 + a01 * c2 - a03 * c0,
+                  a03 * s4 - a13 * s2 + a33 * s0, -a02 * s4 + a12 * s2 - a23 * s0]),
+        np.stack([-a01 * c3 + a11 * c1 - a12 * c0, a00 * c3 - a01 * c1 + a02 * c0,
+                  -a03 * s3 + a13 * s1 - a23 * s0, a02 * s3 - a12 * s1 + a22 * s0]),
+    ])  # adj[i, j] = entry (i, j)
+    return adj[:, cols, np.arange(len(cols))]
+
+
+def _top_eigenvalue(f, det_s, nonzero):
+    """Largest eigenvalue of Horn's matrix for normalised S (rows of ``f``, ||S||_F = 1).
+
+    It is σ1 + σ2 + sign(det S)·σ3. σ1² is the largest eigenvalue of SᵀS (trigonometric
+    solution of its cubic: well conditioned). σ2 ± σ3 would lose half their digits that
+    way when S is nearly rank 1 (two dominant control points), exactly where the
+    eigenvector needs the eigenvalue most precisely, so they come from the invariants
+    instead: σ2²σ3² = det(S)²/σ1² and σ2² + σ3² = (e2 - σ2²σ3²)/σ1², where e2 (the sum of
+    the squared 2×2 minors of S, by Cauchy-Binet) has no cancellation.
+    """
+    sxx, sxy, sxz, syx, syy, syz, szx, szy, szz = f
+    b00 = sxx * sxx + syx * syx + szx * szx
+    b11 = sxy * sxy + syy * syy + szy * szy
+    b22 = sxz * sxz + syz * syz + szz * szz
+    b01 = sxx * sxy + syx * syy + szx * szy
+    b02 = sxx * sxz + syx * syz + szx * szz
+    b12 = sxy * sxz + syy * syz + szy * szz
+    mean = (b00 + b11 + b22) / 3.0
+    d00, d11, d22 = b00 - mean, b11 - mean, b22 - mean
+    spread = np.sqrt((d00 * d00 + d11 * d11 + d22 * d22
+                      + 2.0 * (b01 * b01 + b02 * b02 + b12 * b12)) / 6.0)
+    safe = np.where(spread > 1e-300, spread, 1.0)
+    det_b = (d00 * (d11 * d22 - b12 * b12) - b01 * (b01 * d22 - b12 * b02)
+             + b02 * (b01 * b12 - d11 * b02)) / (safe * safe * safe)
+    mu1 = mean + 2.0 * spread * np.cos(np.arccos(np.clip(det_b / 2.0, -1.0, 1.0)) / 3.0)
+    mu1 = np.where(nonzero, np.maximum(mu1, 1e-300), 1.0)
+    e2 = ((sxx * syy - sxy * syx) ** 2 + (sxx * syz - sxz * syx) ** 2
+          + (sxy * syz - sxz * syy) ** 2 + (sxx * szy - sxy * szx) ** 2
+          + (sxx * szz - sxz * szx) ** 2 + (sxy * szz - sxz * szy) ** 2
+          + (syx * szy - syy * szx) ** 2 + (syx * szz - syz * szx) ** 2
+          + (syy * szz - syz * szy) ** 2)
+    prod23 = det_s * det_s / mu1  # σ2² σ3²
+    sum_sq23 = np.maximum((e2 - prod23) / mu1, 0.0)  # σ2² + σ3²
+    cross = 2.0 * np.sqrt(prod23)
+    tail = np.sqrt(np.maximum(np.where(det_s < 0, sum_sq23 - cross, sum_sq23 + cross), 0.0))
+    return (np.sqrt(mu1) + tail) * nonzero
+
+
+def _rotation_soa(f, tiny=0.0):
+    """Best rotations for covariances given as (9, n) row-major entries -> (9, n).
+
+    tiny : scalar or (n,); a covariance whose norm is at or below it counts as zero
+    (round-off, not geometry) and gives the identity. The input is not modified.
+    """
+    n = f.shape[1]
+    # The rotation does not depend on the scale of S: normalise it (S can be ~1e-30 at
+    # low temperatures, where the dominant control point's own term drops out).
+    norm = np.sqrt(np.einsum("in,in->n", f, f))
+    nonzero = norm > tiny
+    f = f * np.where(nonzero, 1.0 / np.where(nonzero, norm, 1.0), 0.0)
+    sxx, sxy, sxz, syx, syy, syz, szx, szy, szz = f
+    k00 = sxx + syy + szz
+    k11 = sxx - syy - szz
+    k22 = syy - sxx - szz
+    k33 = szz - sxx - syy
+    k01, k02, k03 = syz - szy, szx - sxz, sxy - syx
+    k12, k13, k23 = sxy + syx, szx + sxz, syz + szy
+    det_s = (sxx * (syy * szz - syz * szy) - sxy * (syx * szz - syz * szx)
+             + sxz * (syx * szy - syy * szx))
+    lam = _top_eigenvalue(f, det_s, nonzero)
+    # The adjugate of K - λI is c·v vᵀ: every column is parallel to the eigenvector v.
+    # Column 0 (c·v0·v) needs only the minors of the lower two rows and is well
+    # conditioned unless v0 = cos(θ/2) is small (turns near 180°) or the top eigenvalue
+    # is (nearly) repeated; those few points take the general path below.
+    a00, a11, a22, a33 = k00 - lam, k11 - lam, k22 - lam, k33 - lam
+    c5 = a22 * a33 - k23 * k23
+    c4 = k12 * a33 - k13 * k23
+    c3 = k12 * k23 - k13 * a22
+    c2 = k02 * a33 - k03 * k23
+    c1 = k02 * k23 - k03 * a22
+    c0 = k02 * k13 - k03 * k12
+    d0 = a11 * c5 - k12 * c4 + k13 * c3
+    q = np.stack([d0, -k01 * c5 + k12 * c2 - k13 * c1, k01 * c4 - a11 * c2 + k13 * c0,
+                  -k01 * c3 + a11 * c1 - k12 * c0])
+    qn2 = np.einsum("in,in->n", q, q)
+    # d0² / |column|² = v0² / |v|²; |d0| = |c| v0² measures the eigenvalue gaps.
+    other = np.flatnonzero(~((16.0 * d0 * d0 >= qn2) & (np.abs(d0) > 1e-6)))
+    bad = np.zeros(n, dtype=bool)
+    if len(other):
+        upper = tuple(u[other] for u in (a00, k01, k02, k03, a11, k12, k13, a22, k23, a33))
+        minors = _sym4_minors(*upper)
+        s0, s1, s2, s3, s4, s5, o0, o1, o2, o3, o4, o5 = minors
+        a00o, k01o, k02o, k03o, a11o, k12o, k13o, a22o, k23o, a33o = upper
+        diag = np.abs(np.stack([a11o * o5 - k12o * o4 + k13o * o3,
+                                a00o * o5 - k02o * o2 + k03o * o1,
+                                k03o * s4 - k13o * s2 + a33o * s0,
+                                k02o * s3 - k12o * s1 + a22o * s0]))
+        q[:, other] = _adjugate_columns(upper, minors, np.argmax(diag, axis=0))
+        bad[other] = ~(diag.max(axis=0) > 1e-6)  # ||S|| = 1: 1e-6 is relative
+        qn2[other] = np.einsum("in,in->n", q[:, other], q[:, other])
+    qn = np.sqrt(qn2)
+    bad |= ~np.isfinite(qn)
+    q /= np.where(bad, 1.0, qn)
+    if bad.any():
+        q[:, bad] = _quaternion_eigh(_horn_matrix(_soa_to_matrices(f[:, bad]))).T
+    return _quaternion_to_soa(*q)
+
+
+def best_rotation(s):
+    """Rotation R (n, 3, 3), det +1, maximising tr(R S) for each S (n, 3, 3).
+
+    Equivalently R minimises Σ ŵ |R p̂ - q̂|² for S = Σ ŵ p̂ q̂ᵀ. Closed form on
+    contiguous per-component arrays: the top eigenvalue of Horn's matrix from the
+    singular-value invariants, an adjugate column for the eigenvector, eigh fallback for
+    (near-)degenerate points. The input is never modified.
+    """
+    return _soa_to_matrices(_rotation_soa(_matrices_to_soa(s)))
+
+
+def best_rotation_svd(s):
+    """Reference: R = V diag(1, 1, det(V Uᵀ)) Uᵀ from the SVD S = U Σ Vᵀ, (n, 3, 3)."""
+    u, _, vt = np.linalg.svd(np.asarray(s, dtype=np.float64))
+    v = np.swapaxes(vt, 1, 2)
+    ut = np.swapaxes(u, 1, 2)
+    d = np.sign(np.linalg.det(v @ ut))
+    d[d == 0] = 1.0
+    v = v.copy()
+    v[:, :, 2] *= d[:, None]
+    return v @ ut
