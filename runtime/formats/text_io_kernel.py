@@ -14,8 +14,10 @@ number writer and splicer every text writer uses.
 Each format's room has its own compiled scanner (``obj/kernel.py``, ``ply/kernel.py``,
 ``xyz/kernel.py``) with its own self-test, so a kernel that fails to compile turns off only
 its own path. numba is imported on first use (~0.5 s once per process), so callers use
-these only for files of at least ``MIN_BYTES`` (``worth_it``); smaller files are read and
-written by numpy and Python. Compiled code is cached on disk after the first use.
+these for files of at least ``MIN_BYTES`` (``worth_it``) and, in the PLY room, for the
+many rows of any file that numpy cannot split (``ply/ascii.py``, ``WALK_ROWS``); other
+small files are read and written by numpy and Python. Compiled code is cached on disk
+after the first use.
 """
 
 import math
