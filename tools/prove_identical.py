@@ -9,12 +9,14 @@ sha256.
 Each revision is taken with ``git archive`` (committed code only) and installed with
 ``pip install --no-deps --no-build-isolation --target`` into its own folder, then run with
 PYTHONPATH pointing at that folder (the runner checks that ``neuralmls`` is imported from
-there). The rigs are trained once, by the base revision, and used by both; the inputs in
-other formats (ASCII and binary PLY, .xyz with normals, .glb and .gltf) are made once from
-each OBJ with trimesh/pygltflib. USD stages are deformed as override layers and flattened,
-and animated (``--animate``). Exit 0 when every output (and every exit code) is the same,
-1 otherwise. ``--bench`` also runs a quick ``neuralmls bench`` of both revisions, one after the
-other, and prints the ratios of their timings (head / base).
+there). The rigs are trained once (by the base revision; kept in the work folder) and used
+by both. The inputs in other formats (ASCII and binary PLY, .xyz with normals, .glb and
+.gltf) are made once from each OBJ with trimesh/pygltflib, and a four times subdivided
+teapot as OBJ, ASCII PLY and .xyz of more than 16 MiB each (the compiled readers' and
+writers' path). USD stages are deformed as override layers and flattened, and animated
+(``--animate``). Exit 0 when every output (and every exit code) is the same, 1 otherwise.
+``--bench`` also runs a quick ``neuralmls bench`` of both revisions, one after the other,
+and prints the ratios of their timings (head / base).
 """
 
 import argparse
@@ -128,6 +130,32 @@ def derived_inputs(obj, folder):
     return list(out.values())
 
 
+def large_inputs(obj, folder):
+    """The OBJ subdivided four times (~330k points) as OBJ, ASCII PLY and .xyz: files of
+    more than 16 MiB, which the compiled readers and writers take (the kernels' path)."""
+    import trimesh
+    folder.mkdir(parents=True, exist_ok=True)
+    out = [folder / f"large{s}" for s in (".obj", ".ply", ".xyz")]
+    if all(p.exists() for p in out):
+        return out
+    mesh = trimesh.load(obj, force="mesh", process=False)
+    v, f = mesh.vertices, mesh.faces
+    for _ in range(4):
+        v, f = trimesh.remesh.subdivide(v, f)
+    big = trimesh.Trimesh(v, f, process=False)
+    normals = big.vertex_normals
+    with open(out[0], "w") as fh:
+        fh.write("".join("v %.9g %.9g %.9g\n" % tuple(r) for r in v.tolist()))
+        fh.write("".join("vn %.7g %.7g %.7g\n" % tuple(r) for r in normals.tolist()))
+        fh.write("".join("f %d//%d %d//%d %d//%d\n" % (a, a, b, b, c, c)
+                         for a, b, c in (f + 1).tolist()))
+    out[1].write_bytes(trimesh.exchange.ply.export_ply(big, encoding="ascii",
+                                                       vertex_normal=True))
+    out[2].write_text("".join("%.9g %.9g %.9g %.7g %.7g %.7g\n" % (*p, *n)
+                              for p, n in zip(v.tolist(), normals.tolist(), strict=True)))
+    return out
+
+
 def deformations(cps):
     return [d["name"] for d in json.loads(Path(cps).read_text()).get("deformations", [])]
 
@@ -159,7 +187,10 @@ def jobs_for(rigs, data, work):
                 f"{cps}:{names[0]}", src.suffix)
     teapot = rigs.get("teapot")
     if teapot:
-        rig, _, cps = teapot
+        rig, asset, cps = teapot
+        for src in large_inputs(asset, work / "inputs" / "large"):
+            add(f"large-{src.name.replace('.', '_')}", rig, src,
+                f"{cps}:{deformations(cps)[0]}", src.suffix)
         usd = [ROOT / "neuralmls/data/teapot/teapot.usda", data / "usd/teapot/Teapot.usd",
                data / "usd/teapot/DrawModes.usd"]
         for stage in (s for s in usd if s.exists()):
