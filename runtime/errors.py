@@ -18,6 +18,13 @@ code   class                  raised for
 """
 
 
+def first_line(exc, limit=200):
+    """The first line of an exception's text (its type's name when it has none), at most
+    ``limit`` characters: a library's message quoted in one of ours."""
+    text = str(exc).strip().splitlines()
+    return (text[0] if text else type(exc).__name__)[:limit]
+
+
 class NeuralMLSError(Exception):
     """Base class: a failure with a one-line message and an exit code."""
 

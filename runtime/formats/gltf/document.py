@@ -21,7 +21,7 @@ from urllib.parse import unquote
 import numpy as np
 
 from ...bounded_read import read_regular_file
-from ...errors import AssetError, DependencyError
+from ...errors import AssetError, DependencyError, first_line
 
 MAX_FILE_BYTES = 2 << 30  # a .glb, a .gltf or one external buffer (GLB lengths are 32-bit)
 MAX_JSON_BYTES = 256 << 20
@@ -35,11 +35,6 @@ ARRAY_BUFFER = 34962
 COMPRESSION = {"KHR_draco_mesh_compression": "Draco-compressed",
                "EXT_meshopt_compression": "meshopt-compressed",
                "KHR_meshopt_compression": "meshopt-compressed"}
-
-
-def _first_line(exc):
-    text = str(exc).strip().splitlines()
-    return (text[0] if text else type(exc).__name__)[:200]
 
 
 @dataclass
@@ -204,7 +199,7 @@ def _parse_json(data, path):
     try:
         raw = json.loads(bytes(data).decode("utf-8"), parse_constant=_reject_constant)
     except (UnicodeDecodeError, ValueError, RecursionError) as exc:
-        raise AssetError(f"{path}: not valid glTF JSON: {_first_line(exc)}") from None
+        raise AssetError(f"{path}: not valid glTF JSON: {first_line(exc)}") from None
     if not isinstance(raw, dict):
         raise AssetError(f"{path}: the glTF JSON is not an object")
     asset = raw.get("asset")
@@ -275,7 +270,7 @@ def decode_data_uri(uri, limit, path, what):
         return base64.b64decode(payload, validate=True)
     except (binascii.Error, ValueError) as exc:
         raise AssetError(f"{path}: {what} data: URI is not valid base64: "
-                         f"{_first_line(exc)}") from None
+                         f"{first_line(exc)}") from None
 
 
 def load_document(path):
@@ -297,7 +292,7 @@ def load_document(path):
             gltf = (GLTF2.load_from_bytes(data) if glb
                     else GLTF2.from_json(bytes(text).decode("utf-8"), infer_missing=True))
     except Exception as exc:  # pygltflib/dataclasses-json raise anything on bad types
-        raise AssetError(f"{path}: malformed glTF: {_first_line(exc)}") from None
+        raise AssetError(f"{path}: malformed glTF: {first_line(exc)}") from None
     blob = gltf.binary_blob() if glb else None
     doc = Document(path=path, folder=path.resolve().parent, gltf=gltf, raw=raw, glb=glb)
     for key in ("accessors", "bufferViews", "buffers", "meshes", "nodes", "scenes", "images",

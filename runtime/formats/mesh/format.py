@@ -24,7 +24,7 @@ import numpy as np
 
 from ...atomic_io import atomic_write_bytes
 from ...bounded_read import read_regular_file
-from ...errors import AssetError, DependencyError
+from ...errors import AssetError, DependencyError, first_line
 from ..base import NOTHING, Format, OnePieceAsset, prefetch_mls
 
 MAX_BINARY_BYTES = 2 << 30  # a binary STL (numpy views of the bytes: ~1x their size)
@@ -40,11 +40,6 @@ def _trimesh():
     except ImportError:
         raise DependencyError("STL and OFF files need trimesh (pip install trimesh)") from None
     return trimesh
-
-
-def _first_line(exc):
-    text = str(exc).strip().splitlines()
-    return (text[0] if text else type(exc).__name__)[:200]
 
 
 def _is_binary_stl(raw):
@@ -116,7 +111,7 @@ def read_mesh(path):
         mesh = trimesh.load(io.BytesIO(raw), file_type=suffix, force="mesh", process=False)
     except Exception as exc:  # trimesh's readers raise anything on malformed bytes
         raise AssetError(f"{path}: not a readable {suffix.upper()} file "
-                         f"({_first_line(exc)})") from None
+                         f"({first_line(exc)})") from None
     if not isinstance(mesh, trimesh.Trimesh) or not len(mesh.vertices):
         raise AssetError(f"{path}: no vertices")
     return MeshDocument(path, raw, kind, mesh)
