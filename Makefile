@@ -21,7 +21,7 @@ NODE_DIR      := .node
 GLTF_VALIDATOR := $(NODE_DIR)/node_modules/gltf-validator/package.json
 ORT_NODE      := $(NODE_DIR)/node_modules/onnxruntime-node/package.json
 
-.PHONY: demo test setup blender bench clean blender-addon gltf-validator onnxruntime-node
+.PHONY: demo test setup blender bench clean blender-addon gltf-validator onnxruntime-node fuzz
 
 SETUP_LOG := .venv-setup.log
 
@@ -31,7 +31,7 @@ $(STAMP): pyproject.toml
 	@{ test -x $(BIN)/python || $(PYTHON) -m venv $(VENV); } >$(SETUP_LOG) 2>&1 \
 	  && $(BIN)/python -m pip install --disable-pip-version-check --upgrade pip >>$(SETUP_LOG) 2>&1 \
 	  && $(BIN)/python -m pip install --disable-pip-version-check torch==2.13.0 >>$(SETUP_LOG) 2>&1 \
-	  && $(BIN)/python -m pip install --disable-pip-version-check -e '.[train,preview,evaluate,batch,fast,dev]' >>$(SETUP_LOG) 2>&1 \
+	  && $(BIN)/python -m pip install --disable-pip-version-check -e '.[train,preview,evaluate,batch,fast,dev,fuzz]' >>$(SETUP_LOG) 2>&1 \
 	  || { tail -n 40 $(SETUP_LOG); echo "make: set-up failed (see $(SETUP_LOG))"; exit 1; }
 	@echo "make: compiling the optional numba kernels once (MLS, large-file reader/writer, normal sums)"
 	@$(BIN)/python -c "from neuralmls.runtime import mls_kernel, normals; from neuralmls.runtime.formats import text_kernel; mls_kernel.kernel(); text_kernel.kernels(); normals.kernels()" >>$(SETUP_LOG) 2>&1 || true
@@ -85,8 +85,16 @@ demo: $(STAMP)
 test: $(STAMP) $(BLENDER_STAMP) $(GLTF_VALIDATOR) $(ORT_NODE)
 	$(BIN)/python -m pytest -q
 
+# make fuzz : every reader's fuzz harness (fuzz/) for FUZZ_SECONDS each (default 600), at most
+#             FUZZ_JOBS (default 2) at a time, seeds rebuilt into fuzz/work/ first; prints the
+#             executions and coverage per harness; exit 1 on a finding (fuzz/work/findings/)
+FUZZ_SECONDS ?= 600
+FUZZ_JOBS    ?= 2
+fuzz: $(STAMP)
+	$(BIN)/python fuzz/run_all.py --seconds $(FUZZ_SECONDS) --jobs $(FUZZ_JOBS)
+
 blender-addon: $(STAMP)
 	$(BIN)/python blender_addon/build_extension.py
 
 clean:
-	rm -rf $(VENV) $(BLENDER_VENV) $(BLENDER_LOG) $(SETUP_LOG) $(NODE_DIR) neuralmls_demo build *.egg-info
+	rm -rf $(VENV) $(BLENDER_VENV) $(BLENDER_LOG) $(SETUP_LOG) $(NODE_DIR) neuralmls_demo build *.egg-info fuzz/work

@@ -30,6 +30,7 @@ import json
 import os
 import stat
 import threading
+import tokenize
 from collections import OrderedDict
 from pathlib import Path
 
@@ -220,7 +221,8 @@ def _read_entry(data_path, meta_path, binding):
             if reader is None:
                 _reject(f".npy format version {version}")
             got_shape, fortran, dtype = reader(fh)
-        except (ValueError, SyntaxError, TypeError, OverflowError) as exc:
+        except (ValueError, SyntaxError, TypeError, OverflowError, tokenize.TokenError,
+                RecursionError, MemoryError) as exc:  # numpy tokenizes and evaluates it
             _reject(f"malformed .npy header ({str(exc)[:80]})")
         if tuple(got_shape) != shape or fortran or dtype != DTYPE:
             _reject(f"its header declares {dtype} {tuple(got_shape)}"

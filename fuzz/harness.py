@@ -1,0 +1,105 @@
+"""Run one fuzz target (:mod:`targets`) under atheris (libFuzzer, coverage-guided).
+
+    python fuzz/harness.py NAME [libFuzzer flags] [corpus folders]
+    python fuzz/harness.py NAME --replay FILE...   # run inputs once (a crash reproduces)
+
+Defaults added unless given: -timeout=10 (a hang over 10 s is a finding),
+-rss_limit_mb=1024 (peak RSS over 1 GB is a finding), -max_len from the target,
+-print_final_stats=1, and the corpus folders fuzz/work/runs/NAME (new inputs, kept
+between runs) and fuzz/work/corpus/NAME (the seeds, see corpus.py); findings are written
+to fuzz/work/findings/NAME/.
+
+The project's modules are imported inside atheris's instrumentation (so libFuzzer sees
+their branches) by running the target once on an empty input before fuzzing; numba code
+has no coverage (the differential targets compare it with the numpy path instead).
+"""
+
+import os
+import sys
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
+
+for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS"):
+    os.environ.setdefault(var, "1")  # the machine's cores are shared; one input at a time
+
+
+def _defaults(name, argv, max_len):
+    work = Path(os.environ.get("NEURALMLS_FUZZ_WORK", HERE / "work"))
+    flags = [a for a in argv if a.startswith("-")]
+    given = {a.split("=", 1)[0] for a in flags}
+    out = list(argv)
+    for flag, value in (("-timeout", "10"), ("-rss_limit_mb", "1024"),
+                        ("-max_len", str(max_len)), ("-print_final_stats", "1")):
+        if flag not in given:
+            out.append(f"{flag}={value}")
+    if "-artifact_prefix" not in given:
+        findings = work / "findings" / name
+        findings.mkdir(parents=True, exist_ok=True)
+        out.append(f"-artifact_prefix={findings}/")
+    if not [a for a in argv if not a.startswith("-")]:
+        runs, seeds = work / "runs" / name, work / "corpus" / name
+        runs.mkdir(parents=True, exist_ok=True)
+        out += [str(runs)] + ([str(seeds)] if seeds.is_dir() else [])
+    return out
+
+
+def _not_instrumented():
+    """targets.NOT_INSTRUMENTED, read without importing targets (which imports the
+    project, before the instrumentation would see it)."""
+    import ast
+    tree = ast.parse((HERE / "targets.py").read_text())
+    for node in tree.body:
+        if isinstance(node, ast.Assign) and getattr(node.targets[0], "id", "") == "NOT_INSTRUMENTED":
+            return list(ast.literal_eval(node.value))
+    return []
+
+
+def replay(name, files):
+    """Run each file through the target once; exit 1 on the first finding."""
+    import targets
+    ws = targets.Workspace()
+    try:
+        for f in files:
+            data = Path(f).read_bytes()
+            targets.check(name, data, ws)
+            print(f"{f}: ok")
+    finally:
+        ws.close()
+
+
+def main(argv):
+    if len(argv) < 2 or argv[1].startswith("-"):
+        sys.exit(__doc__)
+    name, rest = argv[1], argv[2:]
+    if rest[:1] == ["--replay"]:
+        return replay(name, rest[1:])
+    import atheris
+    with atheris.instrument_imports(include=["neuralmls"], exclude=_not_instrumented()):
+        import targets
+        if name not in targets.TARGETS:
+            sys.exit(f"unknown target {name!r} (one of {', '.join(targets.TARGETS)})")
+        target = targets.TARGETS[name]
+        if target.differential:
+            why = targets.compiled_available()
+            if why is not None:
+                sys.exit(f"{name}: the compiled path is not available ({why})")
+        ws = targets.Workspace()
+        try:  # imports every module the target uses, inside the instrumentation
+            targets.check(name, b"", ws)
+        except Exception:  # noqa: BLE001 - an empty input may fail any way; fuzzing says
+            pass
+
+    def one_input(data):
+        targets.check(name, data, ws)
+
+    atheris.Setup([argv[0], *_defaults(name, rest, target.max_len)], one_input)
+    try:
+        atheris.Fuzz()
+    finally:
+        ws.close()
+
+
+if __name__ == "__main__":
+    main(sys.argv)

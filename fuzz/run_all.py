@@ -1,0 +1,109 @@
+"""`make fuzz`: every harness (or those named) for FUZZ_SECONDS each, at most FUZZ_JOBS at a
+time, then one line per harness: seconds run, executions, coverage (libFuzzer's ``cov``:
+instrumented edges reached; ``ft``: features), corpus size and findings.
+
+    python fuzz/run_all.py [--seconds 600] [--jobs 2] [--no-corpus] [NAME ...]
+
+Exit status 1 when any harness found something (its input is in fuzz/work/findings/NAME/,
+its log in fuzz/work/logs/NAME.log; replay it with
+``python fuzz/harness.py NAME --replay FILE``).
+"""
+
+import argparse
+import json
+import os
+import re
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
+
+STATS = re.compile(r"^#(\d+)\s+(?:DONE|pulse|NEW|REDUCE|INITED|RELOAD)\s+cov: (\d+) ft: (\d+)"
+                   r"(?: corp: (\d+))?", re.M)
+
+
+def parse_log(text):
+    """{'execs', 'cov', 'ft', 'corpus', 'finding'} from a libFuzzer log."""
+    execs = re.findall(r"stat::number_of_executed_units: (\d+)", text)
+    stats = STATS.findall(text)
+    last = stats[-1] if stats else ("0", "0", "0", "0")
+    finding = None
+    for pattern in (r"ERROR: libFuzzer: (.+)", r"=== Uncaught Python exception: ===\n(.+)",
+                    r"==\d+== ERROR: libFuzzer: (.+)"):
+        m = re.search(pattern, text)
+        if m:
+            finding = m.group(1).strip()
+            break
+    return {"execs": int(execs[-1]) if execs else int(last[0]), "cov": int(last[1]),
+            "ft": int(last[2]), "corpus": int(last[3] or 0), "finding": finding}
+
+
+def start(name, seconds, python, work):
+    logs = work / "logs"
+    logs.mkdir(parents=True, exist_ok=True)
+    log = open(logs / f"{name}.log", "w")
+    cmd = [python, str(HERE / "harness.py"), name, f"-max_total_time={seconds}"]
+    proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, cwd=HERE.parent)
+    return proc, log, time.monotonic()
+
+
+def run(names, seconds, jobs, python=sys.executable, work=None):
+    import targets
+    work = Path(work or targets.WORK)
+    pending, running, results = list(names), [], {}
+    while pending or running:
+        while pending and len(running) < jobs:
+            name = pending.pop(0)
+            running.append((name, *start(name, seconds, python, work)))
+        time.sleep(1)
+        for item in list(running):
+            name, proc, log, t0 = item
+            if proc.poll() is None:
+                if time.monotonic() - t0 > seconds + 300:  # libFuzzer did not stop itself
+                    proc.kill()
+                continue
+            log.close()
+            running.remove(item)
+            res = parse_log((work / "logs" / f"{name}.log").read_text(errors="replace"))
+            res.update(name=name, rc=proc.returncode, seconds=round(time.monotonic() - t0))
+            if proc.returncode != 0 and res["finding"] is None:
+                res["finding"] = f"exit {proc.returncode} (see fuzz/work/logs/{name}.log)"
+            results[name] = res
+            print(line(res), flush=True)
+    shutil.rmtree(work / "tmp", ignore_errors=True)
+    (work / "results.json").write_text(json.dumps(results, indent=1))
+    return results
+
+
+def line(r):
+    return (f"fuzz: {r['name']:15s} {r['seconds']:5d} s  {r['execs']:9d} execs  cov {r['cov']:5d}  "
+            f"ft {r['ft']:6d}  corpus {r['corpus']:5d}  "
+            f"{'FINDING: ' + r['finding'] if r['finding'] else 'no finding'}")
+
+
+def main():
+    import targets
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("names", nargs="*", help=f"harnesses (default: all: {', '.join(targets.TARGETS)})")
+    ap.add_argument("--seconds", type=int, default=int(os.environ.get("FUZZ_SECONDS", 600)))
+    ap.add_argument("--jobs", type=int, default=int(os.environ.get("FUZZ_JOBS", 2)))
+    ap.add_argument("--no-corpus", action="store_true", help="keep the seeds already built")
+    args = ap.parse_args()
+    unknown = [n for n in args.names if n not in targets.TARGETS]
+    if unknown:
+        sys.exit(f"unknown harness(es) {', '.join(unknown)} (one of {', '.join(targets.TARGETS)})")
+    if not args.no_corpus:
+        subprocess.run([sys.executable, str(HERE / "corpus.py")], check=True)
+    results = run(args.names or list(targets.TARGETS), args.seconds, args.jobs)
+    print("fuzz: summary")
+    for r in results.values():
+        print(line(r))
+    sys.exit(1 if any(r["finding"] for r in results.values()) else 0)
+
+
+if __name__ == "__main__":
+    main()

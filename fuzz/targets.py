@@ -1,0 +1,423 @@
+"""Every fuzz target, by name: a callable on bytes that drives one reader through the
+project's public functions (``open_asset`` + the deform loop, ``Rig.load``, the JSON
+readers, ``load_jobs``...).
+
+This is the ONE module that knows where the readers live: when a reader moves, only the
+imports and the compiled-path switch below change; the harness (:mod:`harness`), the
+corpus builder (:mod:`corpus`) and the tests never name a reader.
+
+A target returns normally or raises one of its ``accepts`` classes (the project's
+documented one-line user errors). Anything else, an error message spanning several lines,
+or a differential target's two paths disagreeing, raises :class:`Crash` (or escapes as
+itself): a bug the fuzzer reports.
+
+Targets work in a private folder (:class:`Workspace`) holding the fixtures they need: the
+bundled teapot, its control points and a rig trained on it (``fixtures/teapot.rig``, made
+by ``python fuzz/corpus.py``).
+"""
+
+import atexit
+import contextlib
+import json
+import os
+import shutil
+import tempfile
+import zipfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+WORK = Path(os.environ.get("NEURALMLS_FUZZ_WORK", ROOT / "fuzz" / "work"))
+FIXTURES = WORK / "fixtures"
+
+# ---------------------------------------------------------------------------- the readers
+# (the only place that names them; see the module docstring)
+from neuralmls.runtime.errors import (AssetError, ControlPointError, NeuralMLSError,  # noqa: E402
+                                      RigError, UsageError)
+
+
+# Modules holding numba kernels: numba cannot compile bytecode that atheris has
+# instrumented (the kernels would silently fall back to numpy), so the harness leaves them
+# as they are; the differential targets cover them instead.
+NOT_INSTRUMENTED = ("neuralmls.runtime.formats.text_kernel", "neuralmls.runtime.normals",
+                    "neuralmls.runtime.mls_kernel")
+
+
+class Crash(Exception):
+    """A finding: the input made the reader fail other than with a documented error."""
+
+
+@dataclass(frozen=True)
+class Target:
+    fn: object             # callable(data: bytes, ws: Workspace) -> None
+    accepts: tuple         # the documented error classes
+    suffix: str            # file suffix the seeds of this target have ("" = any)
+    differential: bool = False
+    max_len: int = 1 << 18  # libFuzzer's -max_len (seeds larger than this are cut)
+    needs_rig: bool = False
+    doc: str = ""
+
+
+class Workspace:
+    """A private folder for one fuzzing process: fixtures copied in once, a scratch folder
+    emptied after every input."""
+
+    def __init__(self, fixtures=FIXTURES):
+        (WORK / "tmp").mkdir(parents=True, exist_ok=True)  # (run_all.py empties it)
+        self.root = Path(tempfile.mkdtemp(prefix="ws-", dir=WORK / "tmp"))
+        atexit.register(self.close)
+        self.fixtures = Path(fixtures)
+        self.scratch = self.root / "s"
+        self._rig = None
+        self._rig_parts = None
+        self._teapot = None
+
+    def close(self):
+        shutil.rmtree(self.root, ignore_errors=True)
+
+    @contextlib.contextmanager
+    def fresh(self):
+        """The scratch folder, empty, for one input."""
+        shutil.rmtree(self.scratch, ignore_errors=True)
+        self.scratch.mkdir(parents=True)
+        try:
+            yield self.scratch
+        finally:
+            shutil.rmtree(self.scratch, ignore_errors=True)
+
+    # ------------------------------------------------------------------ fixtures
+    @property
+    def rig_path(self):
+        p = self.fixtures / "teapot.rig"
+        if not p.is_file():
+            raise FileNotFoundError(f"{p} missing: run `python fuzz/corpus.py` first")
+        return p
+
+    def rig(self):
+        """The fixture rig, loaded once (no weight cache: memory stays flat)."""
+        if self._rig is None:
+            from neuralmls.runtime.rig import Rig
+            self._rig = Rig.load(self.rig_path, threads=1, cache=False)
+        return self._rig
+
+    def rig_parts(self):
+        """(manifest dict, model bytes) of the fixture rig."""
+        if self._rig_parts is None:
+            from neuralmls.runtime.rig_format import read_rig
+            self._rig_parts = read_rig(self.rig_path)
+        return self._rig_parts
+
+    def teapot(self):
+        """(names, positions (k, 3)) of the bundled teapot's control points."""
+        if self._teapot is None:
+            from neuralmls.runtime.control_points import load_control_points
+            from neuralmls.service import demo_paths
+            cpf = load_control_points(demo_paths()[1])
+            self._teapot = (list(cpf.names), np.asarray(cpf.positions))
+        return self._teapot
+
+
+def _write(folder, name, data):
+    p = folder / name
+    p.write_bytes(data)
+    return p
+
+
+def _targets(rig):
+    """A real deformation: every control point moved by a few percent of the rig's size."""
+    cps = rig.control_points
+    size = float(np.ptp(cps, axis=0).max()) or 1.0
+    offsets = np.sin(np.arange(cps.size, dtype=np.float64)).reshape(cps.shape) * 0.05 * size
+    return cps + offsets
+
+
+# ------------------------------------------------------------------- compiled switch
+def _text_kernel():
+    from neuralmls.runtime.formats import text_kernel
+    return text_kernel
+
+
+@contextlib.contextmanager
+def text_path(compiled):
+    """Force the OBJ/PLY/.xyz text readers and writers onto the compiled (numba) path for
+    inputs of any size (``compiled=True``), or onto the numpy/Python path (False)."""
+    tk = _text_kernel()
+    if compiled and tk.kernels() is None:
+        raise RuntimeError(f"compiled text kernels unavailable: {tk._KERNELS.error}")
+    from neuralmls.runtime.formats import ply_ascii
+    saved = (tk.MIN_BYTES, tk.FORMAT_MIN_ROWS, ply_ascii.WALK_ROWS)
+    if compiled:
+        tk.MIN_BYTES, tk.FORMAT_MIN_ROWS, ply_ascii.WALK_ROWS = 0, 0, 0
+    else:
+        tk.MIN_BYTES = tk.FORMAT_MIN_ROWS = ply_ascii.WALK_ROWS = 1 << 62
+    try:
+        yield
+    finally:
+        tk.MIN_BYTES, tk.FORMAT_MIN_ROWS, ply_ascii.WALK_ROWS = saved
+
+
+def compiled_available():
+    """None when the compiled text kernels load, else why not (differential targets need
+    them)."""
+    tk = _text_kernel()
+    return None if tk.kernels() is not None else tk._KERNELS.error
+
+
+# ------------------------------------------------------------------------ the targets
+def _deform(ws, folder, name, data):
+    """open_asset -> the deform loop -> write: what `neuralmls deform` does with a file.
+    Returns (asset, output bytes)."""
+    from neuralmls.runtime.deform import deform_asset
+    from neuralmls.runtime.formats import open_asset
+    path = _write(folder, name, data)
+    asset = open_asset(path)
+    asset.triangles()
+    rig = ws.rig()
+    out = folder / ("out" + Path(name).suffix)
+    deform_asset(rig, asset, out, targets=_targets(rig))
+    return asset, out.read_bytes()
+
+
+def asset_target(name):
+    def run(data, ws):
+        with ws.fresh() as folder:
+            _deform(ws, folder, name, data)
+    return run
+
+
+def _summary(asset):
+    tri = asset.triangles()
+    normals = None
+    fn = getattr(asset, "point_normals", None)
+    if fn is not None:
+        normals = fn()
+    return [np.asarray(asset.points), np.asarray(tri),
+            None if normals is None else np.asarray(normals), list(asset.pieces)]
+
+
+def _same(a, b):
+    if isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
+        return (a is not None and b is not None and a.shape == b.shape and a.dtype == b.dtype
+                and np.array_equal(a, b, equal_nan=a.dtype.kind == "f"))
+    return a == b
+
+
+def differential_target(name):
+    """The same bytes read (and written back, deformed) on the compiled path and on the
+    numpy path: the same arrays and output bytes, or the same error class and message."""
+    what = ("points", "triangles", "normals", "pieces", "output")
+
+    def one(data, ws, compiled):
+        with text_path(compiled), ws.fresh() as folder:
+            try:
+                asset, out = _deform(ws, folder, name, data)
+            except NeuralMLSError as exc:
+                return ("error", type(exc).__name__, str(exc).replace(str(folder), "<ws>"))
+            return ("ok", *_summary(asset), out)
+
+    def run(data, ws):
+        fast = one(data, ws, True)
+        slow = one(data, ws, False)
+        if fast[0] != slow[0]:
+            raise Crash(f"compiled path: {fast[0]} {fast[1:] if fast[0] == 'error' else ''}; "
+                        f"numpy path: {slow[0]} {slow[1:] if slow[0] == 'error' else ''}")
+        if fast[0] == "error":
+            if fast[1:] != slow[1:]:
+                raise Crash(f"the paths fail differently: compiled {fast[1]}: {fast[2]!r}; "
+                            f"numpy {slow[1]}: {slow[2]!r}")
+            raise_error(fast)
+        for label, a, b in zip(what, fast[1:], slow[1:], strict=True):
+            if not _same(a, b):
+                raise Crash(f"the paths disagree on {label}")
+    return run
+
+
+def raise_error(result):
+    """Re-raise a differential result's (agreed) error as its class, so the harness counts
+    it as a documented error."""
+    from neuralmls.runtime import errors
+    raise getattr(errors, result[1])(result[2])
+
+
+def rig_target(data, ws):
+    """A .rig file: Rig.load (layout, digests, manifest, graph, engines), then weights."""
+    from neuralmls.runtime.rig import Rig
+    from neuralmls.runtime.rig_format import manifest_summary
+    with ws.fresh() as folder:
+        rig = Rig.load(_write(folder, "r.rig", data), threads=1, cache=False)
+        manifest_summary(rig.manifest, rig.sha256)
+        rig.weights(rig.control_points)
+
+
+def manifest_target(data, ws):
+    """rig.json as a hostile author writes it: any JSON, with valid checksums (the model's
+    sha256 and the package digest recomputed) beside the fixture's real model; then what
+    `inspect` and `deform` do with the rig."""
+    from neuralmls.runtime.rig import Rig
+    from neuralmls.runtime.rig_format import (DIGEST_FIELD, MANIFEST_NAME, MODEL_NAME,
+                                              manifest_summary, package_digest, sha256_bytes)
+    _, model = ws.rig_parts()
+    try:
+        manifest = json.loads(data.decode("utf-8"))
+    except (UnicodeDecodeError, ValueError, RecursionError):
+        manifest = None
+    if isinstance(manifest, dict):
+        if isinstance(manifest.get("model"), dict):
+            manifest["model"]["sha256"] = sha256_bytes(model)
+        with contextlib.suppress(Exception):  # (a manifest canonical JSON cannot hold)
+            manifest[DIGEST_FIELD] = package_digest(manifest, model)
+        with contextlib.suppress(ValueError, RecursionError):
+            data = json.dumps(manifest).encode()
+    with ws.fresh() as folder:
+        path = folder / "m.rig"
+        with zipfile.ZipFile(path, "w") as zf:
+            zf.writestr(MANIFEST_NAME, data)
+            zf.writestr(MODEL_NAME, model)
+        rig = Rig.load(path, threads=1, cache=False)
+        manifest_summary(rig.manifest, rig.sha256)
+        points = rig.control_points + 0.01
+        rig.deform(points, _targets(rig))
+
+
+WEIGHT_CACHE_SPLIT = b"\n==neuralmls-fuzz: npy follows==\n"
+
+
+def weight_cache_target(data, ws):
+    """A weight-cache entry on disk (metadata JSON + .npy, split at WEIGHT_CACHE_SPLIT)
+    for the fixture rig and 300 fixed points: a bad entry is a warning and a recompute,
+    never an error."""
+    from neuralmls.runtime.weight_cache import WeightCache, entry_binding
+    rig = ws.rig()
+    meta, sep, npy = data.partition(WEIGHT_CACHE_SPLIT)
+    if not sep:
+        meta, npy = b"", data
+    points = cache_points(rig)
+    with ws.fresh() as folder:
+        cache = WeightCache(directory=folder / "cache")
+        key, _ = entry_binding(rig.sha256, points, rig.k)
+        (folder / "cache").mkdir()
+        data_path, meta_path = cache._paths(key)
+        data_path.write_bytes(npy)
+        meta_path.write_bytes(meta)
+        rig.cache, saved = cache, rig.cache
+        try:
+            logits = rig.logits(points)
+        finally:
+            rig.cache = saved
+        if logits.shape != (len(points), rig.k) or not np.isfinite(logits).all():
+            raise Crash(f"the cache gave logits of shape {logits.shape} "
+                        f"(finite: {bool(np.isfinite(logits).all())})")
+
+
+def cache_points(rig):
+    """300 fixed points around the rig's control points (over CACHE_MIN_POINTS)."""
+    rng = np.random.default_rng(7)
+    cps = rig.control_points
+    return cps[rng.integers(0, len(cps), 300)] + rng.normal(0, 0.05, (300, 3))
+
+
+def cache_entry(rig, points, logits=None):
+    """The bytes of a valid cache entry (for the seeds): meta + split + npy."""
+    from neuralmls.runtime.weight_cache import WeightCache, entry_binding
+    with tempfile.TemporaryDirectory() as tmp:
+        cache = WeightCache(directory=Path(tmp))
+        key, binding = entry_binding(rig.sha256, points, rig.k)
+        logits = rig.logits(points) if logits is None else logits
+        cache.put(key, logits, binding)
+        data_path, meta_path = cache._paths(key)
+        return meta_path.read_bytes() + WEIGHT_CACHE_SPLIT + data_path.read_bytes()
+
+
+def control_points_target(data, ws):
+    """A control-point file (what `train -c` reads), every deformation resolved."""
+    from neuralmls.runtime.control_points import load_control_points
+    with ws.fresh() as folder:
+        cpf = load_control_points(_write(folder, "cp.json", data))
+        for d in cpf.deformations:
+            cpf.deformation(d.name).resolve(cpf.names, cpf.positions)
+
+
+def deformation_target(data, ws):
+    """A deformation file against the teapot's control points: `deform -d FILE[:NAME]`
+    (every named deformation) and `--animate FILE`."""
+    from neuralmls.runtime.control_points import load_control_points, load_deformation, load_frames
+    names, positions = ws.teapot()
+    with ws.fresh() as folder:
+        path = _write(folder, "d.json", data)
+        warnings = []
+        load_deformation(str(path), names, positions, warnings)
+        try:
+            cpf = load_control_points(path, require_points=False)
+        except ControlPointError:
+            cpf = None
+        for d in (cpf.deformations if cpf else [])[:8]:
+            load_deformation(f"{path}:{d.name}", names, positions, warnings)
+        load_frames(str(path), names, positions)
+
+
+def batch_target(data, ws):
+    """A batch manifest (YAML, or JSON when it starts with '{') in a folder holding the
+    teapot, its control points and a rig: validated and expanded, nothing run."""
+    from neuralmls.manifest import load_jobs
+    from neuralmls.service import demo_paths
+    with ws.fresh() as folder:
+        obj, cp = demo_paths()[:2]
+        shutil.copy(obj, folder / "teapot.obj")
+        shutil.copy(cp, folder / "cp.json")
+        shutil.copy(ws.rig_path, folder / "t.rig")
+        suffix = ".json" if data.lstrip()[:1] == b"{" else ".yaml"
+        load_jobs(_write(folder, "jobs" + suffix, data))
+
+
+ASSET_ERRORS = (AssetError,)
+TARGETS = {
+    "obj": Target(asset_target("a.obj"), ASSET_ERRORS, ".obj", needs_rig=True,
+                  doc="OBJ: open_asset + deform + write"),
+    "ply_ascii": Target(asset_target("a.ply"), ASSET_ERRORS, ".ply", needs_rig=True,
+                        doc="ASCII PLY: open_asset + deform + write"),
+    "ply_binary": Target(asset_target("a.ply"), ASSET_ERRORS, ".ply", needs_rig=True,
+                         doc="binary PLY: open_asset + deform + write"),
+    "xyz": Target(asset_target("a.xyz"), ASSET_ERRORS, ".xyz", needs_rig=True,
+                  doc=".xyz point cloud: open_asset + deform + write"),
+    "glb": Target(asset_target("a.glb"), ASSET_ERRORS, ".glb", needs_rig=True,
+                  doc="binary glTF: open_asset + deform + write"),
+    "gltf": Target(asset_target("a.gltf"), ASSET_ERRORS, ".gltf", needs_rig=True,
+                   doc="JSON glTF (data: URIs): open_asset + deform + write"),
+    "rig": Target(rig_target, (RigError,), ".rig", max_len=1 << 20, needs_rig=True,
+                  doc="the rig zip: Rig.load + inspect summary + weights"),
+    "rig_manifest": Target(manifest_target, (RigError,), ".json", max_len=1 << 16,
+                           needs_rig=True,
+                           doc="rig.json with valid checksums: Rig.load + summary + deform"),
+    "weight_cache": Target(weight_cache_target, (), ".entry", max_len=1 << 16, needs_rig=True,
+                           doc="a weight-cache entry: Rig.logits through the disk cache"),
+    "control_points": Target(control_points_target, (ControlPointError,), ".json",
+                             doc="control-point JSON: load_control_points"),
+    "deformation": Target(deformation_target, (ControlPointError,), ".json",
+                          doc="deformation JSON: load_deformation + load_frames"),
+    "batch": Target(batch_target, (UsageError,), "", max_len=1 << 16, needs_rig=True,
+                    doc="batch manifest (YAML/JSON): load_jobs"),
+    "diff_obj": Target(differential_target("a.obj"), ASSET_ERRORS, ".obj", differential=True,
+                       needs_rig=True, doc="OBJ: compiled scanner/writer vs numpy"),
+    "diff_ply_ascii": Target(differential_target("a.ply"), ASSET_ERRORS, ".ply",
+                             differential=True, needs_rig=True,
+                             doc="ASCII PLY: compiled row scanner/writer vs numpy"),
+    "diff_xyz": Target(differential_target("a.xyz"), ASSET_ERRORS, ".xyz", differential=True,
+                       needs_rig=True, doc=".xyz: compiled scanner/renderer vs numpy"),
+}
+
+
+def check(name, data, ws):
+    """Run target ``name`` on ``data``: None when it passed or failed as documented;
+    raises Crash (or the unexpected exception itself) otherwise."""
+    target = TARGETS[name]
+    try:
+        target.fn(data, ws)
+    except target.accepts as exc:
+        text = str(exc)
+        if not text.strip() or "\n" in text or "\r" in text:
+            raise Crash(f"{type(exc).__name__} message is not one line: {text[:300]!r}") from exc
+        if "Traceback" in text:
+            raise Crash(f"{type(exc).__name__} message holds a traceback") from exc
+    return None
