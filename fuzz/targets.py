@@ -41,8 +41,10 @@ from neuralmls.runtime.errors import (AssetError, ControlPointError, NeuralMLSEr
 # Modules holding numba kernels: numba cannot compile bytecode that atheris has
 # instrumented (the kernels would silently fall back to numpy), so the harness leaves them
 # as they are; the differential targets cover them instead.
-NOT_INSTRUMENTED = ("neuralmls.runtime.formats.text_kernel", "neuralmls.runtime.normals",
-                    "neuralmls.runtime.mls_kernel")
+NOT_INSTRUMENTED = ("neuralmls.runtime.formats.text_kernel",  # before #22's rooms
+                    "neuralmls.runtime.formats.text_io_kernel", "neuralmls.runtime.formats.obj.kernel",
+                    "neuralmls.runtime.formats.ply.kernel", "neuralmls.runtime.formats.xyz.kernel",
+                    "neuralmls.runtime.normals", "neuralmls.runtime.mls_kernel")
 
 
 class Crash(Exception):
@@ -134,35 +136,51 @@ def _targets(rig):
 
 
 # ------------------------------------------------------------------- compiled switch
-def _text_kernel():
-    from neuralmls.runtime.formats import text_kernel
-    return text_kernel
+def _text_layout():
+    """(kernel modules, [(module, size threshold name)]) of the compiled text readers and
+    writers: the rooms' kernels (formats/<format>/kernel.py + text_io_kernel, after #22)
+    or the one text_kernel module before."""
+    try:
+        from neuralmls.runtime.formats import text_io, text_io_kernel
+        from neuralmls.runtime.formats.obj import kernel as obj_kernel
+        from neuralmls.runtime.formats.ply import ascii as ply_ascii
+        from neuralmls.runtime.formats.ply import kernel as ply_kernel
+        from neuralmls.runtime.formats.xyz import kernel as xyz_kernel
+        return ((text_io_kernel, obj_kernel, ply_kernel, xyz_kernel),
+                [(text_io_kernel, "MIN_BYTES"), (text_io, "FORMAT_MIN_ROWS"),
+                 (ply_ascii, "WALK_ROWS")])
+    except ImportError:
+        from neuralmls.runtime.formats import ply_ascii, text_kernel
+        return ((text_kernel,), [(text_kernel, "MIN_BYTES"), (text_kernel, "FORMAT_MIN_ROWS"),
+                                 (ply_ascii, "WALK_ROWS")])
+
+
+def compiled_available():
+    """None when every compiled text kernel loads, else why not (the differential targets
+    need them)."""
+    modules, _ = _text_layout()
+    for m in modules:
+        if m.kernels() is None:
+            return f"{m.__name__}: {m._KERNELS.error}"
+    return None
 
 
 @contextlib.contextmanager
 def text_path(compiled):
     """Force the OBJ/PLY/.xyz text readers and writers onto the compiled (numba) path for
     inputs of any size (``compiled=True``), or onto the numpy/Python path (False)."""
-    tk = _text_kernel()
-    if compiled and tk.kernels() is None:
-        raise RuntimeError(f"compiled text kernels unavailable: {tk._KERNELS.error}")
-    from neuralmls.runtime.formats import ply_ascii
-    saved = (tk.MIN_BYTES, tk.FORMAT_MIN_ROWS, ply_ascii.WALK_ROWS)
-    if compiled:
-        tk.MIN_BYTES, tk.FORMAT_MIN_ROWS, ply_ascii.WALK_ROWS = 0, 0, 0
-    else:
-        tk.MIN_BYTES = tk.FORMAT_MIN_ROWS = ply_ascii.WALK_ROWS = 1 << 62
+    why = compiled_available() if compiled else None
+    if why is not None:
+        raise RuntimeError(f"compiled text kernels unavailable: {why}")
+    _, switches = _text_layout()
+    saved = [getattr(m, name) for m, name in switches]
+    for m, name in switches:
+        setattr(m, name, 0 if compiled else 1 << 62)
     try:
         yield
     finally:
-        tk.MIN_BYTES, tk.FORMAT_MIN_ROWS, ply_ascii.WALK_ROWS = saved
-
-
-def compiled_available():
-    """None when the compiled text kernels load, else why not (differential targets need
-    them)."""
-    tk = _text_kernel()
-    return None if tk.kernels() is not None else tk._KERNELS.error
+        for (m, name), value in zip(switches, saved, strict=True):
+            setattr(m, name, value)
 
 
 # ------------------------------------------------------------------------ the targets
@@ -181,9 +199,20 @@ def _deform(ws, folder, name, data):
 
 
 def asset_target(name):
+    """`deform` on one file; also a finding: the input changed, or an error that leaves
+    anything behind (an output, a temporary file)."""
     def run(data, ws):
         with ws.fresh() as folder:
-            _deform(ws, folder, name, data)
+            try:
+                _deform(ws, folder, name, data)
+            except NeuralMLSError:
+                left = sorted(p.name for p in folder.iterdir() if p.name != name)
+                if left:
+                    raise Crash(f"the error left {', '.join(left)} behind") from None
+                raise
+            finally:
+                if (folder / name).read_bytes() != data:
+                    raise Crash("the input file was modified")
     return run
 
 
