@@ -102,6 +102,8 @@ def main():
     print("fuzz: summary")
     for r in results.values():
         print(line(r))
+    # line coverage of each harness's corpus (seeds + what the fuzzer kept), replayed once
+    subprocess.run([sys.executable, str(HERE / "coverage_report.py"), *results])
     sys.exit(1 if any(r["finding"] for r in results.values()) else 0)
 
 

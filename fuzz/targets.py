@@ -60,6 +60,7 @@ class Target:
     max_len: int = 1 << 18  # libFuzzer's -max_len (seeds larger than this are cut)
     needs_rig: bool = False
     doc: str = ""
+    reads: tuple = ()       # path fragments of the reader's own files (coverage_report.py)
 
 
 class Workspace:
@@ -401,39 +402,52 @@ def batch_target(data, ws):
 
 
 ASSET_ERRORS = (AssetError,)
+# the reader's own files (path fragments, before and after #22's rooms), for coverage_report
+OBJ_FILES = ("formats/obj", "formats/mtl", "text_kernel", "text_io")
+PLY_FILES = ("formats/ply", "text_kernel", "text_io")
+XYZ_FILES = ("formats/xyz", "formats/point_cloud", "text_kernel", "text_io")
+GLTF_FILES = ("formats/gltf", "scene_common")
+
+
+def _asset(name, suffix, reads, doc):
+    return Target(asset_target(name), ASSET_ERRORS, suffix, needs_rig=True, reads=reads,
+                  doc=doc)
+
+
+def _diff(name, suffix, reads, doc):
+    return Target(differential_target(name), ASSET_ERRORS, suffix, differential=True,
+                  needs_rig=True, reads=reads, doc=doc)
+
+
 TARGETS = {
-    "obj": Target(asset_target("a.obj"), ASSET_ERRORS, ".obj", needs_rig=True,
-                  doc="OBJ: open_asset + deform + write"),
-    "ply_ascii": Target(asset_target("a.ply"), ASSET_ERRORS, ".ply", needs_rig=True,
-                        doc="ASCII PLY: open_asset + deform + write"),
-    "ply_binary": Target(asset_target("a.ply"), ASSET_ERRORS, ".ply", needs_rig=True,
-                         doc="binary PLY: open_asset + deform + write"),
-    "xyz": Target(asset_target("a.xyz"), ASSET_ERRORS, ".xyz", needs_rig=True,
-                  doc=".xyz point cloud: open_asset + deform + write"),
-    "glb": Target(asset_target("a.glb"), ASSET_ERRORS, ".glb", needs_rig=True,
-                  doc="binary glTF: open_asset + deform + write"),
-    "gltf": Target(asset_target("a.gltf"), ASSET_ERRORS, ".gltf", needs_rig=True,
-                   doc="JSON glTF (data: URIs): open_asset + deform + write"),
+    "obj": _asset("a.obj", ".obj", OBJ_FILES, "OBJ: open_asset + deform + write"),
+    "ply_ascii": _asset("a.ply", ".ply", PLY_FILES, "ASCII PLY: open_asset + deform + write"),
+    "ply_binary": _asset("a.ply", ".ply", PLY_FILES, "binary PLY: open_asset + deform + write"),
+    "xyz": _asset("a.xyz", ".xyz", XYZ_FILES, ".xyz point cloud: open_asset + deform + write"),
+    "glb": _asset("a.glb", ".glb", GLTF_FILES, "binary glTF: open_asset + deform + write"),
+    "gltf": _asset("a.gltf", ".gltf", GLTF_FILES,
+                   "JSON glTF (data: URIs): open_asset + deform + write"),
     "rig": Target(rig_target, (RigError,), ".rig", max_len=1 << 20, needs_rig=True,
+                  reads=("runtime/rig", "graph_check", "onnx_reader", "bounded_read"),
                   doc="the rig zip: Rig.load + inspect summary + weights"),
     "rig_manifest": Target(manifest_target, (RigError,), ".json", max_len=1 << 16,
-                           needs_rig=True,
+                           needs_rig=True, reads=("runtime/rig", "lock.py"),
                            doc="rig.json with valid checksums: Rig.load + summary + deform"),
     "weight_cache": Target(weight_cache_target, (), ".entry", max_len=1 << 16, needs_rig=True,
+                           reads=("weight_cache",),
                            doc="a weight-cache entry: Rig.logits through the disk cache"),
     "control_points": Target(control_points_target, (ControlPointError,), ".json",
+                             reads=("control_points",),
                              doc="control-point JSON: load_control_points"),
     "deformation": Target(deformation_target, (ControlPointError,), ".json",
+                          reads=("control_points",),
                           doc="deformation JSON: load_deformation + load_frames"),
     "batch": Target(batch_target, (UsageError,), "", max_len=1 << 16, needs_rig=True,
-                    doc="batch manifest (YAML/JSON): load_jobs"),
-    "diff_obj": Target(differential_target("a.obj"), ASSET_ERRORS, ".obj", differential=True,
-                       needs_rig=True, doc="OBJ: compiled scanner/writer vs numpy"),
-    "diff_ply_ascii": Target(differential_target("a.ply"), ASSET_ERRORS, ".ply",
-                             differential=True, needs_rig=True,
-                             doc="ASCII PLY: compiled row scanner/writer vs numpy"),
-    "diff_xyz": Target(differential_target("a.xyz"), ASSET_ERRORS, ".xyz", differential=True,
-                       needs_rig=True, doc=".xyz: compiled scanner/renderer vs numpy"),
+                    reads=("neuralmls/manifest",), doc="batch manifest (YAML/JSON): load_jobs"),
+    "diff_obj": _diff("a.obj", ".obj", OBJ_FILES, "OBJ: compiled scanner/writer vs numpy"),
+    "diff_ply_ascii": _diff("a.ply", ".ply", PLY_FILES,
+                            "ASCII PLY: compiled row scanner/writer vs numpy"),
+    "diff_xyz": _diff("a.xyz", ".xyz", XYZ_FILES, ".xyz: compiled scanner/renderer vs numpy"),
 }
 
 
