@@ -10,8 +10,9 @@ between runs) and fuzz/work/corpus/NAME (the seeds, see corpus.py); findings are
 to fuzz/work/findings/NAME/.
 
 The project's modules are imported inside atheris's instrumentation (so libFuzzer sees
-their branches) by running the target once on an empty input before fuzzing; numba code
-has no coverage (the differential targets compare it with the numpy path instead).
+their branches) by running the target on an empty input and a few seeds before fuzzing
+(:func:`warm_up`); numba code has no coverage (the differential targets compare it with
+the numpy path instead).
 """
 
 import os
@@ -23,6 +24,9 @@ sys.path.insert(0, str(HERE))
 
 for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS"):
     os.environ.setdefault(var, "1")  # the machine's cores are shared; one input at a time
+
+
+WARM_SEEDS = 40
 
 
 def _defaults(name, argv, max_len):
@@ -56,6 +60,20 @@ def _not_instrumented():
     return []
 
 
+def warm_up(name, ws, targets, seeds=WARM_SEEDS):
+    """Run the target once on an empty input and on a few seeds before fuzzing: every
+    module it imports lazily (torch for a batch train job's settings, numba's kernels...)
+    is imported now, inside the instrumentation and before libFuzzer's per-input timeout
+    runs. What these runs find, the fuzzing finds again (the seeds are its corpus)."""
+    work = Path(os.environ.get("NEURALMLS_FUZZ_WORK", HERE / "work"))
+    files = sorted((work / "corpus" / name).glob("*"))[:seeds]
+    for data in [b""] + [f.read_bytes() for f in files]:
+        try:
+            targets.check(name, data, ws)
+        except Exception:  # noqa: BLE001, S110 - reported when libFuzzer runs it
+            pass
+
+
 def replay(name, files):
     """Run each file through the target once; exit 1 on the first finding."""
     import targets
@@ -86,10 +104,7 @@ def main(argv):
             if why is not None:
                 sys.exit(f"{name}: the compiled path is not available ({why})")
         ws = targets.Workspace()
-        try:  # imports every module the target uses, inside the instrumentation
-            targets.check(name, b"", ws)
-        except Exception:  # noqa: BLE001 - an empty input may fail any way; fuzzing says
-            pass
+        warm_up(name, ws, targets)
 
     def one_input(data):
         targets.check(name, data, ws)
