@@ -2,7 +2,7 @@
 time, then one line per harness: seconds run, executions, coverage (libFuzzer's ``cov``:
 instrumented edges reached; ``ft``: features), corpus size and findings.
 
-    python fuzz/run_all.py [--seconds 600] [--jobs 2] [--no-corpus] [NAME ...]
+    python fuzz/run_all.py [--seconds 600] [--jobs 2] [--no-corpus] [--no-coverage] [NAME ...]
 
 Exit status 1 when any harness found something (its input is in fuzz/work/findings/NAME/,
 its log in fuzz/work/logs/NAME.log; replay it with
@@ -75,7 +75,8 @@ def run(names, seconds, jobs, python=sys.executable, work=None):
             results[name] = res
             print(line(res), flush=True)
     shutil.rmtree(work / "tmp", ignore_errors=True)
-    (work / "results.json").write_text(json.dumps(results, indent=1))
+    old = json.loads((work / "results.json").read_text()) if (work / "results.json").is_file() else {}
+    (work / "results.json").write_text(json.dumps({**old, **results}, indent=1))
     return results
 
 
@@ -92,6 +93,7 @@ def main():
     ap.add_argument("--seconds", type=int, default=int(os.environ.get("FUZZ_SECONDS", 600)))
     ap.add_argument("--jobs", type=int, default=int(os.environ.get("FUZZ_JOBS", 2)))
     ap.add_argument("--no-corpus", action="store_true", help="keep the seeds already built")
+    ap.add_argument("--no-coverage", action="store_true", help="skip the line-coverage replay")
     args = ap.parse_args()
     unknown = [n for n in args.names if n not in targets.TARGETS]
     if unknown:
@@ -103,7 +105,8 @@ def main():
     for r in results.values():
         print(line(r))
     # line coverage of each harness's corpus (seeds + what the fuzzer kept), replayed once
-    subprocess.run([sys.executable, str(HERE / "coverage_report.py"), *results])
+    if not args.no_coverage:
+        subprocess.run([sys.executable, str(HERE / "coverage_report.py"), *results])
     sys.exit(1 if any(r["finding"] for r in results.values()) else 0)
 
 
