@@ -283,16 +283,23 @@ def train_weightnet(control_points, rest_points, config=None, progress=False, tr
                       fourier_frequencies=config.fourier_frequencies,
                       fourier_sigma=config.fourier_sigma, generator=generator)
     surface = SurfaceTerms(cps, rest, triangles, config, scale) if config.objective == "surface" else None
-    batch_gen = torch.Generator().manual_seed(config.seed + 1)
     x = torch.as_tensor(cps, dtype=torch.float32)
-    labels = torch.arange(k)
+    steps, stopped_early, curve = _optimise(model, surface, x, config, progress)
+    return _result(model, surface, x, cps, config, steps, stopped_early, curve, start)
+
+
+def _optimise(model, surface, x, config, progress):
+    """Adam steps on the paper's cross-entropy (``surface`` None: stops early once every
+    control point has ``target_confidence`` on itself) or the surface objective (a fixed
+    step count); returns (steps, stopped_early, loss curve [[step, loss]])."""
+    batch_gen = torch.Generator().manual_seed(config.seed + 1)
+    labels = torch.arange(len(x))
     # the surface objective's fixed step count makes the optimiser step a large share of
     # its time: the fused (single-kernel) Adam, ~2x faster on CPU; the paper objective keeps
     # the plain one (its results stay those of the reference loop)
     optimizer = torch.optim.Adam(model.parameters(), lr=config.lr,
                                  **({} if surface is None else {"fused": True}))
     loss_fn = nn.CrossEntropyLoss()
-
     bar = None
     if progress:
         from tqdm import tqdm
@@ -330,10 +337,16 @@ def train_weightnet(control_points, rest_points, config=None, progress=False, tr
     finally:
         if bar is not None:
             bar.close()
+    return steps, stopped_early, curve
+
+
+def _result(model, surface, x, cps, config, steps, stopped_early, curve, start):
+    """The trained model in eval mode, its final loss and confidences, the rule's default
+    temperature (surface objective; the paper's T = 1) and the lock radii: a TrainResult."""
     model.eval()
     with torch.no_grad():
         logits = model(x)
-        final_loss = float(loss_fn(logits, labels))
+        final_loss = float(nn.CrossEntropyLoss()(logits, torch.arange(len(x))))
         conf = torch.softmax(logits, dim=1).diagonal()
     if not curve or curve[-1][0] != steps:
         curve.append([steps, final_loss])
