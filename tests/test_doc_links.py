@@ -36,7 +36,8 @@ def test_the_pages_link_their_pictures():
 # `code` exists, and none points outside the repository (../shared/..., /abs/...; devices
 # such as /dev/zero are not folders).
 USER_PAGES = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
-TOP_FOLDERS = ("runtime", "neuralmls", "training", "exporters", "tests", "docs", "blender_addon")
+TOP_FOLDERS = ("runtime", "neuralmls", "training", "exporters", "tests", "docs", "blender_addon",
+               "fuzz", "tools", "web")
 ROOT_FILES = ("README.md", "CHANGELOG.md", "EVALUATION.md", "BENCHMARKS.md", "pyproject.toml",
               "Makefile")
 CODE = re.compile(r"`([^`\n]+)`")
@@ -58,9 +59,20 @@ def test_the_pages_have_named_paths():
     assert sum(1 for d in USER_PAGES for _ in _named_paths(d)) >= 20
 
 
+def _generated(path):
+    """Whether ``path`` is one the repository ignores (.gitignore: what make, the tests or
+    make fuzz write, such as fuzz/work/), so it need not exist in a checkout."""
+    import subprocess
+    try:
+        return subprocess.run(["git", "check-ignore", "-q", "--no-index", path], cwd=ROOT,
+                              capture_output=True, timeout=60).returncode == 0
+    except (OSError, subprocess.SubprocessError):  # no git: every named path must exist
+        return False
+
+
 @pytest.mark.parametrize("doc", USER_PAGES, ids=[d.name for d in USER_PAGES])
 def test_named_repository_paths_exist(doc):
-    missing = [p for p in _named_paths(doc) if not (ROOT / p).exists()]
+    missing = [p for p in _named_paths(doc) if not (ROOT / p).exists() and not _generated(p)]
     assert not missing, f"{doc.name} names paths the repository does not hold: {missing}"
 
 
