@@ -19,6 +19,8 @@ from neuralmls.runtime.rig_format import MLS_MODES
 from neuralmls.training.temperature_rule import RULE_RANGE, defaults_text, describe_choice
 
 from . import __version__, service
+from .commands import controls as controls_verb
+from .commands.deform_shot import run_shot, shot_arguments
 
 INTERNAL_ERROR = 70
 
@@ -160,8 +162,14 @@ def _options(args):
 
 
 def cmd_deform(args, console):
+    if (args.deformation is None) == (args.controls is None):
+        raise UsageError("deform needs --deformation JSON[:NAME] or --controls [USD] (one of them)")
+    if args.controls is None and (args.frames or args.clips):
+        raise UsageError("--frames and --clips go with --controls")
     service.prefetch(args.asset)  # compiled readers load while the rig does
     rig = _load_rig(args, console)
+    if args.controls is not None:
+        return run_shot(args, rig, console, _options(args))
     name, report = service.deform(rig, args.asset, args.deformation, args.output,
                                   temperature=args.temperature, mode=args.mode,
                                   animate=args.animate, options=_options(args),
@@ -370,7 +378,7 @@ def _evaluate_inputs(args):
 # verb -> args -> (inputs, outputs, inputs that --force lets an output replace)
 VERB_FILES = {
     "train": lambda a: ([a.asset, a.control_points], [a.output], []),
-    "deform": lambda a: ([a.rig, a.asset, _spec_file(a.deformation)], [a.output],
+    "deform": lambda a: ([a.rig, a.asset, _spec_file(a.deformation), a.controls or None], [a.output],
                          [a.asset] if a.force else []),
     "inspect": lambda a: ([a.rig], [], []),
     "export": lambda a: ([a.rig], [], []),  # the folder's files: checked by the exporter
@@ -483,8 +491,8 @@ def build_parser():
                                    "and topology; only positions (and normals) change.")
     p.add_argument("rig", help="rig file written by 'neuralmls train'")
     p.add_argument("asset", help="OBJ, PLY, XYZ, USD or glTF asset (rest pose)")
-    p.add_argument("--deformation", "-d", required=True, metavar="JSON[:NAME]",
-                   help="deformation file; ':NAME' picks one of its deformations")
+    p.add_argument("--deformation", "-d", default=None, metavar="JSON[:NAME]",
+                   help="deformation file; ':NAME' picks one of its deformations (or --controls)")
     p.add_argument("--output", "-o", required=True, help="file to write (same format as input)")
     p.add_argument("--temperature", "-t", type=_temperature, default=None,
                    help="softmax temperature in [1e-6, 1e6] (default: the rig's); low = "
@@ -516,8 +524,11 @@ def build_parser():
     p.add_argument("--animate", action="store_true",
                    help="scenes (USD) only: the deformation file holds frames keyed by time code; "
                         "write time-sampled points")
+    shot_arguments(p)
     common(p)
     p.set_defaults(func=cmd_deform)
+
+    controls_verb.add_parser(sub)
 
     p = sub.add_parser("inspect", help="describe a rig (or a folder written by 'export')",
                        description="Verify a rig (archive layout, format version, package "

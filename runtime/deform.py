@@ -98,7 +98,8 @@ def _frame_list(rig, targets, frames, path):
 
 
 def deform_asset(rig, asset, output, targets=None, frames=None, temperature=None, mode=None,
-                 force=False, read_seconds=0.0, require_source_asset=False):
+                 force=False, read_seconds=0.0, require_source_asset=False, weights=None,
+                 write=True):
     """Deform an opened asset (:func:`neuralmls.runtime.formats.open_asset`) and write
     ``output`` in the same format.
 
@@ -110,6 +111,9 @@ def deform_asset(rig, asset, output, targets=None, frames=None, temperature=None
     require_source_asset : an asset that is not the rig's source asset (its fingerprint:
         point count and positions) is an AssetError, nothing written; otherwise a warning
         (a rig trained on a proxy deforms its high-resolution twin)
+    weights : callable(sample, temperature) -> (m, k) weights (a shot's per-piece cache,
+        :class:`neuralmls.runtime.shot.PieceWeights`); None: ``rig.weights``
+    write : False leaves the results in the asset, unwritten (a shot's chunk of frames)
     returns : DeformReport (``stages``: seconds spent reading, in the weights, in MLS and
         writing)
     """
@@ -147,7 +151,8 @@ def deform_asset(rig, asset, output, targets=None, frames=None, temperature=None
             stages["read"] += t1 - t0
             if sample is None:
                 break
-            w = rig.weights(sample.points, t, shared=True)  # read only: MLS does not write it
+            w = (rig.weights(sample.points, t, shared=True) if weights is None  # read only
+                 else weights(sample, t))
             t2 = clock()
             lazy = sample.wants_maps and sample.lazy_maps and sample.normals is None
             maps_wanted = (sample.wants_maps or sample.normals is not None) and not lazy
@@ -174,7 +179,7 @@ def deform_asset(rig, asset, output, targets=None, frames=None, temperature=None
             "temperature": t, "mode": mode, "frames": len(frame_list),
             "times": [tc for tc, _ in frame_list if tc is not None]}
     t0 = clock()
-    notes = asset.write(output, info)
+    notes = asset.write(output, info) if write else []
     stages["write"] += clock() - t0
     return DeformReport(
         input=str(asset.path), output=str(output), format=fmt.name, points=len(asset.points),

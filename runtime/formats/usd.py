@@ -59,6 +59,7 @@ from ..normals import prefetch as prefetch_normal_sums
 from ..transforms import (invertible, linear_invertible, maps_to_local, matrix_to_quaternion,
                           nearest_rotation, np_matrix, quat_multiply, to_local, to_world)
 from .base import Asset, AssetOptions, Format, Sample, check_asset_points
+from .usd_package import is_package, write_package
 from .usd_normals import _as_vt, _normals_target, _write_normals
 from .usd_skel import joint_frames, moved_skeleton, rigid_motion
 from .usd_stage import (_first_line, _nothing_to_deform, _pxr, _rest_time, _selected,
@@ -70,7 +71,7 @@ SUFFIXES = (".usd", ".usda", ".usdc", ".usdz")
 # bytes a point): MLS and the normals' refit will run compiled kernels.
 PREFETCH_MIN_BYTES = 4 << 20
 _EYE4 = np.eye(4)
-WRITABLE_SUFFIXES = (".usd", ".usda", ".usdc")
+WRITABLE_SUFFIXES = (".usd", ".usda", ".usdc", ".usdz")  # .usdz: a flattened package
 LAYER_METADATA = ("upAxis", "metersPerUnit", "startTimeCode", "endTimeCode",
                   "timeCodesPerSecond", "framesPerSecond", "defaultPrim", "kilogramsPerUnit")
 
@@ -314,7 +315,9 @@ class UsdAsset(Asset):
         output = Path(output)
         with atomic_path(output) as tmp:
             try:
-                if flatten:
+                if is_package(output):
+                    write_package(self.stage, tmp)
+                elif flatten:
                     flat = self.stage.Flatten()
                     relative_asset_paths(flat, self.source, output.resolve().parent)
                     ok = flat.Export(str(tmp))
