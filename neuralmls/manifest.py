@@ -34,7 +34,6 @@ Manifest (YAML or JSON; relative paths are relative to the manifest's folder)::
 The executor (:mod:`neuralmls.batch`) runs the jobs this module returns.
 """
 
-import difflib
 import functools
 import hashlib
 import itertools
@@ -48,9 +47,13 @@ from pathlib import Path
 
 from neuralmls.runtime.atomic_io import check_path, file_keys, resolved, shown
 from neuralmls.runtime.bounded_read import read_regular_file
-from neuralmls.runtime.control_points import load_control_points, split_deformation_spec
+from neuralmls.runtime.control_points import split_deformation_spec
 from neuralmls.runtime.rig_format import MLS_MODES
-from neuralmls.runtime.errors import NeuralMLSError, UsageError
+from neuralmls.runtime.errors import UsageError
+
+from .manifest_checks import ManifestError, _check_deformations, _short
+from .manifest_shots import (CHUNK, SHOT_FIELDS, resolve_shot, shot_dependencies, shot_inputs,
+                             shot_parts)
 
 JOB_FIELDS = {
     "train": {"asset", "control_points", "output", "steps", "seed", "lr", "confidence",
@@ -59,22 +62,18 @@ JOB_FIELDS = {
     "deform": {"rig", "asset", "deformation", "output", "temperature", "mode", "flatten",
                "prim", "purpose", "animate", "instancing", "rig_sha256",
                "require_source_asset"},
+    "shot": SHOT_FIELDS,
 }
 REQUIRED = {"train": ("asset", "control_points", "output"),
-            "deform": ("rig", "asset", "deformation", "output")}
-PATH_FIELDS = {"train": ("asset", "control_points"), "deform": ("rig", "asset")}
-NO_EXPAND = {"prim", "purpose"}
+            "deform": ("rig", "asset", "deformation", "output"), "shot": ("rig", "asset", "output")}
+PATH_FIELDS = {"train": ("asset", "control_points"), "deform": ("rig", "asset"),
+               "shot": ("rig", "asset"), CHUNK: ("rig", "asset")}
+NO_EXPAND = {"prim", "purpose", "frames"}
 MAX_MANIFEST_BYTES = 8 * 1024 * 1024
 MAX_JOBS = 100_000  # after expansion; checked on the product of list lengths before expanding
 # a format spec in an output template: optional zero-padding and width of 1-2 digits,
 # optional precision of 1-2 digits, one numeric type (no fill characters, no nesting)
 _FORMAT_SPEC = re.compile(r"^0?[1-9]?[0-9]?(\.[0-9]{1,2})?[dfgeE]?$")
-
-
-class ManifestError(UsageError):
-    """The manifest is invalid (exit code 2); nothing was run."""
-
-    exit_code = 2
 
 
 @dataclass
@@ -92,7 +91,13 @@ class Job:
         paths = [self.spec[f] for f in PATH_FIELDS[self.kind]]
         if self.kind == "deform":
             paths.append(self.spec["deformation_file"])
-        return paths
+        return paths + shot_inputs(self.kind, self.spec)
+
+    def dependency_paths(self):
+        """[(field, path)] of the inputs another job of the manifest may write (this job
+        then waits for it)."""
+        return [(f, self.spec[f]) for f in PATH_FIELDS[self.kind]] + [
+            ("clips", p) for p in shot_dependencies(self.kind, self.spec)]
 
 
 def _yaml_loader():
@@ -199,7 +204,7 @@ def load_jobs(manifest_path, output_root=None, allow_outside=False):
                                 "{deform: {...}}")
         (kind, spec), = entry.items()
         if kind not in JOB_FIELDS:
-            raise ManifestError(f"{where}: unknown job kind {kind!r} (train or deform)")
+            raise ManifestError(f"{where}: unknown job kind {kind!r} (train, deform or shot)")
         if not isinstance(spec, dict):
             raise ManifestError(f"{where}.{kind} must be a mapping of fields")
         values = {k: v for k, v in defaults.items() if k in JOB_FIELDS[kind]}
@@ -223,12 +228,36 @@ def load_jobs(manifest_path, output_root=None, allow_outside=False):
             v["_index"] = len(jobs)
             job = _resolve_job(kind, v, where, base, out_root, allow_outside, outputs)
             job.entry = i
-            jobs.append(job)
+            jobs.extend(_shot_jobs(job, outputs, where) if kind == "shot" else [job])
+    if len(jobs) > MAX_JOBS:
+        raise ManifestError(f"{path}: expands to {len(jobs):,} jobs (shot chunks included); a "
+                            f"manifest may hold at most {MAX_JOBS:,}")
     _link_dependencies(jobs, path)
     _check_outputs_are_not_inputs(jobs, path)
     _check_acyclic(jobs, path)
     _check_deformations(jobs, path)
     return jobs
+
+
+def _job(kind, spec, index, entry=None):
+    digest = hashlib.sha256(json.dumps([kind, spec], sort_keys=True, default=str).encode())
+    return Job(id=f"{kind}-{digest.hexdigest()[:12]}", index=index, kind=kind, spec=spec,
+               output=spec["output"] if kind != CHUNK else spec["clip"], entry=entry)
+
+
+def _shot_jobs(job, outputs, where):
+    """A shot job as its chunk jobs (one clip layer each) and the job assembling them
+    (manifest and root layer), which waits for every chunk."""
+    parts = shot_parts(job.spec)
+    chunk_jobs = [_job(CHUNK, spec, job.index + i, job.entry) for i, spec in enumerate(parts)]
+    for c in chunk_jobs:
+        if c.output in outputs:
+            raise ManifestError(f"{where}: clip layer {c.output} is also written by job "
+                                f"{outputs[c.output]}")
+        outputs[c.output] = c.index
+    job.index += len(chunk_jobs)
+    job.needs = [c.id for c in chunk_jobs]
+    return chunk_jobs + [job]
 
 
 def _resolve_job(kind, v, where, base, out_root, allow_outside, outputs):
@@ -286,10 +315,10 @@ def _resolve_job(kind, v, where, base, out_root, allow_outside, outputs):
             raise ManifestError(f"{where}.rig_sha256: {exc}") from None
     if kind == "train":
         _check_train_settings(spec, where)
+    if kind == "shot":
+        resolve_shot(spec, where, base, roots if not allow_outside else None)
     outputs[spec["output"]] = v["_index"]
-    digest = hashlib.sha256(json.dumps([kind, spec], sort_keys=True, default=str).encode())
-    return Job(id=f"{kind}-{digest.hexdigest()[:12]}", index=v["_index"], kind=kind, spec=spec,
-               output=spec["output"])
+    return _job(kind, spec, v["_index"])
 
 
 def _check_format(kind, spec, where):
@@ -353,11 +382,6 @@ def _check_temperature(value, where):
         raise ManifestError(f"{where}.temperature: {exc}") from None
 
 
-def _short(value, limit=60):
-    text = repr(value)
-    return text if len(text) <= limit else text[:limit] + "..."
-
-
 def _blocking_parent(output):
     """The first existing non-folder among the output's parents, or None."""
     for parent in Path(output).parents:
@@ -374,13 +398,13 @@ def _link_dependencies(jobs, path):
         for key in _keys(j.output):
             producer.setdefault(key, j)
     for j in jobs:
-        for f in PATH_FIELDS[j.kind]:
-            src = next((producer[k] for k in _keys(j.spec[f]) if k in producer), None)
+        for f, file in j.dependency_paths():
+            src = next((producer[k] for k in _keys(file) if k in producer), None)
             if src is not None:
                 if src.id not in j.needs:
                     j.needs.append(src.id)
-            elif not Path(j.spec[f]).exists():
-                raise ManifestError(f"{path}: jobs[{j.index}].{f}: {j.spec[f]} not found "
+            elif not Path(file).exists():
+                raise ManifestError(f"{path}: jobs[{j.index}].{f}: {file} not found "
                                     "(and no job in the manifest writes it)")
 
 
@@ -424,7 +448,7 @@ def _check_outputs_are_not_inputs(jobs, path):
         for key in _keys(j.output):
             produced.setdefault(key, j)
     for j in jobs:
-        dependency_fields = {j.spec[f] for f in PATH_FIELDS[j.kind]}
+        dependency_fields = {file for _, file in j.dependency_paths()}
         for p in j.inputs():
             keys = _keys(p)
             producer = next((produced[k] for k in keys if k in produced), None)
@@ -442,132 +466,6 @@ def _check_outputs_are_not_inputs(jobs, path):
                 raise ManifestError(f"{path}: jobs[{j.index}].output: {shown(j.output)} is the "
                                     f"same file as the output of jobs[{other.index}]")
             seen[key] = j
-
-
-MAX_NAMES_LISTED = 30  # names listed in one validation message before "and N more"
-
-
-def _names_listed(names, limit=MAX_NAMES_LISTED):
-    """Sorted, quoted names for a one-line message, at most ``limit`` of them."""
-    names = sorted(names)
-    text = ", ".join(_short(n, 40) for n in names[:limit])
-    return text + (f" and {len(names) - limit} more" if len(names) > limit else "")
-
-
-def _did_you_mean(name, candidates):
-    """"; did you mean 'x'?" for the closest candidate (difflib), else ''."""
-    close = difflib.get_close_matches(name, list(candidates), n=1, cutoff=0.6)
-    return f"; did you mean {close[0]!r}?" if close else ""
-
-
-def _as_written(path, base):
-    """``path`` relative to the manifest's folder ``base`` when inside it (as a manifest
-    spells it), else shortened for a one-line message."""
-    rel = os.path.relpath(path, base)
-    return shown(rel if not rel.startswith("..") else path)
-
-
-def _deformation_problem(cpf, name, animate, reference, reference_label, base):
-    """What keeps the deformation ``name`` of the parsed file ``cpf`` from resolving, as a
-    one-line message, or None. ``reference``: the rig's control-point names when known
-    (else None); ``reference_label`` names that rig in messages."""
-    where = _as_written(cpf.path, base)
-    chosen = cpf.deformations
-    if animate and name:
-        return f"animate uses every deformation of {where}; drop ':{name}'"
-    if not chosen:
-        return f"{where}: holds no deformations"
-    if not animate:
-        by_name = {d.name: d for d in cpf.deformations}
-        if name is None and len(chosen) > 1:
-            return (f"{where} holds {len(chosen)} deformations; name one as "
-                    f"{Path(cpf.path).name}:NAME (one of: {_names_listed(by_name)})")
-        if name is not None and name not in by_name:
-            return (f"{where}: no deformation named {_short(name)}{_did_you_mean(name, by_name)} "
-                    f"(available: {_names_listed(by_name)})")
-        chosen = [by_name[name]] if name is not None else chosen
-    own = cpf.names if cpf.k else None
-    if own is not None and reference is not None and set(own) != set(reference):
-        extra = sorted(set(own) - set(reference))
-        missing = sorted(set(reference) - set(own))
-        return (f"{where}: control-point names differ from {reference_label} (not in the rig: "
-                f"{_names_listed(extra) or '-'}; missing: {_names_listed(missing) or '-'})")
-    known = own if own is not None else reference
-    if known is None:
-        return None
-    for d in chosen:
-        if d.target_list is not None and len(d.target_list) != len(known):
-            return (f"{where}: deformation {d.name!r} lists {len(d.target_list)} targets but "
-                    f"there are {len(known)} control points")
-        for kind, table in (("offsets", d.offsets), ("targets", d.targets)):
-            unknown = sorted(set(table) - set(known))
-            if unknown:
-                more = f" (and {len(unknown) - 1} more unknown)" if len(unknown) > 1 else ""
-                source = "the file" if own is not None else reference_label
-                return (f"{where}: deformation {d.name!r} moves control point "
-                        f"{_short(unknown[0])} (in {kind}), which {source} does not have"
-                        f"{_did_you_mean(unknown[0], known)}{more} (known: "
-                        f"{_names_listed(known)})")
-    return None
-
-
-def _check_deformations(jobs, path):
-    """ManifestError when a deform job's deformation cannot resolve: its file does not
-    parse, holds no deformation of that name, or moves control points that neither the
-    file's own list nor the rig knows. The rig is read only where it exists and no job
-    writes it; a rig that a train job writes is represented by that job's control-point
-    file. A rig or training file that cannot be read is left to the job (it fails there,
-    reported)."""
-    trains = {j.id: j for j in jobs if j.kind == "train"}
-    references, verdicts = {}, {}
-    base = str(Path(path).resolve().parent)
-
-    @functools.lru_cache(maxsize=64)  # parsed files (up to 64 MiB each) kept: a few
-    def control_points(file, require_points):
-        try:
-            return load_control_points(file, require_points=require_points)
-        except NeuralMLSError as exc:
-            return exc
-
-    def reference(job):
-        """(names or None, label) of the rig ``job`` deforms."""
-        train = next((trains[d] for d in job.needs if d in trains), None)
-        if train is not None:
-            key = ("train", train.spec["control_points"])
-            label = (f"the rig's (jobs[{train.entry}] trains it from "
-                     f"{_as_written(train.spec['control_points'], base)})")
-        else:
-            key = ("rig", job.spec["rig"])
-            label = f"the rig's ({_as_written(job.spec['rig'], base)})"
-        if key not in references:
-            names = None
-            if train is not None:
-                cpf = control_points(key[1], True)
-                names = cpf.names if not isinstance(cpf, Exception) else None
-            elif Path(key[1]).is_file():
-                from neuralmls.runtime.rig_format import read_rig
-                try:
-                    names = list(read_rig(key[1])[0]["control_points"]["names"])
-                except NeuralMLSError:
-                    names = None
-            references[key] = names
-        return references[key], label, key
-
-    for j in jobs:
-        if j.kind != "deform":
-            continue
-        file = j.spec["deformation_file"]
-        name = j.spec["deformation"][len(file) + 1:] or None
-        animate = bool(j.spec.get("animate"))
-        names, label, key = reference(j)
-        verdict_key = (file, name, animate, key)
-        if verdict_key not in verdicts:
-            cpf = control_points(file, False)
-            verdicts[verdict_key] = (str(cpf) if isinstance(cpf, Exception) else
-                                     _deformation_problem(cpf, name, animate, names, label,
-                                                          base))
-        if verdicts[verdict_key]:
-            raise ManifestError(f"{path}: jobs[{j.entry}].deformation: {verdicts[verdict_key]}")
 
 
 def check_report_path(report, manifest, jobs):

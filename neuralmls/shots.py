@@ -61,3 +61,37 @@ def deform_shot(rig, asset, output, controls=None, frames=None, clips=None, temp
     frame_list = shot_frames(rig, shot, controls, frames)
     return run(rig, shot, output, frame_list, clips=clips, temperature=temperature, mode=mode,
                force=force, read_seconds=time.perf_counter() - t0)
+
+
+def _shot_options(spec):
+    from .service import asset_options
+    return asset_options(spec.get("prim"), spec.get("purpose"), spec.get("instancing", "transform"))
+
+
+def deform_shot_chunk(rig, spec):
+    """A batch chunk job: the frames ``spec["frames"]`` [A, B] of the shot into their clip
+    layer ``spec["clip"]`` (atomic). Returns the chunk's DeformReport."""
+    from neuralmls.runtime.formats.usd_clips import ClipFiles
+    from neuralmls.runtime.shot import deform_chunk, open_shot, shot_frames
+    asset = open_shot(spec["asset"], _shot_options(spec))
+    frame_list = shot_frames(rig, asset, spec.get("controls"), tuple(spec["frames"]))
+    files = ClipFiles(Path(spec["output"]))
+    if str(files.clip(frame_list[0][0], frame_list[-1][0])) != str(spec["clip"]):
+        raise UsageError(f"{spec['clip']}: the controls' frames are not the job's")
+    return deform_chunk(rig, asset, files, frame_list, temperature=spec.get("temperature"),
+                        mode=spec.get("mode"))
+
+
+def assemble_shot(rig, spec):
+    """A batch shot job, once its chunks are done: the topology layer (from the first
+    frame), the clip manifest and the root layer."""
+    from neuralmls.runtime.formats.usd_clips import ClipFiles, chunks
+    from neuralmls.runtime.shot import assemble_clips, open_shot, shot_frames, write_topology
+    asset = open_shot(spec["asset"], _shot_options(spec))
+    a, b = spec["frames"]
+    files = ClipFiles(Path(spec["output"]))
+    first = shot_frames(rig, asset, spec.get("controls"), (a, a))
+    write_topology(rig, asset, files, first, temperature=spec.get("temperature"),
+                   mode=spec.get("mode"))
+    frame_chunks = chunks([float(t) for t in range(a, b + 1)], spec["clips"])
+    return assemble_clips(rig, asset, files, frame_chunks)

@@ -21,8 +21,8 @@ from .atomic_io import check_outputs
 from .deform import deform_asset
 from .errors import UsageError
 from .formats import AssetOptions, format_for
-from .formats.usd_clips import (ROOT_METADATA, ClipFiles, chunks, clip_roots, take_clip,
-                                write_manifest, write_root)
+from .formats.usd_clips import (ROOT_METADATA, ClipFiles, chunks, clear_time_samples, clip_roots,
+                                take_clip, write_manifest, write_root)
 from .formats.usd_controls import StageSpace, control_frames
 
 
@@ -119,12 +119,25 @@ def deform_chunk(rig, asset, files, frame_list, weights=None, temperature=None, 
                           mode=mode, weights=weights, write=False)
     take_clip(asset.layer, clip)
     if topology:
-        info = {"rig_sha256": rig.sha256, "rig": Path(rig.path or "").name,
-                "temperature": report.temperature, "mode": report.mode,
-                "frames": len(frame_list), "times": []}
-        report.notes = asset.write(files.topology, info)
+        report.notes = _write_topology_layer(rig, asset, files, report)
     report.output = str(clip)
     return report
+
+
+def _write_topology_layer(rig, asset, files, report):
+    info = {"rig_sha256": rig.sha256, "rig": Path(rig.path or "").name,
+            "temperature": report.temperature, "mode": report.mode, "frames": report.frames,
+            "times": []}
+    return asset.write(files.topology, info)
+
+
+def write_topology(rig, asset, files, frame_list, temperature=None, mode=None):
+    """The topology layer alone (a batch shot's, once its chunks are written elsewhere):
+    the override layer of the first frame without its time samples."""
+    report = deform_asset(rig, asset, files.topology, frames=frame_list[:1],
+                          temperature=temperature, mode=mode, write=False)
+    clear_time_samples(asset.layer)
+    return _write_topology_layer(rig, asset, files, report)
 
 
 def assemble_clips(rig, asset, files, frame_chunks, report=None):

@@ -150,30 +150,39 @@ def write_manifest(files, clip_paths, roots):
 def write_root(files, frame_chunks, roots, metadata, info):
     """The small root layer: sublayers the topology layer and authors, through
     UsdClipsAPI, one clip set on each root prim. ``frame_chunks``: the frames of each
-    clip, in order; ``metadata``: layer metadata to copy (ROOT_METADATA keys)."""
+    clip, in order; ``metadata``: layer metadata to copy (ROOT_METADATA keys).
+
+    The clip sets are authored on a scratch stage with absolute paths (files that exist:
+    nothing resolves against the working folder), then written relative to the root's
+    folder on a detached copy."""
     _, Sdf, _, Usd, _, _ = _pxr()
+    from pxr import UsdUtils
     folder = files.root.resolve().parent
-    rel = lambda p: Path(os.path.relpath(Path(p).resolve(), folder)).as_posix()  # noqa: E731
-    layer = Sdf.Layer.CreateAnonymous(files.root.name)
-    layer.subLayerPaths.append(rel(files.topology))
-    for key in ROOT_METADATA:
-        if key in metadata:
-            layer.pseudoRoot.SetInfo(key, metadata[key])
-    first, last = frame_chunks[0][0], frame_chunks[-1][-1]
-    layer.startTimeCode, layer.endTimeCode = first, last
-    layer.customLayerData = {"neuralmls": dict(info, clips=len(frame_chunks))}
-    stage = Usd.Stage.Open(layer, Usd.Stage.LoadNone)  # composes the topology, loads nothing
-    assets = [Sdf.AssetPath(rel(files.clip(c[0], c[-1]))) for c in frame_chunks]
+    scratch = Sdf.Layer.CreateAnonymous("neuralmls_clips.usda")
+    stage = Usd.Stage.Open(scratch, Usd.Stage.LoadNone)
+    absolute = lambda p: Path(p).resolve().as_posix()  # noqa: E731
+    assets = [Sdf.AssetPath(absolute(files.clip(c[0], c[-1]))) for c in frame_chunks]
     active = [(float(c[0]), float(i)) for i, c in enumerate(frame_chunks)]
-    times = [(float(first), float(first)), (float(last), float(last))] if last > first \
-        else [(float(first), float(first))]
+    first, last = float(frame_chunks[0][0]), float(frame_chunks[-1][-1])
+    times = [(first, first), (last, last)] if last > first else [(first, first)]
     for root in roots:
-        prim = stage.OverridePrim(root)
-        clips = Usd.ClipsAPI(prim)
+        clips = Usd.ClipsAPI(stage.OverridePrim(root))
         clips.SetClipAssetPaths(assets, CLIP_SET)
         clips.SetClipPrimPath(root, CLIP_SET)
         clips.SetClipActive(active, CLIP_SET)
         clips.SetClipTimes(times, CLIP_SET)
-        clips.SetClipManifestAssetPath(Sdf.AssetPath(rel(files.manifest)), CLIP_SET)
+        clips.SetClipManifestAssetPath(Sdf.AssetPath(absolute(files.manifest)), CLIP_SET)
+    layer = Sdf.Layer.CreateAnonymous(files.root.name)
+    layer.TransferContent(scratch)
+    del stage
+    mine = {absolute(files.manifest)} | {a.path for a in assets}
+    UsdUtils.ModifyAssetPaths(layer, lambda p: Path(os.path.relpath(p, folder)).as_posix()
+                              if p in mine else p)
+    layer.subLayerPaths.append(Path(os.path.relpath(files.topology.resolve(), folder)).as_posix())
+    for key in ROOT_METADATA:
+        if key in metadata:
+            layer.pseudoRoot.SetInfo(key, metadata[key])
+    layer.startTimeCode, layer.endTimeCode = first, last
+    layer.customLayerData = {"neuralmls": dict(info, clips=len(frame_chunks))}
     _export(layer, files.root, "root layer")
     return layer
