@@ -316,7 +316,7 @@ class UsdAsset(Asset):
         with atomic_path(output) as tmp:
             try:
                 if is_package(output):
-                    write_package(self.stage, tmp)
+                    ok = write_package(self.stage, tmp)
                 elif flatten:
                     flat = self.stage.Flatten()
                     relative_asset_paths(flat, self.source, output.resolve().parent)
