@@ -104,7 +104,7 @@ def render(shot_path, png_path, spec):
     centre, size = (lo + hi) / 2, float(np.linalg.norm(hi - lo))
     cam = bpy.data.objects.new("camera", bpy.data.cameras.new("camera"))
     scene.collection.objects.link(cam)
-    eye = centre + np.array([1.1, -1.6, 0.7]) * size
+    eye = centre + np.array([0.75, -1.05, 0.45]) * size
     cam.location = eye.tolist()
     direction = centre - eye
     import mathutils
