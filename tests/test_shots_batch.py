@@ -74,7 +74,9 @@ def test_a_shot_on_dask_survives_a_killed_worker_and_reruns_do_nothing(tmp_path,
     summary = run_batch(manifest, client=cluster, on_result=kill_busy_worker)
     assert killed, "no worker was busy to kill"
     chunks = (FRAMES[1] - FRAMES[0]) // CLIPS + 1
-    assert (summary.succeeded, summary.failed) == (chunks + 1, 0)
+    # (a chunk whose worker died after its completion record was written is found done
+    # when Dask runs it again: counted as up to date)
+    assert (summary.succeeded + summary.skipped, summary.failed) == (chunks + 1, 0)
     from test_batch import _report
     lines = _report(summary.report)
     assert sorted(r["kind"] for r in lines) == ["shot"] + ["shot-chunk"] * chunks  # a row a chunk
