@@ -13,7 +13,6 @@ c. a shot as a batch ``shot:`` job on a local Dask cluster of 2 workers, one of 
    layer's time samples), and a rerun does no work.
 """
 
-import json
 import os
 import signal
 import subprocess
@@ -202,18 +201,3 @@ def bench_shots(rig_path, points, faces, folder, repeat=2, console=None, log=Non
     except ImportError as exc:
         out["batch"] = {"skipped": f"needs the 'batch' extra ({exc.name})"}
     return out
-
-
-if __name__ == "__main__":  # python -m neuralmls.bench_shots RIG [SUBDIVISIONS]: this section
-    import tempfile
-
-    from .bench import _log, large_teapot
-
-    class _Print:
-        def info(self, text):
-            print(text, flush=True)
-
-    with tempfile.TemporaryDirectory() as tmp:
-        pts, tris = large_teapot(int(sys.argv[2]) if len(sys.argv) > 2 else 3)
-        print(json.dumps(bench_shots(sys.argv[1], pts, tris, tmp, console=_Print(), log=_log),
-                         indent=2))

@@ -666,6 +666,9 @@ def build_parser():
                    help="what file deforms are compared with: Blender's import + export of "
                         "the same file where Blender reads the format (auto, default), or "
                         "reading and writing its bytes")
+    p.add_argument("--shot-subdivisions", type=int, default=3, metavar="N",
+                   help="shots section: the teapot subdivided N times, twice on one stage "
+                        "(default 3: 159k points; 0 = skip)")
     p.add_argument("--output", "-o", default=None, metavar="JSON",
                    help="also write the full report to this JSON file")
     common(p)
