@@ -208,14 +208,7 @@ def run_batch(manifest, report=None, workers=None, scheduler=None, output_root=N
 
     worker_wait : seconds the cluster may have no worker before the jobs left fail
     """
-    if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int)
-                                or not 1 <= workers <= MAX_WORKERS):
-        raise UsageError(f"workers must be a whole number between 1 and {MAX_WORKERS}, "
-                         f"got {workers!r}")
-    if isinstance(worker_wait, bool) or not isinstance(worker_wait, (int, float)) or \
-            not 0 < worker_wait <= 86400:
-        raise UsageError(f"the wait for workers must be a number of seconds in (0, 86400], "
-                         f"got {worker_wait!r}")
+    _check_run_settings(workers, worker_wait)
     jobs = load_jobs(manifest, output_root=output_root, allow_outside=allow_outside)
     report = Path(report) if report else Path(manifest).with_suffix(".report.jsonl")
     check_report_path(report, manifest, jobs)
@@ -281,6 +274,17 @@ def run_batch(manifest, report=None, workers=None, scheduler=None, output_root=N
     summary.seconds = time.perf_counter() - start
     append({"summary": {k: v for k, v in summary.as_dict().items() if k != "report"}})
     return summary
+
+
+def _check_run_settings(workers, worker_wait):
+    if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int)
+                                or not 1 <= workers <= MAX_WORKERS):
+        raise UsageError(f"workers must be a whole number between 1 and {MAX_WORKERS}, "
+                         f"got {workers!r}")
+    if isinstance(worker_wait, bool) or not isinstance(worker_wait, (int, float)) or \
+            not 0 < worker_wait <= 86400:
+        raise UsageError(f"the wait for workers must be a number of seconds in (0, 86400], "
+                         f"got {worker_wait!r}")
 
 
 def _report_appender(report):
