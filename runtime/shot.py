@@ -155,6 +155,7 @@ def assemble_clips(rig, asset, files, frame_chunks, report=None):
     write_root(files, frame_chunks, roots, metadata, info)
     if report is not None:
         report.output = str(files.root)
+        report.description = f"value clips: {len(frame_chunks)} clip layer(s)"
         report.details.update({"clips": len(frame_chunks), "clip_folder": str(files.folder),
                                "topology": str(files.topology), "manifest": str(files.manifest)})
         report.notes = list(report.notes) + [
