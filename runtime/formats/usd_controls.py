@@ -173,7 +173,8 @@ def _recorded_digest(stage, scope_prim):
         return str(attr.Get())
     for layer in stage.GetLayerStack(includeSessionLayers=False):
         info = dict(layer.customLayerData).get(LAYER_KEY)
-        if isinstance(info, dict) and isinstance(info.get("rig_sha256"), str):
+        if isinstance(info, dict) and "controls" in info and isinstance(info.get("rig_sha256"),
+                                                                        str):  # a controls layer
             return info["rig_sha256"]
     return None
 
