@@ -1,16 +1,18 @@
 """``neuralmls bench``, section 9: shots (``deform --controls``; docs/shots.md).
 
 On a >= 100k-point stage (the teapot subdivided 3x, twice: once under a moved, turned
-Xform; vertex normals; crate), with control prims keyed over the frames:
+Xform; crate), with control prims keyed over the frames:
 
-a. per-frame cost: a shot of F frames (weights cached, as value clips) against one
-   in-process deform of one frame of the same stage (MLS + normals + write of a layer),
-   both with the stage open and the weights warm: ratio = (shot s / F) / one frame s;
-b. peak resident memory of a fresh ``neuralmls deform --controls --clips`` process for a
-   short and a 4x longer shot (usdc clips): the ratio long / short;
-c. a shot as a batch ``shot:`` job on a local Dask cluster of 2 workers, one of them
-   SIGKILLed while it deforms a chunk: every frame is present afterwards (each clip
-   layer's time samples), and a rerun does no work.
+a. per-frame cost, on the stage with vertex normals: a shot of FRAMES_COST frames
+   (weights cached, as value clips) against one in-process deform of one frame of the
+   same stage (MLS + normals + write of a layer), both with the stage open and the same
+   warm weights: ratio = (shot s / frames) / one frame s;
+b. peak resident memory of a fresh ``neuralmls deform --controls --clips`` process for
+   FRAMES_SHORT and FRAMES_LONG frames (usdc clips; the stage without normals, whose
+   refit costs ~1 s a frame here and does not change what is kept): long / short;
+c. a BATCH_FRAMES-frame shot (no normals) as a batch ``shot:`` job on a local Dask
+   cluster of 2 workers, one of them SIGKILLed while it deforms a chunk: every frame is
+   present afterwards (each clip layer's time samples), and a rerun does no work.
 """
 
 import os
@@ -22,15 +24,16 @@ from pathlib import Path
 
 import numpy as np
 
+FRAMES_COST = 20
 FRAMES_SHORT = 100
 FRAMES_LONG = 400
 BATCH_FRAMES = 200
 CLIP_FRAMES = 10
 
 
-def shot_stage(path, points, faces):
+def shot_stage(path, points, faces, normals=True):
     """The bench's shot stage: the mesh twice (``/World/large`` and a moved, turned copy
-    ``/World/moved/copy``), Y up, metres, crate."""
+    ``/World/moved/copy``), Y up, metres, crate; vertex normals or none."""
     from pxr import Gf, Sdf, Usd, UsdGeom
 
     from .bench_files import _write_stage
@@ -41,6 +44,8 @@ def shot_stage(path, points, faces):
     xf = UsdGeom.Xform.Define(stage, "/World/moved")
     xf.AddTranslateOp().Set(Gf.Vec3d(0.03, 0.0, 0.02))
     xf.AddRotateYOp().Set(15.0)
+    if not normals:
+        stage.GetPrimAtPath("/World/large").RemoveProperty("normals")
     layer = stage.GetRootLayer()
     Sdf.CopySpec(layer, Sdf.Path("/World/large"), layer, Sdf.Path("/World/moved/copy"))
     layer.Save()
@@ -74,14 +79,18 @@ def per_frame_cost(rig_path, stage, controls, folder, frames, repeat):
     """(a): {one_frame_s, shot_s, frames, per_frame_s, ratio}."""
     from neuralmls.runtime import Rig, WeightCache
     from neuralmls.runtime.deform import deform_asset
-    from neuralmls.runtime.shot import deform_shot, open_shot, shot_frames
+    from neuralmls.runtime.shot import PieceWeights, deform_shot, open_shot, shot_frames
     rig = Rig.load(rig_path, cache=WeightCache(directory=Path(folder) / "cache"))
     asset = open_shot(stage)
     frame_list = shot_frames(rig, asset, controls, (1, frames))
     one = Path(folder) / "one_frame.usdc"
-    deform_asset(rig, asset, one, frames=frame_list[:1])  # weights computed and cached
-    best_one = min(_timed(lambda i=i: deform_asset(rig, asset, one, frames=[frame_list[i]]))
-                   for i in range(max(3, repeat)))
+    warm = PieceWeights(rig)
+    deform_asset(rig, asset, one, frames=frame_list[:1], weights=warm)  # weights computed
+    best_one = float("inf")
+    for i in range(max(2, repeat)):
+        fresh = open_shot(stage)  # a fresh override layer: that one frame's only
+        best_one = min(best_one, _timed(lambda a=fresh, i=i: deform_asset(
+            rig, a, one, frames=[frame_list[i + 1]], weights=warm)))
     best_shot = float("inf")
     for r in range(max(1, repeat)):
         shot = open_shot(stage)  # (opening the stage is not a frame's cost)
@@ -176,23 +185,26 @@ def bench_shots(rig_path, points, faces, folder, repeat=2, console=None, log=Non
     folder.mkdir(parents=True, exist_ok=True)
     stage = folder / "shot_stage.usdc"
     n = shot_stage(stage, points, faces)
+    plain = folder / "shot_stage_plain.usdc"
+    shot_stage(plain, points, faces, normals=False)
     controls = keyed_controls(rig_path, stage, folder / "anim.usda", FRAMES_LONG, folder)
     out = {"stage_points": n}
-    out["per_frame"] = a = per_frame_cost(rig_path, stage, controls, folder, FRAMES_SHORT,
+    out["per_frame"] = a = per_frame_cost(rig_path, stage, controls, folder, FRAMES_COST,
                                           repeat)
-    say(f"9a. shot of {a['frames']} frames of a {a['points']:,}-point stage as clips: "
+    say(f"9a. shot of {a['frames']} frames of a {a['points']:,}-point stage with normals, as "
+        "clips: "
         f"{1000 * a['per_frame_s']:.0f} ms a frame = {a['ratio']:.2f}x one in-process deform "
         f"of a frame ({1000 * a['one_frame_s']:.0f} ms: MLS + normals + write)")
     cache = folder / "cache"
-    short = peak_rss(rig_path, stage, controls, folder / "rss_short.usdc", FRAMES_SHORT, cache)
-    long = peak_rss(rig_path, stage, controls, folder / "rss_long.usdc", FRAMES_LONG, cache)
+    short = peak_rss(rig_path, plain, controls, folder / "rss_short.usdc", FRAMES_SHORT, cache)
+    long = peak_rss(rig_path, plain, controls, folder / "rss_long.usdc", FRAMES_LONG, cache)
     out["memory"] = {"frames_short": FRAMES_SHORT, "frames_long": FRAMES_LONG,
                      "peak_rss_short_mb": short, "peak_rss_long_mb": long,
                      "ratio": long / short}
     say(f"9b. peak memory of a shot as usdc clips: {FRAMES_SHORT} frames {short:.0f} MB, "
         f"{FRAMES_LONG} frames {long:.0f} MB = {long / short:.3f}x")
     try:
-        out["batch"] = c = batch_with_a_killed_worker(rig_path, stage, controls, folder,
+        out["batch"] = c = batch_with_a_killed_worker(rig_path, plain, controls, folder,
                                                       BATCH_FRAMES)
         say(f"9c. {c['frames']}-frame shot on {c['workers']} Dask workers, {c['killed_workers']} "
             f"killed: {c['frames_present']} frames present, {c['failed']} failed jobs, "
