@@ -166,6 +166,9 @@ def cmd_deform(args, console):
         raise UsageError("deform needs --deformation JSON[:NAME] or --controls [USD] (one of them)")
     if args.controls is None and (args.frames or args.clips):
         raise UsageError("--frames and --clips go with --controls")
+    if args.controls is not None and args.animate:
+        raise UsageError("--animate reads frames from a deformation file; --controls reads "
+                         "them from USD: use one")
     service.prefetch(args.asset)  # compiled readers load while the rig does
     rig = _load_rig(args, console)
     if args.controls is not None:
