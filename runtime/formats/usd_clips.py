@@ -131,14 +131,23 @@ def clip_roots(prim_paths):
 
 
 def write_manifest(files, clip_paths, roots):
-    """The clip manifest of the clip layers, for every clip root, written atomically."""
+    """The clip manifest of the clip layers, for every clip root, written atomically.
+
+    The manifest is generated (UsdClipsAPI.GenerateClipManifestFromLayers) from the first
+    clip layer and from any other that holds an attribute the first does not, each clip
+    layer opened alone in turn: a long shot's clips are never all open at once."""
     _, Sdf, _, Usd, _, _ = _pxr()
-    layers = []
+    sources, seen = [], None
     for p in clip_paths:
         layer = Sdf.Layer.FindOrOpen(str(p))
         if layer is None:
             raise OutputError(f"{p}: clip layer missing or unreadable")
-        layers.append(layer)
+        attrs = set(_time_sampled(layer))
+        if seen is None or not attrs <= seen:
+            sources.append(str(p))
+            seen = attrs if seen is None else seen | attrs
+        del layer
+    layers = [Sdf.Layer.FindOrOpen(p) for p in sources]
     manifest = Sdf.Layer.CreateAnonymous(files.manifest.name)
     for root in roots:
         part = Usd.ClipsAPI.GenerateClipManifestFromLayers(layers, Sdf.Path(root))
