@@ -15,7 +15,7 @@ what they need beyond argparse only when they run, so ``--help`` stays fast.
 
 import importlib
 
-VERBS = ("train", "deform", "inspect", "export", "preview", "batch", "evaluate", "quantize",
+VERBS = ("train", "deform", "controls", "inspect", "export", "preview", "batch", "evaluate", "quantize",
          "bench", "demo")
 
 

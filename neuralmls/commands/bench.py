@@ -44,6 +44,9 @@ def add_parser(sub):
                    help="what file deforms are compared with: Blender's import + export of "
                         "the same file where Blender reads the format (auto, default), or "
                         "reading and writing its bytes")
+    p.add_argument("--shot-subdivisions", type=int, default=3, metavar="N",
+                   help="shots section: the teapot subdivided N times, twice on one stage "
+                        "(default 3: 159k points; 0 = skip)")
     p.add_argument("--output", "-o", default=None, metavar="JSON",
                    help="also write the full report to this JSON file")
     return a.common(p, run)
@@ -58,7 +61,8 @@ def run(args, console):
     report = run_bench(rig_path=args.rig, subdivisions=args.subdivisions, repeat=args.repeat,
                        memory_points=args.memory_points, int8=args.int8,
                        console=None if console.quiet else console, files=args.files,
-                       anchor=args.anchor, portable_points=args.portable_points)
+                       anchor=args.anchor, portable_points=args.portable_points,
+                       shot_subdivisions=args.shot_subdivisions)
     if args.output:
         from neuralmls.runtime.atomic_io import atomic_write_text
         atomic_write_text(args.output, json.dumps(report, indent=2))

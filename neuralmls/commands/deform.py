@@ -6,8 +6,10 @@ from neuralmls.runtime.engines import ENGINES
 from neuralmls.runtime.rig_format import MLS_MODES
 
 from neuralmls import service
+from neuralmls.runtime.errors import UsageError
 
 from . import args as a
+from .deform_shot import run_shot, shot_arguments
 
 NAME = "deform"
 
@@ -17,8 +19,8 @@ def add_parser(sub):
                        description=__doc__)
     p.add_argument("rig", help="rig file written by 'neuralmls train'")
     p.add_argument("asset", help="OBJ, PLY, XYZ, USD or glTF asset (rest pose)")
-    p.add_argument("--deformation", "-d", required=True, metavar="JSON[:NAME]",
-                   help="deformation file; ':NAME' picks one of its deformations")
+    p.add_argument("--deformation", "-d", default=None, metavar="JSON[:NAME]",
+                   help="deformation file; ':NAME' picks one of its deformations (or --controls)")
     p.add_argument("--output", "-o", required=True, help="file to write (same format as input)")
     p.add_argument("--temperature", "-t", type=a.temperature, default=None,
                    help="softmax temperature in [1e-6, 1e6] (default: the rig's); low = "
@@ -45,18 +47,35 @@ def add_parser(sub):
     p.add_argument("--animate", action="store_true",
                    help="scenes (USD) only: the deformation file holds frames keyed by time code; "
                         "write time-sampled points")
+    shot_arguments(p)
     return a.common(p, run)
 
 
 def files(args):
-    return ([args.rig, args.asset, a.spec_file(args.deformation)], [args.output],
+    return ([args.rig, args.asset, a.spec_file(args.deformation), args.controls or None],
+            [args.output],
             [args.asset] if args.force else [])
 
 
+def _check_sources(args):
+    """UsageError unless exactly one of --deformation and --controls says where the targets
+    come from, with the flags that go with it."""
+    if (args.deformation is None) == (args.controls is None):
+        raise UsageError("deform needs --deformation JSON[:NAME] or --controls [USD] (one of them)")
+    if args.controls is None and (args.frames or args.clips):
+        raise UsageError("--frames and --clips go with --controls")
+    if args.controls is not None and args.animate:
+        raise UsageError("--animate reads frames from a deformation file; --controls reads "
+                         "them from USD: use one")
+
+
 def run(args, console):
+    _check_sources(args)
     options = a.format_options(args, NAME, args.asset)
     service.prefetch(args.asset)  # compiled readers load while the rig does
     rig = a.load_rig(args, console)
+    if args.controls is not None:
+        return run_shot(args, rig, console, options)
     name, report = service.deform(rig, args.asset, args.deformation, args.output,
                                   temperature=args.temperature, mode=args.mode,
                                   animate=args.animate, options=options,

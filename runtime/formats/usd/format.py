@@ -56,11 +56,11 @@ from ... import mls
 from ...atomic_io import atomic_path
 from ...errors import AssetError, OutputError
 from ...normals import prefetch as prefetch_normal_sums
-from ...transforms import (invertible, linear_invertible, maps_to_local, nearest_rotation, np_matrix,
-                           to_local, to_world)
+from ...transforms import (invertible, linear_invertible, maps_to_local, nearest_rotation, np_matrix, to_local, to_world)
 from ..base import (ALL_MAPS, INSTANCING, MAPS_AT_POINTS, NOTHING, PURPOSES, Asset, AssetOptions,
                     Format, FormatOption, Needs, Sample, check_asset_points)
 from ..scene_common import PRIM
+from .package import is_package, write_package
 from .normals import _as_vt, _normals_target, _write_normals
 from .layer import (_restore_leaks, _set_extent, _set_instance_transform, _set_instancer,
                     relative_asset_paths)
@@ -74,7 +74,7 @@ SUFFIXES = (".usd", ".usda", ".usdc", ".usdz")
 # bytes a point): MLS and the normals' refit will run compiled kernels.
 PREFETCH_MIN_BYTES = 4 << 20
 _EYE4 = np.eye(4)
-WRITABLE_SUFFIXES = (".usd", ".usda", ".usdc")
+WRITABLE_SUFFIXES = (".usd", ".usda", ".usdc", ".usdz")  # .usdz: a flattened package
 LAYER_METADATA = ("upAxis", "metersPerUnit", "startTimeCode", "endTimeCode",
                   "timeCodesPerSecond", "framesPerSecond", "defaultPrim", "kilogramsPerUnit")
 
@@ -317,7 +317,9 @@ class UsdAsset(Asset):
         output = Path(output)
         with atomic_path(output) as tmp:
             try:
-                if flatten:
+                if is_package(output):
+                    ok = write_package(self.stage, tmp)
+                elif flatten:
                     flat = self.stage.Flatten()
                     relative_asset_paths(flat, self.source, output.resolve().parent)
                     ok = flat.Export(str(tmp))
