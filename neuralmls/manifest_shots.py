@@ -45,7 +45,7 @@ def _range_of(path, where):
     """[A, B]: the authored time-code range of the stage at ``path`` (whole frames)."""
     import math
 
-    from neuralmls.runtime.formats.usd_stage import open_stage
+    from neuralmls.runtime.formats.usd.stage import open_stage
     try:
         stage = open_stage(path)
     except NeuralMLSError as exc:

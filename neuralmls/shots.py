@@ -21,7 +21,7 @@ def rig_stage_space(rig, stage=None):
     """The StageSpace the rig's controls are written in: ``stage``'s (a USD path), else
     Y up, in metres for a rig trained on a mesh file, else USD's fallback unit."""
     from neuralmls.runtime.formats.usd.controls import StageSpace
-    from neuralmls.runtime.formats.usd_stage import open_stage
+    from neuralmls.runtime.formats.usd.stage import open_stage
     if stage is not None:
         return StageSpace.of(open_stage(stage))
     if rig.space == "world":

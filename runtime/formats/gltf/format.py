@@ -3,7 +3,7 @@ space, written back as a glTF of the same kind with everything else kept.
 
 Geometry
     Each primitive of each node of the default scene (else of every scene) is a piece
-    (:mod:`.gltf_scene`); ``--prim`` patterns select node paths (a pattern matching an
+    (:mod:`.scene`); ``--prim`` patterns select node paths (a pattern matching an
     ancestor selects its subtree). ``POSITION`` goes to world space through the node's
     world matrix (the rig's space is the scene's world space) and back through its inverse.
 Output
@@ -34,7 +34,7 @@ Skinned meshes
     Deformed where glTF displays them at rest, through their joints (the node's own
     transform is ignored, as glTF does), and written back through each point's blended
     skinning matrix; joints, inverse bind matrices, weights and animations are kept
-    (:mod:`.gltf_scene`).
+    (:mod:`.scene`).
 Morph targets
     Each target's fully morphed shape (base + its POSITION deltas) is deformed too, and
     its deltas become (deformed morphed shape - deformed base), its NORMAL/TANGENT deltas
@@ -43,7 +43,7 @@ Morph targets
 Refused in one line (exit 3)
     Draco and meshopt compression, EXT_mesh_gpu_instancing,
     quantized (non-float) POSITION/NORMAL/TANGENT, and any malformed container, index,
-    offset, count or URI (:mod:`.gltf_document`).
+    offset, count or URI (:mod:`.document`).
 """
 
 import contextlib

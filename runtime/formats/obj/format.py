@@ -2,7 +2,7 @@
 
 The output is the input file with new ``v`` positions and ``vn`` normals refitted to the
 deformed faces (:mod:`neuralmls.runtime.normals`); every other line is kept byte for byte
-(:mod:`.obj_document`). An output in another folder gets a copy of each material library
+(:mod:`.document`). An output in another folder gets a copy of each material library
 beside it with its map paths re-anchored (:mod:`.mtl`). All files appear together or none.
 """
 

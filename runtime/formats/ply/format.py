@@ -1,4 +1,4 @@
-"""PLY meshes and point clouds as a one-piece asset (:mod:`.ply_document`): binary and
+"""PLY meshes and point clouds as a one-piece asset (:mod:`.document`): binary and
 ASCII files are written back in their own layout with only positions and normals changed
 (:mod:`.ply_ascii` for ASCII). Vertex normals are refitted to the deformed faces, or
 follow the deformation's Jacobian on a cloud without faces."""

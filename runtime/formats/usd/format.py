@@ -34,7 +34,7 @@ Skinned prims (UsdSkel)
     A prim bound to a Skeleton under a SkelRoot is read where UsdSkel displays it at
     the skeleton's rest pose (linear blend skinning); its deformed points go back to its
     bind space through each point's blended skinning matrix, and the skeleton's rest and
-    bind transforms follow the MLS transform at each joint (see ``usd_skel``).
+    bind transforms follow the MLS transform at each joint (see :mod:`.skel`).
 Instancing
     ``UsdGeom.PointInstancer``: instance ``positions`` are moved and ``orientations``
     rotated by the MLS transform at each instance position; prototypes are untouched.
@@ -56,7 +56,8 @@ from ... import mls
 from ...atomic_io import atomic_path
 from ...errors import AssetError, OutputError
 from ...normals import prefetch as prefetch_normal_sums
-from ...transforms import (invertible, linear_invertible, maps_to_local, nearest_rotation, np_matrix, to_local, to_world)
+from ...transforms import (invertible, linear_invertible, maps_to_local, nearest_rotation, np_matrix,
+                           to_local, to_world)
 from ..base import (ALL_MAPS, INSTANCING, MAPS_AT_POINTS, NOTHING, PURPOSES, Asset, AssetOptions,
                     Format, FormatOption, Needs, Sample, check_asset_points)
 from ..scene_common import PRIM

@@ -3,7 +3,7 @@
 Every ``UsdGeom.PointBased`` prim of the composed stage (Mesh, Points, BasisCurves, ...)
 that is active, loaded and visible, optionally narrowed by prim path patterns and purpose;
 PointInstancers (their instance positions), native instance roots (their origins) and
-skinned prims (at the skeleton's rest pose, :mod:`.usd_skel`). Points go to the rig's
+skinned prims (at the skeleton's rest pose, :mod:`.skel`). Points go to the rig's
 space (the stage's world space) through each prim's local-to-world transform.
 """
 
@@ -33,7 +33,7 @@ class PrimGeometry:
     kind: str  # "points" | "instancer" | "instance" | "skinned"
     times: list  # time codes to deform (floats) or [None] for the default value
     n: int
-    skin: object = None  # usd_skel.SkinBinding for kind "skinned"
+    skin: object = None  # skel.SkinBinding for kind "skinned"
 
 
 @dataclass

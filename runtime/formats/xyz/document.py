@@ -4,7 +4,7 @@
 labels), which are kept verbatim; blank and ``#`` lines are copied through. When
 columns 4-6 hold a unit vector on every point line (``x y z nx ny nz ...``), they are
 read as normals and rewritten with the deformation.
-PLY files are :mod:`.ply_document`'s.
+PLY files are :mod:`..ply.document`'s.
 """
 
 from dataclasses import dataclass

@@ -1,5 +1,5 @@
 """``.xyz`` point clouds as a one-piece asset: ``x y z`` then any columns, kept verbatim
-(:mod:`.point_cloud`); unit normals in columns 4-6 follow the deformation's Jacobian."""
+(:mod:`.document`); unit normals in columns 4-6 follow the deformation's Jacobian."""
 
 from ...atomic_io import atomic_write_bytes
 from ...mls import transform_normals
