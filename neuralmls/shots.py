@@ -42,7 +42,7 @@ def write_controls(rig_path, output, stage=None, expect_sha256=None):
 
 
 def deform_shot(rig, asset, output, controls=None, frames=None, clips=None, temperature=None,
-                mode=None, options=None, force=False):
+                mode=None, options=None, force=False, require_source_asset=False):
     """Deform the shot ``asset`` (a USD stage) at every frame of the rig's animated control
     prims (``controls``: a USD file; None: the shot's own composed stage) and write
     ``output`` (time samples, or value clips of ``clips`` frames; a ``.usdz`` output: a
@@ -60,7 +60,8 @@ def deform_shot(rig, asset, output, controls=None, frames=None, clips=None, temp
     shot = open_shot(asset, options)
     frame_list = shot_frames(rig, shot, controls, frames)
     return run(rig, shot, output, frame_list, clips=clips, temperature=temperature, mode=mode,
-               force=force, read_seconds=time.perf_counter() - t0)
+               force=force, read_seconds=time.perf_counter() - t0,
+               require_source_asset=require_source_asset)
 
 
 def _shot_options(spec):

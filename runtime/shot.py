@@ -74,7 +74,7 @@ def clip_outputs(output, frame_list, clips):
 
 
 def deform_shot(rig, asset, output, frame_list, clips=None, temperature=None, mode=None,
-                force=False, read_seconds=0.0):
+                force=False, read_seconds=0.0, require_source_asset=False):
     """Deform every frame of a shot and write ``output``: one layer of time samples, or,
     with ``clips`` = N, value clips of N frames each (see
     :mod:`neuralmls.runtime.formats.usd.clips`). Returns the DeformReport (of the whole
@@ -83,9 +83,13 @@ def deform_shot(rig, asset, output, frame_list, clips=None, temperature=None, mo
     if clips is None:
         report = deform_asset(rig, asset, output, frames=frame_list, temperature=temperature,
                               mode=mode, force=force, read_seconds=read_seconds,
-                              weights=weights)
+                              weights=weights, require_source_asset=require_source_asset)
         report.details["weights_computed"] = weights.computed
         return report
+    if require_source_asset and rig.source_mismatch(asset.points) is not None:
+        from .errors import AssetError
+        raise AssetError(f"{asset.path}: not the rig's source asset "
+                         f"({rig.source_mismatch(asset.points)}); refused by --require-source-asset")
     files, frame_chunks = clip_outputs(output, frame_list, clips)
     check_outputs([files.root, files.topology, files.manifest], asset.inputs(),
                   replaceable=[asset.path] if force else [])

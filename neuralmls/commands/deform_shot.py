@@ -45,7 +45,8 @@ def run_shot(args, rig, console, options):
     report = shots.deform_shot(rig, args.asset, args.output, controls=args.controls or None,
                                frames=args.frames, clips=args.clips,
                                temperature=args.temperature, mode=args.mode, options=options,
-                               force=args.force)
+                               force=args.force,
+                               require_source_asset=args.require_source_asset)
     for w in report.warnings:
         console.warn(w)
     if rig.cache is not None and hasattr(rig.cache, "take_warnings"):
