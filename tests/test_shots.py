@@ -1,7 +1,6 @@
 """Shots through pxr: controls written and read back, deform --controls at every frame,
 value clips bit-equal to the unclipped output, the refusals, DCC-style conversions, usdz."""
 
-
 import numpy as np
 import pytest
 
@@ -304,14 +303,15 @@ def _textured_package(folder):
     return package
 
 
-def test_usdz_in_usdz_out(tmp_path, teapot_rig, teapot_paths):
+def test_usdz_in_usdz_out(tmp_path, teapot_rig, teapot_paths, capsys):
     from neuralmls.runtime.formats.usd.package import compliance_errors
     src = _textured_package(tmp_path)
     assert any(n.endswith("albedo.png") for n in _zip_names(src))
     out = tmp_path / "out" / "deformed.usdz"
     out.parent.mkdir()
     assert main(["deform", str(teapot_rig), str(src), "-d", f"{teapot_paths[1]}:long_spout",
-                 "-o", str(out), "-q"]) == 0
+                 "-o", str(out)]) == 0
+    assert "; usdz package, flattened" in capsys.readouterr().out  # the summary line
     new = set(compliance_errors(out)) - set(compliance_errors(src))
     assert not new, new
     assert "albedo.png" in " ".join(_zip_names(out))  # the texture travels inside

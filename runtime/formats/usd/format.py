@@ -89,6 +89,7 @@ class UsdAsset(Asset):
     def __init__(self, path, options):
         super().__init__(path=str(path))
         self.options = options
+        self.packaged = False  # written as a .usdz package (set by write)
         self.input = Path(path).resolve()
         # Keep the source stage alive: layer handles expire with the last stage using them.
         self.source = open_stage(path)
@@ -297,8 +298,9 @@ class UsdAsset(Asset):
 
     def describe(self):
         skinned = sum(pg.kind == "skinned" for pg in self.geo.prims)
-        return ("flattened" if self.options.flatten else "override layer") + (
-            f", {skinned} skinned" if skinned else "")
+        kind = ("usdz package, flattened" if self.packaged else
+                "flattened" if self.options.flatten else "override layer")
+        return kind + (f", {skinned} skinned" if skinned else "")
 
     def _author_metadata(self, info, frames):
         data = dict(self.layer.customLayerData)
@@ -316,6 +318,7 @@ class UsdAsset(Asset):
         full disk, a file size limit) is an OutputError with pxr's reason in one line."""
         _, Sdf, Tf, _, _, _ = _pxr()
         output = Path(output)
+        self.packaged = is_package(output)
         with atomic_path(output) as tmp:
             try:
                 if is_package(output):
