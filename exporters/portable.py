@@ -179,6 +179,26 @@ def build_graphs(manifest, model_bytes, anchors=None, modes=MODES, where="<rig>"
     return graphs
 
 
+def lock_graph(manifest, model_bytes, anchors=None, where="<rig>"):
+    """points, logits, temperature -> weights: the rig's weights from its logits (softmax
+    and lock, no network), for a host that keeps the logits and shows the weights at any
+    temperature (``neuralmls view``'s heat map). Not part of :func:`export_portable`."""
+    k = len(manifest["control_points"]["names"])
+    if anchors is None and manifest_lock(manifest, where) is not None:
+        anchors = anchor_logits(model_bytes, manifest["control_points"]["positions"])
+    lock = rig_lock(manifest, anchors, where)
+    b = GraphBuilder("lock/")
+    w = weights_nodes(b, INPUT_POINTS, INPUT_LOGITS, INPUT_TEMPERATURE, lock)
+    _rename_output(b, w, OUTPUT_WEIGHTS)
+    return _model("neuralmls_lock", b.nodes, b.initializers,
+                  [_value(INPUT_POINTS, TensorProto.FLOAT, ["N", 3]),
+                   _value(INPUT_LOGITS, TensorProto.FLOAT, ["N", k]),
+                   _value(INPUT_TEMPERATURE, TensorProto.FLOAT, [])],
+                  [_value(OUTPUT_WEIGHTS, TensorProto.FLOAT, ["N", k])],
+                  "weights = softmax(logits / T) with the rig's "
+                  + (lock["form"] + " lock" if lock else "no lock"))
+
+
 def signature(proto):
     """{"inputs": [...], "outputs": [...]}: name, dtype and shape ("N" dynamic) of each."""
     def describe(values):

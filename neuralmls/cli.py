@@ -670,6 +670,9 @@ def build_parser():
     p.add_argument("--seed", type=int, default=0)
     common(p)
     p.set_defaults(func=cmd_demo)
+
+    from .commands import view
+    view.add_parser(sub)
     return parser
 
 

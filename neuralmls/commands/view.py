@@ -1,0 +1,106 @@
+"""``neuralmls view RIG ASSET``: pose a rig in the browser (see docs/viewer.md).
+
+Serves the page on the loopback interface (a free port unless --port), prints its URL and
+opens the browser unless --no-browser; or, with --export DIR, writes the same files as a
+static folder that any static file server can host (no Python needed to view it).
+"""
+
+import argparse
+
+from neuralmls import service
+
+NAME = "view"
+
+
+def _port(text):
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a port number: {text!r}") from None
+    if not 0 <= value <= 65535:
+        raise argparse.ArgumentTypeError(f"must be in 0-65535 (0: a free port), got {value}")
+    return value
+
+
+def add_parser(sub):
+    from neuralmls.view.bundle import LOGITS_CHOICES, PAGE_NETWORK_POINTS
+    p = sub.add_parser(NAME, help="pose a rig in the browser (three.js + onnxruntime-web)",
+                       description="Show the asset with the rig's control points as handles "
+                                   "in a web page that deforms it live with the rig's portable "
+                                   "ONNX graphs (onnxruntime-web): temperature, MLS mode, "
+                                   "weight heat map, Save / Load pose. Served on 127.0.0.1 "
+                                   "only; --export writes a static folder instead. Needs onnx "
+                                   "(the 'view' or 'train' extra). See docs/viewer.md.")
+    p.add_argument("rig", help="rig file written by 'neuralmls train'")
+    p.add_argument("asset", help="OBJ, PLY, XYZ, USD or glTF asset (rest pose)")
+    p.add_argument("--deformation", "-d", default=None, metavar="JSON[:NAME]",
+                   help="deformation file whose poses the page offers; ':NAME' (or a file "
+                        "with one deformation) shows that pose at start")
+    p.add_argument("--port", type=_port, default=0, help="port (default: a free one)")
+    p.add_argument("--host", default="127.0.0.1",
+                   help="loopback address to serve on: 127.0.0.1 (default), ::1 or localhost; "
+                        "any other is refused (share a view with --export)")
+    p.add_argument("--no-browser", action="store_true", help="print the URL, open no browser")
+    p.add_argument("--export", default=None, metavar="DIR",
+                   help="write the view as a static folder instead of serving it (created if "
+                        "missing; its parent must exist)")
+    p.add_argument("--logits", choices=LOGITS_CHOICES, default="auto",
+                   help="where the weight network runs: 'page' (onnxruntime-web), "
+                        "'precomputed' (here, shipped checksummed), 'auto' (default): the "
+                        f"page up to {PAGE_NETWORK_POINTS:,} points")
+    p.add_argument("--expect-sha256", default=None, metavar="HEX",
+                   help="refuse the rig unless its digest (shown by 'inspect') or the sha256 "
+                        "of the .rig file equals HEX")
+    p.add_argument("--prim", action="append", default=None, metavar="PATTERN",
+                   help="scenes (USD, glTF) only: show only prims (glTF: nodes) whose path (or "
+                        "an ancestor's) matches this fnmatch pattern (repeatable)")
+    p.add_argument("--purpose", action="append", default=None,
+                   choices=("default", "render", "proxy", "guide"),
+                   help="scenes (USD) only: use only prims of this purpose (repeatable)")
+    p.add_argument("-q", "--quiet", action="store_true", help="no info lines")
+    p.add_argument("--json", action="store_true",
+                   help="print one JSON document on stdout (implies --quiet)")
+    p.set_defaults(func=run)
+    return p
+
+
+def run(args, console):
+    from neuralmls.view.bundle import build_view, write_export
+    from neuralmls.view.server import ViewServer, check_host
+    if args.export is None:
+        check_host(args.host)  # before any work: a wrong bind is a usage mistake
+    view = build_view(args.rig, args.asset, deformation=args.deformation, logits=args.logits,
+                      expect_sha256=args.expect_sha256,
+                      options=service.asset_options(args.prim, args.purpose),
+                      progress=console.info)
+    for w in view.warnings:
+        console.warn(w)
+    meta = view.meta
+    summary = {"points": meta["asset"]["points"], "control_points": len(meta["control_points"]["names"]),
+               "logits": "precomputed" if meta["logits"] else "page", "files": len(view.files),
+               "bytes": view.total_bytes}
+    if args.export is not None:
+        written = write_export(view, args.export)
+        console.result({"folder": args.export, **summary},
+                       f"wrote the view of {args.asset} ({summary['points']} points, weights "
+                       f"{summary['logits']}) to {args.export}: {len(view.files)} files, "
+                       f"{written / 1e6:.1f} MB; serve the folder with any static file server")
+        return 0
+    server = ViewServer(view.files, host=args.host, port=args.port)
+    try:
+        console.result({"url": server.url, **summary},
+                       f"serving the view of {args.asset} at {server.url} (Ctrl-C stops)")
+        if console.json:  # the URL is the one line a script waits for
+            import sys
+            sys.stdout.flush()
+        if not args.no_browser:
+            import webbrowser
+            if not webbrowser.open(server.url):
+                console.warn(f"no browser could be opened; open {server.url}")
+        try:
+            server.serve_forever()
+        except KeyboardInterrupt:
+            console.info("stopped")
+    finally:
+        server.server_close()
+    return 0
