@@ -38,6 +38,7 @@ function fail(err) {
   $("progress-text").textContent = "error: " + text;
   $("note").textContent = "error: " + text;
   console.error("neuralmls view: " + text);
+  document.body.classList.add("failed");
   readyReject(err);
 }
 
@@ -567,8 +568,8 @@ async function start() {
   view.appendChild(labels.domElement);
   scene = new THREE.Scene();
   scene.background = new THREE.Color(0x20242a);
-  scene.add(new THREE.HemisphereLight(0xffffff, 0x404850, 2.2));
-  const sun = new THREE.DirectionalLight(0xffffff, 1.8);
+  scene.add(new THREE.HemisphereLight(0xffffff, 0x404850, 1.2));
+  const sun = new THREE.DirectionalLight(0xffffff, 1.6);
   sun.position.set(1, 2, 1.5);
   scene.add(sun);
   const box = new THREE.Box3().setFromBufferAttribute(new THREE.BufferAttribute(restPoints, 3));
@@ -685,6 +686,7 @@ Object.assign(api, {
   positions: () => Array.from(deformed),           // asset order, as `neuralmls deform` writes
   shownPositions: () => displays.map((d) => Array.from(d.position.array)),
   shownMaps: () => displays.map((d) => Array.from(d.map)),
+  shownNormals: () => displays.map((d) => (d.normal ? Array.from(d.normal.array) : [])),
   state: () => ({ temperature, mode, selected: selected >= 0 ? meta.control_points.names[selected] : null,
                   targets: Array.from(targetArray()), threads: ort.env.wasm.numThreads,
                   precomputed: !!meta.logits, display: displayNote || meta.asset.display.kind,
@@ -704,6 +706,12 @@ Object.assign(api, {
     return [rect.left + (p.x + 1) / 2 * rect.width, rect.top + (1 - p.y) / 2 * rect.height];
   },
   gizmoAxis: () => gizmo.axis,
+  // the rig's weights of one control point at the page's temperature (what the heat map shows)
+  weightsOf: async (name) => {
+    const cp = meta.control_points.names.indexOf(name), w = await selectedWeights();
+    return Array.from({ length: n }, (_, p) => w[k * p + cp]);
+  },
+  shownColors: () => displays.map((d) => Array.from(d.object.geometry.getAttribute("color")?.array ?? [])),
   dragging: () => gizmo.dragging,
   // bench: a pose or temperature change through the page's own update path, resolved
   // once drawn (the figures land in timings.pose / timings.temperature)

@@ -1,0 +1,59 @@
+"""Shared by the browser tests of `neuralmls view` (tests/test_view*.py) and the bench:
+Debian's chromium driven by Playwright (pip), with software WebGL."""
+
+import shutil
+
+CHROMIUM_ARGS = ("--enable-unsafe-swiftshader", "--use-angle=swiftshader", "--ignore-gpu-blocklist",
+                 "--no-sandbox")
+VIEWPORT = {"width": 1100, "height": 700}
+
+
+def chromium_path():
+    """Path of the chromium executable, or None."""
+    return shutil.which("chromium") or shutil.which("chromium-browser")
+
+
+def missing():
+    """Why the browser tests cannot run here, or None."""
+    try:
+        import playwright.sync_api  # noqa: F401
+    except ImportError:
+        return "playwright is not installed (pip install playwright)"
+    if chromium_path() is None:
+        return "chromium is not installed (make chromium: apt-get install -y chromium)"
+    return None
+
+
+def launch(pw):
+    return pw.chromium.launch(executable_path=chromium_path(), args=list(CHROMIUM_ARGS))
+
+
+class Page:
+    """A page of a view with every console error and unhandled rejection collected.
+
+    bypass_csp : Playwright's own evaluate calls are script evaluation, which the view's
+        Content-Security-Policy forbids; the tests that read the page's state bypass it
+        (one test loads the page under its CSP and checks it reaches 'ready' unaided).
+    """
+
+    def __init__(self, browser, url, bypass_csp=True, downloads=True):
+        self.context = browser.new_context(bypass_csp=bypass_csp, viewport=VIEWPORT,
+                                           accept_downloads=downloads)
+        self.page = self.context.new_page()
+        self.errors = []
+        self.page.on("console", lambda m: self.errors.append(f"console.{m.type}: {m.text}")
+                     if m.type == "error" else None)
+        self.page.on("pageerror", lambda e: self.errors.append(f"page error: {e}"))
+        self.page.goto(url)
+
+    def wait_ready(self, timeout_s=180):
+        self.page.wait_for_selector("body.ready, body.failed", state="attached", timeout=timeout_s * 1000)
+        assert not self.errors, self.errors
+        if self.page.locator("body.failed").count():
+            raise AssertionError("the page failed: " + self.page.locator("#note").inner_text())
+
+    def js(self, expression, arg=None):
+        return self.page.evaluate(expression, arg)
+
+    def close(self):
+        self.context.close()
