@@ -19,7 +19,7 @@ import socket
 import threading
 from http import HTTPStatus
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
-from urllib.parse import unquote, urlsplit
+from urllib.parse import unquote
 
 from neuralmls.runtime.errors import UsageError
 
@@ -88,8 +88,10 @@ class _Handler(BaseHTTPRequestHandler):
         if host.lower() not in self.server.allowed_hosts:
             return self._refuse(HTTPStatus.MISDIRECTED_REQUEST,
                                 "this server answers only to its own address")
-        path = unquote(urlsplit(self.path).path)
-        name = "index.html" if path in ("", "/") else path[1:] if path.startswith("/") else None
+        # origin-form only ("/name?query"): an absolute URI names another server
+        raw = self.path.split("#", 1)[0].split("?", 1)[0]
+        path = unquote(raw) if raw.startswith("/") else None
+        name = None if path is None else "index.html" if path == "/" else path[1:]
         data = self.server.files.get(name) if name else None
         if data is None:
             return self._refuse(HTTPStatus.NOT_FOUND, "not a file of this view")
