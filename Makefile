@@ -9,6 +9,11 @@
 #               graphs (neuralmls export) in a second language (they skip without node).
 #               --ignore-scripts: its install script fetches GPU binaries from a host that
 #               may be unreachable; the CPU binaries ship inside the package.
+# make web : the page of `neuralmls view` (web/: three.js, onnxruntime-web, esbuild pinned in
+#               web/package-lock.json; `npm ci` from the npm registry), bundled into
+#               neuralmls/view/static (package data). `make demo` and `make test` build it.
+# make chromium : Debian's chromium (apt-get, needs root) for the browser tests of
+#               `neuralmls view` (they skip, saying why, without it)
 PYTHON ?= python3
 VENV   := .venv
 BIN    := $(VENV)/bin
@@ -20,8 +25,10 @@ BLENDER_LOG   := .venv-blender.log
 NODE_DIR      := .node
 GLTF_VALIDATOR := $(NODE_DIR)/node_modules/gltf-validator/package.json
 ORT_NODE      := $(NODE_DIR)/node_modules/onnxruntime-node/package.json
+WEB_BUNDLE    := neuralmls/view/static/build.json
+WEB_SOURCES   := web/package.json web/package-lock.json web/build.mjs $(wildcard web/src/*)
 
-.PHONY: demo test setup blender bench clean blender-addon gltf-validator onnxruntime-node
+.PHONY: demo test setup blender bench clean blender-addon gltf-validator onnxruntime-node web chromium
 
 SETUP_LOG := .venv-setup.log
 
@@ -79,14 +86,39 @@ $(ORT_NODE):
 
 onnxruntime-node: $(ORT_NODE)
 
-demo: $(STAMP)
+# Without node/npm the page cannot be built: `neuralmls view` then says so, and its
+# browser tests skip.
+$(WEB_BUNDLE): $(WEB_SOURCES)
+	@if ! command -v npm >/dev/null 2>&1; then \
+	  echo "make: npm not found; the viewer page (neuralmls view) is not built"; \
+	else \
+	  cd web && npm ci --silent --no-audit --no-fund --ignore-scripts >/dev/null 2>&1 \
+	    && node build.mjs \
+	  || echo "make: could not build the viewer page (web/); neuralmls view will say so"; \
+	fi
+
+web: $(WEB_BUNDLE)
+
+# Debian's chromium for the browser tests (Playwright, from pip, drives it; its own browser
+# download is not used). Needs root; without it the tests skip.
+chromium:
+	@command -v chromium >/dev/null 2>&1 || { \
+	  if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then \
+	    apt-get install -y chromium >/dev/null 2>&1 \
+	    || echo "make: could not install chromium; the viewer's browser tests will be skipped"; \
+	  else \
+	    echo "make: chromium not found (apt-get install chromium, as root); the viewer's browser tests will be skipped"; \
+	  fi; }
+
+demo: $(STAMP) $(WEB_BUNDLE)
 	$(BIN)/neuralmls demo
 
-test: $(STAMP) $(BLENDER_STAMP) $(GLTF_VALIDATOR) $(ORT_NODE)
+test: $(STAMP) $(BLENDER_STAMP) $(GLTF_VALIDATOR) $(ORT_NODE) $(WEB_BUNDLE) chromium
 	$(BIN)/python -m pytest -q
 
 blender-addon: $(STAMP)
 	$(BIN)/python blender_addon/build_extension.py
 
 clean:
-	rm -rf $(VENV) $(BLENDER_VENV) $(BLENDER_LOG) $(SETUP_LOG) $(NODE_DIR) neuralmls_demo build *.egg-info
+	rm -rf $(VENV) $(BLENDER_VENV) $(BLENDER_LOG) $(SETUP_LOG) $(NODE_DIR) neuralmls_demo build *.egg-info \
+	  web/node_modules neuralmls/view/static

@@ -81,6 +81,19 @@ def _gltf_teapot(teapot_paths, folder):
     return path
 
 
+def _obj_with_materials(teapot_paths, folder):
+    """The teapot OBJ with an MTL of two materials (OBJLoader gives a mesh of per-corner
+    vertices with two material groups, which the page maps back to the OBJ's vertices)."""
+    lines = teapot_paths[0].read_text().splitlines()
+    faces = [i for i, line in enumerate(lines) if line.startswith("f ")]
+    lines.insert(faces[len(faces) // 2], "usemtl blue")
+    lines.insert(faces[0], "usemtl red")
+    path = folder / "teapot.obj"
+    path.write_text("mtllib teapot.mtl\n" + "\n".join(lines) + "\n")
+    (folder / "teapot.mtl").write_text("newmtl red\nKd 0.8 0.2 0.2\n\nnewmtl blue\nKd 0.2 0.3 0.8\n")
+    return path
+
+
 def _drag_gizmo(page, name, axis="Y", pixels=(0, -45)):
     """Select the control point by clicking its handle, then drag the gizmo's arrow with
     the mouse; returns the targets before and after."""
@@ -139,11 +152,15 @@ def _shown_match(page):
 
 
 def test_obj_drag_save_matches_deform(open_view, teapot_rig, teapot_paths, tmp_path):
-    page, view = open_view(teapot_rig, teapot_paths[0], logits="page")
+    asset = _obj_with_materials(teapot_paths, tmp_path)
+    page, view = open_view(teapot_rig, asset, logits="page")
     state = page.js("window.neuralmls.state()")
     assert state["display"] == "obj" and not state["precomputed"] and state["threads"] >= 1
+    assert "asset/teapot.mtl" in view.files
+    shown = page.js("window.neuralmls.shownMaps()")
+    assert sum(map(len, shown)) > len(open_asset(asset).points)  # one vertex per face corner
     rest = np.reshape(page.js("window.neuralmls.positions()"), (-1, 3))
-    assert np.abs(rest - open_asset(teapot_paths[0]).points).max() < 1e-6  # identity at rest
+    assert np.abs(rest - open_asset(asset).points).max() < 1e-6  # identity at rest
     normals0 = page.js("window.neuralmls.shownNormals()")
     before, after = _drag_gizmo(page, "spout_tip", "Y")
     moved = np.abs(after - before).max(axis=1)
@@ -155,7 +172,7 @@ def test_obj_drag_save_matches_deform(open_view, teapot_rig, teapot_paths, tmp_p
     saved = _save(page, tmp_path, "drag")
     doc = json.loads(saved.read_text())
     assert doc["deformations"][0]["name"] == "drag"
-    _deform_parity(page, teapot_rig, teapot_paths[0], saved, "drag", tmp_path / "out.obj")
+    _deform_parity(page, teapot_rig, asset, saved, "drag", tmp_path / "out.obj")
 
 
 def test_gltf_mode_temperature_heat_map(open_view, teapot_rig, teapot_paths, tmp_path):

@@ -1,31 +1,7 @@
 """Shared by the browser tests of `neuralmls view` (tests/test_view*.py) and the bench:
 Debian's chromium driven by Playwright (pip), with software WebGL."""
 
-import shutil
-
-CHROMIUM_ARGS = ("--enable-unsafe-swiftshader", "--use-angle=swiftshader", "--ignore-gpu-blocklist",
-                 "--no-sandbox")
-VIEWPORT = {"width": 1100, "height": 700}
-
-
-def chromium_path():
-    """Path of the chromium executable, or None."""
-    return shutil.which("chromium") or shutil.which("chromium-browser")
-
-
-def missing():
-    """Why the browser tests cannot run here, or None."""
-    try:
-        import playwright.sync_api  # noqa: F401
-    except ImportError:
-        return "playwright is not installed (pip install playwright)"
-    if chromium_path() is None:
-        return "chromium is not installed (make chromium: apt-get install -y chromium)"
-    return None
-
-
-def launch(pw):
-    return pw.chromium.launch(executable_path=chromium_path(), args=list(CHROMIUM_ARGS))
+from neuralmls.view.browser import VIEWPORT, chromium_path, launch, missing  # noqa: F401
 
 
 class Page:

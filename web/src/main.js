@@ -24,7 +24,7 @@ const BLANK_PNG = "data:image/png;base64,iVBORw0KGgoAAAANSUhEUgAAAAEAAAABCAYAAAA
 const MATCH_TOLERANCE = 1e-6; // of the diagonal: a displayed vertex is the asset point there
 
 // ------------------------------------------------------------------ page API (tests, bench)
-const timings = { ready: null, pose: [], temperature: [], mode: [], weights: null, steps: {} };
+const timings = { ready: null, pose: [], temperature: [], mode: [], weights: null, steps: {}, phases: {} };
 let readyResolve, readyReject;
 const api = {
   ready: new Promise((res, rej) => { readyResolve = res; readyReject = rej; }),
@@ -81,7 +81,9 @@ async function session(key) {
     if (!g) throw new Error(`the view holds no graph '${key}'`);
     const bytes = await fetchBytes(g.file, g.sha256);
     sessions[key] = await ort.InferenceSession.create(bytes, {
-      executionProviders: ["wasm"], graphOptimizationLevel: "all" });
+      executionProviders: ["wasm"], graphOptimizationLevel: "all",
+      // no busy-waiting worker threads between runs: the page draws meanwhile
+      extra: { session: { intra_op: { allow_spinning: "0" }, inter_op: { allow_spinning: "0" } } } });
   }
   return sessions[key];
 }
@@ -123,6 +125,7 @@ async function deformNow() {
   const t = new ort.Tensor("float32", Float32Array.of(temperature), []);
   const out = new Float32Array(3 * n), lin = new Float32Array(9 * n);
   const chunk = meta.mls_chunk_points;
+  const tg = performance.now();
   for (let i = 0; i < n; i += chunk) {
     const m = Math.min(chunk, n - i);
     const res = await mls.run({
@@ -134,7 +137,14 @@ async function deformNow() {
     res.deformed.dispose?.(); res.linear.dispose?.();
   }
   deformed = out; linear = lin;
+  const tu = performance.now();
   upload();
+  phase("graph", tu - tg);
+  phase("upload", performance.now() - tu);
+}
+
+function phase(name, ms) {
+  (timings.phases[name] ?? (timings.phases[name] = [])).push(ms);
 }
 
 function upload() {
@@ -193,8 +203,10 @@ async function runUpdates() {
       pending = null;
       await deformNow();
       if (heatOn) await paintHeat();
+      const tr = performance.now();
       render();
       renderer.getContext().finish();
+      phase("draw", performance.now() - tr);
       const dt = performance.now() - job.t0;
       for (const kind of job.kinds) (timings[kind] ?? (timings[kind] = [])).push(dt);
       showStatus(dt);
@@ -260,30 +272,39 @@ function clearHeat() {
 }
 
 // ------------------------------------------------------------------ display
+// A hash grid of the asset's points (numeric keys; collisions only cost a distance test).
+const cellKey = (x, y, z) => (Math.imul(x, 73856093) ^ Math.imul(y, 19349663) ^ Math.imul(z, 83492791)) >>> 0;
+
 function pointGrid(points, cell) {
   const grid = new Map();
-  const key = (x, y, z) => `${x},${y},${z}`;
   for (let p = 0; p < points.length / 3; p++) {
-    const kk = key(Math.floor(points[3 * p] / cell), Math.floor(points[3 * p + 1] / cell), Math.floor(points[3 * p + 2] / cell));
+    const kk = cellKey(Math.floor(points[3 * p] / cell), Math.floor(points[3 * p + 1] / cell), Math.floor(points[3 * p + 2] / cell));
     const list = grid.get(kk);
     if (list) list.push(p); else grid.set(kk, [p]);
   }
-  return { grid, key, cell };
+  return { grid, cell };
 }
 
+function nearestIn(list, x, y, z, best) {
+  if (!list) return;
+  for (const p of list) {
+    const ex = restPoints[3 * p] - x, ey = restPoints[3 * p + 1] - y, ez = restPoints[3 * p + 2] - z;
+    const d2 = ex * ex + ey * ey + ez * ez;
+    if (d2 <= best[1]) { best[1] = d2; best[0] = p; }
+  }
+}
+
+// the asset point within tol of (x, y, z) (the nearest), or -1; the grid's cell is > tol,
+// so the point's own cell and its 26 neighbours hold every candidate
 function nearest(g, x, y, z, tol) {
   const cx = Math.floor(x / g.cell), cy = Math.floor(y / g.cell), cz = Math.floor(z / g.cell);
-  let best = -1, bestD = tol * tol;
+  const best = [-1, tol * tol];
+  nearestIn(g.grid.get(cellKey(cx, cy, cz)), x, y, z, best);
+  if (best[0] >= 0 && best[1] === 0) return best[0];
   for (let dx = -1; dx <= 1; dx++) for (let dy = -1; dy <= 1; dy++) for (let dz = -1; dz <= 1; dz++) {
-    const list = g.grid.get(g.key(cx + dx, cy + dy, cz + dz));
-    if (!list) continue;
-    for (const p of list) {
-      const ex = restPoints[3 * p] - x, ey = restPoints[3 * p + 1] - y, ez = restPoints[3 * p + 2] - z;
-      const d2 = ex * ex + ey * ey + ez * ez;
-      if (d2 <= bestD) { bestD = d2; best = p; }
-    }
+    if (dx || dy || dz) nearestIn(g.grid.get(cellKey(cx + dx, cy + dy, cz + dz)), x, y, z, best);
   }
-  return best;
+  return best[0];
 }
 
 // Bake each mesh's world transform into its geometry, map its vertices to asset points.
@@ -558,7 +579,7 @@ async function start() {
   timings.steps.fetched = performance.now() - t0;
 
   const view = $("view");
-  renderer = new THREE.WebGLRenderer({ antialias: true, preserveDrawingBuffer: true });
+  renderer = new THREE.WebGLRenderer({ antialias: n <= 20000, preserveDrawingBuffer: true });
   renderer.setPixelRatio(1);
   renderer.setSize(view.clientWidth, view.clientHeight);
   view.appendChild(renderer.domElement);
