@@ -21,7 +21,12 @@
    asset fed in chunks of PORTABLE_CHUNK points: the composed graph against this
    runtime's in-memory deform with its onnxruntime engine (and with the piecewise engine),
    the MLS-from-logits graph against the numpy MLS solver (and the compiled kernel), with
-   each graph's node count and file size.
+   each graph's node count and file size;
+9. ``neuralmls view`` in headless chromium (:mod:`neuralmls.view.bench`; skipped, saying
+   why, without chromium or Playwright): the page's own figures (ready from navigation,
+   median pose update and temperature change until drawn) for a >= 50k and a >= 120k
+   vertex teapot, served (COOP/COEP: wasm threads) and as the static export from a plain
+   static server (one wasm thread). Its targets are reported, not asserted.
 
 Timings are the best of ``--repeat`` runs. Nothing here is asserted: the numbers are
 printed (``--json`` for tools) and recorded in BENCHMARKS.md.
@@ -437,7 +442,7 @@ def bench_int8(rig_path, points, reference_s, tmp, console):
 
 def run_bench(rig_path=None, subdivisions=5, repeat=2, memory_points=1_000_000, int8=False,
               console=None, files=("obj", "ply", "xyz", "usd"), anchor="auto",
-              portable_points=1_000_000):
+              portable_points=1_000_000, view_points=(50_000, 120_000)):
     """Run every section; returns a JSON-ready dict."""
     try:
         import torch
@@ -484,6 +489,9 @@ def run_bench(rig_path=None, subdivisions=5, repeat=2, memory_points=1_000_000, 
         if portable_points:
             report["portable"] = bench_portable(rig_path, points, repeat, console, tmp,
                                                 n=portable_points)
+        if view_points:
+            from .view.bench import bench_view
+            report["view"] = bench_view(rig_path, console=console, log=_log, sizes=view_points)
         if int8:
             report["int8"] = bench_int8(rig_path, points, report["end_to_end"].get("reference_s"),
                                         tmp, console)
@@ -516,7 +524,8 @@ def cmd_bench(args, console):
     report = run_bench(rig_path=args.rig, subdivisions=args.subdivisions, repeat=args.repeat,
                        memory_points=args.memory_points, int8=args.int8,
                        console=None if console.quiet else console, files=args.files,
-                       anchor=args.anchor, portable_points=args.portable_points)
+                       anchor=args.anchor, portable_points=args.portable_points,
+                       view_points=args.view_points)
     if args.output:
         from neuralmls.runtime.atomic_io import atomic_write_text
         atomic_write_text(args.output, json.dumps(report, indent=2))

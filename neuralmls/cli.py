@@ -62,6 +62,12 @@ def _file_formats(text):
     return names
 
 
+def _point_counts(text):
+    if text.strip() in ("0", "none"):
+        return ()
+    return tuple(_positive_int(t) for t in text.split(",") if t.strip())
+
+
 def _temperature_list(text):
     return [_temperature(t) for t in text.split(",") if t.strip()]
 
@@ -648,6 +654,10 @@ def build_parser():
     p.add_argument("--portable-points", type=int, default=1_000_000, metavar="N",
                    help="points of the portable-graph run (neuralmls export's graphs under "
                         "onnxruntime against this runtime; 0 = skip; default 1,000,000)")
+    p.add_argument("--view-points", type=_point_counts, default=(50_000, 120_000),
+                   metavar="N1,N2", help="mesh sizes of the 'neuralmls view' section (the page "
+                   "in headless chromium: ready, pose update, temperature change; 0 = skip; "
+                   "default 50000,120000)")
     p.add_argument("--files", type=_file_formats, default=("obj", "ply", "xyz", "usd"),
                    metavar="F1,F2", help="formats deformed through files, each in a fresh "
                    "process, cold and warm (default obj,ply,xyz,usd; 'none' to skip)")

@@ -32,7 +32,7 @@ def teapot_with(points_at_least):
 
     from neuralmls.runtime.formats.obj_document import parse_obj
 
-    from .service import demo_paths
+    from neuralmls.service import demo_paths
     doc = parse_obj(demo_paths()[0])
     v, f = np.asarray(doc.positions, dtype=np.float64), np.asarray(doc.triangles())
     while len(v) < points_at_least:
@@ -63,7 +63,7 @@ class _Quiet(SimpleHTTPRequestHandler):
 
 
 def _measure(browser, url, names, rest, timeout_s):
-    from .view.browser import VIEWPORT
+    from .browser import VIEWPORT
     context = browser.new_context(bypass_csp=True, viewport=VIEWPORT)
     page = context.new_page()
     errors = []
@@ -98,7 +98,7 @@ def _measure(browser, url, names, rest, timeout_s):
 
 def bench_view(rig_path, console=None, log=None, sizes=(50_000, 120_000), timeout_s=300):
     """{size: {"points", "served": {...}, "static": {...}}} or {"skipped": why}."""
-    from .view.browser import launch, missing
+    from .browser import launch, missing
     say = (lambda text: log(console, text)) if log else (lambda text: None)
     why = missing()
     if why:
@@ -106,9 +106,9 @@ def bench_view(rig_path, console=None, log=None, sizes=(50_000, 120_000), timeou
         return {"skipped": why}
     from playwright.sync_api import sync_playwright
 
-    from .runtime import Rig
-    from .view.bundle import build_view, write_export
-    from .view.server import ViewServer
+    from neuralmls.runtime import Rig
+    from .bundle import build_view, write_export
+    from .server import ViewServer
     rig = Rig.load(rig_path, cache=False)
     rest = np.asarray(rig.control_points, dtype=np.float64)
     out = {"targets": TARGETS}
