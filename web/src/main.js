@@ -81,7 +81,9 @@ async function session(key) {
     if (!g) throw new Error(`the view holds no graph '${key}'`);
     const bytes = await fetchBytes(g.file, g.sha256);
     sessions[key] = await ort.InferenceSession.create(bytes, {
-      executionProviders: ["wasm"], graphOptimizationLevel: "all",
+      // "basic" (constant folding): the MLS graphs are elementwise columns that the
+      // higher levels do not speed up, and their session then takes about 2/3 as long to make
+      executionProviders: ["wasm"], graphOptimizationLevel: "basic",
       // no busy-waiting worker threads between runs: the page draws meanwhile
       extra: { session: { intra_op: { allow_spinning: "0" }, inter_op: { allow_spinning: "0" } } } });
   }
@@ -176,7 +178,7 @@ function upload() {
         const nx = cof[o] * x + cof[o + 3] * y + cof[o + 6] * z;
         const ny = cof[o + 1] * x + cof[o + 4] * y + cof[o + 7] * z;
         const nz = cof[o + 2] * x + cof[o + 5] * y + cof[o + 8] * z;
-        const len = Math.hypot(nx, ny, nz) || 1;
+        const l2 = nx * nx + ny * ny + nz * nz, len = l2 > 0 ? Math.sqrt(l2) : 1;
         nrm[3 * j] = nx / len; nrm[3 * j + 1] = ny / len; nrm[3 * j + 2] = nz / len;
       }
       d.normal.needsUpdate = true;
