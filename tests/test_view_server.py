@@ -151,3 +151,21 @@ def test_asset_references_stay_in_the_asset_folder(tmp_path, teapot_rig):
     display, files = shown_files("obj", folder / "x.obj")
     assert sorted(files) == ["asset/m.mtl", "asset/tex.png", "asset/x.obj"]
     assert display["materials"] == ["asset/m.mtl"]
+
+
+def test_export_never_replaces_its_inputs(teapot_rig, teapot_paths, tmp_path, capsys):
+    """An export folder where the asset itself would be written over is refused, with
+    nothing written."""
+    pytest.importorskip("onnx")
+    import shutil
+    folder = tmp_path / "out"
+    (folder / "asset").mkdir(parents=True)
+    asset = folder / "asset" / "model.obj"
+    shutil.copy(teapot_paths[0], asset)
+    (folder / "asset" / "m.mtl").write_text("newmtl red\nKd 0.8 0.2 0.2\n")
+    asset.write_text("mtllib m.mtl\n" + asset.read_text())  # served as it is: asset/model.obj
+    before = asset.read_bytes()
+    code = main(["view", str(teapot_rig), str(asset), "--export", str(folder), "-q"])
+    err = capsys.readouterr().err
+    assert code != 0 and err.startswith("neuralmls: error:") and err.count("\n") == 1
+    assert asset.read_bytes() == before and sorted(p.name for p in folder.iterdir()) == ["asset"]

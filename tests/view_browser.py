@@ -20,6 +20,9 @@ class Page:
         self.page.on("console", lambda m: self.errors.append(f"console.{m.type}: {m.text}")
                      if m.type == "error" else None)
         self.page.on("pageerror", lambda e: self.errors.append(f"page error: {e}"))
+        # offline: every request the page makes is to its own server (or data:/blob:)
+        self.page.on("request", lambda r: None if r.url.startswith((url, "data:", "blob:"))
+                     else self.errors.append(f"request outside the view: {r.url}"))
         self.page.goto(url)
 
     def wait_ready(self, timeout_s=180):

@@ -80,7 +80,7 @@ def run(args, console):
                "logits": "precomputed" if meta["logits"] else "page", "files": len(view.files),
                "bytes": view.total_bytes}
     if args.export is not None:
-        written = write_export(view, args.export)
+        written = write_export(view, args.export, inputs=view.inputs)
         console.result({"folder": args.export, **summary},
                        f"wrote the view of {args.asset} ({summary['points']} points, weights "
                        f"{summary['logits']}) to {args.export}: {len(view.files)} files, "

@@ -50,11 +50,13 @@ _MTL_MAPS = ("map_ka", "map_kd", "map_ks", "map_ke", "map_ns", "map_d", "map_bum
 
 @dataclass
 class View:
-    """files : {URL path: bytes}; meta : the contents of view.json; warnings : [str]"""
+    """files : {URL path: bytes}; meta : the contents of view.json; warnings : [str];
+    inputs : the files it was made from (an export may replace none of them)"""
 
     files: dict
     meta: dict
     warnings: list = field(default_factory=list)
+    inputs: list = field(default_factory=list)
 
     @property
     def total_bytes(self):
@@ -286,20 +288,25 @@ def build_view(rig_path, asset_path, deformation=None, logits="auto", modes=None
     }
     files["view.json"] = (json.dumps(meta, indent=1) + "\n").encode()
     warnings = list(asset.warnings) + [f"{piece}: {why}" for piece, why in asset.skipped]
-    return View(files=files, meta=meta, warnings=warnings)
+    inputs = [str(rig_path), str(asset_path), *asset.inputs(),
+              *(str(Path(asset_path).parent / Path(*PurePosixPath(url[len("asset/"):]).parts))
+                for url in shown)]
+    return View(files=files, meta=meta, warnings=warnings, inputs=inputs)
 
 
-def write_export(view, folder):
+def write_export(view, folder, inputs=()):
     """Write the view's files as a static folder (created if missing, its parent must
     exist): each file atomically, view.json last, so a failure leaves no view.json naming
-    a missing file. Returns the number of bytes written."""
-    from neuralmls.runtime.atomic_io import atomic_write_bytes
+    a missing file; none of them may land on one of ``inputs`` (the rig, the asset and
+    the files it names). Returns the number of bytes written."""
+    from neuralmls.runtime.atomic_io import atomic_write_bytes, check_outputs
     out = Path(folder)
     if out.exists() and not out.is_dir():
         raise OutputError(f"{out}: exists and is not a folder")
     if not out.parent.is_dir():
         raise OutputError(f"{out}: its parent folder does not exist")
     order = sorted(view.files, key=lambda p: p == "view.json")
+    check_outputs([out / Path(*PurePosixPath(rel).parts) for rel in order], list(inputs))
     try:
         for rel in order:
             target = out / Path(*PurePosixPath(rel).parts)
