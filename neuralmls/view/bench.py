@@ -10,6 +10,7 @@ static server (no special headers: one wasm thread). Targets (issue #24), report
 asserted: ready <= 10 s, pose and temperature <= 100 ms median, for >= 50k vertices.
 """
 
+import os
 import statistics
 import tempfile
 import threading
@@ -140,6 +141,7 @@ def bench_view(rig_path, console=None, log=None, sizes=(50_000, 120_000), timeou
                 finally:
                     httpd.shutdown()
                     httpd.server_close()
+                entry["load_average"] = list(os.getloadavg())  # a shared machine's contention
                 out[str(size)] = entry
                 for kind in ("served", "static"):
                     r = entry[kind]
@@ -150,7 +152,8 @@ def bench_view(rig_path, console=None, log=None, sizes=(50_000, 120_000), timeou
                         f"{'s' if r['threads'] > 1 else ''}, logits "
                         f"{'precomputed' if r['precomputed_logits'] else 'in the page'}): ready "
                         f"{r['ready_s']:.1f} s (target <= 10), pose {r['pose_ms']:.0f} ms "
-                        f"(<= 100), temperature {r['temperature_ms']:.0f} ms (<= 100)")
+                        f"(<= 100), temperature {r['temperature_ms']:.0f} ms (<= 100); load "
+                        f"average {entry['load_average'][0]:.1f}")
         finally:
             browser.close()
     return out

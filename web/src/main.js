@@ -573,6 +573,10 @@ async function start() {
   ort.env.wasm.wasmPaths = new URL("ort/", import.meta.url).href;
   ort.env.wasm.numThreads = self.crossOriginIsolated ? Math.max(1, Math.min(4, navigator.hardwareConcurrency || 1)) : 1;
   ort.env.logLevel = "error";
+  // the MLS graph's session (and onnxruntime's wasm, compiled off the main thread) is
+  // made while the asset loads
+  const mlsReady = session(`mls_${meta.defaults.mode}`);
+  mlsReady.catch(() => {}); // awaited below, where a failure is reported
   progress("loading the asset", 0.1);
   const mesh = await fetchBytes(meta.mesh.file, meta.mesh.sha256);
   restPoints = new Float32Array(mesh.buffer, mesh.byteOffset, 3 * n).slice();
@@ -626,7 +630,7 @@ async function start() {
   $("mode").value = mode;
   setTemperatureUI(temperature);
   progress("preparing the MLS graph", 0.9);
-  await session(`mls_${mode}`);
+  await mlsReady;
   if (meta.pose) {
     const p = meta.poses.find((q) => q.name === meta.pose);
     setTargets(p.targets);
