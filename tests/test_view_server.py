@@ -169,3 +169,26 @@ def test_export_never_replaces_its_inputs(teapot_rig, teapot_paths, tmp_path, ca
     err = capsys.readouterr().err
     assert code != 0 and err.startswith("neuralmls: error:") and err.count("\n") == 1
     assert asset.read_bytes() == before and sorted(p.name for p in folder.iterdir()) == ["asset"]
+
+
+def test_lock_graph_gives_the_rigs_weights(teapot_rig, teapot_paths):
+    """The heat map's graph (points, logits, temperature -> weights, no network) under
+    plain onnxruntime equals Rig.weights, lock included, at several temperatures."""
+    pytest.importorskip("onnx")
+    import onnxruntime as ort
+
+    from neuralmls.exporters.portable import lock_graph
+    from neuralmls.runtime import Rig
+    from neuralmls.runtime.formats import open_asset
+    from neuralmls.runtime.rig_format import read_rig
+    manifest, model = read_rig(teapot_rig)
+    rig = Rig.load(teapot_rig, cache=False)
+    proto = lock_graph(manifest, model, anchors=rig.anchor_logits)
+    session = ort.InferenceSession(proto.SerializeToString(), providers=["CPUExecutionProvider"])
+    points = open_asset(teapot_paths[0]).points.astype(np.float32)
+    points = np.vstack([points, np.asarray(rig.control_points, dtype=np.float32)])  # in the lock
+    logits = rig.logits(points.astype(np.float64)).astype(np.float32)
+    for t in (0.3, 1.0, 4.0):
+        got = session.run(["weights"], {"points": points, "logits": logits,
+                                        "temperature": np.array(t, np.float32)})[0]
+        assert np.abs(got - rig.weights(points.astype(np.float64), temperature=t)).max() < 1e-5
