@@ -37,9 +37,6 @@ FORMAT = "neuralmls-view"
 FORMAT_VERSION = 1
 PAGE_NETWORK_POINTS = 20_000  # above this, the logits are precomputed (see docs/viewer.md)
 LOGITS_CHOICES = ("auto", "page", "precomputed")
-# points per run of an MLS graph in the page: each run pays the graph's ~700 nodes' overhead
-# once, and wasm memory holds a few hundred float64 columns of this many points
-MLS_CHUNK_POINTS = 131_072
 SHOWN_FILE_LIMIT = 1 << 30  # bytes of one asset file, material or texture served as it is
 STATIC_FILES = ("index.html", "viewer.js", "ort/ort.wasm.min.mjs", "ort/ort-wasm-simd-threaded.mjs",
                 "ort/ort-wasm-simd-threaded.wasm")
@@ -282,7 +279,8 @@ def build_view(rig_path, asset_path, deformation=None, logits="auto", modes=None
         "modes": list(modes),
         "graphs": graph_meta,
         "chunk_points": portable.CHUNK_POINTS,
-        "mls_chunk_points": MLS_CHUNK_POINTS,
+        # the export's figure: float64 columns of 16384 points stay in cache (docs/viewer.md)
+        "mls_chunk_points": portable.MLS_CHUNK_POINTS,
         "logits": logits_meta,
         "poses": poses, "pose": pose, "poses_file": poses_file,
     }
