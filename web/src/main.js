@@ -571,7 +571,10 @@ async function start() {
   progress("loading onnxruntime-web", 0.05);
   ort = await import(new URL("ort/ort.wasm.min.mjs", import.meta.url).href);
   ort.env.wasm.wasmPaths = new URL("ort/", import.meta.url).href;
-  ort.env.wasm.numThreads = self.crossOriginIsolated ? Math.max(1, Math.min(4, navigator.hardwareConcurrency || 1)) : 1;
+  // wasm threads need cross-origin isolation (neuralmls view's COOP/COEP); one core is
+  // left to the page itself (drawing, events): on 2 cores one thread measured faster
+  ort.env.wasm.numThreads = self.crossOriginIsolated
+    ? Math.max(1, Math.min(4, (navigator.hardwareConcurrency || 1) - 1)) : 1;
   ort.env.logLevel = "error";
   // the MLS graph's session (and onnxruntime's wasm, compiled off the main thread) is
   // made while the asset loads
