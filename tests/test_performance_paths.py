@@ -7,7 +7,7 @@ import sys
 import numpy as np
 import pytest
 
-from neuralmls.bench import numpy_mls_svd
+from neuralmls.bench_reference import numpy_mls_svd
 from neuralmls.runtime import Rig, WeightCache, mls
 from neuralmls.runtime.rig import SPOT_CHECK_ROWS
 
@@ -195,7 +195,7 @@ def test_bench_command_runs_end_to_end(teapot_rig, tmp_path, capsys):
     assert e2e["max_abs_difference_to_reference"] < 1e-4
     assert report["memory"]["peak_rss_mb"] > 0
     kernels = {k["name"]: k for k in report["machine"]["compiled_kernels"]}
-    assert sorted(kernels) == ["mls", "normals", "text"]
+    assert sorted(kernels) == ["mls", "normals", "obj", "ply", "text", "xyz"]
     assert all(k["active"] == k["status"].startswith("compiled") for k in kernels.values())
 
 

@@ -9,6 +9,8 @@ import argparse
 
 from neuralmls import service
 
+from . import args as a
+
 NAME = "view"
 
 
@@ -48,20 +50,19 @@ def add_parser(sub):
                    help="where the weight network runs: 'page' (onnxruntime-web), "
                         "'precomputed' (here, shipped checksummed), 'auto' (default): the "
                         f"page up to {PAGE_NETWORK_POINTS:,} points")
-    p.add_argument("--expect-sha256", default=None, metavar="HEX",
-                   help="refuse the rig unless its digest (shown by 'inspect') or the sha256 "
-                        "of the .rig file equals HEX")
+    a.expect_sha256(p)
     p.add_argument("--prim", action="append", default=None, metavar="PATTERN",
                    help="scenes (USD, glTF) only: show only prims (glTF: nodes) whose path (or "
                         "an ancestor's) matches this fnmatch pattern (repeatable)")
     p.add_argument("--purpose", action="append", default=None,
                    choices=("default", "render", "proxy", "guide"),
                    help="scenes (USD) only: use only prims of this purpose (repeatable)")
-    p.add_argument("-q", "--quiet", action="store_true", help="no info lines")
-    p.add_argument("--json", action="store_true",
-                   help="print one JSON document on stdout (implies --quiet)")
-    p.set_defaults(func=run)
-    return p
+    return a.common(p, run)
+
+
+def files(args):
+    """(inputs, outputs, replaceable): an export's files are checked by write_export."""
+    return [args.rig, args.asset, a.spec_file(args.deformation)], [], []
 
 
 def run(args, console):

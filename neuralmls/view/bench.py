@@ -31,7 +31,7 @@ def teapot_with(points_at_least):
     on as many faces as reach ``points_at_least`` vertices."""
     import trimesh
 
-    from neuralmls.runtime.formats.obj_document import parse_obj
+    from neuralmls.runtime.formats.obj.document import parse_obj
 
     from neuralmls.service import demo_paths
     doc = parse_obj(demo_paths()[0])
