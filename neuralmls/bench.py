@@ -25,6 +25,11 @@
 9. shots (:mod:`neuralmls.bench_shots`): a shot's per-frame cost against one deform of a
    frame, peak memory of a short and a long shot as clips, a batch shot with a killed
    worker and its rerun.
+10. ``neuralmls view`` in headless chromium (:mod:`neuralmls.view.bench`; skipped, saying
+    why, without chromium or Playwright): the page's own figures (ready from navigation,
+    median pose update and temperature change until drawn) for a >= 50k and a >= 120k
+    vertex teapot, served (COOP/COEP: wasm threads) and as the static export from a plain
+    static server (one wasm thread). Its targets are reported, not asserted.
 
 Timings are the best of ``--repeat`` runs. Nothing here is asserted: the numbers are
 printed (``--json`` for tools) and recorded in BENCHMARKS.md.
@@ -378,7 +383,8 @@ def bench_int8(rig_path, points, reference_s, tmp, console):
 
 def run_bench(rig_path=None, subdivisions=5, repeat=2, memory_points=1_000_000, int8=False,
               console=None, files=("obj", "ply", "xyz", "usd"), anchor="auto",
-              portable_points=1_000_000, shot_subdivisions=3):
+              portable_points=1_000_000, shot_subdivisions=3,
+              view_points=(50_000, 120_000)):
     """Run every section; returns a JSON-ready dict."""
     try:
         import torch
@@ -430,6 +436,9 @@ def run_bench(rig_path=None, subdivisions=5, repeat=2, memory_points=1_000_000, 
             shot_points, shot_faces = large_teapot(shot_subdivisions)
             report["shots"] = bench_shots(rig_path, shot_points, shot_faces, tmp, repeat,
                                           console, _log)
+        if view_points:
+            from .view.bench import bench_view
+            report["view"] = bench_view(rig_path, console=console, log=_log, sizes=view_points)
         if int8:
             report["int8"] = bench_int8(rig_path, points, report["end_to_end"].get("reference_s"),
                                         tmp, console)

@@ -15,8 +15,8 @@ what they need beyond argparse only when they run, so ``--help`` stays fast.
 
 import importlib
 
-VERBS = ("train", "deform", "controls", "inspect", "export", "preview", "batch", "evaluate", "quantize",
-         "bench", "demo")
+VERBS = ("train", "deform", "controls", "inspect", "export", "preview", "batch", "evaluate",
+         "quantize", "bench", "demo", "view")
 
 
 def verb_module(name):

@@ -23,6 +23,12 @@ def file_formats(text):
     return names
 
 
+def point_counts(text):
+    if text.strip() in ("0", "none"):
+        return ()
+    return tuple(a.positive_int(t) for t in text.split(",") if t.strip())
+
+
 def add_parser(sub):
     p = sub.add_parser(NAME, help="measure speed against the hardware limit and a reference",
                        description=__doc__)
@@ -37,6 +43,10 @@ def add_parser(sub):
     p.add_argument("--portable-points", type=int, default=1_000_000, metavar="N",
                    help="points of the portable-graph run (neuralmls export's graphs under "
                         "onnxruntime against this runtime; 0 = skip; default 1,000,000)")
+    p.add_argument("--view-points", type=point_counts, default=(50_000, 120_000),
+                   metavar="N1,N2", help="mesh sizes of the 'neuralmls view' section (the page "
+                   "in headless chromium: ready, pose update, temperature change; 0 = skip; "
+                   "default 50000,120000)")
     p.add_argument("--files", type=file_formats, default=FILE_FORMATS,
                    metavar="F1,F2", help="formats deformed through files, each in a fresh "
                    "process, cold and warm (default obj,ply,xyz,usd; 'none' to skip)")
@@ -62,7 +72,8 @@ def run(args, console):
                        memory_points=args.memory_points, int8=args.int8,
                        console=None if console.quiet else console, files=args.files,
                        anchor=args.anchor, portable_points=args.portable_points,
-                       shot_subdivisions=args.shot_subdivisions)
+                       shot_subdivisions=args.shot_subdivisions,
+                       view_points=args.view_points)
     if args.output:
         from neuralmls.runtime.atomic_io import atomic_write_text
         atomic_write_text(args.output, json.dumps(report, indent=2))
