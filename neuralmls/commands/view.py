@@ -7,7 +7,6 @@ static folder that any static file server can host (no Python needed to view it)
 
 import argparse
 
-from neuralmls import service
 
 from . import args as a
 
@@ -51,12 +50,7 @@ def add_parser(sub):
                         "'precomputed' (here, shipped checksummed), 'auto' (default): the "
                         f"page up to {PAGE_NETWORK_POINTS:,} points")
     a.expect_sha256(p)
-    p.add_argument("--prim", action="append", default=None, metavar="PATTERN",
-                   help="scenes (USD, glTF) only: show only prims (glTF: nodes) whose path (or "
-                        "an ancestor's) matches this fnmatch pattern (repeatable)")
-    p.add_argument("--purpose", action="append", default=None,
-                   choices=("default", "render", "proxy", "guide"),
-                   help="scenes (USD) only: use only prims of this purpose (repeatable)")
+    a.add_format_options(p, NAME)
     return a.common(p, run)
 
 
@@ -70,9 +64,10 @@ def run(args, console):
     from neuralmls.view.server import ViewServer, check_host
     if args.export is None:
         check_host(args.host)  # before any work: a wrong bind is a usage mistake
+    options = a.format_options(args, NAME, args.asset)
     view = build_view(args.rig, args.asset, deformation=args.deformation, logits=args.logits,
                       expect_sha256=args.expect_sha256,
-                      options=service.asset_options(args.prim, args.purpose),
+                      options=options,
                       progress=console.info)
     for w in view.warnings:
         console.warn(w)

@@ -13,7 +13,7 @@ from .base import FormatOption
 # the option both scene formats declare (fnmatch patterns of piece paths)
 PRIM = FormatOption("prim", "prims", "use only prims (glTF: nodes) whose path (or an "
                     "ancestor's) matches this fnmatch pattern (repeatable)",
-                    ("train", "deform"), "multi")
+                    ("train", "deform", "view"), "multi")
 
 
 @dataclass

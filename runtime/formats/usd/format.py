@@ -419,7 +419,7 @@ def load_stage_points(path, prims=None, purposes=None, instancing="transform"):
 
 
 PURPOSE = FormatOption("purpose", "purposes", "use only prims of this purpose (repeatable)",
-                       ("train", "deform"), "multi", choices=PURPOSES)
+                       ("train", "deform", "view"), "multi", choices=PURPOSES)
 INSTANCING_OPTION = FormatOption(
     "instancing", "instancing", "move native instances rigidly at their root (default) or "
     "de-instance them and deform their points", ("deform",), "choice", choices=INSTANCING,
