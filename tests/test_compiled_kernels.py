@@ -176,7 +176,7 @@ def test_version_verbose_names_every_kernel_and_why_one_is_off():
     assert lines[0] == f"neuralmls {__version__}"
     assert lines[1].startswith("python ") and "numpy " in lines[1] and "onnxruntime " in lines[1]
     rows = {ln.split()[0]: ln for ln in lines[3:]}
-    assert sorted(rows) == ["mls", "normals", "text"], lines
+    assert sorted(rows) == ["mls", "normals", "obj", "ply", "text", "xyz"], lines
     for row in rows.values():
         assert row.split()[1] == "off" and "numba disabled by NEURALMLS_NO_NUMBA" in row
 
@@ -185,6 +185,6 @@ def test_version_verbose_with_numba_reports_each_kernel_active():
     pytest.importorskip("numba")
     lines = _version_verbose(False)
     rows = {ln.split()[0]: ln.split(None, 2) for ln in lines[3:]}
-    assert sorted(rows) == ["mls", "normals", "text"], lines
+    assert sorted(rows) == ["mls", "normals", "obj", "ply", "text", "xyz"], lines
     for name, (_, state, rest) in rows.items():
         assert state == "active" and rest.startswith("compiled (numba "), (name, lines)
