@@ -13,10 +13,12 @@ there). The rigs are trained once (by the base revision; kept in the work folder
 by both. The inputs in other formats (ASCII and binary PLY, .xyz with normals, .glb and
 .gltf) are made once from each OBJ with trimesh/pygltflib, and a four times subdivided
 teapot as OBJ, ASCII PLY and .xyz of more than 16 MiB each (the compiled readers' and
-writers' path). USD stages are deformed as override layers and flattened, and animated
-(``--animate``). Exit 0 when every output (and every exit code) is the same, 1 otherwise.
-``--bench`` also runs a quick ``neuralmls bench`` of both revisions, one after the other,
-and prints the ratios of their timings (head / base).
+writers' path; there the weight engine is pinned, as "auto" measures which is faster on
+large queries and so is not the same from run to run). USD stages are deformed as
+override layers and flattened, and animated (``--animate``). Exit 0 when every output
+(and every exit code) is the same, 1 otherwise. ``--bench`` also runs a quick
+``neuralmls bench`` of both revisions, one after the other, and prints the ratios of
+their timings (head / base).
 """
 
 import argparse
@@ -188,9 +190,13 @@ def jobs_for(rigs, data, work):
     teapot = rigs.get("teapot")
     if teapot:
         rig, asset, cps = teapot
+        # the weight engine pinned: "auto" measures both engines on a large query and takes
+        # the faster (piecewise with its fastest box size), which differs from run to run
+        # in the last bits of the weights
         for src in large_inputs(asset, work / "inputs" / "large"):
-            add(f"large-{src.name.replace('.', '_')}", rig, src,
-                f"{cps}:{deformations(cps)[0]}", src.suffix)
+            for engine in ("onnxruntime", "piecewise"):
+                add(f"large-{src.name.replace('.', '_')}-{engine}", rig, src,
+                    f"{cps}:{deformations(cps)[0]}", src.suffix, "--engine", engine)
         usd = [ROOT / "neuralmls/data/teapot/teapot.usda", data / "usd/teapot/Teapot.usd",
                data / "usd/teapot/DrawModes.usd"]
         for stage in (s for s in usd if s.exists()):
