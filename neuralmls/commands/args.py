@@ -33,14 +33,23 @@ def temperature_list(text):
     return [temperature(t) for t in text.split(",") if t.strip()]
 
 
-def positive_int(text):
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {text}")
-    return value
+def whole_number(low, high=None, noun="an integer", bounds=None):
+    """An argparse type: an int in [low, high] (no upper bound when ``high`` is None);
+    ``noun`` names what the text is not, ``bounds`` words the range in the error."""
+    bounds = bounds or (f">= {low}" if high is None else f"between {low} and {high}")
+
+    def parse(text):
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"not {noun}: {text!r}") from None
+        if value < low or (high is not None and value > high):
+            raise argparse.ArgumentTypeError(f"must be {bounds}, got {value}")
+        return value
+    return parse
+
+
+positive_int = whole_number(1)
 
 
 def modes(text):

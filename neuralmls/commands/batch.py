@@ -13,13 +13,7 @@ NAME = "batch"
 
 def workers(text):
     from neuralmls.batch import MAX_WORKERS
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a whole number: {text!r}") from None
-    if not 1 <= value <= MAX_WORKERS:
-        raise argparse.ArgumentTypeError(f"must be between 1 and {MAX_WORKERS}, got {value}")
-    return value
+    return a.whole_number(1, MAX_WORKERS, noun="a whole number")(text)
 
 
 def seconds(text):

@@ -3,6 +3,8 @@ their handler; the deform verb hands over to :func:`run_shot` when ``--controls`
 
 import argparse
 
+from .args import whole_number
+
 NAME = None  # not a verb of its own: part of 'deform'
 
 
@@ -15,14 +17,7 @@ def _frames(text):
         raise argparse.ArgumentTypeError(str(exc)) from None
 
 
-def _clips(text):
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a whole number of frames: {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1 frame per clip, got {value}")
-    return value
+_clips = whole_number(1, noun="a whole number of frames", bounds=">= 1 frame per clip")
 
 
 def shot_arguments(p):

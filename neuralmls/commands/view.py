@@ -5,7 +5,6 @@ opens the browser unless --no-browser; or, with --export DIR, writes the same fi
 static folder that any static file server can host (no Python needed to view it).
 """
 
-import argparse
 
 
 from . import args as a
@@ -13,14 +12,7 @@ from . import args as a
 NAME = "view"
 
 
-def _port(text):
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a port number: {text!r}") from None
-    if not 0 <= value <= 65535:
-        raise argparse.ArgumentTypeError(f"must be in 0-65535 (0: a free port), got {value}")
-    return value
+_port = a.whole_number(0, 65535, noun="a port number", bounds="in 0-65535 (0: a free port)")
 
 
 def add_parser(sub):

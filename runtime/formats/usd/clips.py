@@ -22,9 +22,9 @@ import os
 from dataclasses import dataclass
 from pathlib import Path
 
-from ...atomic_io import atomic_path
 from ...errors import OutputError
-from .stage import _pxr_first_line as _first_line, _pxr
+from .layer import export_layer
+from .stage import _pxr
 
 CLIP_SET = "default"
 CLIP_SUFFIX = ".usdc"
@@ -67,24 +67,6 @@ def chunks(times, n):
     return [list(times[i:i + n]) for i in range(0, len(times), n)]
 
 
-def _export(layer, path, what):
-    """Export an Sdf layer to ``path`` atomically (creating its folder); OutputError with
-    pxr's reason."""
-    _, _, Tf, _, _, _ = _pxr()
-    path = Path(path)
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise OutputError(f"{path.parent}: cannot create the folder ({exc.strerror})") from None
-    with atomic_path(path) as tmp:
-        try:
-            ok = layer.Export(str(tmp))
-        except Tf.ErrorException as exc:
-            raise OutputError(f"{path}: cannot write the {what}: {_first_line(exc)}") from None
-        if not ok:
-            raise OutputError(f"{path}: USD could not write the {what}")
-
-
 def _time_sampled(layer):
     """Paths of the attribute specs of ``layer`` that hold time samples."""
     _, Sdf, _, _, _, _ = _pxr()
@@ -112,7 +94,7 @@ def take_clip(layer, path):
             for t in layer.ListTimeSamplesForPath(attr_path):
                 clip.SetTimeSample(attr_path, t, layer.QueryTimeSample(attr_path, t))
             del dst
-    _export(clip, path, "clip layer")
+    export_layer(clip, path, "clip layer", make_folder=True)
     clear_time_samples(layer, paths)
     return len(paths)
 
@@ -153,7 +135,7 @@ def write_manifest(files, clip_paths, roots):
         part = Usd.ClipsAPI.GenerateClipManifestFromLayers(layers, Sdf.Path(root))
         for spec in part.rootPrims:
             Sdf.CopySpec(part, spec.path, manifest, spec.path)
-    _export(manifest, files.manifest, "clip manifest")
+    export_layer(manifest, files.manifest, "clip manifest", make_folder=True)
 
 
 def write_root(files, frame_chunks, roots, metadata, info):
@@ -193,5 +175,5 @@ def write_root(files, frame_chunks, roots, metadata, info):
             layer.pseudoRoot.SetInfo(key, metadata[key])
     layer.startTimeCode, layer.endTimeCode = first, last
     layer.customLayerData = {"neuralmls": dict(info, clips=len(frame_chunks))}
-    _export(layer, files.root, "root layer")
+    export_layer(layer, files.root, "root layer", make_folder=True)
     return layer

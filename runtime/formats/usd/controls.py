@@ -30,9 +30,9 @@ from pathlib import Path
 
 import numpy as np
 
-from ...atomic_io import atomic_path
-from ...errors import ControlPointError, OutputError, UsageError
-from .stage import _pxr_first_line as _first_line, _pxr, open_stage
+from ...errors import ControlPointError, UsageError
+from .layer import export_layer
+from .stage import _pxr, open_stage
 
 SCOPE = "NeuralMLS"
 NAME_ATTR = "neuralmls:name"
@@ -106,14 +106,7 @@ def write_controls(path, names, positions, digest, rig_name, space=StageSpace(),
                                          "meters_per_unit": space.meters_per_unit}}
     layer.documentation = (f"NeuralMLS control points of {rig_name}: key these prims "
                            "(locators/empties), then 'neuralmls deform RIG SHOT --controls FILE'")
-    out = Path(path)
-    with atomic_path(out) as tmp:
-        try:
-            ok = layer.Export(str(tmp))
-        except Tf.ErrorException as exc:
-            raise OutputError(f"{out}: cannot write: {_first_line(exc)}") from None
-        if not ok:
-            raise OutputError(f"{out}: USD could not write the layer")
+    export_layer(layer, path, "controls layer")
     return scope
 
 

@@ -7,9 +7,11 @@ from pathlib import Path
 
 import numpy as np
 
+from ...atomic_io import atomic_path
+from ...errors import OutputError
 from ...transforms import matrix_to_quaternion, nearest_rotation, quat_multiply
 from .normals import _as_vt
-from .stage import _pxr, _usd_time
+from .stage import _pxr, _pxr_first_line, _usd_time
 
 
 def _set_instancer(dst, value, moved_local, local_maps, lin, orient, ut):
@@ -111,3 +113,22 @@ def _restore_leaks(source, stage, deformed, times_of):
         if changed:
             restored.append(path)
     return restored
+
+
+def export_layer(layer, path, what, make_folder=False):
+    """Export the Sdf ``layer`` to ``path`` atomically (``make_folder``: creating its
+    folder first); OutputError with pxr's reason, naming ``what`` was written."""
+    _, _, Tf, _, _, _ = _pxr()
+    path = Path(path)
+    if make_folder:
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise OutputError(f"{path.parent}: cannot create the folder ({exc.strerror})") from None
+    with atomic_path(path) as tmp:
+        try:
+            ok = layer.Export(str(tmp))
+        except Tf.ErrorException as exc:
+            raise OutputError(f"{path}: cannot write the {what}: {_pxr_first_line(exc)}") from None
+        if not ok:
+            raise OutputError(f"{path}: USD could not write the {what}")
