@@ -68,13 +68,14 @@ def run(names, seconds, jobs, python=sys.executable, work=None):
                 continue
             log.close()
             running.remove(item)
+            for ws in (work / "tmp").glob(f"ws-{proc.pid}-*"):  # its own workspace only
+                shutil.rmtree(ws, ignore_errors=True)
             res = parse_log((work / "logs" / f"{name}.log").read_text(errors="replace"))
             res.update(name=name, rc=proc.returncode, seconds=round(time.monotonic() - t0))
             if proc.returncode != 0 and res["finding"] is None:
                 res["finding"] = f"exit {proc.returncode} (see fuzz/work/logs/{name}.log)"
             results[name] = res
             print(line(res), flush=True)
-    shutil.rmtree(work / "tmp", ignore_errors=True)
     old = json.loads((work / "results.json").read_text()) if (work / "results.json").is_file() else {}
     (work / "results.json").write_text(json.dumps({**old, **results}, indent=1))
     return results

@@ -68,8 +68,8 @@ class Workspace:
     emptied after every input."""
 
     def __init__(self, fixtures=FIXTURES):
-        (WORK / "tmp").mkdir(parents=True, exist_ok=True)  # (run_all.py empties it)
-        self.root = Path(tempfile.mkdtemp(prefix="ws-", dir=WORK / "tmp"))
+        (WORK / "tmp").mkdir(parents=True, exist_ok=True)  # (run_all.py removes it at exit)
+        self.root = Path(tempfile.mkdtemp(prefix=f"ws-{os.getpid()}-", dir=WORK / "tmp"))
         atexit.register(self.close)
         self.fixtures = Path(fixtures)
         self.scratch = self.root / "s"
