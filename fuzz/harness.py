@@ -29,6 +29,36 @@ for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA
 WARM_SEEDS = 40
 
 
+def _own_peak_rss():
+    """Make libFuzzer's -rss_limit_mb measure this process alone.
+
+    libFuzzer reads the peak RSS from getrusage, and Linux carries that count over an exec
+    from the memory of the process that started us: launched by a large parent (pytest
+    after a few hundred tests, 1.2 GB), the harness would report an out-of-memory before
+    its first input. A forked child starts its count anew, so when the inherited peak is
+    far above this process's own high-water mark (VmHWM), run ourselves again in one and
+    exit with its status."""
+    import resource
+    import signal
+    inherited_kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    try:
+        status = Path("/proc/self/status").read_text()
+    except OSError:
+        return
+    own_kb = next((int(line.split()[1]) for line in status.splitlines()
+                   if line.startswith("VmHWM:")), inherited_kb)
+    if inherited_kb <= own_kb + (64 << 10):
+        return
+    sys.stdout.flush()
+    sys.stderr.flush()
+    pid = os.fork()
+    if pid == 0:  # the child: a fresh peak-RSS count from here on
+        os.execv(sys.executable, [sys.executable, *sys.argv])
+    signal.signal(signal.SIGTERM, lambda signum, _: os.kill(pid, signum))
+    _, wait_status = os.waitpid(pid, 0)
+    sys.exit(os.waitstatus_to_exitcode(wait_status))
+
+
 def _defaults(name, argv, max_len):
     work = Path(os.environ.get("NEURALMLS_FUZZ_WORK", HERE / "work"))
     flags = [a for a in argv if a.startswith("-")]
@@ -90,6 +120,7 @@ def replay(name, files):
 def main(argv):
     if len(argv) < 2 or argv[1].startswith("-"):
         sys.exit(__doc__)
+    _own_peak_rss()
     name, rest = argv[1], argv[2:]
     if rest[:1] == ["--replay"]:
         return replay(name, rest[1:])
