@@ -158,6 +158,31 @@ def deform_asset(rig, asset, output, targets=None, frames=None, temperature=None
                    if len(asset.points) else [])
     stages = dict.fromkeys(("read", "weights", "mls", "write"), 0.0)
     stages["read"] = read_seconds
+    max_disp = _deform_frames(rig, asset, frame_list, t, mode, weights, stages)
+    clock = time.perf_counter
+    info = {"rig_sha256": rig.sha256, "rig": os.path.basename(rig.path or ""),
+            "temperature": t, "mode": mode, "frames": len(frame_list),
+            "times": [tc for tc, _ in frame_list if tc is not None]}
+    t0 = clock()
+    notes = asset.write(output, info) if write else []
+    stages["write"] += clock() - t0
+    return DeformReport(
+        input=str(asset.path), output=str(output), format=fmt.name, points=len(asset.points),
+        pieces=len(asset.pieces), frames=len(frame_list), mode=mode, temperature=t,
+        max_displacement=max_disp,
+        control_point_error=max(control_point_error(rig, q, t, mode) for _, q in frame_list),
+        target_displacement=max(float(np.linalg.norm(q - rig.control_points, axis=1).max())
+                                for _, q in frame_list),
+        seconds=time.perf_counter() - start + read_seconds,
+        warnings=read_warnings + fingerprint + asset.warnings[len(read_warnings):],
+        notes=notes, deformed=list(asset.pieces), skipped=[list(s) for s in asset.skipped],
+        details=asset.details(), description=asset.describe(),
+        stages={k: round(v, 4) for k, v in stages.items()})
+
+
+def _deform_frames(rig, asset, frame_list, t, mode, weights, stages):
+    """Every sample of every frame: weights, MLS, handed back to the asset; adds the
+    seconds spent to ``stages`` and returns the largest displacement of a point."""
     clock = time.perf_counter
     max_disp = 0.0
     for tc, q in frame_list:
@@ -182,24 +207,7 @@ def deform_asset(rig, asset, output, targets=None, frames=None, temperature=None
             stages["weights"] += t2 - t1
             stages["mls"] += t3 - t2
             stages["write"] += clock() - t3
-    info = {"rig_sha256": rig.sha256, "rig": os.path.basename(rig.path or ""),
-            "temperature": t, "mode": mode, "frames": len(frame_list),
-            "times": [tc for tc, _ in frame_list if tc is not None]}
-    t0 = clock()
-    notes = asset.write(output, info) if write else []
-    stages["write"] += clock() - t0
-    return DeformReport(
-        input=str(asset.path), output=str(output), format=fmt.name, points=len(asset.points),
-        pieces=len(asset.pieces), frames=len(frame_list), mode=mode, temperature=t,
-        max_displacement=max_disp,
-        control_point_error=max(control_point_error(rig, q, t, mode) for _, q in frame_list),
-        target_displacement=max(float(np.linalg.norm(q - rig.control_points, axis=1).max())
-                                for _, q in frame_list),
-        seconds=time.perf_counter() - start + read_seconds,
-        warnings=read_warnings + fingerprint + asset.warnings[len(read_warnings):],
-        notes=notes, deformed=list(asset.pieces), skipped=[list(s) for s in asset.skipped],
-        details=asset.details(), description=asset.describe(),
-        stages={k: round(v, 4) for k, v in stages.items()})
+    return max_disp
 
 
 def deform(rig, asset_path, targets=None, output=None, temperature=None, mode=None,

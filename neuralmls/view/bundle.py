@@ -200,6 +200,26 @@ def poses_of(spec, rig):
 
 
 # --------------------------------------------------------------------------- the view
+def _add_graphs(files, portable, manifest, model_bytes, rig, modes, page_network, where):
+    """Add the view's ONNX graphs to ``files`` (MLS per mode, the lock for the heat map, and
+    the weight network when the page runs it); returns their entries for view.json."""
+    graphs = portable.build_graphs(manifest, model_bytes, anchors=rig.anchor_logits, modes=modes,
+                                   where=where)
+    chosen = {f"mls_{m}": graphs[f"mls_{m}"] for m in modes}
+    if page_network:
+        chosen["weights"] = graphs["weights"]
+    chosen["lock"] = portable.lock_graph(manifest, model_bytes, anchors=rig.anchor_logits,
+                                         where=where)
+    graph_meta = {}
+    for key, proto in chosen.items():
+        data = proto.SerializeToString()
+        url = f"graphs/{key}.onnx"
+        files[url] = data
+        graph_meta[key] = {"file": url, "sha256": _sha(data), "bytes": len(data),
+                           "nodes": len(proto.graph.node)}
+    return graph_meta
+
+
 def build_view(rig_path, asset_path, deformation=None, logits="auto", modes=None,
                expect_sha256=None, options=None, progress=None):
     """Every file of the view of ``asset_path`` posed with the rig at ``rig_path``.
@@ -232,22 +252,10 @@ def build_view(rig_path, asset_path, deformation=None, logits="auto", modes=None
 
     say("building the portable graphs")
     manifest, model_bytes = read_rig(rig_path, expect_sha256=expect_sha256)
-    graphs = portable.build_graphs(manifest, model_bytes, anchors=rig.anchor_logits, modes=modes,
-                                   where=str(rig_path))
     page_network = logits == "page" or (logits == "auto" and n <= PAGE_NETWORK_POINTS)
-    chosen = {f"mls_{m}": graphs[f"mls_{m}"] for m in modes}
-    if page_network:
-        chosen["weights"] = graphs["weights"]
-    chosen["lock"] = portable.lock_graph(manifest, model_bytes, anchors=rig.anchor_logits,
-                                         where=str(rig_path))
     files = dict(page)
-    graph_meta = {}
-    for key, proto in chosen.items():
-        data = proto.SerializeToString()
-        url = f"graphs/{key}.onnx"
-        files[url] = data
-        graph_meta[key] = {"file": url, "sha256": _sha(data), "bytes": len(data),
-                           "nodes": len(proto.graph.node)}
+    graph_meta = _add_graphs(files, portable, manifest, model_bytes, rig, modes, page_network,
+                             where=str(rig_path))
     mesh = points.astype("<f4").tobytes() + tris.astype("<u4").tobytes()
     files["mesh.bin"] = mesh
     logits_meta = None
