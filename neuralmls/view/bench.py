@@ -52,12 +52,6 @@ def teapot_with(points_at_least):
     return np.asarray(v, dtype=np.float64), np.asarray(f, dtype=np.int64)
 
 
-def _write_obj(path, v, f):
-    with open(path, "w") as fh:
-        np.savetxt(fh, v, fmt="v %.9g %.9g %.9g")
-        np.savetxt(fh, f + 1, fmt="f %d %d %d")
-
-
 class _Quiet(SimpleHTTPRequestHandler):
     def log_message(self, format, *args):  # noqa: A002 - the base class's signature
         pass
@@ -103,17 +97,18 @@ def bench_view(rig_path, console=None, log=None, sizes=(50_000, 120_000), timeou
     say = (lambda text: log(console, text)) if log else (lambda text: None)
     why = missing()
     if why:
-        say(f"9. neuralmls view: skipped ({why})")
+        say(f"10. neuralmls view: skipped ({why})")
         return {"skipped": why}
     from playwright.sync_api import sync_playwright
 
     from neuralmls.runtime import Rig
+    from neuralmls.runtime.formats.obj import write_mesh
     from .bundle import build_view, write_export
     from .server import ViewServer
     rig = Rig.load(rig_path, cache=False)
     rest = np.asarray(rig.control_points, dtype=np.float64)
     out = {"targets": TARGETS}
-    say("9. neuralmls view in headless chromium (software WebGL), measured by the page "
+    say("10. neuralmls view in headless chromium (software WebGL), measured by the page "
         f"(ready from navigation; median of {POSES} pose updates and {len(TEMPERATURES)} "
         "temperature changes, each until drawn)")
     with tempfile.TemporaryDirectory() as tmp, sync_playwright() as pw:
@@ -122,7 +117,7 @@ def bench_view(rig_path, console=None, log=None, sizes=(50_000, 120_000), timeou
             for size in sizes:
                 v, f = teapot_with(size)
                 asset = Path(tmp) / f"teapot_{len(v)}.obj"
-                _write_obj(asset, v, f)
+                write_mesh(asset, v, f, digits=9)
                 t0 = time.perf_counter()
                 view = build_view(rig_path, asset)
                 build_s = time.perf_counter() - t0
