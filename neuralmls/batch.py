@@ -1,4 +1,4 @@
-"""Batch jobs run on Dask: a manifest (:mod:`neuralmls.manifest`) of train/deform jobs,
+"""Batch jobs run on Dask: a manifest (:mod:`neuralmls.manifest`) of train, deform and shot jobs,
 resumable and failure-isolated.
 
 Execution: deform jobs sharing a (rig, asset) pair run as one task, so a worker loads the

@@ -28,8 +28,8 @@ def build_parser():
     from .args import Parser
     parser = Parser(prog="neuralmls",
                     description="NeuralMLS: train a learned weight field on a shape's control "
-                                "points, export it to ONNX, deform OBJ/PLY/XYZ/USD/glTF assets with "
-                                "rigid MLS.")
+                                "points, export it to ONNX, deform OBJ/PLY/XYZ/STL/OFF/USD/glTF "
+                                "assets with rigid MLS.")
     parser.add_argument("--version", action="store_true",
                         help="print the version and exit (with --verbose: the dependencies' "
                              "versions and which compiled kernels are active, and why not)")

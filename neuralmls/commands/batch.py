@@ -27,7 +27,7 @@ def seconds(text):
 
 
 def add_parser(sub):
-    p = sub.add_parser(NAME, help="run a manifest of train/deform jobs (Dask)",
+    p = sub.add_parser(NAME, help="run a manifest of train, deform and shot jobs (Dask)",
                        description=__doc__)
     p.add_argument("manifest", help="jobs.yaml or jobs.json")
     p.add_argument("--workers", type=workers, default=None,

@@ -25,7 +25,7 @@ def add_parser(sub):
                                    "only; --export writes a static folder instead. Needs onnx "
                                    "(the 'view' or 'train' extra). See docs/viewer.md.")
     p.add_argument("rig", help="rig file written by 'neuralmls train'")
-    p.add_argument("asset", help="OBJ, PLY, XYZ, USD or glTF asset (rest pose)")
+    p.add_argument("asset", help="OBJ, PLY, XYZ, STL, OFF, USD or glTF asset (rest pose)")
     p.add_argument("--deformation", "-d", default=None, metavar="JSON[:NAME]",
                    help="deformation file whose poses the page offers; ':NAME' (or a file "
                         "with one deformation) shows that pose at start")
