@@ -170,3 +170,15 @@ def lift_targets(rig):
     for i, name in enumerate(rig.names):
         q[i] += LIFT.get(name, (0.0, 0.0, 0.0))
     return q
+
+
+@pytest.fixture(scope="module")
+def cluster():
+    """A real local Dask cluster (two worker processes) and its client, per test module."""
+    from distributed import Client, LocalCluster
+    c = LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=":0",
+                     silence_logs=50)
+    client = Client(c)
+    yield client
+    client.close()
+    c.close()

@@ -48,17 +48,6 @@ def _report_lines(path):
     return [json.loads(line) for line in Path(path).read_text().splitlines()]
 
 
-@pytest.fixture(scope="module")
-def cluster():
-    from distributed import Client, LocalCluster
-    c = LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=":0",
-                     silence_logs=50)
-    client = Client(c)
-    yield client
-    client.close()
-    c.close()
-
-
 def _manifest(ws, extra_jobs=()):
     jobs = [
         {"train": {"asset": "chair_b/model.obj", "control_points": "chair_b/control_points.json",

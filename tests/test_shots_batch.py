@@ -24,17 +24,6 @@ CLIPS = 3
 MOVES = {"spout_tip": (0.0, 0.08, -0.05), "lid_knob": (0.0, 0.03, 0.0)}
 
 
-@pytest.fixture(scope="module")
-def cluster():
-    from distributed import Client, LocalCluster
-    c = LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=":0",
-                     silence_logs=50)
-    client = Client(c)
-    yield client
-    client.close()
-    c.close()
-
-
 def _workspace(tmp_path, rig):
     import yaml
 
