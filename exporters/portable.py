@@ -199,6 +199,28 @@ def lock_graph(manifest, model_bytes, anchors=None, where="<rig>"):
                   + (lock["form"] + " lock" if lock else "no lock"))
 
 
+def pose_graph(manifest, mode):
+    """points, weights, targets -> deformed, linear: MLS from the rig's weights (no network,
+    no softmax, no lock), the part of ``mls_<mode>`` that depends on the targets, for a
+    host that keeps the weights between poses (``neuralmls view``: the lock graph runs
+    once per temperature, this once per pose). ``lock_graph`` then ``pose_graph`` compute
+    exactly what ``mls_<mode>`` computes: the weights cross between them as the same
+    float32 values. Not part of :func:`export_portable`."""
+    k = len(manifest["control_points"]["names"])
+    cps = np.asarray(manifest["control_points"]["positions"], dtype=np.float64)
+    b = GraphBuilder("mls/")
+    out, lin = mls_nodes(b, INPUT_POINTS, OUTPUT_WEIGHTS, INPUT_TARGETS, cps, mode)
+    _rename_output(b, out, OUTPUT_DEFORMED)
+    _rename_output(b, lin, OUTPUT_LINEAR)
+    return _model(f"neuralmls_pose_{mode}", b.nodes, b.initializers,
+                  [_value(INPUT_POINTS, TensorProto.FLOAT, ["N", 3]),
+                   _value(OUTPUT_WEIGHTS, TensorProto.FLOAT, ["N", k]),
+                   _value(INPUT_TARGETS, TensorProto.FLOAT, [k, 3])],
+                  [_value(OUTPUT_DEFORMED, TensorProto.FLOAT, ["N", 3]),
+                   _value(OUTPUT_LINEAR, TensorProto.FLOAT, ["N", 3, 3])],
+                  f"{mode} MLS of the points for the targets, from the rig's weights")
+
+
 def signature(proto):
     """{"inputs": [...], "outputs": [...]}: name, dtype and shape ("N" dynamic) of each."""
     def describe(values):

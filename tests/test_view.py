@@ -45,14 +45,14 @@ def browser():
 
 @pytest.fixture
 def open_view(browser):
-    """open(rig, asset, **build_view options) -> (Page, View), served on 127.0.0.1; the
-    page's console must stay free of errors."""
+    """open(rig, asset, query="", **build_view options) -> (Page, View), served on
+    127.0.0.1 (the page's URL + ``query``); the page's console must stay free of errors."""
     opened = []
 
-    def open_(rig, asset, **kw):
+    def open_(rig, asset, query="", **kw):
         view = build_view(rig, asset, **kw)
         server = ViewServer(view.files).start()
-        page = view_browser.Page(browser, server.url)
+        page = view_browser.Page(browser, server.url, query=query)
         opened.append((page, server))
         page.wait_ready()
         return page, view
@@ -153,9 +153,10 @@ def _shown_match(page):
 
 def test_obj_drag_save_matches_deform(open_view, teapot_rig, teapot_paths, tmp_path):
     asset = _obj_with_materials(teapot_paths, tmp_path)
-    page, view = open_view(teapot_rig, asset, logits="page")
+    # three workers, each running the network and the graphs on its own slice of the points
+    page, view = open_view(teapot_rig, asset, query="?workers=3", logits="page")
     state = page.js("window.neuralmls.state()")
-    assert state["display"] == "obj" and not state["precomputed"] and state["threads"] >= 1
+    assert state["display"] == "obj" and not state["precomputed"] and state["workers"] == 3
     assert "asset/teapot.mtl" in view.files
     shown = page.js("window.neuralmls.shownMaps()")
     assert sum(map(len, shown)) > len(open_asset(asset).points)  # one vertex per face corner
@@ -177,7 +178,7 @@ def test_obj_drag_save_matches_deform(open_view, teapot_rig, teapot_paths, tmp_p
 
 def test_gltf_mode_temperature_heat_map(open_view, teapot_rig, teapot_paths, tmp_path):
     asset = _gltf_teapot(teapot_paths, tmp_path)
-    page, view = open_view(teapot_rig, asset, logits="page")
+    page, view = open_view(teapot_rig, asset, query="?workers=2", logits="page")  # heat map: two slices
     assert page.js("window.neuralmls.state().display") == "gltf"
     _drag_gizmo(page, "lid_knob", "X", pixels=(40, 0))
     page.page.select_option("#mode", "similarity")
@@ -205,9 +206,9 @@ def test_gltf_mode_temperature_heat_map(open_view, teapot_rig, teapot_paths, tmp
 def test_usd_stage_precomputed_logits_and_load_pose(open_view, teapot_rig, tmp_path):
     from neuralmls.service import demo_stage
     stage = demo_stage()
-    page, view = open_view(teapot_rig, stage, logits="precomputed")
+    page, view = open_view(teapot_rig, stage, query="?workers=2", logits="precomputed")
     state = page.js("window.neuralmls.state()")
-    assert state["display"] == "buffers" and state["precomputed"]
+    assert state["display"] == "buffers" and state["precomputed"] and state["workers"] == 2
     assert "logits.bin" in view.files and "graphs/weights.onnx" not in view.files
     _drag_gizmo(page, "handle_top", "Z", pixels=(-35, 10))
     saved = _save(page, tmp_path, "handle")
@@ -254,7 +255,8 @@ def test_page_under_its_csp_and_export_single_threaded(browser, teapot_rig, teap
     with ViewServer(view.files).start() as server:
         page = view_browser.Page(browser, server.url, bypass_csp=False)
         page.wait_ready()
-        assert "wasm thread" in page.page.locator("#status").inner_text()
+        assert "one wasm thread each" in page.page.locator("#status").inner_text()
+        assert page.js("window.neuralmls.state().workers") == 1  # a small mesh: one worker
         page.close()
     folder = tmp_path / "static"
     assert main(["view", str(teapot_rig), str(teapot_paths[0]), "--export", str(folder), "-q"]) == 0

@@ -122,7 +122,7 @@ def test_view_files_and_export(teapot_rig, teapot_paths, tmp_path):
     logits = np.frombuffer(view.files["logits.bin"], "<f4").reshape(n, k)
     rig = Rig.load(teapot_rig, cache=False)
     assert np.abs(logits - rig.logits(points.astype(np.float32).astype(np.float64))).max() < 1e-5
-    assert "graphs/weights.onnx" not in view.files and "graphs/mls_rigid.onnx" in view.files
+    assert "graphs/weights.onnx" not in view.files and "graphs/pose_rigid.onnx" in view.files
     small = build_view(teapot_rig, teapot_paths[0])  # auto: a small mesh runs the network
     assert small.meta["logits"] is None and "graphs/weights.onnx" in small.files
     before = sorted(p.name for p in tmp_path.iterdir())

@@ -10,9 +10,10 @@ class Page:
     bypass_csp : Playwright's own evaluate calls are script evaluation, which the view's
         Content-Security-Policy forbids; the tests that read the page's state bypass it
         (one test loads the page under its CSP and checks it reaches 'ready' unaided).
+    query : appended to the page's URL (e.g. ``?workers=3``)
     """
 
-    def __init__(self, browser, url, bypass_csp=True, downloads=True):
+    def __init__(self, browser, url, bypass_csp=True, downloads=True, query=""):
         self.context = browser.new_context(bypass_csp=bypass_csp, viewport=VIEWPORT,
                                            accept_downloads=downloads)
         self.page = self.context.new_page()
@@ -23,7 +24,7 @@ class Page:
         # offline: every request the page makes is to its own server (or data:/blob:)
         self.page.on("request", lambda r: None if r.url.startswith((url, "data:", "blob:"))
                      else self.errors.append(f"request outside the view: {r.url}"))
-        self.page.goto(url)
+        self.page.goto(url + query)
 
     def wait_ready(self, timeout_s=180):
         self.page.wait_for_selector("body.ready, body.failed", state="attached", timeout=timeout_s * 1000)

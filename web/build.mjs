@@ -1,5 +1,6 @@
 // Build the page of `neuralmls view` into neuralmls/view/static (package data):
 //   viewer.js   the page's code with three.js, bundled and minified by esbuild
+//   worker.js   the page's workers (onnxruntime-web on a slice of the points), by esbuild
 //   index.html  the page
 //   ort/        onnxruntime-web's wasm build as npm ships it (ort.wasm.min.mjs, its
 //               emscripten loader and .wasm), loaded by viewer.js at run time from the
@@ -26,10 +27,15 @@ await build({
   bundle: true, minify: true, format: "esm", target: "es2022", legalComments: "eof",
   outfile: path.join(tmp, "viewer.js"), logLevel: "warning",
 });
+await build({
+  entryPoints: [path.join(here, "src", "worker.js")],
+  bundle: true, minify: true, format: "esm", target: "es2022", legalComments: "eof",
+  outfile: path.join(tmp, "worker.js"), logLevel: "warning",
+});
 fs.copyFileSync(path.join(here, "src", "index.html"), path.join(tmp, "index.html"));
 for (const f of ORT_FILES) fs.copyFileSync(path.join(ortDist, f), path.join(tmp, "ort", f));
 const files = {};
-for (const rel of ["index.html", "viewer.js", ...ORT_FILES.map((f) => "ort/" + f)]) {
+for (const rel of ["index.html", "viewer.js", "worker.js", ...ORT_FILES.map((f) => "ort/" + f)]) {
   files[rel] = createHash("sha256").update(fs.readFileSync(path.join(tmp, rel))).digest("hex");
 }
 fs.writeFileSync(path.join(tmp, "build.json"), JSON.stringify({

@@ -5,8 +5,9 @@ For each mesh size (the bundled teapot, subdivided until it has at least that ma
 vertices): page ready (from navigation, weights included), the median pose update (a
 control point moved through the page's own update path, until the new positions are
 drawn and ``gl.finish`` returns) and the median temperature change; once served by
-``neuralmls view`` (COOP/COEP: wasm threads) and once as the static export from a plain
-static server (no special headers: one wasm thread). Targets (issue #24), reported, not
+``neuralmls view`` (COOP/COEP) and once as the static export from a plain static server
+(no special headers). Either way the page runs its graphs in one worker per core (up to
+4), each onnxruntime-web with one wasm thread. Targets (issue #24), reported, not
 asserted: ready <= 10 s, pose and temperature <= 100 ms median, for >= 50k vertices.
 """
 
@@ -85,7 +86,8 @@ def _measure(browser, url, names, rest, timeout_s):
                 "pose_ms": statistics.median(timings["pose"]),
                 "pose_all_ms": timings["pose"],
                 "temperature_ms": statistics.median(timings["temperature"]),
-                "threads": state["threads"], "precomputed_logits": state["precomputed"],
+                "workers": state["workers"], "threads": state["threads"],
+                "precomputed_logits": state["precomputed"],
                 "errors": errors}
     finally:
         context.close()
@@ -143,8 +145,8 @@ def bench_view(rig_path, console=None, log=None, sizes=(50_000, 120_000), timeou
                     if "error" in r:
                         say(f"   {len(v):>8,} points, {kind}: error: {r['error']}")
                         continue
-                    say(f"   {len(v):>8,} points, {kind:<6} ({r['threads']} wasm thread"
-                        f"{'s' if r['threads'] > 1 else ''}, logits "
+                    say(f"   {len(v):>8,} points, {kind:<6} ({r['workers']} worker"
+                        f"{'s' if r['workers'] > 1 else ''}, logits "
                         f"{'precomputed' if r['precomputed_logits'] else 'in the page'}): ready "
                         f"{r['ready_s']:.1f} s (target <= 10), pose {r['pose_ms']:.0f} ms "
                         f"(<= 100), temperature {r['temperature_ms']:.0f} ms (<= 100); load "

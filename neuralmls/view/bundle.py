@@ -1,19 +1,22 @@
 """The files of one view, made in memory: the page, the rig's graphs, the asset.
 
 ``build_view(rig, asset)`` -> :class:`View`, whose ``files`` maps each URL path of the view
-(``index.html``, ``view.json``, ``graphs/mls_rigid.onnx``, ``asset/model.mtl``, ...) to its
+(``index.html``, ``view.json``, ``graphs/pose_rigid.onnx``, ``asset/model.mtl``, ...) to its
 bytes. Nothing is written (:func:`write_export` writes a static folder of them).
 
 - The page (``static/``, built from ``web/`` by esbuild at set-up or wheel build time):
-  ``index.html``, ``viewer.js`` (the page with three.js), ``ort/`` (onnxruntime-web's wasm
+  ``index.html``, ``viewer.js`` (the page with three.js), ``worker.js`` (onnxruntime-web
+  on a slice of the points: the page runs one per core), ``ort/`` (onnxruntime-web's wasm
   build).
 - The asset as the runtime reads it (``mesh.bin``: float32 points in the rig's space, in
   the order ``positions()`` and ``neuralmls deform`` use, then uint32 triangles), so every
   format shows; OBJ (with its MTL files and textures), PLY and glTF (with its buffers and
   images) are also served as they are, for three.js's loaders to show their materials.
-- The rig's portable graphs (:mod:`neuralmls.exporters.portable`): ``mls_<mode>`` for each
-  mode, ``lock`` (weights from logits: the heat map), and ``weights`` (the network) when
-  the page evaluates the network itself; for larger meshes (more than
+- The rig's graphs, built as the portable ones are (:mod:`neuralmls.exporters.portable`):
+  ``lock`` (points, logits, T -> the rig's weights: once per temperature, and the heat
+  map), ``pose_<mode>`` for each mode (points, weights, targets -> deformed, linear: once
+  per pose; with ``lock`` it computes exactly what ``mls_<mode>`` does), and ``weights``
+  (the network) when the page evaluates the network itself; for larger meshes (more than
   :data:`PAGE_NETWORK_POINTS` points) the logits are computed here by the runtime and
   shipped as ``logits.bin`` with its sha256, which the page checks.
 - ``view.json``: what the page needs to know (control points, defaults, each file's sha256,
@@ -38,8 +41,8 @@ FORMAT_VERSION = 1
 PAGE_NETWORK_POINTS = 20_000  # above this, the logits are precomputed (see docs/viewer.md)
 LOGITS_CHOICES = ("auto", "page", "precomputed")
 SHOWN_FILE_LIMIT = 1 << 30  # bytes of one asset file, material or texture served as it is
-STATIC_FILES = ("index.html", "viewer.js", "ort/ort.wasm.min.mjs", "ort/ort-wasm-simd-threaded.mjs",
-                "ort/ort-wasm-simd-threaded.wasm")
+STATIC_FILES = ("index.html", "viewer.js", "worker.js", "ort/ort.wasm.min.mjs",
+                "ort/ort-wasm-simd-threaded.mjs", "ort/ort-wasm-simd-threaded.wasm")
 SHOWN_FORMATS = {"obj": "obj", "ply": "ply", "gltf": "gltf"}  # format name -> page loader
 _MTL_MAPS = ("map_ka", "map_kd", "map_ks", "map_ke", "map_ns", "map_d", "map_bump", "bump",
              "disp", "decal", "norm", "map_pr", "map_pm", "map_ps", "refl")
@@ -201,13 +204,12 @@ def poses_of(spec, rig):
 
 # --------------------------------------------------------------------------- the view
 def _add_graphs(files, portable, manifest, model_bytes, rig, modes, page_network, where):
-    """Add the view's ONNX graphs to ``files`` (MLS per mode, the lock for the heat map, and
-    the weight network when the page runs it); returns their entries for view.json."""
-    graphs = portable.build_graphs(manifest, model_bytes, anchors=rig.anchor_logits, modes=modes,
-                                   where=where)
-    chosen = {f"mls_{m}": graphs[f"mls_{m}"] for m in modes}
+    """Add the view's ONNX graphs to ``files`` (the lock, a pose graph per mode, and the
+    weight network when the page runs it); returns their entries for view.json."""
+    chosen = {f"pose_{m}": portable.pose_graph(manifest, m) for m in modes}
     if page_network:
-        chosen["weights"] = graphs["weights"]
+        chosen["weights"] = portable.build_graphs(manifest, model_bytes, anchors=rig.anchor_logits,
+                                                  modes=(), where=where)["weights"]
     chosen["lock"] = portable.lock_graph(manifest, model_bytes, anchors=rig.anchor_logits,
                                          where=where)
     graph_meta = {}

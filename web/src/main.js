@@ -21,6 +21,7 @@ import { sha256 } from "./sha256.js";
 
 const $ = (id) => document.getElementById(id);
 const BLANK_PNG = "data:image/png;base64,iVBORw0KGgoAAAANSUhEUgAAAAEAAAABCAYAAAAfFcSJAAAADUlEQVR42mP8/5+hHgAHggJ/PchI7wAAAABJRU5ErkJggg==";
+const WARM_RUNS = 8, WARM_MS = 2500; // poses run before the page is ready (worker.js: warm)
 const MATCH_TOLERANCE = 1e-6; // of the diagonal: a displayed vertex is the asset point there
 
 // ------------------------------------------------------------------ page API (tests, bench)
@@ -61,9 +62,9 @@ async function fetchBytes(url, expectSha) {
 }
 
 // ------------------------------------------------------------------ state
-let meta, ort, n, k, restPoints, triangles, logits, diag;
+let meta, n, k, restPoints, triangles, diag;
 let temperature, mode;
-const sessions = {};
+let pool = null, weightsAt = null;
 let deformed = null, linear = null, weightsCache = null;
 let scene, camera, renderer, labels, orbit, gizmo, displays = [], displayNote = "";
 const handles = [];
@@ -75,43 +76,85 @@ function render() {
   labels.render(scene, camera);
 }
 
-async function session(key) {
-  if (!sessions[key]) {
+// ------------------------------------------------------------------ workers
+// The graphs run in a few workers (worker.js), each onnxruntime-web with one wasm thread on
+// a contiguous slice of the points: the graphs are per point, so the slices run in
+// parallel on separate cores and give what one run over all points gives. The page thread
+// only draws and handles events.
+function workerCount() {
+  const asked = Number(new URLSearchParams(location.search).get("workers"));
+  const cores = navigator.hardwareConcurrency || 1;
+  // ?workers=N (at most 16) or one per core up to 4, and no more than one per 4096 points
+  const count = asked >= 1 ? Math.min(Math.floor(asked), 16) : Math.min(4, cores, Math.ceil(n / 4096));
+  return Math.max(1, Math.min(count, n));
+}
+
+function makePool(count) {
+  const done = new Array(count).fill(0);
+  const workers = [];
+  for (let i = 0; i < count; i++) {
+    const worker = new Worker(new URL("worker.js", import.meta.url), { type: "module" });
+    const waiting = new Map();
+    let next = 0;
+    const stop = (err) => { for (const w of waiting.values()) w.reject(err); waiting.clear(); };
+    worker.onmessage = (e) => {
+      const m = e.data;
+      if (m.progress !== undefined) {
+        done[i] = m.progress;
+        const sum = done.reduce((a, b) => a + b, 0);
+        progress(`weights: ${sum} / ${n} points`, sum / n);
+        return;
+      }
+      const w = waiting.get(m.id);
+      waiting.delete(m.id);
+      if (m.ok) w.resolve(m.result); else w.reject(new Error(m.error));
+    };
+    worker.onerror = (e) => { e.preventDefault(); stop(new Error(`a worker failed: ${e.message || "it did not start"}`)); };
+    worker.onmessageerror = () => stop(new Error("a worker's message could not be read"));
+    workers.push((op, args, transfer = []) => new Promise((resolve, reject) => {
+      const id = next++;
+      waiting.set(id, { resolve, reject });
+      worker.postMessage({ id, op, args }, transfer);
+    }));
+  }
+  const cuts = Array.from({ length: count + 1 }, (_, i) => Math.round((i * n) / count));
+  return {
+    count, cuts,
+    // op on every worker; argsOf(i, start, end) -> [args, transfer]
+    all: (op, argsOf = () => [{}]) => Promise.all(workers.map((call, i) => call(op, ...argsOf(i, cuts[i], cuts[i + 1])))),
+  };
+}
+
+async function startPool() {
+  const keys = ["lock", ...meta.modes.map((m) => `pose_${m}`), ...(meta.logits ? [] : ["weights"])];
+  const graphs = {};
+  await Promise.all(keys.map(async (key) => {
     const g = meta.graphs[key];
     if (!g) throw new Error(`the view holds no graph '${key}'`);
-    const bytes = await fetchBytes(g.file, g.sha256);
-    sessions[key] = await ort.InferenceSession.create(bytes, {
-      // "basic" (constant folding): the MLS graphs are elementwise columns that the
-      // higher levels do not speed up, and their session then takes about 2/3 as long to make
-      executionProviders: ["wasm"], graphOptimizationLevel: "basic",
-      // no busy-waiting worker threads between runs: the page draws meanwhile
-      extra: { session: { intra_op: { allow_spinning: "0" }, inter_op: { allow_spinning: "0" } } } });
-  }
-  return sessions[key];
+    graphs[key] = await fetchBytes(g.file, g.sha256);
+  }));
+  pool = makePool(workerCount());
+  const base = new URL("ort/", import.meta.url).href;
+  await pool.all("init", () => [{ ortUrl: base + "ort.wasm.min.mjs", wasmPaths: base, graphs, k,
+                                  mode: meta.defaults.mode, chunk: meta.chunk_points,
+                                  mlsChunk: meta.mls_chunk_points }]);
 }
 
 // ------------------------------------------------------------------ weights (logits)
-async function computeLogits() {
+async function loadWeights() {
+  let logits = null;
   if (meta.logits) {
     progress("loading the precomputed weights", 0.5);
     const bytes = await fetchBytes(meta.logits.file, meta.logits.sha256);
     if (bytes.byteLength !== 4 * n * k) throw new Error(`${meta.logits.file}: ${bytes.byteLength} bytes, expected ${4 * n * k}`);
-    return new Float32Array(bytes.buffer, bytes.byteOffset, n * k);
+    logits = new Float32Array(bytes.buffer, bytes.byteOffset, n * k);
+  } else {
+    progress(`weights: 0 / ${n} points`, 0);
   }
-  const net = await session("weights");
-  const out = new Float32Array(n * k);
-  const chunk = meta.chunk_points;
-  const one = new ort.Tensor("float32", Float32Array.of(1), []);
-  for (let i = 0; i < n; i += chunk) {
-    const m = Math.min(chunk, n - i);
-    progress(`weights: ${i} / ${n} points`, i / n);
-    const res = await net.run({ points: new ort.Tensor("float32", restPoints.subarray(3 * i, 3 * (i + m)), [m, 3]),
-                                temperature: one }, ["logits"]);
-    out.set(res.logits.data, i * k);
-    await frame(); // let the progress show
-  }
-  progress(`weights: ${n} / ${n} points`, 1);
-  return out;
+  await pool.all("load", (i, a, b) => {
+    const pts = restPoints.slice(3 * a, 3 * b), lg = logits ? logits.slice(k * a, k * b) : null;
+    return [{ points: pts, logits: lg }, lg ? [pts.buffer, lg.buffer] : [pts.buffer]];
+  });
 }
 
 // ------------------------------------------------------------------ deformation
@@ -122,22 +165,18 @@ function targetArray() {
 }
 
 async function deformNow() {
-  const mls = await session(`mls_${mode}`);
-  const targets = new ort.Tensor("float32", targetArray(), [k, 3]);
-  const t = new ort.Tensor("float32", Float32Array.of(temperature), []);
-  const out = new Float32Array(3 * n), lin = new Float32Array(9 * n);
-  const chunk = meta.mls_chunk_points;
-  const tg = performance.now();
-  for (let i = 0; i < n; i += chunk) {
-    const m = Math.min(chunk, n - i);
-    const res = await mls.run({
-      points: new ort.Tensor("float32", restPoints.subarray(3 * i, 3 * (i + m)), [m, 3]),
-      logits: new ort.Tensor("float32", logits.subarray(k * i, k * (i + m)), [m, k]),
-      targets, temperature: t });
-    out.set(res.deformed.data, 3 * i);
-    lin.set(res.linear.data, 9 * i);
-    res.deformed.dispose?.(); res.linear.dispose?.();
+  const tw = performance.now();
+  if (weightsAt !== temperature) { // the weights at this temperature, once
+    const t = temperature;
+    await pool.all("weights", () => [{ temperature: t }]);
+    weightsAt = t; weightsCache = null;
+    phase("weights", performance.now() - tw);
   }
+  const tg = performance.now();
+  const targets = targetArray();
+  const parts = await pool.all("pose", () => [{ targets, mode }]);
+  const out = new Float32Array(3 * n), lin = new Float32Array(9 * n);
+  parts.forEach((r, i) => { out.set(r.deformed, 3 * pool.cuts[i]); lin.set(r.linear, 9 * pool.cuts[i]); });
   deformed = out; linear = lin;
   const tu = performance.now();
   upload();
@@ -223,25 +262,18 @@ async function runUpdates() {
 
 function showStatus(dt) {
   $("status").textContent = `${n} points, ${k} control points\n` +
-    `last update ${dt.toFixed(1)} ms (${ort.env.wasm.numThreads} wasm thread${ort.env.wasm.numThreads > 1 ? "s" : ""})` +
+    `last update ${dt.toFixed(1)} ms (${pool.count} worker${pool.count > 1 ? "s" : ""}, one wasm thread each)` +
     (meta.logits ? "\nweights: precomputed logits" : "\nweights: network run in the page");
 }
 
 // ------------------------------------------------------------------ heat map
 async function selectedWeights() {
-  if (weightsCache && weightsCache.t === temperature) return weightsCache.w;
-  const lock = await session("lock");
+  if (weightsCache && weightsCache.t === weightsAt) return weightsCache.w;
+  const t = weightsAt;
+  const parts = await pool.all("getWeights");
   const w = new Float32Array(n * k);
-  const t = new ort.Tensor("float32", Float32Array.of(temperature), []);
-  const chunk = meta.mls_chunk_points;
-  for (let i = 0; i < n; i += chunk) {
-    const m = Math.min(chunk, n - i);
-    const res = await lock.run({ points: new ort.Tensor("float32", restPoints.subarray(3 * i, 3 * (i + m)), [m, 3]),
-                                 logits: new ort.Tensor("float32", logits.subarray(k * i, k * (i + m)), [m, k]),
-                                 temperature: t });
-    w.set(res.weights.data, i * k);
-  }
-  weightsCache = { t: temperature, w };
+  parts.forEach((r, i) => w.set(r.weights, k * pool.cuts[i]));
+  weightsCache = { t, w };
   return w;
 }
 
@@ -569,17 +601,9 @@ async function start() {
   $("title").textContent = `${meta.asset.name} · ${meta.rig.file}`;
   n = meta.asset.points; k = meta.control_points.names.length;
   progress("loading onnxruntime-web", 0.05);
-  ort = await import(new URL("ort/ort.wasm.min.mjs", import.meta.url).href);
-  ort.env.wasm.wasmPaths = new URL("ort/", import.meta.url).href;
-  // wasm threads need cross-origin isolation (neuralmls view's COOP/COEP); one core is
-  // left to the page itself (drawing, events): on 2 cores one thread measured faster
-  ort.env.wasm.numThreads = self.crossOriginIsolated
-    ? Math.max(1, Math.min(4, (navigator.hardwareConcurrency || 1) - 1)) : 1;
-  ort.env.logLevel = "error";
-  // the MLS graph's session (and onnxruntime's wasm, compiled off the main thread) is
-  // made while the asset loads
-  const mlsReady = session(`mls_${meta.defaults.mode}`);
-  mlsReady.catch(() => {}); // awaited below, where a failure is reported
+  // onnxruntime-web's workers and their sessions (the wasm compile) start while the asset loads
+  const poolReady = startPool();
+  poolReady.catch(() => {}); // awaited below, where a failure is reported
   progress("loading the asset", 0.1);
   const mesh = await fetchBytes(meta.mesh.file, meta.mesh.sha256);
   restPoints = new Float32Array(mesh.buffer, mesh.byteOffset, 3 * n).slice();
@@ -625,15 +649,21 @@ async function start() {
   gizmo.addEventListener("objectChange", () => { requestUpdate("pose"); });
   makeHandles();
 
-  logits = await computeLogits();
+  await poolReady;
+  await loadWeights();
   timings.steps.weights = performance.now() - t0;
   temperature = meta.defaults.temperature;
   mode = meta.defaults.mode;
   for (const m of meta.modes) { const o = document.createElement("option"); o.value = m; o.textContent = m; $("mode").appendChild(o); }
   $("mode").value = mode;
   setTemperatureUI(temperature);
-  progress("preparing the MLS graph", 0.9);
-  await mlsReady;
+  progress("warming up onnxruntime-web", 0.85);
+  await pool.all("weights", () => [{ temperature }]);
+  weightsAt = temperature;
+  const rest = Float32Array.from(meta.control_points.positions.flat());
+  const warmed = await pool.all("warm", () => [{ targets: rest, mode, runs: WARM_RUNS, ms: WARM_MS }]);
+  timings.steps.warm = Math.max(...warmed.map((r) => r.ms));
+  progress("posing", 0.95);
   if (meta.pose) {
     const p = meta.poses.find((q) => q.name === meta.pose);
     setTargets(p.targets);
@@ -718,7 +748,7 @@ Object.assign(api, {
   shownMaps: () => displays.map((d) => Array.from(d.map)),
   shownNormals: () => displays.map((d) => (d.normal ? Array.from(d.normal.array) : [])),
   state: () => ({ temperature, mode, selected: selected >= 0 ? meta.control_points.names[selected] : null,
-                  targets: Array.from(targetArray()), threads: ort.env.wasm.numThreads,
+                  targets: Array.from(targetArray()), workers: pool ? pool.count : 0, threads: 1,
                   precomputed: !!meta.logits, display: displayNote || meta.asset.display.kind,
                   points: n }),
   // screen position (CSS pixels in the page) of a control point, or of a point along one
