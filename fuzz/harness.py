@@ -90,6 +90,37 @@ def _not_instrumented():
     return []
 
 
+def array_safe_compare(atheris):
+    """Keep atheris's comparison tracing from leaking numpy arrays.
+
+    atheris rewrites every comparison in instrumented code into a call of
+    ``atheris._trace_cmp(a, b, op, counter, is_const)``, looked up on the module at each
+    call. Its native version keeps a reference to a result that is not a bool: every
+    ``buf == 10`` on an array leaked the whole boolean array, ~45 kB per OBJ input, until
+    libFuzzer's 1 GB limit stopped the run within two minutes (measured with tracemalloc
+    inside the fuzzed callback). Comparisons with an array operand are therefore done here
+    in Python (an array comparison gives libFuzzer nothing to learn from anyway); all the
+    others still go to the native tracer. Called before instrumenting (the warm-up) and
+    at every input, because ``atheris.Fuzz`` puts its native tracer back on the module
+    when it starts (a no-op once the wrapper is there). Only where the op argument is the
+    plain index into ``dis.cmp_op`` (Python 3.11; 3.12+ encode it differently)."""
+    import operator
+
+    import numpy as np
+    from atheris.version_dependent import CMP_OP_SHIFT_AMOUNT
+    native = atheris._trace_cmp
+    if CMP_OP_SHIFT_AMOUNT != 0 or getattr(native, "array_safe", False):
+        return
+    ops = (operator.lt, operator.le, operator.eq, operator.ne, operator.gt, operator.ge)
+
+    def trace_cmp(a, b, op, counter, is_const):
+        if isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
+            return ops[op](a, b)
+        return native(a, b, op, counter, is_const)
+    trace_cmp.array_safe = True
+    atheris._trace_cmp = trace_cmp
+
+
 def warm_up(name, ws, targets, seeds=WARM_SEEDS):
     """Run the target once on an empty input and on a few seeds before fuzzing: every
     module it imports lazily (torch for a batch train job's settings, numba's kernels...)
@@ -125,6 +156,7 @@ def main(argv):
     if rest[:1] == ["--replay"]:
         return replay(name, rest[1:])
     import atheris
+    array_safe_compare(atheris)
     with atheris.instrument_imports(include=["neuralmls"], exclude=_not_instrumented()):
         import targets
         if name not in targets.TARGETS:
@@ -138,6 +170,7 @@ def main(argv):
         warm_up(name, ws, targets)
 
     def one_input(data):
+        array_safe_compare(atheris)  # (a no-op once the wrapper is in place)
         targets.check(name, data, ws)
 
     atheris.Setup([argv[0], *_defaults(name, rest, target.max_len)], one_input)

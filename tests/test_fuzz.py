@@ -103,3 +103,42 @@ def test_log_parser_reads_libfuzzer_stats():
     crash = log + "=== Uncaught Python exception: ===\nKeyError: 'x'\n"
     assert parse_log(crash)["finding"] == "KeyError: 'x'"
     assert parse_log(log + "==1== ERROR: libFuzzer: timeout after 11 seconds\n")["finding"]
+
+
+def test_array_comparisons_in_instrumented_code_do_not_leak():
+    """atheris's native comparison tracer keeps every non-bool result alive: each
+    ``buf == 10`` on an array in an instrumented reader leaked the array (~45 kB per OBJ
+    input, 1 GB within two minutes). The harness's wrapper compares arrays itself: results
+    are the same for every operator, with a constant on either side, and memory stays flat."""
+    atheris = pytest.importorskip("atheris", reason="atheris (the 'fuzz' extra) is not installed")
+    import tracemalloc
+
+    import numpy as np
+
+    import harness
+    native = atheris._trace_cmp
+    try:
+        harness.array_safe_compare(atheris)
+        if atheris._trace_cmp is native:
+            pytest.skip("this Python encodes comparison ops differently (3.12+)")
+
+        @atheris.instrument_func
+        def compare(b, c):
+            return [b < c, b <= c, b == c, b != c, b > c, b >= c,
+                    b < 7, 7 <= b, b == 7, 7 != b, b > 7, 7 >= b, len(b) > 3]
+        b, c = np.arange(20) % 11, np.full(20, 5)
+        want = [b < c, b <= c, b == c, b != c, b > c, b >= c,
+                b < 7, 7 <= b, b == 7, 7 != b, b > 7, 7 >= b, True]
+        for got, expected in zip(compare(b, c), want, strict=True):
+            assert np.array_equal(got, expected)
+        big = np.arange(200_000) % 13
+        compare(big, big)
+        tracemalloc.start()
+        before = tracemalloc.get_traced_memory()[0]
+        for _ in range(30):
+            compare(big, big)
+        grown = tracemalloc.get_traced_memory()[0] - before
+        tracemalloc.stop()
+        assert grown < 1_000_000, f"{grown / 1e6:.1f} MB kept by 30 calls"  # leaking: ~70 MB
+    finally:
+        atheris._trace_cmp = native
