@@ -32,6 +32,15 @@ def wait_for_background():
         thread.join()
 
 
+def inline_helpers(numba, module_globals, names):
+    """Make the module globals ``names`` numba functions that the kernels calling them
+    inline (``inline="always"``): a kernel finds its helpers as module globals."""
+    inline = numba.njit(inline="always")
+    for name in names:
+        fn = module_globals[name]
+        module_globals[name] = inline(getattr(fn, "py_func", fn))
+
+
 class Kernels:
     """kernels = Kernels(globals(), {"scan": _scan}, helpers=("_number",), self_test=fn)
     kernels.get() -> {name: compiled} or None; kernels.error -> why None;
@@ -78,10 +87,7 @@ class Kernels:
                 return None
             for cache in (True, False):  # no writable cache folder: compile per process
                 try:
-                    inline = numba.njit(inline="always")
-                    for name in self._helpers:  # the kernels find them as module globals
-                        fn = self._globals[name]
-                        self._globals[name] = inline(getattr(fn, "py_func", fn))
+                    inline_helpers(numba, self._globals, self._helpers)
                     jit = numba.njit(nogil=True, cache=cache)
                     found = {name: jit(fn) for name, fn in self._functions.items()}
                     if self._self_test is not None:

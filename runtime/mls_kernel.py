@@ -3,7 +3,8 @@
 The same algorithm as :func:`neuralmls.runtime.mls._solve_block`, written as scalar code
 per point so nothing is materialised between steps: moments relative to the dominant
 control point, the normalised covariance, the top eigenvalue of Horn's matrix from the
-singular-value invariants, its eigenvector from column 0 of the adjugate. Points where
+singular-value invariants, its eigenvector from column 0 of the adjugate (the arithmetic
+of these steps is :mod:`.rotations`' own, inlined: ``_HELPERS``). Points where
 that column is ill conditioned (turns near 180°, a repeated top eigenvalue, a zero
 covariance) are flagged and the caller solves them with the numpy path, which has the
 general adjugate and ``eigh`` fallbacks - so both paths return the same results up to
@@ -20,10 +21,16 @@ import threading
 
 import numpy as np
 
-from .compiled import start_background
+from .compiled import inline_helpers, start_background
+from .rotations import (  # the arithmetic shared with the numpy path, inlined by numba
+    _adjugate_column0, _gram_invariants, _horn_entries, _minor_invariants, _quaternion_entries,
+    _two_row_minors)
 
 numba = None
 
+
+_HELPERS = ("_gram_invariants", "_minor_invariants", "_horn_entries", "_two_row_minors",
+            "_adjugate_column0", "_quaternion_entries")
 
 BLOCK = 128  # points per stage: each stage's loop is free of long dependency chains
 
@@ -140,33 +147,13 @@ def _kernel(x, cp, cq, w, p, q, scaled, extent2, moved, lin, flagged):
             sxx, sxy, sxz = sv[0, j], sv[1, j], sv[2, j]
             syx, syy, syz = sv[3, j], sv[4, j], sv[5, j]
             szx, szy, szz = sv[6, j], sv[7, j], sv[8, j]
-            b00 = sxx * sxx + syx * syx + szx * szx
-            b11 = sxy * sxy + syy * syy + szy * szy
-            b22 = sxz * sxz + syz * syz + szz * szz
-            b01 = sxx * sxy + syx * syy + szx * szy
-            b02 = sxx * sxz + syx * syz + szx * szz
-            b12 = sxy * sxz + syy * syz + szy * szz
-            mean = (b00 + b11 + b22) / 3.0
-            d00, d11, d22 = b00 - mean, b11 - mean, b22 - mean
-            spread = math.sqrt((d00 * d00 + d11 * d11 + d22 * d22
-                                + 2.0 * (b01 * b01 + b02 * b02 + b12 * b12)) / 6.0)
+            mean, dev2, det_dev = _gram_invariants(sxx, sxy, sxz, syx, syy, syz, szx, szy, szz)
+            spread = math.sqrt(dev2 / 6.0)
             safe = spread if spread > 1e-300 else 1.0
-            det_b = (d00 * (d11 * d22 - b12 * b12) - b01 * (b01 * d22 - b12 * b02)
-                     + b02 * (b01 * b12 - d11 * b02)) / (safe * safe * safe)
+            det_b = det_dev / (safe * safe * safe)
             half = min(max(det_b / 2.0, -1.0), 1.0)
             mu1 = max(mean + 2.0 * spread * math.cos(math.acos(half) / 3.0), 1e-300)
-            n0 = sxx * syy - sxy * syx
-            n1 = sxx * syz - sxz * syx
-            n2 = sxy * syz - sxz * syy
-            n3 = sxx * szy - sxy * szx
-            n4 = sxx * szz - sxz * szx
-            n5 = sxy * szz - sxz * szy
-            n6 = syx * szy - syy * szx
-            n7 = syx * szz - syz * szx
-            n8 = syy * szz - syz * szy
-            e2 = (n0 * n0 + n1 * n1 + n2 * n2 + n3 * n3 + n4 * n4 + n5 * n5
-                  + n6 * n6 + n7 * n7 + n8 * n8)
-            det_s = sxx * n8 - sxy * n7 + sxz * n6
+            e2, det_s = _minor_invariants(sxx, sxy, sxz, syx, syy, syz, szx, szy, szz)
             prod23 = det_s * det_s / mu1
             sum_sq23 = max((e2 - prod23) / mu1, 0.0)
             cross = 2.0 * math.sqrt(prod23)
@@ -179,35 +166,19 @@ def _kernel(x, cp, cq, w, p, q, scaled, extent2, moved, lin, flagged):
             syx, syy, syz = sv[3, j], sv[4, j], sv[5, j]
             szx, szy, szz = sv[6, j], sv[7, j], sv[8, j]
             lam = lam_b[j]
-            k01, k02, k03 = syz - szy, szx - sxz, sxy - syx
-            k12, k13, k23 = sxy + syx, szx + sxz, syz + szy
-            a11 = sxx - syy - szz - lam
-            a22 = syy - sxx - szz - lam
-            a33 = szz - sxx - syy - lam
-            c5 = a22 * a33 - k23 * k23
-            c4 = k12 * a33 - k13 * k23
-            c3 = k12 * k23 - k13 * a22
-            c2 = k02 * a33 - k03 * k23
-            c1 = k02 * k23 - k03 * a22
-            c0 = k02 * k13 - k03 * k12
-            v0 = a11 * c5 - k12 * c4 + k13 * c3
-            v1 = -k01 * c5 + k12 * c2 - k13 * c1
-            v2 = k01 * c4 - a11 * c2 + k13 * c0
-            v3 = -k01 * c3 + a11 * c1 - k12 * c0
+            _, k01, k02, k03, k11, k12, k13, k22, k23, k33 = _horn_entries(
+                sxx, sxy, sxz, syx, syy, syz, szx, szy, szz)
+            a11, a22, a33 = k11 - lam, k22 - lam, k33 - lam
+            lower = _two_row_minors(k02, k12, a22, k23, k03, k13, k23, a33)
+            v0, v1, v2, v3 = _adjugate_column0(k01, a11, k12, k13, lower)
             vn2 = v0 * v0 + v1 * v1 + v2 * v2 + v3 * v3
             if not (ok[j] and 16.0 * v0 * v0 >= vn2 and abs(v0) > 1e-6 and math.isfinite(vn2)):
                 flagged[n] = True
                 count += 1
                 continue
             vn = 1.0 / math.sqrt(vn2)
-            qw, qx, qy, qz = v0 * vn, v1 * vn, v2 * vn, v3 * vn
-            x2, y2, z2 = 2.0 * qx, 2.0 * qy, 2.0 * qz
-            xx, yy, zz = qx * x2, qy * y2, qz * z2
-            xy, xz, yz = qx * y2, qx * z2, qy * z2
-            wx, wy, wz = qw * x2, qw * y2, qw * z2
-            r00, r01, r02 = 1.0 - (yy + zz), xy - wz, xz + wy
-            r10, r11, r12 = xy + wz, 1.0 - (xx + zz), yz - wx
-            r20, r21, r22 = xz - wy, yz + wx, 1.0 - (xx + yy)
+            r00, r01, r02, r10, r11, r12, r20, r21, r22 = _quaternion_entries(
+                v0 * vn, v1 * vn, v2 * vn, v3 * vn)
             if scaled and ctx[10, j] > ctx[11, j]:
                 # similarity: scale = tr(R S) / spread (S unnormalised), unit where spread ~ 0
                 tr = ctx[1, j] * (r00 * sxx + r01 * syx + r02 * szx + r10 * sxy + r11 * syy
@@ -272,6 +243,7 @@ def _load():
         errors = []
         for cache in (True, False):  # no writable cache folder: compile per process instead
             try:
+                inline_helpers(numba_module, globals(), _HELPERS)
                 fn = numba_module.njit(nogil=True, cache=cache, error_model="numpy")(_kernel)
                 _warm_up(fn)
             except Exception as exc:  # a numba/LLVM problem must never stop a deformation

@@ -21,13 +21,82 @@ def quaternion_to_matrix(q):
 
 def _quaternion_to_soa(w, x, y, z):
     """Unit quaternion components (n,) each -> rotation entries (9, n), row-major."""
+    return np.stack(_quaternion_entries(w, x, y, z))
+
+
+# The arithmetic both solvers share, written once: the numpy path calls these on arrays
+# (n,), the compiled kernel (:mod:`.mls_kernel`) on floats, inlined by numba. They use only
+# + - * /, so each result is the same float either way. numba's disk cache is keyed on the
+# kernel's file: after changing one of these, touch mls_kernel.py to recompile it.
+def _quaternion_entries(w, x, y, z):
+    """The rotation of the unit quaternion (w, x, y, z): its nine entries, row-major."""
     x2, y2, z2 = 2.0 * x, 2.0 * y, 2.0 * z  # products of these carry the factor 2
     xx, yy, zz = x * x2, y * y2, z * z2
     xy, xz, yz = x * y2, x * z2, y * z2
     wx, wy, wz = w * x2, w * y2, w * z2
-    return np.stack([1 - (yy + zz), xy - wz, xz + wy,
-                     xy + wz, 1 - (xx + zz), yz - wx,
-                     xz - wy, yz + wx, 1 - (xx + yy)])
+    return (1.0 - (yy + zz), xy - wz, xz + wy,
+            xy + wz, 1.0 - (xx + zz), yz - wx,
+            xz - wy, yz + wx, 1.0 - (xx + yy))
+
+
+def _gram_invariants(sxx, sxy, sxz, syx, syy, syz, szx, szy, szz):
+    """For B = SᵀS: (mean, dev2, det_dev): its mean eigenvalue tr(B)/3, and the squared
+    Frobenius norm and the determinant of its deviator B - mean·I (the terms of the
+    trigonometric solution of B's characteristic cubic)."""
+    b00 = sxx * sxx + syx * syx + szx * szx
+    b11 = sxy * sxy + syy * syy + szy * szy
+    b22 = sxz * sxz + syz * syz + szz * szz
+    b01 = sxx * sxy + syx * syy + szx * szy
+    b02 = sxx * sxz + syx * syz + szx * szz
+    b12 = sxy * sxz + syy * syz + szy * szz
+    mean = (b00 + b11 + b22) / 3.0
+    d00, d11, d22 = b00 - mean, b11 - mean, b22 - mean
+    dev2 = d00 * d00 + d11 * d11 + d22 * d22 + 2.0 * (b01 * b01 + b02 * b02 + b12 * b12)
+    det_dev = (d00 * (d11 * d22 - b12 * b12) - b01 * (b01 * d22 - b12 * b02)
+               + b02 * (b01 * b12 - d11 * b02))
+    return mean, dev2, det_dev
+
+
+def _minor_invariants(sxx, sxy, sxz, syx, syy, syz, szx, szy, szz):
+    """(e2, det S): the sum of the squared 2×2 minors of S (= σ1²σ2² + σ1²σ3² + σ2²σ3²,
+    by Cauchy-Binet, with no cancellation) and its determinant."""
+    n0 = sxx * syy - sxy * syx
+    n1 = sxx * syz - sxz * syx
+    n2 = sxy * syz - sxz * syy
+    n3 = sxx * szy - sxy * szx
+    n4 = sxx * szz - sxz * szx
+    n5 = sxy * szz - sxz * szy
+    n6 = syx * szy - syy * szx
+    n7 = syx * szz - syz * szx
+    n8 = syy * szz - syz * szy
+    e2 = (n0 * n0 + n1 * n1 + n2 * n2 + n3 * n3 + n4 * n4 + n5 * n5
+          + n6 * n6 + n7 * n7 + n8 * n8)
+    return e2, sxx * n8 - sxy * n7 + sxz * n6
+
+
+def _horn_entries(sxx, sxy, sxz, syx, syy, syz, szx, szy, szz):
+    """The upper triangle of Horn's matrix K for S: (k00, k01, k02, k03, k11, k12, k13,
+    k22, k23, k33)."""
+    k01, k02, k03 = syz - szy, szx - sxz, sxy - syx
+    k12, k13, k23 = sxy + syx, szx + sxz, syz + szy
+    return (sxx + syy + szz, k01, k02, k03, sxx - syy - szz, k12, k13, syy - sxx - szz, k23,
+            szz - sxx - syy)
+
+
+def _two_row_minors(x0, x1, x2, x3, y0, y1, y2, y3):
+    """The 2×2 minors of the 2×4 matrix with rows x and y, for the column pairs (0, 1),
+    (0, 2), (0, 3), (1, 2), (1, 3), (2, 3)."""
+    return (x0 * y1 - x1 * y0, x0 * y2 - x2 * y0, x0 * y3 - x3 * y0,
+            x1 * y2 - x2 * y1, x1 * y3 - x3 * y1, x2 * y3 - x3 * y2)
+
+
+def _adjugate_column0(a01, a11, a12, a13, lower):
+    """Column 0 of the adjugate of a symmetric 4×4 matrix A, from its row 1 and the minors
+    of its rows 2 and 3 (``lower``, see :func:`_two_row_minors`); for A = K - λI with λ an
+    eigenvalue of K, a multiple of its eigenvector."""
+    c0, c1, c2, c3, c4, c5 = lower
+    return (a11 * c5 - a12 * c4 + a13 * c3, -a01 * c5 + a12 * c2 - a13 * c1,
+            a01 * c4 - a11 * c2 + a13 * c0, -a01 * c3 + a11 * c1 - a12 * c0)
 
 
 def _soa_to_matrices(f):
@@ -84,20 +153,10 @@ def _quaternion_eigh(k):
 
 
 def _sym4_minors(a00, a01, a02, a03, a11, a12, a13, a22, a23, a33):
-    """2×2 minors of a symmetric 4×4 matrix given by its upper triangle (arrays (n,))."""
-    s0 = a00 * a11 - a01 * a01
-    s1 = a00 * a12 - a01 * a02
-    s2 = a00 * a13 - a01 * a03
-    s3 = a01 * a12 - a11 * a02
-    s4 = a01 * a13 - a11 * a03
-    s5 = a02 * a13 - a12 * a03
-    c5 = a22 * a33 - a23 * a23
-    c4 = a12 * a33 - a13 * a23
-    c3 = a12 * a23 - a13 * a22
-    c2 = a02 * a33 - a03 * a23
-    c1 = a02 * a23 - a03 * a22
-    c0 = a02 * a13 - a03 * a12
-    return s0, s1, s2, s3, s4, s5, c0, c1, c2, c3, c4, c5
+    """2×2 minors of a symmetric 4×4 matrix given by its upper triangle (arrays (n,)): of
+    its rows 0 and 1 (s0, ..., s5), then of its rows 2 and 3 (c0, ..., c5)."""
+    return (_two_row_minors(a00, a01, a02, a03, a01, a11, a12, a13)
+            + _two_row_minors(a02, a12, a22, a23, a03, a13, a23, a33))
 
 
 def _adjugate_columns(upper, minors, cols):
@@ -117,37 +176,22 @@ def _adjugate_columns(upper, minors, cols):
     return adj[:, cols, np.arange(len(cols))]
 
 
-def _top_eigenvalue(f, det_s, nonzero):
+def _top_eigenvalue(f, e2, det_s, nonzero):
     """Largest eigenvalue of Horn's matrix for normalised S (rows of ``f``, ||S||_F = 1).
 
     It is σ1 + σ2 + sign(det S)·σ3. σ1² is the largest eigenvalue of SᵀS (trigonometric
     solution of its cubic: well conditioned). σ2 ± σ3 would lose half their digits that
     way when S is nearly rank 1 (two dominant control points), exactly where the
     eigenvector needs the eigenvalue most precisely, so they come from the invariants
-    instead: σ2²σ3² = det(S)²/σ1² and σ2² + σ3² = (e2 - σ2²σ3²)/σ1², where e2 (the sum of
-    the squared 2×2 minors of S, by Cauchy-Binet) has no cancellation.
+    instead: σ2²σ3² = det(S)²/σ1² and σ2² + σ3² = (e2 - σ2²σ3²)/σ1², where e2 and det S
+    come from :func:`_minor_invariants`.
     """
-    sxx, sxy, sxz, syx, syy, syz, szx, szy, szz = f
-    b00 = sxx * sxx + syx * syx + szx * szx
-    b11 = sxy * sxy + syy * syy + szy * szy
-    b22 = sxz * sxz + syz * syz + szz * szz
-    b01 = sxx * sxy + syx * syy + szx * szy
-    b02 = sxx * sxz + syx * syz + szx * szz
-    b12 = sxy * sxz + syy * syz + szy * szz
-    mean = (b00 + b11 + b22) / 3.0
-    d00, d11, d22 = b00 - mean, b11 - mean, b22 - mean
-    spread = np.sqrt((d00 * d00 + d11 * d11 + d22 * d22
-                      + 2.0 * (b01 * b01 + b02 * b02 + b12 * b12)) / 6.0)
+    mean, dev2, det_dev = _gram_invariants(*f)
+    spread = np.sqrt(dev2 / 6.0)
     safe = np.where(spread > 1e-300, spread, 1.0)
-    det_b = (d00 * (d11 * d22 - b12 * b12) - b01 * (b01 * d22 - b12 * b02)
-             + b02 * (b01 * b12 - d11 * b02)) / (safe * safe * safe)
+    det_b = det_dev / (safe * safe * safe)
     mu1 = mean + 2.0 * spread * np.cos(np.arccos(np.clip(det_b / 2.0, -1.0, 1.0)) / 3.0)
     mu1 = np.where(nonzero, np.maximum(mu1, 1e-300), 1.0)
-    e2 = ((sxx * syy - sxy * syx) ** 2 + (sxx * syz - sxz * syx) ** 2
-          + (sxy * syz - sxz * syy) ** 2 + (sxx * szy - sxy * szx) ** 2
-          + (sxx * szz - sxz * szx) ** 2 + (sxy * szz - sxz * szy) ** 2
-          + (syx * szy - syy * szx) ** 2 + (syx * szz - syz * szx) ** 2
-          + (syy * szz - syz * szy) ** 2)
     prod23 = det_s * det_s / mu1  # σ2² σ3²
     sum_sq23 = np.maximum((e2 - prod23) / mu1, 0.0)  # σ2² + σ3²
     cross = 2.0 * np.sqrt(prod23)
@@ -167,30 +211,17 @@ def _rotation_soa(f, tiny=0.0):
     norm = np.sqrt(np.einsum("in,in->n", f, f))
     nonzero = norm > tiny
     f = f * np.where(nonzero, 1.0 / np.where(nonzero, norm, 1.0), 0.0)
-    sxx, sxy, sxz, syx, syy, syz, szx, szy, szz = f
-    k00 = sxx + syy + szz
-    k11 = sxx - syy - szz
-    k22 = syy - sxx - szz
-    k33 = szz - sxx - syy
-    k01, k02, k03 = syz - szy, szx - sxz, sxy - syx
-    k12, k13, k23 = sxy + syx, szx + sxz, syz + szy
-    det_s = (sxx * (syy * szz - syz * szy) - sxy * (syx * szz - syz * szx)
-             + sxz * (syx * szy - syy * szx))
-    lam = _top_eigenvalue(f, det_s, nonzero)
+    k00, k01, k02, k03, k11, k12, k13, k22, k23, k33 = _horn_entries(*f)
+    e2, det_s = _minor_invariants(*f)
+    lam = _top_eigenvalue(f, e2, det_s, nonzero)
     # The adjugate of K - λI is c·v vᵀ: every column is parallel to the eigenvector v.
     # Column 0 (c·v0·v) needs only the minors of the lower two rows and is well
     # conditioned unless v0 = cos(θ/2) is small (turns near 180°) or the top eigenvalue
     # is (nearly) repeated; those few points take the general path below.
     a00, a11, a22, a33 = k00 - lam, k11 - lam, k22 - lam, k33 - lam
-    c5 = a22 * a33 - k23 * k23
-    c4 = k12 * a33 - k13 * k23
-    c3 = k12 * k23 - k13 * a22
-    c2 = k02 * a33 - k03 * k23
-    c1 = k02 * k23 - k03 * a22
-    c0 = k02 * k13 - k03 * k12
-    d0 = a11 * c5 - k12 * c4 + k13 * c3
-    q = np.stack([d0, -k01 * c5 + k12 * c2 - k13 * c1, k01 * c4 - a11 * c2 + k13 * c0,
-                  -k01 * c3 + a11 * c1 - k12 * c0])
+    lower = _two_row_minors(k02, k12, a22, k23, k03, k13, k23, a33)
+    q = np.stack(_adjugate_column0(k01, a11, k12, k13, lower))
+    d0 = q[0]
     qn2 = np.einsum("in,in->n", q, q)
     # d0² / |column|² = v0² / |v|²; |d0| = |c| v0² measures the eigenvalue gaps.
     other = np.flatnonzero(~((16.0 * d0 * d0 >= qn2) & (np.abs(d0) > 1e-6)))
