@@ -1,5 +1,5 @@
-"""What the verbs share: the parser class, argument types, the common flags, the scene
-options built from the formats' declarations, and the verb's rig."""
+"""What the verbs share: the parser class, argument types, the common arguments and flags,
+the scene options built from the formats' declarations, and the verb's rig."""
 
 import argparse
 
@@ -58,6 +58,26 @@ def modes(text):
     if bad or not names:
         raise argparse.ArgumentTypeError(f"modes are {', '.join(MLS_MODES)}, got {text!r}")
     return tuple(m for m in MLS_MODES if m in names)
+
+
+# ------------------------------------------------------------------ common arguments
+ASSETS = "OBJ, PLY, XYZ, STL, OFF, USD or glTF"  # the formats, as the verbs' help names them
+
+
+def rig(p):
+    """The positional ``rig`` of a verb that reads a rig written by ``train``."""
+    p.add_argument("rig", help="rig file written by 'neuralmls train'")
+
+
+def rest_asset(p):
+    """The positional ``asset`` of a verb that deforms an asset: its rest pose."""
+    p.add_argument("asset", help=f"{ASSETS} asset (rest pose)")
+
+
+def deformation(p, text=None):
+    """``--deformation/-d JSON[:NAME]``: a deformation file and one of its deformations
+    (see :func:`spec_file`); ``text`` is its help for this verb."""
+    p.add_argument("--deformation", "-d", default=None, metavar="JSON[:NAME]", help=text)
 
 
 # ------------------------------------------------------------------ common flags

@@ -1,8 +1,7 @@
-"""``neuralmls controls RIG -o controls.usda``: the rig's control points as USD prims.
-
-One Xform per control point at its rest position, in the rig's space, under
-``/NeuralMLS/<rig>``; any DCC opens them as locators or empties, an animator keys them,
-and ``neuralmls deform RIG SHOT --controls FILE`` deforms the shot at every frame.
+"""Write one Xform prim per control point at its rest position (the rig's space) under
+/NeuralMLS/<rig>, each named for USD with its own name kept in 'neuralmls:name', and the
+rig's digest in the layer's metadata. Key them in any DCC, then 'neuralmls deform RIG SHOT
+--controls FILE' (see docs/shots.md).
 """
 
 from neuralmls.runtime.errors import UsageError
@@ -14,12 +13,8 @@ NAME = "controls"
 
 def add_parser(sub):
     p = sub.add_parser(NAME, help="write the rig's control points as USD prims to animate",
-                       description="Write one Xform prim per control point at its rest position "
-                                   "(the rig's space) under /NeuralMLS/<rig>, each named for USD "
-                                   "with its own name kept in 'neuralmls:name', and the rig's "
-                                   "digest in the layer's metadata. Key them in any DCC, then "
-                                   "'neuralmls deform RIG SHOT --controls FILE' (see docs/shots.md).")
-    p.add_argument("rig", help="rig file written by 'neuralmls train'")
+                       description=__doc__)
+    a.rig(p)
     p.add_argument("--output", "-o", required=True, metavar="USD",
                    help="controls layer to write (.usda, .usdc or .usd)")
     p.add_argument("--stage", default=None, metavar="USD",

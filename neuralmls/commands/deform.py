@@ -17,10 +17,9 @@ NAME = "deform"
 def add_parser(sub):
     p = sub.add_parser(NAME, help="deform an asset with a rig",
                        description=__doc__)
-    p.add_argument("rig", help="rig file written by 'neuralmls train'")
-    p.add_argument("asset", help="OBJ, PLY, XYZ, STL, OFF, USD or glTF asset (rest pose)")
-    p.add_argument("--deformation", "-d", default=None, metavar="JSON[:NAME]",
-                   help="deformation file; ':NAME' picks one of its deformations (or --controls)")
+    a.rig(p)
+    a.rest_asset(p)
+    a.deformation(p, "deformation file; ':NAME' picks one of its deformations (or --controls)")
     p.add_argument("--output", "-o", required=True, help="file to write (same format as input)")
     p.add_argument("--temperature", "-t", type=a.temperature, default=None,
                    help="softmax temperature in [1e-6, 1e6] (default: the rig's); low = "

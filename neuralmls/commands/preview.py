@@ -31,7 +31,7 @@ def add_parser(sub):
     p.add_argument("rig")
     p.add_argument("asset", help="asset of any format (OBJ, PLY, XYZ, USD, glTF: their world "
                                  "space)")
-    p.add_argument("--deformation", "-d", metavar="JSON[:NAME]")
+    a.deformation(p)
     p.add_argument("--weights", metavar="NAME", help="heat map of this control point's weight")
     p.add_argument("--log", action="store_true", help="log-scale heat map")
     p.add_argument("--temperature", "-t", type=a.temperature, default=None)

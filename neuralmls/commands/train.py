@@ -15,7 +15,7 @@ NAME = "train"
 def add_parser(sub):
     p = sub.add_parser(NAME, help="train a rig on an asset and its control points",
                        description=__doc__)
-    p.add_argument("asset", help="OBJ, PLY, XYZ, STL, OFF, USD or glTF asset")
+    p.add_argument("asset", help=f"{a.ASSETS} asset")
     p.add_argument("--control-points", "-c", required=True, metavar="JSON",
                    help="control-point JSON (see README: file formats)")
     p.add_argument("--output", "-o", required=True, metavar="RIG", help="rig file to write")

@@ -1,11 +1,8 @@
-"""``neuralmls view RIG ASSET``: pose a rig in the browser (see docs/viewer.md).
-
-Serves the page on the loopback interface (a free port unless --port), prints its URL and
-opens the browser unless --no-browser; or, with --export DIR, writes the same files as a
-static folder that any static file server can host (no Python needed to view it).
+"""Show the asset with the rig's control points as handles in a web page that deforms it
+live with the rig's portable ONNX graphs (onnxruntime-web): temperature, MLS mode, weight
+heat map, Save / Load pose. Served on 127.0.0.1 only; --export writes a static folder
+instead. Needs onnx (the 'view' or 'train' extra). See docs/viewer.md.
 """
-
-
 
 from . import args as a
 
@@ -18,17 +15,11 @@ _port = a.whole_number(0, 65535, noun="a port number", bounds="in 0-65535 (0: a 
 def add_parser(sub):
     from neuralmls.view.bundle import LOGITS_CHOICES, PAGE_NETWORK_POINTS
     p = sub.add_parser(NAME, help="pose a rig in the browser (three.js + onnxruntime-web)",
-                       description="Show the asset with the rig's control points as handles "
-                                   "in a web page that deforms it live with the rig's portable "
-                                   "ONNX graphs (onnxruntime-web): temperature, MLS mode, "
-                                   "weight heat map, Save / Load pose. Served on 127.0.0.1 "
-                                   "only; --export writes a static folder instead. Needs onnx "
-                                   "(the 'view' or 'train' extra). See docs/viewer.md.")
-    p.add_argument("rig", help="rig file written by 'neuralmls train'")
-    p.add_argument("asset", help="OBJ, PLY, XYZ, STL, OFF, USD or glTF asset (rest pose)")
-    p.add_argument("--deformation", "-d", default=None, metavar="JSON[:NAME]",
-                   help="deformation file whose poses the page offers; ':NAME' (or a file "
-                        "with one deformation) shows that pose at start")
+                       description=__doc__)
+    a.rig(p)
+    a.rest_asset(p)
+    a.deformation(p, "deformation file whose poses the page offers; ':NAME' (or a file with "
+                     "one deformation) shows that pose at start")
     p.add_argument("--port", type=_port, default=0, help="port (default: a free one)")
     p.add_argument("--host", default="127.0.0.1",
                    help="loopback address to serve on: 127.0.0.1 (default), ::1 or localhost; "
