@@ -13,6 +13,15 @@ DTYPES = {np.dtype(np.float32): TensorProto.FLOAT, np.dtype(np.float64): TensorP
           np.dtype(np.int64): TensorProto.INT64, np.dtype(np.bool_): TensorProto.BOOL}
 
 
+def _binary(op_type):
+    """A :class:`GraphBuilder` method ``(a, b)`` appending one ``op_type`` node."""
+    def method(self, a, b):
+        return self.op(op_type, [a, b])
+    method.__name__ = method.__qualname__ = op_type
+    method.__doc__ = f"One {op_type} node of a and b; returns its output's name."
+    return method
+
+
 class GraphBuilder:
     """Nodes and initializers of one graph, with unique names under ``prefix``.
 
@@ -54,18 +63,11 @@ class GraphBuilder:
                                            **attributes))
         return names[0] if len(names) == 1 else names
 
-    # elementwise arithmetic (broadcasting as ONNX does)
-    def add(self, a, b):
-        return self.op("Add", [a, b])
-
-    def sub(self, a, b):
-        return self.op("Sub", [a, b])
-
-    def mul(self, a, b):
-        return self.op("Mul", [a, b])
-
-    def div(self, a, b):
-        return self.op("Div", [a, b])
+    # elementwise operations, named as numpy names them (broadcasting as ONNX does)
+    add, sub, mul, div = map(_binary, ("Add", "Sub", "Mul", "Div"))
+    maximum, minimum, matmul = map(_binary, ("Max", "Min", "MatMul"))
+    less, greater, less_equal = map(_binary, ("Less", "Greater", "LessOrEqual"))
+    both, either = map(_binary, ("And", "Or"))  # of boolean tensors
 
     def neg(self, a):
         return self.op("Neg", [a])
@@ -76,32 +78,8 @@ class GraphBuilder:
     def square(self, a):
         return self.op("Mul", [a, a])
 
-    def maximum(self, a, b):
-        return self.op("Max", [a, b])
-
-    def minimum(self, a, b):
-        return self.op("Min", [a, b])
-
     def where(self, cond, a, b):
         return self.op("Where", [cond, a, b])
-
-    def less(self, a, b):
-        return self.op("Less", [a, b])
-
-    def greater(self, a, b):
-        return self.op("Greater", [a, b])
-
-    def less_equal(self, a, b):
-        return self.op("LessOrEqual", [a, b])
-
-    def both(self, a, b):
-        return self.op("And", [a, b])
-
-    def either(self, a, b):
-        return self.op("Or", [a, b])
-
-    def matmul(self, a, b):
-        return self.op("MatMul", [a, b])
 
     def cast(self, a, dtype):
         return self.op("Cast", [a], to=DTYPES[np.dtype(dtype)])
