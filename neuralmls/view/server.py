@@ -72,16 +72,20 @@ class _Handler(BaseHTTPRequestHandler):
     def log_message(self, format, *args):  # noqa: A002 - the base class's signature
         pass
 
-    def _refuse(self, status, text):
-        body = (text + "\n").encode()
+    def _send(self, status, kind, body):
+        """One response: ``body`` (bytes) of Content-Type ``kind``, with the security
+        headers; a HEAD request gets the headers only."""
         self.send_response(status)
-        self.send_header("Content-Type", "text/plain; charset=utf-8")
+        self.send_header("Content-Type", kind)
         self.send_header("Content-Length", str(len(body)))
         for key, value in SECURITY_HEADERS.items():
             self.send_header(key, value)
         self.end_headers()
         if self.command != "HEAD":
             self.wfile.write(body)
+
+    def _refuse(self, status, text):
+        self._send(status, "text/plain; charset=utf-8", (text + "\n").encode())
 
     def _serve(self):
         host = self.headers.get("Host", "")
@@ -95,14 +99,7 @@ class _Handler(BaseHTTPRequestHandler):
         data = self.server.files.get(name) if name else None
         if data is None:
             return self._refuse(HTTPStatus.NOT_FOUND, "not a file of this view")
-        self.send_response(HTTPStatus.OK)
-        self.send_header("Content-Type", content_type(name))
-        self.send_header("Content-Length", str(len(data)))
-        for key, value in SECURITY_HEADERS.items():
-            self.send_header(key, value)
-        self.end_headers()
-        if self.command != "HEAD":
-            self.wfile.write(data)
+        self._send(HTTPStatus.OK, content_type(name), data)
 
     def do_GET(self):  # noqa: N802 - http.server's names
         self._serve()
