@@ -14,20 +14,15 @@ Requires the ``evaluate`` extra (libigl, scipy).
 
 import numpy as np
 
-from neuralmls.runtime.errors import DependencyError
+from neuralmls.runtime.errors import require
 
 DEFAULT_ALPHA = 1.0
 DEFAULT_EPSILON = 1e-8
 
 
 def require_igl():
-    try:
-        import igl
-        import scipy.sparse  # noqa: F401
-    except ImportError:
-        raise DependencyError("evaluate needs the 'evaluate' extra: pip install "
-                              "'neuralmls[evaluate]' (libigl, scipy)") from None
-    return igl
+    return require("evaluate needs the 'evaluate' extra: pip install 'neuralmls[evaluate]' "
+                   "(libigl, scipy)", "igl", "scipy.sparse")[0]
 
 
 def curvature_and_laplacian(v, f):

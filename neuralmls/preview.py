@@ -16,19 +16,15 @@ import os
 import numpy as np
 
 from neuralmls.runtime.atomic_io import atomic_path
-from neuralmls.runtime.errors import DependencyError, UsageError
+from neuralmls.runtime.errors import DependencyError, UsageError, require
 
 SOURCE_COLOR = "#b8c4d6"
 DEFORMED_COLOR = "#e8b48a"
 
 
 def _pyvista():
-    try:
-        import pyvista as pv
-        import vtk
-    except ImportError:
-        raise DependencyError("previews need the 'preview' extra: pip install 'neuralmls[preview]'"
-                              ) from None
+    pv, vtk = require("previews need the 'preview' extra: pip install 'neuralmls[preview]'",
+                      "pyvista", "vtk")
     vtk.vtkObject.GlobalWarningDisplayOff()
     if hasattr(vtk, "vtkLogger"):
         vtk.vtkLogger.SetStderrVerbosity(vtk.vtkLogger.VERBOSITY_OFF)

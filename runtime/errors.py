@@ -17,6 +17,8 @@ code   class                  raised for
 =====  =====================  ==========================================================
 """
 
+import importlib
+
 
 def first_line(exc, limit=200):
     """The first line of an exception's text (its type's name when it has none), at most
@@ -59,3 +61,13 @@ class TrainingError(NeuralMLSError):
 
 class DependencyError(NeuralMLSError):
     exit_code = 8
+
+
+def require(message, *modules):
+    """Import the optional dependencies ``modules`` (import names) and return them (the
+    module itself for one name); DependencyError(message) when one cannot be imported."""
+    try:
+        found = [importlib.import_module(name) for name in modules]
+    except ImportError:
+        raise DependencyError(message) from None
+    return found[0] if len(found) == 1 else found

@@ -5,7 +5,7 @@ signature, the rig's digest). See README: using a rig without this package. Need
 'train' extra (onnx).
 """
 
-from neuralmls.runtime.errors import DependencyError
+from neuralmls.runtime.errors import require
 from neuralmls.runtime.rig_format import MLS_MODES
 
 from . import args as a
@@ -31,10 +31,7 @@ def files(args):  # the folder's files are checked by the exporter
 
 def portable():
     """The portable exporter (:mod:`neuralmls.exporters.portable`), which needs onnx."""
-    try:
-        import onnx  # noqa: F401
-    except ImportError:
-        raise DependencyError("export needs onnx (the 'train' extra)") from None
+    require("export needs onnx (the 'train' extra)", "onnx")
     from neuralmls.exporters import portable
     return portable
 

@@ -3,7 +3,7 @@ speed ratio and the error (max |Δweight|, max deformation difference relative t
 bounding-box diagonal); 'inspect' shows them.
 """
 
-from neuralmls.runtime.errors import DependencyError
+from neuralmls.runtime.errors import require
 
 from . import args as a
 
@@ -24,10 +24,7 @@ def files(args):
 
 
 def run(args, console):
-    try:
-        import onnx  # noqa: F401
-    except ImportError:
-        raise DependencyError("quantize needs onnx (the 'train' extra)") from None
+    require("quantize needs onnx (the 'train' extra)", "onnx")
     from neuralmls.quantize import quantize_rig
     figures = quantize_rig(args.rig, args.output, expect_sha256=args.expect_sha256)
     console.result({"rig": args.output, **figures},

@@ -31,7 +31,8 @@ import numpy as np
 
 from neuralmls import __version__, service
 from neuralmls.runtime.bounded_read import read_regular_file
-from neuralmls.runtime.errors import AssetError, DependencyError, OutputError, UsageError
+from neuralmls.runtime.errors import (AssetError, DependencyError, OutputError, UsageError,
+                                      require)
 
 FORMAT = "neuralmls-view"
 FORMAT_VERSION = 1
@@ -81,10 +82,7 @@ def static_files():
 
 
 def _portable():
-    try:
-        import onnx  # noqa: F401
-    except ImportError:
-        raise DependencyError("view needs onnx (pip install 'neuralmls[view]')") from None
+    require("view needs onnx (pip install 'neuralmls[view]')", "onnx")
     from neuralmls.exporters import portable
     return portable
 

@@ -21,7 +21,7 @@ from urllib.parse import unquote
 import numpy as np
 
 from ...bounded_read import read_regular_file
-from ...errors import AssetError, DependencyError, first_line
+from ...errors import AssetError, first_line, require
 
 MAX_FILE_BYTES = 2 << 30  # a .glb, a .gltf or one external buffer (GLB lengths are 32-bit)
 MAX_JSON_BYTES = 256 << 20
@@ -275,10 +275,7 @@ def decode_data_uri(uri, limit, path, what):
 
 def load_document(path):
     """Read and check a .gltf/.glb file and the buffers it names (see module docstring)."""
-    try:
-        from pygltflib import GLTF2
-    except ImportError:
-        raise DependencyError("glTF files need pygltflib: pip install pygltflib") from None
+    GLTF2 = require("glTF files need pygltflib: pip install pygltflib", "pygltflib").GLTF2
 
     path = Path(path)
     data = read_regular_file(path, MAX_FILE_BYTES, AssetError, "glTF file")

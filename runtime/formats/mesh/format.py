@@ -24,7 +24,7 @@ import numpy as np
 
 from ...atomic_io import atomic_write_bytes
 from ...bounded_read import read_regular_file
-from ...errors import AssetError, DependencyError, first_line
+from ...errors import AssetError, first_line, require
 from ..base import NOTHING, Format, OnePieceAsset, prefetch_mls
 
 MAX_BINARY_BYTES = 2 << 30  # a binary STL (numpy views of the bytes: ~1x their size)
@@ -35,11 +35,7 @@ STL_RECORD = np.dtype([("normals", "<f4", (3,)), ("vertices", "<f4", (3, 3)),
 
 
 def _trimesh():
-    try:
-        import trimesh
-    except ImportError:
-        raise DependencyError("STL and OFF files need trimesh (pip install trimesh)") from None
-    return trimesh
+    return require("STL and OFF files need trimesh (pip install trimesh)", "trimesh")
 
 
 def _is_binary_stl(raw):
