@@ -130,6 +130,26 @@ def peak_rss(rig_path, stage, controls, out, frames, cache_dir):
     return int(line.split()[2]) / 1024
 
 
+class BusyWorkerKiller:
+    """An ``on_result`` callback of :func:`neuralmls.batch.run_batch` that SIGKILLs one
+    busy worker of ``client`` at the first result of ``kind`` (once). ``seen``: the
+    results so far; ``killed``: [(pid, results seen when it was killed)]."""
+
+    def __init__(self, client, kind="shot-chunk"):
+        self.client, self.kind = client, kind
+        self.seen, self.killed = [], []
+
+    def __call__(self, res):
+        self.seen.append(res)
+        if self.killed or res["kind"] != self.kind:
+            return
+        busy = [w for w, keys in self.client.processing().items() if keys]
+        if busy:
+            pid = next(iter(self.client.run(os.getpid, workers=[busy[0]]).values()))
+            os.kill(pid, signal.SIGKILL)
+            self.killed.append((pid, len(self.seen)))
+
+
 def batch_with_a_killed_worker(rig_path, stage, controls, folder, frames):
     """(c): a shot job on LocalCluster(2), a busy worker SIGKILLed at the first chunk's
     result; then the frames present and a rerun's work."""
@@ -146,20 +166,10 @@ def batch_with_a_killed_worker(rig_path, stage, controls, folder, frames):
     cluster = LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
                            dashboard_address=":0", silence_logs=50)
     client = Client(cluster)
-    killed = []
-
-    def kill_busy_worker(res):
-        if killed or res["kind"] != "shot-chunk":
-            return
-        busy = [w for w, keys in client.processing().items() if keys]
-        if busy:
-            pid = next(iter(client.run(os.getpid, workers=[busy[0]]).values()))
-            os.kill(pid, signal.SIGKILL)
-            killed.append(pid)
-
+    killer = BusyWorkerKiller(client)
     try:
         t0 = time.perf_counter()
-        first = run_batch(manifest, client=client, on_result=kill_busy_worker)
+        first = run_batch(manifest, client=client, on_result=killer)
         seconds = time.perf_counter() - t0
         again = run_batch(manifest, client=client)
     finally:
@@ -171,7 +181,7 @@ def batch_with_a_killed_worker(rig_path, stage, controls, folder, frames):
             layer = Sdf.Layer.FindOrOpen(job.output)
             present += len(layer.ListTimeSamplesForPath("/World/large.points"))
     root = Path(folder) / "batch_out" / "shot.usdc"
-    return {"frames": frames, "workers": 2, "killed_workers": len(killed),
+    return {"frames": frames, "workers": 2, "killed_workers": len(killer.killed),
             "succeeded": first.succeeded, "failed": first.failed, "seconds": seconds,
             "frames_present": present, "root_written": root.is_file(),
             "rerun_succeeded": again.succeeded, "rerun_skipped": again.skipped,

@@ -2,9 +2,7 @@
 workers as clip layers, a killed worker's chunk redone, every frame present, a rerun that
 does no work, one report row per chunk."""
 
-import os
 import shutil
-import signal
 from pathlib import Path
 
 import numpy as np
@@ -17,6 +15,7 @@ from pxr import Usd  # noqa: E402
 from test_shots import _key  # noqa: E402
 
 from neuralmls.batch import run_batch  # noqa: E402
+from neuralmls.bench_shots import BusyWorkerKiller  # noqa: E402
 from neuralmls.cli import main  # noqa: E402
 
 FRAMES = (1, 24)
@@ -48,20 +47,9 @@ def _flat_points(path, tc):
 def test_a_shot_on_dask_survives_a_killed_worker_and_reruns_do_nothing(tmp_path, cluster,
                                                                        teapot_rig):
     manifest = _workspace(tmp_path, teapot_rig)
-    killed, seen = [], []
-
-    def kill_busy_worker(res):
-        seen.append(res)
-        if killed or res["kind"] != "shot-chunk":
-            return
-        busy = [w for w, keys in cluster.processing().items() if keys]
-        if busy:
-            pid = next(iter(cluster.run(os.getpid, workers=[busy[0]]).values()))
-            os.kill(pid, signal.SIGKILL)
-            killed.append((pid, len(seen)))
-
-    summary = run_batch(manifest, client=cluster, on_result=kill_busy_worker)
-    assert killed, "no worker was busy to kill"
+    killer = BusyWorkerKiller(cluster)
+    summary = run_batch(manifest, client=cluster, on_result=killer)
+    assert killer.killed, "no worker was busy to kill"
     chunks = (FRAMES[1] - FRAMES[0]) // CLIPS + 1
     # (a chunk whose worker died after its completion record was written is found done
     # when Dask runs it again: counted as up to date)
@@ -70,7 +58,7 @@ def test_a_shot_on_dask_survives_a_killed_worker_and_reruns_do_nothing(tmp_path,
     lines = _report(summary.report)
     assert sorted(r["kind"] for r in lines) == ["shot"] + ["shot-chunk"] * chunks  # a row a chunk
     assert all(r["status"] == "succeeded" for r in lines)
-    pid, done_before = killed[0]
+    pid, done_before = killer.killed[0]
     assert pid not in {r["worker_pid"] for r in lines[done_before:]}  # its chunk ran elsewhere
     out = tmp_path / "out" / "shot.usda"
     clips = sorted(p.name for p in (tmp_path / "out" / "shot.clips").iterdir())
