@@ -109,30 +109,26 @@ def _number(buf, i, end, out, row, col, unsure):
     digits = 0
     scale = 0
     seen = False
-    while i < n and 48 <= buf[i] <= 57:
+    frac = 0  # 1 after the decimal point: each digit there divides by 10
+    while i < n:
+        if buf[i] == 46 and not frac:
+            frac = 1
+            i += 1
+            continue
+        if not 48 <= buf[i] <= 57:
+            break
         seen = True
         if mant or buf[i] != 48:
             if digits < 19:
                 mant = mant * 10 + (buf[i] - 48)
                 digits += 1
-            else:
-                scale += 1
+                scale -= frac
+            else:  # a digit past the 19 kept: 10x more before the point, nothing after
+                scale += 1 - frac
                 unsure[row] = True
+        else:  # a leading zero
+            scale -= frac
         i += 1
-    if i < n and buf[i] == 46:
-        i += 1
-        while i < n and 48 <= buf[i] <= 57:
-            seen = True
-            if mant or buf[i] != 48:
-                if digits < 19:
-                    mant = mant * 10 + (buf[i] - 48)
-                    digits += 1
-                    scale -= 1
-                else:
-                    unsure[row] = True
-            else:
-                scale -= 1
-            i += 1
     if not seen:
         return -1
     if i < n and (buf[i] == 101 or buf[i] == 69):
