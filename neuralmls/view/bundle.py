@@ -39,6 +39,10 @@ from neuralmls.runtime.errors import (AssetError, DependencyError, OutputError, 
 
 FORMAT = "neuralmls-view"
 FORMAT_VERSION = 1
+# a worker runs its whole slice of the points through the lock and pose graphs at once up
+# to this many points: onnxruntime-web pays per run and per node, and one run of 51k
+# points measured faster than runs of 16k (docs/viewer.md)
+VIEW_CHUNK_POINTS = 65_536
 PAGE_NETWORK_POINTS = 20_000  # above this, the logits are precomputed (see docs/viewer.md)
 LOGITS_CHOICES = ("auto", "page", "precomputed")
 SHOWN_FILE_LIMIT = 1 << 30  # bytes of one asset file, material or texture served as it is
@@ -287,8 +291,8 @@ def build_view(rig_path, asset_path, deformation=None, logits="auto", modes=None
         "modes": list(modes),
         "graphs": graph_meta,
         "chunk_points": portable.CHUNK_POINTS,
-        # the export's figure: float64 columns of 16384 points stay in cache (docs/viewer.md)
-        "mls_chunk_points": portable.MLS_CHUNK_POINTS,
+        # points per run of the lock and pose graphs in a worker (docs/viewer.md)
+        "mls_chunk_points": VIEW_CHUNK_POINTS,
         "logits": logits_meta,
         "poses": poses, "pose": pose, "poses_file": poses_file,
     }

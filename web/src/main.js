@@ -65,7 +65,8 @@ async function fetchBytes(url, expectSha) {
 let meta, n, k, restPoints, triangles, diag;
 let temperature, mode;
 let pool = null, weightsAt = null;
-let deformed = null, linear = null, weightsCache = null;
+let deformed = null, linear = null, weightsCache = null, cofactors = null;
+const spare = []; // per worker: its last pose's arrays, to fill again
 let scene, camera, renderer, labels, orbit, gizmo, displays = [], displayNote = "";
 const handles = [];
 let selected = -1;
@@ -174,10 +175,17 @@ async function deformNow() {
   }
   const tg = performance.now();
   const targets = targetArray();
-  const parts = await pool.all("pose", () => [{ targets, mode }]);
-  const out = new Float32Array(3 * n), lin = new Float32Array(9 * n);
-  parts.forEach((r, i) => { out.set(r.deformed, 3 * pool.cuts[i]); lin.set(r.linear, 9 * pool.cuts[i]); });
-  deformed = out; linear = lin;
+  const parts = await pool.all("pose", (i) => {
+    const back = spare[i]; // the arrays this worker filled last time, handed back to it
+    spare[i] = null;
+    return back ? [{ targets, mode, ...back }, [back.deformed.buffer, back.linear.buffer]] : [{ targets, mode }];
+  });
+  if (!deformed) { deformed = new Float32Array(3 * n); linear = new Float32Array(9 * n); }
+  parts.forEach((r, i) => {
+    deformed.set(r.deformed, 3 * pool.cuts[i]);
+    linear.set(r.linear, 9 * pool.cuts[i]);
+    spare[i] = r;
+  });
   const tu = performance.now();
   upload();
   phase("graph", tu - tg);
@@ -190,7 +198,7 @@ function phase(name, ms) {
 
 function upload() {
   // cof(L) per asset point (det(L) L^-T: the normal map up to scale, sign kept)
-  const cof = new Float32Array(9 * n);
+  const cof = cofactors ?? (cofactors = new Float32Array(9 * n));
   for (let p = 0; p < n; p++) {
     const o = 9 * p, a = linear[o], b = linear[o + 1], c = linear[o + 2], d = linear[o + 3],
       e = linear[o + 4], f = linear[o + 5], g = linear[o + 6], h = linear[o + 7], i = linear[o + 8];

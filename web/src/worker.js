@@ -8,7 +8,8 @@
 //            of the lock and the default mode's pose graph (the wasm compile happens here)
 //   load     {points, logits | null}: this slice; logits null: the network runs here
 //   weights  {temperature}: the rig's weights at T (the lock graph), kept for the poses
-//   pose     {targets, mode} -> {deformed, linear} (transferred)
+//   pose     {targets, mode, deformed?, linear?} -> {deformed, linear} (transferred both
+//            ways: the arrays of the last pose come back to be filled again)
 //   warm     {targets, mode, runs, ms}: poses run until `runs` or `ms` (see warm below)
 //   getWeights -> {weights}: a copy of this slice's weights (the heat map)
 let ort = null, graphs = {}, points = null, logits = null, weights = null, n = 0, k = 0;
@@ -75,7 +76,9 @@ const ops = {
     if (!weights) throw new Error("pose before weights");
     const graph = await session(`pose_${a.mode}`);
     const targets = new ort.Tensor("float32", a.targets, [k, 3]);
-    const deformed = new Float32Array(3 * n), linear = new Float32Array(9 * n);
+    // the page hands back the arrays of the previous pose (transferred), to fill again
+    const deformed = a.deformed?.length === 3 * n ? a.deformed : new Float32Array(3 * n);
+    const linear = a.linear?.length === 9 * n ? a.linear : new Float32Array(9 * n);
     for (let i = 0; i < n; i += mlsChunk) {
       const m = Math.min(mlsChunk, n - i);
       const res = await graph.run({
