@@ -36,7 +36,8 @@ from neuralmls.runtime.signature import (INPUT_POINTS, INPUT_TEMPERATURE, OUTPUT
                                          OUTPUT_WEIGHTS)
 
 from .onnx_graph import OPSET
-from .portable_graph import GraphBuilder, mls_nodes, weights_nodes
+from .portable_graph import (GraphBuilder, mls_nodes, mls_pose_nodes, mls_rest_nodes,
+                             rest_term_count, weights_nodes)
 
 FORMAT = "neuralmls-portable"
 FORMAT_VERSION = 1
@@ -179,46 +180,64 @@ def build_graphs(manifest, model_bytes, anchors=None, modes=MODES, where="<rig>"
     return graphs
 
 
-def lock_graph(manifest, model_bytes, anchors=None, where="<rig>"):
-    """points, logits, temperature -> weights: the rig's weights from its logits (softmax
-    and lock, no network), for a host that keeps the logits and shows the weights at any
-    temperature (``neuralmls view``'s heat map). Not part of :func:`export_portable`."""
+def prepare_graph(manifest, model_bytes, mode, anchors=None, where="<rig>"):
+    """points, logits, temperature -> weights, rest, onehot, terms: everything of
+    ``mls_<mode>`` that does not depend on the targets, for a host that poses one asset
+    many times at one temperature (``neuralmls view`` runs it once per temperature and
+    mode). ``weights`` are the rig's (softmax and lock), for a heat map; ``rest`` and
+    ``onehot`` are exact in float32 (the weights without the dominant control point, and
+    that one), ``terms`` are the per-point rest moments in float64. Not part of
+    :func:`export_portable`."""
     k = len(manifest["control_points"]["names"])
+    cps = np.asarray(manifest["control_points"]["positions"], dtype=np.float64)
     if anchors is None and manifest_lock(manifest, where) is not None:
-        anchors = anchor_logits(model_bytes, manifest["control_points"]["positions"])
+        anchors = anchor_logits(model_bytes, cps)
     lock = rig_lock(manifest, anchors, where)
-    b = GraphBuilder("lock/")
+    b = GraphBuilder("w/")
     w = weights_nodes(b, INPUT_POINTS, INPUT_LOGITS, INPUT_TEMPERATURE, lock)
-    _rename_output(b, w, OUTPUT_WEIGHTS)
-    return _model("neuralmls_lock", b.nodes, b.initializers,
+    b.prefix = "rest/"
+    rest = mls_rest_nodes(b, INPUT_POINTS, w, cps, mode)
+    outputs = {OUTPUT_WEIGHTS: w, "rest": b.cast(rest["rest"], np.float32),
+               "onehot": b.cast(rest["onehot"], np.float32), "terms": b.concat(rest["terms"])}
+    for name, value in outputs.items():
+        b.nodes.append(helper.make_node("Identity", [value], [name], name=f"out/{name}"))
+    m = rest_term_count(mode)
+    return _model(f"neuralmls_prepare_{mode}", b.nodes, b.initializers,
                   [_value(INPUT_POINTS, TensorProto.FLOAT, ["N", 3]),
                    _value(INPUT_LOGITS, TensorProto.FLOAT, ["N", k]),
                    _value(INPUT_TEMPERATURE, TensorProto.FLOAT, [])],
-                  [_value(OUTPUT_WEIGHTS, TensorProto.FLOAT, ["N", k])],
-                  "weights = softmax(logits / T) with the rig's "
-                  + (lock["form"] + " lock" if lock else "no lock"))
+                  [_value(OUTPUT_WEIGHTS, TensorProto.FLOAT, ["N", k]),
+                   _value("rest", TensorProto.FLOAT, ["N", k]),
+                   _value("onehot", TensorProto.FLOAT, ["N", k]),
+                   _value("terms", TensorProto.DOUBLE, ["N", m])],
+                  f"the rest part of {mode} MLS (weights: softmax(logits / T), "
+                  + (lock["form"] + " lock" if lock else "no lock") + ")")
 
 
 def pose_graph(manifest, mode):
-    """points, weights, targets -> deformed, linear: MLS from the rig's weights (no network,
-    no softmax, no lock), the part of ``mls_<mode>`` that depends on the targets, for a
-    host that keeps the weights between poses (``neuralmls view``: the lock graph runs
-    once per temperature, this once per pose). ``lock_graph`` then ``pose_graph`` compute
-    exactly what ``mls_<mode>`` computes: the weights cross between them as the same
-    float32 values. Not part of :func:`export_portable`."""
+    """rest, onehot, terms (from :func:`prepare_graph`), targets -> deformed, linear: the
+    part of ``mls_<mode>`` that depends on the targets, run once per pose.
+    ``prepare_graph`` then ``pose_graph`` compute exactly what ``mls_<mode>`` computes:
+    what crosses between them is exact (float32 values of the weights, float64 terms).
+    Not part of :func:`export_portable`."""
     k = len(manifest["control_points"]["names"])
     cps = np.asarray(manifest["control_points"]["positions"], dtype=np.float64)
+    m = rest_term_count(mode)
     b = GraphBuilder("mls/")
-    out, lin = mls_nodes(b, INPUT_POINTS, OUTPUT_WEIGHTS, INPUT_TARGETS, cps, mode)
+    b.dtype = np.dtype(np.float64)
+    rest = {"rest": b.cast("rest", np.float64), "onehot": b.cast("onehot", np.float64),
+            "terms": b.columns("terms", m)}
+    out, lin = mls_pose_nodes(b, rest, INPUT_TARGETS, cps, mode)
     _rename_output(b, out, OUTPUT_DEFORMED)
     _rename_output(b, lin, OUTPUT_LINEAR)
     return _model(f"neuralmls_pose_{mode}", b.nodes, b.initializers,
-                  [_value(INPUT_POINTS, TensorProto.FLOAT, ["N", 3]),
-                   _value(OUTPUT_WEIGHTS, TensorProto.FLOAT, ["N", k]),
+                  [_value("rest", TensorProto.FLOAT, ["N", k]),
+                   _value("onehot", TensorProto.FLOAT, ["N", k]),
+                   _value("terms", TensorProto.DOUBLE, ["N", m]),
                    _value(INPUT_TARGETS, TensorProto.FLOAT, [k, 3])],
                   [_value(OUTPUT_DEFORMED, TensorProto.FLOAT, ["N", 3]),
                    _value(OUTPUT_LINEAR, TensorProto.FLOAT, ["N", 3, 3])],
-                  f"{mode} MLS of the points for the targets, from the rig's weights")
+                  f"{mode} MLS for the targets, from prepare_{mode}'s rest part")
 
 
 def signature(proto):

@@ -291,9 +291,24 @@ def _outer(b, u, v):
     return [b.mul(u[i], v[j]) for i in range(3) for j in range(3)]
 
 
-def mls_nodes(b, points, weights, targets, control_points, mode):
-    """MLS of [N, 3] float32 ``points`` with [N, k] float32 ``weights`` for [k, 3] float32
-    ``targets`` -> (deformed [N, 3] float32, linear [N, 3, 3] float32) names."""
+def _rest_table(pc, mode):
+    """(k, m) per-control-point rows whose weighted sums are the source moments."""
+    k = len(pc)
+    table = [pc]
+    if mode == "similarity":
+        table.append(np.einsum("ij,ij->i", pc, pc)[:, None])
+    elif mode == "affine":
+        table.append((pc[:, :, None] * pc[:, None, :]).reshape(k, 9))
+    table.append(np.ones((k, 1)))
+    return np.hstack(table)
+
+
+def mls_rest_nodes(b, points, weights, control_points, mode):
+    """The part of MLS that depends on the rest points and their weights only -> a dict
+    of names: ``rest`` ([N, k] float64, the weights without the dominant control point),
+    ``onehot`` ([N, k] float64, the dominant one), ``terms`` (a list of [N, 1] float64
+    columns: 1 / Σw, c, e, the dominant source p_r, w̄_p, d_p, e p_r, x - p_r - d_p and
+    the mode's extra source moments, in this order)."""
     b.dtype = np.dtype(F64)
     p = np.asarray(control_points, dtype=F64).reshape(-1, 3)
     k = len(p)
@@ -308,13 +323,7 @@ def mls_nodes(b, points, weights, targets, control_points, mode):
     w_dom_part = b.mul(w, onehot)
     w_dom = b.matmul(w_dom_part, ones_k)
     rest = b.sub(w, w_dom_part)  # W': the weights without the dominant one
-    table = [pc]
-    if mode == "similarity":
-        table.append(np.einsum("ij,ij->i", pc, pc)[:, None])
-    elif mode == "affine":
-        table.append((pc[:, :, None] * pc[:, None, :]).reshape(k, 9))
-    table.append(np.ones((k, 1)))
-    table = np.hstack(table)
+    table = _rest_table(pc, mode)
     mom = b.columns(b.matmul(rest, b.const(table, hint="rest_table")), table.shape[1])
     inv = b.div(1.0, b.add(mom[-1], w_dom))
     c = b.mul(mom[-1], inv)
@@ -325,6 +334,29 @@ def mls_nodes(b, points, weights, targets, control_points, mode):
     epr = [b.mul(e, pr[j]) for j in range(3)]
     xc = b.columns(x, 3)
     rel = [b.sub(b.sub(xc[j], pr[j]), dp[j]) for j in range(3)]
+    extra = mom[3:-1]  # similarity: Σw'|p̂|²; affine: Σw' p̂ p̂ᵀ (9)
+    return {"rest": rest, "onehot": onehot,
+            "terms": [inv, c, e, *pr, *wp, *dp, *epr, *rel, *extra]}
+
+
+def rest_term_count(mode):
+    """Columns of :func:`mls_rest_nodes`'s ``terms`` for ``mode``."""
+    return 18 + {"similarity": 1, "affine": 9}.get(mode, 0)
+
+
+def mls_pose_nodes(b, rest, targets, control_points, mode):
+    """The part of MLS that depends on the targets: ``rest`` as :func:`mls_rest_nodes`
+    returns it (names of [N, k] float64 ``rest`` and ``onehot``, and the [N, 1] float64
+    ``terms``), [k, 3] float32 ``targets`` -> (deformed [N, 3] float32, linear [N, 3, 3]
+    float32) names."""
+    b.dtype = np.dtype(F64)
+    p = np.asarray(control_points, dtype=F64).reshape(-1, 3)
+    k = len(p)
+    pc = p - p.mean(axis=0)
+    t = rest["terms"]
+    inv, c, e, pr, wp, dp, epr, rel, extra = (t[0], t[1], t[2], t[3:6], t[6:9], t[9:12],
+                                              t[12:15], t[15:18], t[18:])
+    onehot, w_rest = rest["onehot"], rest["rest"]
     # the targets' moments
     q = b.cast(targets, F64)
     cq = b.matmul(b.const(np.full((1, k), 1.0 / k), hint="mean"), q)
@@ -333,8 +365,8 @@ def mls_nodes(b, points, weights, targets, control_points, mode):
     select[np.tile(np.arange(3), 3), np.arange(9)] = 1.0
     pq = b.mul(b.const(np.repeat(pc, 3, axis=1), hint="sources_rep"),
                b.matmul(qc, b.const(select, hint="select")))
-    wq = [b.mul(col, inv) for col in b.columns(b.matmul(rest, qc), 3)]
-    mom_pq = [b.mul(col, inv) for col in b.columns(b.matmul(rest, pq), 9)]
+    wq = [b.mul(col, inv) for col in b.columns(b.matmul(w_rest, qc), 3)]
+    mom_pq = [b.mul(col, inv) for col in b.columns(b.matmul(w_rest, pq), 9)]
     qr = b.columns(b.matmul(onehot, qc), 3)
     dq = [b.sub(wq[j], b.mul(c, qr[j])) for j in range(3)]
     s = [b.sub(b.sub(m_, u), v) for m_, u, v in zip(
@@ -345,14 +377,14 @@ def mls_nodes(b, points, weights, targets, control_points, mode):
     tiny = b.mul(b.mul(1e-12, c), b.maximum(q_extent, p_extent))
     if mode == "affine":
         a = [b.sub(b.sub(m_, u), v) for m_, u, v in zip(
-            [b.mul(mom[3 + i], inv) for i in range(9)],
+            [b.mul(extra[i], inv) for i in range(9)],
             _outer(b, wp, [b.add(wp[j], epr[j]) for j in range(3)]), _outer(b, epr, dp),
             strict=True)]
         lin = _affine_linear(b, s, a, tiny)
     else:
         lin = rotation_nodes(b, s, tiny)
         if mode == "similarity":
-            spread = b.sub(b.mul(mom[3], inv), b.mul(2.0, b.dot(pr, wp)))
+            spread = b.sub(b.mul(extra[0], inv), b.mul(2.0, b.dot(pr, wp)))
             spread = b.sub(b.add(spread, b.mul(c, b.dot(pr, pr))), b.dot(dp, dp))
             geometric = b.cast(b.greater(b.sqrt(_norm2(b, s)), tiny), F64)
             tr = b.mul(b.dot(lin, [s[3 * j + i] for i in range(3) for j in range(3)]), geometric)
@@ -366,4 +398,13 @@ def mls_nodes(b, points, weights, targets, control_points, mode):
     return deformed, linear
 
 
-__all__ = ["GraphBuilder", "mls_nodes", "rotation_nodes", "weights_nodes"]
+def mls_nodes(b, points, weights, targets, control_points, mode):
+    """MLS of [N, 3] float32 ``points`` with [N, k] float32 ``weights`` for [k, 3] float32
+    ``targets`` -> (deformed [N, 3] float32, linear [N, 3, 3] float32) names: the rest
+    part then the pose part, in one graph."""
+    rest = mls_rest_nodes(b, points, weights, control_points, mode)
+    return mls_pose_nodes(b, rest, targets, control_points, mode)
+
+
+__all__ = ["GraphBuilder", "mls_nodes", "mls_pose_nodes", "mls_rest_nodes", "rest_term_count",
+           "rotation_nodes", "weights_nodes"]

@@ -171,19 +171,20 @@ def test_export_never_replaces_its_inputs(teapot_rig, teapot_paths, tmp_path, ca
     assert asset.read_bytes() == before and sorted(p.name for p in folder.iterdir()) == ["asset"]
 
 
-def test_lock_graph_gives_the_rigs_weights(teapot_rig, teapot_paths):
-    """The heat map's graph (points, logits, temperature -> weights, no network) under
-    plain onnxruntime equals Rig.weights, lock included, at several temperatures."""
+def test_prepare_graph_gives_the_rigs_weights(teapot_rig, teapot_paths):
+    """The page's prepare graph (points, logits, temperature -> weights and the rest part
+    of MLS, no network) under plain onnxruntime gives Rig.weights, lock included, at
+    several temperatures: what the heat map shows."""
     pytest.importorskip("onnx")
     import onnxruntime as ort
 
-    from neuralmls.exporters.portable import lock_graph
+    from neuralmls.exporters.portable import prepare_graph
     from neuralmls.runtime import Rig
     from neuralmls.runtime.formats import open_asset
     from neuralmls.runtime.rig_format import read_rig
     manifest, model = read_rig(teapot_rig)
     rig = Rig.load(teapot_rig, cache=False)
-    proto = lock_graph(manifest, model, anchors=rig.anchor_logits)
+    proto = prepare_graph(manifest, model, "rigid", anchors=rig.anchor_logits)
     session = ort.InferenceSession(proto.SerializeToString(), providers=["CPUExecutionProvider"])
     points = open_asset(teapot_paths[0]).points.astype(np.float32)
     points = np.vstack([points, np.asarray(rig.control_points, dtype=np.float32)])  # in the lock
@@ -194,14 +195,15 @@ def test_lock_graph_gives_the_rigs_weights(teapot_rig, teapot_paths):
         assert np.abs(got - rig.weights(points.astype(np.float64), temperature=t)).max() < 1e-5
 
 
-def test_lock_then_pose_graph_is_the_mls_graph(teapot_rig, teapot_paths):
-    """The page's split (the lock graph once per temperature, the pose graph once per pose)
-    computes exactly what the portable mls_<mode> graph does, bit for bit, in every mode,
-    at several temperatures, for the rest pose, a small pose and one far off."""
+def test_prepare_then_pose_graph_is_the_mls_graph(teapot_rig, teapot_paths):
+    """The page's split (the prepare graph once per temperature and mode, the pose graph
+    once per pose) computes exactly what the portable mls_<mode> graph does, bit for bit,
+    in every mode, at several temperatures, for the rest pose, a small pose and one far
+    off."""
     pytest.importorskip("onnx")
     import onnxruntime as ort
 
-    from neuralmls.exporters.portable import build_graphs, lock_graph, pose_graph
+    from neuralmls.exporters.portable import build_graphs, pose_graph, prepare_graph
     from neuralmls.runtime import Rig
     from neuralmls.runtime.formats import open_asset
     from neuralmls.runtime.rig_format import read_rig
@@ -211,7 +213,6 @@ def test_lock_then_pose_graph_is_the_mls_graph(teapot_rig, teapot_paths):
     def session(proto):
         return ort.InferenceSession(proto.SerializeToString(), providers=["CPUExecutionProvider"])
     graphs = build_graphs(manifest, model, anchors=rig.anchor_logits)
-    lock = session(lock_graph(manifest, model, anchors=rig.anchor_logits))
     points = open_asset(teapot_paths[0]).points.astype(np.float32)
     points = np.vstack([points, np.asarray(rig.control_points, dtype=np.float32)])
     logits = rig.logits(points.astype(np.float64)).astype(np.float32)
@@ -220,14 +221,19 @@ def test_lock_then_pose_graph_is_the_mls_graph(teapot_rig, teapot_paths):
     poses = [rest, rest + rng.normal(0, 0.05, rest.shape).astype(np.float32),
              rest * np.float32(-3.0)]
     for mode in ("rigid", "similarity", "affine"):
-        mls, pose = session(graphs[f"mls_{mode}"]), session(pose_graph(manifest, mode))
+        mls = session(graphs[f"mls_{mode}"])
+        prepare = session(prepare_graph(manifest, model, mode, anchors=rig.anchor_logits))
+        pose = session(pose_graph(manifest, mode))
         for t in (0.3, 1.0, 4.0):
             temperature = np.array(t, np.float32)
-            weights = lock.run(["weights"], {"points": points, "logits": logits,
-                                             "temperature": temperature})[0]
+            _, w_rest, onehot, terms = prepare.run(
+                ["weights", "rest", "onehot", "terms"],
+                {"points": points, "logits": logits, "temperature": temperature})
+            assert terms.dtype == np.float64
             for targets in poses:
                 want = mls.run(None, {"points": points, "logits": logits, "targets": targets,
                                       "temperature": temperature})
-                got = pose.run(None, {"points": points, "weights": weights, "targets": targets})
+                got = pose.run(None, {"rest": w_rest, "onehot": onehot, "terms": terms,
+                                      "targets": targets})
                 for a, b in zip(want, got, strict=True):
                     assert a.dtype == b.dtype and np.array_equal(a, b), (mode, t)

@@ -13,10 +13,11 @@ bytes. Nothing is written (:func:`write_export` writes a static folder of them).
   format shows; OBJ (with its MTL files and textures), PLY and glTF (with its buffers and
   images) are also served as they are, for three.js's loaders to show their materials.
 - The rig's graphs, built as the portable ones are (:mod:`neuralmls.exporters.portable`):
-  ``lock`` (points, logits, T -> the rig's weights: once per temperature, and the heat
-  map), ``pose_<mode>`` for each mode (points, weights, targets -> deformed, linear: once
-  per pose; with ``lock`` it computes exactly what ``mls_<mode>`` does), and ``weights``
-  (the network) when the page evaluates the network itself; for larger meshes (more than
+  for each mode, ``prepare_<mode>`` (points, logits, T -> the rig's weights and the rest
+  part of MLS: once per temperature and mode; the weights are also the heat map's) and
+  ``pose_<mode>`` (the rest part, targets -> deformed, linear: once per pose); the two
+  compute exactly what ``mls_<mode>`` does. And ``weights`` (the network) when the page
+  evaluates the network itself; for larger meshes (more than
   :data:`PAGE_NETWORK_POINTS` points) the logits are computed here by the runtime and
   shipped as ``logits.bin`` with its sha256, which the page checks.
 - ``view.json``: what the page needs to know (control points, defaults, each file's sha256,
@@ -39,7 +40,7 @@ from neuralmls.runtime.errors import (AssetError, DependencyError, OutputError, 
 
 FORMAT = "neuralmls-view"
 FORMAT_VERSION = 1
-# a worker runs its whole slice of the points through the lock and pose graphs at once up
+# a worker runs its whole slice of the points through the prepare and pose graphs at once up
 # to this many points: onnxruntime-web pays per run and per node, and one run of 51k
 # points measured faster than runs of 16k (docs/viewer.md)
 VIEW_CHUNK_POINTS = 65_536
@@ -206,14 +207,16 @@ def poses_of(spec, rig):
 
 # --------------------------------------------------------------------------- the view
 def _add_graphs(files, portable, manifest, model_bytes, rig, modes, page_network, where):
-    """Add the view's ONNX graphs to ``files`` (the lock, a pose graph per mode, and the
-    weight network when the page runs it); returns their entries for view.json."""
-    chosen = {f"pose_{m}": portable.pose_graph(manifest, m) for m in modes}
+    """Add the view's ONNX graphs to ``files`` (a prepare and a pose graph per mode, and
+    the weight network when the page runs it); returns their entries for view.json."""
+    chosen = {}
+    for m in modes:
+        chosen[f"prepare_{m}"] = portable.prepare_graph(manifest, model_bytes, m,
+                                                        anchors=rig.anchor_logits, where=where)
+        chosen[f"pose_{m}"] = portable.pose_graph(manifest, m)
     if page_network:
         chosen["weights"] = portable.build_graphs(manifest, model_bytes, anchors=rig.anchor_logits,
                                                   modes=(), where=where)["weights"]
-    chosen["lock"] = portable.lock_graph(manifest, model_bytes, anchors=rig.anchor_logits,
-                                         where=where)
     graph_meta = {}
     for key, proto in chosen.items():
         data = proto.SerializeToString()
@@ -291,7 +294,7 @@ def build_view(rig_path, asset_path, deformation=None, logits="auto", modes=None
         "modes": list(modes),
         "graphs": graph_meta,
         "chunk_points": portable.CHUNK_POINTS,
-        # points per run of the lock and pose graphs in a worker (docs/viewer.md)
+        # points per run of the prepare and pose graphs in a worker (docs/viewer.md)
         "mls_chunk_points": VIEW_CHUNK_POINTS,
         "logits": logits_meta,
         "poses": poses, "pose": pose, "poses_file": poses_file,

@@ -64,7 +64,7 @@ async function fetchBytes(url, expectSha) {
 // ------------------------------------------------------------------ state
 let meta, n, k, restPoints, triangles, diag;
 let temperature, mode;
-let pool = null, weightsAt = null;
+let pool = null, weightsAt = null, preparedMode = null;
 let deformed = null, linear = null, weightsCache = null, cofactors = null;
 const spare = []; // per worker: its last pose's arrays, to fill again
 let scene, camera, renderer, labels, orbit, gizmo, displays = [], displayNote = "";
@@ -127,7 +127,7 @@ function makePool(count) {
 }
 
 async function startPool() {
-  const keys = ["lock", ...meta.modes.map((m) => `pose_${m}`), ...(meta.logits ? [] : ["weights"])];
+  const keys = [...meta.modes.flatMap((m) => [`prepare_${m}`, `pose_${m}`]), ...(meta.logits ? [] : ["weights"])];
   const graphs = {};
   await Promise.all(keys.map(async (key) => {
     const g = meta.graphs[key];
@@ -167,10 +167,11 @@ function targetArray() {
 
 async function deformNow() {
   const tw = performance.now();
-  if (weightsAt !== temperature) { // the weights at this temperature, once
-    const t = temperature;
-    await pool.all("weights", () => [{ temperature: t }]);
-    weightsAt = t; weightsCache = null;
+  if (weightsAt !== temperature || preparedMode !== mode) { // once per temperature and mode
+    const t = temperature, m = mode;
+    await pool.all("prepare", () => [{ temperature: t, mode: m }]);
+    if (weightsAt !== t) weightsCache = null;
+    weightsAt = t; preparedMode = m;
     phase("weights", performance.now() - tw);
   }
   const tg = performance.now();
@@ -666,8 +667,8 @@ async function start() {
   $("mode").value = mode;
   setTemperatureUI(temperature);
   progress("warming up onnxruntime-web", 0.85);
-  await pool.all("weights", () => [{ temperature }]);
-  weightsAt = temperature;
+  await pool.all("prepare", () => [{ temperature, mode }]);
+  weightsAt = temperature; preparedMode = mode;
   const rest = Float32Array.from(meta.control_points.positions.flat());
   const warmed = await pool.all("warm", () => [{ targets: rest, mode, runs: WARM_RUNS, ms: WARM_MS }]);
   timings.steps.warm = Math.max(...warmed.map((r) => r.ms));

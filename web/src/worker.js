@@ -5,14 +5,16 @@
 // Messages in: {id, op, args}; out: {id, ok, result | error}, and {progress: points done}
 // while the network runs. Ops:
 //   init     {ortUrl, wasmPaths, graphs: {key: bytes}, mode}: onnxruntime and the sessions
-//            of the lock and the default mode's pose graph (the wasm compile happens here)
+//            of the default mode's prepare and pose graphs (the wasm compile happens here)
 //   load     {points, logits | null}: this slice; logits null: the network runs here
-//   weights  {temperature}: the rig's weights at T (the lock graph), kept for the poses
+//   prepare  {temperature, mode}: the rig's weights at T and the rest part of MLS
+//            (prepare_<mode>), kept for the poses
 //   pose     {targets, mode, deformed?, linear?} -> {deformed, linear} (transferred both
 //            ways: the arrays of the last pose come back to be filled again)
 //   warm     {targets, mode, runs, ms}: poses run until `runs` or `ms` (see warm below)
 //   getWeights -> {weights}: a copy of this slice's weights (the heat map)
-let ort = null, graphs = {}, points = null, logits = null, weights = null, n = 0, k = 0;
+let ort = null, graphs = {}, points = null, logits = null, weights = null, prepared = null;
+let n = 0, k = 0;
 let chunk = 4096, mlsChunk = 16384;
 const sessions = {};
 
@@ -35,7 +37,7 @@ const ops = {
     ort.env.wasm.numThreads = 1; // the page's parallelism is its workers
     ort.env.logLevel = "error";
     graphs = a.graphs; k = a.k; chunk = a.chunk; mlsChunk = a.mlsChunk;
-    await Promise.all([session("lock"), session(`pose_${a.mode}`)]);
+    await Promise.all([session(`prepare_${a.mode}`), session(`pose_${a.mode}`)]);
     return {};
   },
 
@@ -57,24 +59,32 @@ const ops = {
     return {};
   },
 
-  async weights(a) {
-    const lock = await session("lock");
+  async prepare(a) {
+    const graph = await session(`prepare_${a.mode}`);
     const t = new ort.Tensor("float32", Float32Array.of(a.temperature), []);
-    const w = new Float32Array(n * k);
+    let w = null, r = null, h = null, terms = null, m = 0;
     for (let i = 0; i < n; i += mlsChunk) {
-      const m = Math.min(mlsChunk, n - i);
-      const res = await lock.run({ points: new ort.Tensor("float32", points.subarray(3 * i, 3 * (i + m)), [m, 3]),
-                                   logits: new ort.Tensor("float32", logits.subarray(k * i, k * (i + m)), [m, k]),
-                                   temperature: t });
-      w.set(res.weights.data, i * k);
+      const c = Math.min(mlsChunk, n - i);
+      const res = await graph.run({ points: new ort.Tensor("float32", points.subarray(3 * i, 3 * (i + c)), [c, 3]),
+                                    logits: new ort.Tensor("float32", logits.subarray(k * i, k * (i + c)), [c, k]),
+                                    temperature: t });
+      if (!w) {
+        m = res.terms.dims[1];
+        w = new Float32Array(n * k); r = new Float32Array(n * k); h = new Float32Array(n * k);
+        terms = new Float64Array(n * m);
+      }
+      w.set(res.weights.data, i * k); r.set(res.rest.data, i * k); h.set(res.onehot.data, i * k);
+      terms.set(res.terms.data, i * m);
     }
     weights = w;
+    prepared = { rest: r, onehot: h, terms, m };
     return {};
   },
 
   async pose(a) {
-    if (!weights) throw new Error("pose before weights");
+    if (!prepared) throw new Error("pose before prepare");
     const graph = await session(`pose_${a.mode}`);
+    const { rest, onehot, terms, m: cols } = prepared;
     const targets = new ort.Tensor("float32", a.targets, [k, 3]);
     // the page hands back the arrays of the previous pose (transferred), to fill again
     const deformed = a.deformed?.length === 3 * n ? a.deformed : new Float32Array(3 * n);
@@ -82,8 +92,9 @@ const ops = {
     for (let i = 0; i < n; i += mlsChunk) {
       const m = Math.min(mlsChunk, n - i);
       const res = await graph.run({
-        points: new ort.Tensor("float32", points.subarray(3 * i, 3 * (i + m)), [m, 3]),
-        weights: new ort.Tensor("float32", weights.subarray(k * i, k * (i + m)), [m, k]),
+        rest: new ort.Tensor("float32", rest.subarray(k * i, k * (i + m)), [m, k]),
+        onehot: new ort.Tensor("float32", onehot.subarray(k * i, k * (i + m)), [m, k]),
+        terms: new ort.Tensor("float64", terms.subarray(cols * i, cols * (i + m)), [m, cols]),
         targets });
       deformed.set(res.deformed.data, 3 * i);
       linear.set(res.linear.data, 9 * i);
