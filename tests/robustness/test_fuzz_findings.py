@@ -34,3 +34,54 @@ def test_weight_cache_npy_header_that_does_not_tokenize(tmp_path):
     assert cache.get(key, binding) is None
     (warning,) = cache.take_warnings()
     assert "malformed .npy header" in warning and "\n" not in warning
+
+
+def _fuzz_targets():
+    import sys
+
+    from conftest import ROOT
+    sys.path.insert(0, str(ROOT / "fuzz"))
+    import targets
+    return targets
+
+
+def test_obj_last_line_ending_in_a_carriage_return(tmp_path):
+    """fuzz diff_obj: a file whose last line has no newline but ends in '\\r' kept that CR
+    on the compiled path (splicing keeps every byte it does not replace) and lost it on
+    the numpy path (a line ending was only '\\n' or '\\r\\n'). Both keep it now."""
+    import pytest
+
+    from neuralmls.runtime.formats.obj.document import parse_obj
+    targets = _fuzz_targets()
+    paths = [True, False] if targets.compiled_available() is None else [False]
+    for raw in (b"v 1 2 3\nv 0 1 0\r", b"v 1 2 3\r", b"v 1 2 3\nv 0 1 0 \r", b"v 1 2 3\r\r"):
+        path = tmp_path / "a.obj"
+        path.write_bytes(raw)
+        outs = []
+        for compiled in paths:
+            with targets.text_path(compiled):
+                doc = parse_obj(path)
+                moved = np.asarray(doc.positions, dtype=np.float64) + 0.5
+                outs.append(bytes(doc.render_bytes(moved)))
+        assert all(o == outs[0] for o in outs), (raw, outs)
+        assert outs[0].endswith(b"\r") and outs[0].count(b"\n") == raw.count(b"\n"), (raw, outs)
+    if len(paths) == 1:
+        pytest.skip("compiled text kernels unavailable: only the numpy path was checked")
+
+
+def test_ply_element_name_with_a_carriage_return_gives_a_one_line_error(tmp_path):
+    """fuzz ply_ascii: an element name holding '\\r' went into the 'header declares ...
+    but the body holds only ...' message as it was, so the message was not one line;
+    names read from the file are quoted with escapes when they hold control characters."""
+    import pytest
+
+    from neuralmls.runtime.errors import AssetError
+    from neuralmls.runtime.formats import open_asset
+    path = tmp_path / "a.ply"
+    path.write_bytes(b"ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\n"
+                     b"property float y\nproperty float z\nelement fa\rce 50\n"
+                     b"property list uchar int vertex_indices\nend_header\n0 0 0\n")
+    with pytest.raises(AssetError) as err:
+        open_asset(path)
+    text = str(err.value)
+    assert "\r" not in text and "\n" not in text and "'fa\\rce': 50" in text

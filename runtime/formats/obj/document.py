@@ -138,9 +138,13 @@ def _replace_lines(lines, src, line_index, values, fmt, tails, has_cr):
 
 
 def _ending(line):
+    """A line's ending as the splicing path keeps it: "\r\n", "\n", or on the file's
+    unterminated last line its trailing CR (a byte not replaced) or nothing."""
     if line.endswith("\r\n"):
         return "\r\n"
-    return "\n" if line.endswith("\n") else ""
+    if line.endswith("\n"):
+        return "\n"
+    return "\r" if line.endswith("\r") else ""
 
 
 def _resolve(index_token, count, path, lineno, what):

@@ -30,6 +30,7 @@ import numpy as np
 from ...errors import AssetError
 from .. import text_io
 from . import kernel
+from .header import shown
 
 CHUNK_LINES = 1 << 17  # element rows tokenised at once
 WALK_ROWS = 1 << 16  # rows from which the compiled scanner reads what Python would walk
@@ -228,7 +229,7 @@ def _blocks(starts, ends):
 
 
 def _count_error(path, numbers, row, element, found, want):
-    return AssetError(f"{path}: line {numbers(row)}: {element.name} row has {found} value(s), "
+    return AssetError(f"{path}: line {numbers(row)}: {element.shown} row has {found} value(s), "
                       f"the header declares {want}")
 
 
@@ -420,10 +421,10 @@ def _walk_rows(path, buf, starts, ends, element, numbers, row0, vertex_count=Non
                 whole = math.isfinite(count) and count >= 0 and count == int(count)
                 items = [float(t) for t in tokens[at + 1:at + 1 + int(count)]] if whole else []
             except ValueError:
-                raise AssetError(f"{path}: line {numbers(row0 + i)}: a {name} list that is "
+                raise AssetError(f"{path}: line {numbers(row0 + i)}: a {shown(name)} list that is "
                                  "not numbers") from None
             if not whole or len(items) != count:
-                raise AssetError(f"{path}: line {numbers(row0 + i)}: a {name} count of "
+                raise AssetError(f"{path}: line {numbers(row0 + i)}: a {shown(name)} count of "
                                  f"{count:g} does not fit the row")
             if name in FACE_LISTS:
                 sizes.append(int(count))

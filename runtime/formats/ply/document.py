@@ -20,7 +20,7 @@ from ...bounded_read import read_regular_file
 from ...errors import AssetError
 from ..base import fan_triangulate
 from .ascii import FACE_LISTS, read_ascii_ply, render_ascii_ply
-from .header import PLY_TYPES, parse_ply_header
+from .header import PLY_TYPES, parse_ply_header, shown
 
 
 @dataclass
@@ -252,7 +252,7 @@ def _rows_one_by_one(path, raw, offset, element, props, items, byteorder):
     for i in range(n):
         for name, width, signed, item in steps:
             if at + width > end:
-                raise AssetError(f"{path}: the PLY body ends inside {element.name} {i + 1} "
+                raise AssetError(f"{path}: the PLY body ends inside {element.shown} {i + 1} "
                                  "(truncated)")
             if name is None:
                 at += width
@@ -262,7 +262,7 @@ def _rows_one_by_one(path, raw, offset, element, props, items, byteorder):
             if width == 1 and signed and c > 127:
                 c -= 256
             if c < 0 or at + width + c * item > end:
-                raise AssetError(f"{path}: {element.name} {i + 1}: a {name} count of {c} "
+                raise AssetError(f"{path}: {element.shown} {i + 1}: a {shown(name)} count of {c} "
                                  + ("(negative)" if c < 0 else "runs past the end of the file"))
             counts[name][i], item_at[name][i] = c, at + width
             at += width + c * item

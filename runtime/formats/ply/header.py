@@ -41,6 +41,11 @@ class PlyElement:
     count: int
     properties: list
 
+    @property
+    def shown(self):
+        """The name for a message (:func:`shown`)."""
+        return shown(self.name)
+
 
 @dataclass
 class PlyHeader:
@@ -54,6 +59,12 @@ class PlyHeader:
     def element(self, name):
         """The element called ``name``, or None."""
         return next((e for e in self.elements if e.name == name), None)
+
+
+def shown(name):
+    """A name read from the file, for a message: as it is, or quoted with escapes when it
+    holds control characters (a message is one line)."""
+    return name if name.isprintable() else repr(name)
 
 
 def _text(word):
@@ -147,6 +158,6 @@ def _check_declared_size(header, body, path):
     needed = sum(e.count * _minimum_row(e, header.encoding) for e in header.elements) \
         - (1 if header.encoding == "ascii" else 0)
     if needed > body:
-        counts = ", ".join(f"{e.name}: {e.count:,}" for e in header.elements)
+        counts = ", ".join(f"{e.shown}: {e.count:,}" for e in header.elements)
         raise AssetError(f"{path}: the PLY header declares {counts} but the body holds only "
                          f"{body:,} bytes (truncated or forged header)")
