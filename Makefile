@@ -117,12 +117,12 @@ test: $(STAMP) $(BLENDER_STAMP) $(GLTF_VALIDATOR) $(ORT_NODE) $(WEB_BUNDLE) chro
 	$(BIN)/python -m pytest -q
 
 # make fuzz : every reader's fuzz harness (fuzz/) for FUZZ_SECONDS each (default 600), at most
-#             FUZZ_JOBS (default 2) at a time in segments of FUZZ_SEGMENT seconds (default 120)
-#             sharing its corpus, seeds rebuilt into fuzz/work/ first; prints the
+#             FUZZ_JOBS (default 2) at a time, each one process (FUZZ_SEGMENT=N: segments of N s)
+#             sharing its corpus; seeds rebuilt into fuzz/work/ first; prints the
 #             executions and coverage per harness; exit 1 on a finding (fuzz/work/findings/)
 FUZZ_SECONDS ?= 600
 FUZZ_JOBS    ?= 2
-FUZZ_SEGMENT ?= 120
+FUZZ_SEGMENT ?= 0
 fuzz: $(STAMP)
 	$(BIN)/python fuzz/run_all.py --seconds $(FUZZ_SECONDS) --jobs $(FUZZ_JOBS) --segment $(FUZZ_SEGMENT)
 

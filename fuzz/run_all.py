@@ -2,12 +2,11 @@
 time, then one line per harness: seconds run, executions, coverage (libFuzzer's ``cov``:
 instrumented edges reached; ``ft``: features), corpus size and findings.
 
-    python fuzz/run_all.py [--seconds 600] [--jobs 2] [--segment 120] [--no-corpus]
+    python fuzz/run_all.py [--seconds 600] [--jobs 2] [--segment SECONDS] [--no-corpus]
                            [--no-coverage] [NAME ...]
 
-Each harness runs in segments of ``--segment`` seconds that share its corpus (see
-:func:`run`): libFuzzer's RSS limit then measures one segment's process, not the
-instrumentation's growth over the whole run.
+Each harness runs as one process for its whole time, or in segments of ``--segment``
+seconds that share its corpus (see :func:`run`; coverage carries over).
 
 Exit status 1 when any harness found something (its input is in fuzz/work/findings/NAME/,
 its log in fuzz/work/logs/NAME.log; replay it with
@@ -118,7 +117,7 @@ def main():
     ap.add_argument("names", nargs="*", help=f"harnesses (default: all: {', '.join(targets.TARGETS)})")
     ap.add_argument("--seconds", type=int, default=int(os.environ.get("FUZZ_SECONDS", 600)))
     ap.add_argument("--jobs", type=int, default=int(os.environ.get("FUZZ_JOBS", 2)))
-    ap.add_argument("--segment", type=int, default=int(os.environ.get("FUZZ_SEGMENT", 120)),
+    ap.add_argument("--segment", type=int, default=int(os.environ.get("FUZZ_SEGMENT", 0)) or None,
                     help="seconds a fuzzing process runs before the next one takes over the "
                          "corpus (0: one process for the whole run)")
     ap.add_argument("--no-corpus", action="store_true", help="keep the seeds already built")
