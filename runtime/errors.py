@@ -40,26 +40,42 @@ class UsageError(NeuralMLSError, ValueError):
 
 
 class AssetError(NeuralMLSError):
+    """An asset that cannot be read or deformed: missing, not a regular file, malformed,
+    out of range, or with nothing to deform (exit 3)."""
+
     exit_code = 3
 
 
 class ControlPointError(NeuralMLSError):
+    """Control points, a deformation or animated controls that cannot be used: malformed
+    JSON or USD, unknown or duplicate names, coincident points (exit 4)."""
+
     exit_code = 4
 
 
 class RigError(NeuralMLSError):
+    """A rig (or a portable export, a weight cache's binding) that fails its format,
+    limits or checksums (exit 5)."""
+
     exit_code = 5
 
 
 class OutputError(NeuralMLSError):
+    """An output that cannot be written, or that would overwrite an input; nothing is
+    left behind (exit 6)."""
+
     exit_code = 6
 
 
 class TrainingError(NeuralMLSError):
+    """Training or its export failed (the ONNX-vs-torch parity check) (exit 7)."""
+
     exit_code = 7
 
 
 class DependencyError(NeuralMLSError):
+    """An optional dependency (an extra) that this use needs is not installed (exit 8)."""
+
     exit_code = 8
 
 
