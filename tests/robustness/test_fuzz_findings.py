@@ -85,3 +85,31 @@ def test_ply_element_name_with_a_carriage_return_gives_a_one_line_error(tmp_path
         open_asset(path)
     text = str(err.value)
     assert "\r" not in text and "\n" not in text and "'fa\\rce': 50" in text
+
+
+def test_obj_face_mixing_corner_forms_with_a_zero_texture_index(tmp_path):
+    """fuzz diff_obj: in a face mixing corner forms ('1//1 2 3/0'), the corner-by-corner
+    reader refused the texture-coordinate index 0 while the bulk and compiled readers
+    (whose tables hold 0 for "none") took it as absent, as they do in a face of one form.
+    Every reader takes a 0 texture or normal index as absent now; a vertex index 0 stays
+    an error."""
+    import pytest
+
+    from neuralmls.runtime.errors import AssetError
+    from neuralmls.runtime.formats.obj.document import parse_obj
+    targets = _fuzz_targets()
+    paths = [True, False] if targets.compiled_available() is None else [False]
+    head = b"v 0 0 0\nv 1 0 0\nv 0 1 0\nvn 0 0 1\n"
+    for face in (b"f 1//1 2 3/0\n", b"f 1/0 2/0 3/0\n", b"f 1//1 2 3//0\n"):
+        path = tmp_path / "a.obj"
+        path.write_bytes(head + face)
+        got = []
+        for compiled in paths:
+            with targets.text_path(compiled):
+                doc = parse_obj(path)
+                got.append(np.asarray(doc.triangles()).tolist())
+        assert got == [[[0, 1, 2]]] * len(paths), (face, got)
+    path.write_bytes(head + b"f 1//1 0 3/1\n")
+    for compiled in paths:
+        with targets.text_path(compiled), pytest.raises(AssetError, match="index 0 is not valid"):
+            parse_obj(path)

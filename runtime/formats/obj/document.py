@@ -187,17 +187,26 @@ def _corner_table(corner_tokens):
     return table
 
 
+def _zero(token):
+    try:
+        return int(token) == 0
+    except ValueError:
+        return False
+
+
 def _slow_corners(path, corner_tokens, elements):
-    """Corner-by-corner parsing with exact messages (mixed formats, malformed input)."""
+    """Corner-by-corner parsing with exact messages (mixed formats, malformed input).
+    A texture-coordinate or normal index of 0 counts as absent, as the bulk and compiled
+    readers take it (their tables hold 0 for "none"); a vertex index of 0 is an error."""
     table = np.zeros((len(corner_tokens), 3), dtype=np.int64)
     i = 0
     for size, lineno, nv, nvt, nvn, _ in elements.tolist():
         for corner in corner_tokens[i:i + size]:
             fields = corner.split("/")
             table[i, 0] = _resolve(fields[0], nv, path, lineno + 1, "vertex") + 1
-            if len(fields) > 1 and fields[1]:
+            if len(fields) > 1 and fields[1] and not _zero(fields[1]):
                 table[i, 1] = _resolve(fields[1], nvt, path, lineno + 1, "texture coordinate") + 1
-            if len(fields) > 2 and fields[2]:
+            if len(fields) > 2 and fields[2] and not _zero(fields[2]):
                 table[i, 2] = _resolve(fields[2], nvn, path, lineno + 1, "normal") + 1
             i += 1
     return table
