@@ -48,7 +48,6 @@ function progress(label, fraction) {
   $("progress-fill").style.width = `${Math.round(100 * Math.max(0, Math.min(1, fraction)))}%`;
 }
 
-const frame = () => new Promise((r) => requestAnimationFrame(() => r()));
 
 async function fetchBytes(url, expectSha) {
   const res = await fetch(url);
