@@ -132,6 +132,15 @@ def _rename_output(builder, old, new):
     raise AssertionError(old)  # pragma: no cover
 
 
+def _positions_and_lock(manifest, model_bytes, anchors, where):
+    """(control points (k, 3) float64, the lock as :func:`rig_lock` gives it); the anchor
+    logits are computed from the model when the rig has a blend lock and none are given."""
+    cps = np.asarray(manifest["control_points"]["positions"], dtype=np.float64)
+    if anchors is None and manifest_lock(manifest, where) is not None:
+        anchors = anchor_logits(model_bytes, cps)
+    return cps, rig_lock(manifest, anchors, where)
+
+
 def build_graphs(manifest, model_bytes, anchors=None, modes=MODES, where="<rig>"):
     """{graph key: onnx.ModelProto} for a rig (see the module docstring).
 
@@ -139,10 +148,7 @@ def build_graphs(manifest, model_bytes, anchors=None, modes=MODES, where="<rig>"
         computed here from the model
     """
     k = len(manifest["control_points"]["names"])
-    cps = np.asarray(manifest["control_points"]["positions"], dtype=np.float64)
-    if anchors is None and manifest_lock(manifest, where) is not None:
-        anchors = anchor_logits(model_bytes, cps)
-    lock = rig_lock(manifest, anchors, where)
+    cps, lock = _positions_and_lock(manifest, model_bytes, anchors, where)
     net_nodes, net_inits = _network(model_bytes, where)
     points = _value(INPUT_POINTS, TensorProto.FLOAT, ["N", 3])
     temperature = _value(INPUT_TEMPERATURE, TensorProto.FLOAT, [])
@@ -189,10 +195,7 @@ def prepare_graph(manifest, model_bytes, mode, anchors=None, where="<rig>"):
     that one), ``terms`` are the per-point rest moments in float64. Not part of
     :func:`export_portable`."""
     k = len(manifest["control_points"]["names"])
-    cps = np.asarray(manifest["control_points"]["positions"], dtype=np.float64)
-    if anchors is None and manifest_lock(manifest, where) is not None:
-        anchors = anchor_logits(model_bytes, cps)
-    lock = rig_lock(manifest, anchors, where)
+    cps, lock = _positions_and_lock(manifest, model_bytes, anchors, where)
     b = GraphBuilder("w/")
     w = weights_nodes(b, INPUT_POINTS, INPUT_LOGITS, INPUT_TEMPERATURE, lock)
     b.prefix = "rest/"
