@@ -29,9 +29,9 @@ from . import mls_kernel
 from .modes import MLS_MODES
 from .cpu import default_threads, run_blocks
 from .rotations import (  # noqa: F401 (the rotation helpers, named from here as before)
-    _adjugate_columns, _horn_matrix, _matrices_to_soa, _quaternion_eigh, _quaternion_to_soa,
-    _rotation_soa, _soa_to_matrices, _sym4_minors, _top_eigenvalue, best_rotation,
-    best_rotation_svd, quaternion_to_matrix)
+    _adjugate_columns, _cofactors, _horn_matrix, _matrices_to_soa, _quaternion_eigh,
+    _quaternion_to_soa, _rotation_soa, _soa_to_matrices, _sym4_minors, _top_eigenvalue,
+    best_rotation, best_rotation_svd, quaternion_to_matrix)
 
 # Rigid and similarity MLS of large inputs use the compiled kernel (mls_kernel, needs
 # numba: the 'fast' extra) when it is available. "auto": for calls of at least
@@ -104,14 +104,10 @@ def _inverse_sym3(a):
     ridge = np.where(trace > 0, 1e-10, 1.0)
     m00, m11, m22 = a[0] + ridge, a[4] + ridge, a[8] + ridge
     m01, m02, m12 = a[1], a[2], a[5]
-    i00 = m11 * m22 - m12 * m12
-    i01 = m02 * m12 - m01 * m22
-    i02 = m01 * m12 - m02 * m11
-    i11 = m00 * m22 - m02 * m02
-    i12 = m01 * m02 - m00 * m12
-    i22 = m00 * m11 - m01 * m01
-    det = m00 * i00 + m01 * i01 + m02 * i02
-    return np.stack([i00, i01, i02, i01, i11, i12, i02, i12, i22]) / det
+    c00, c01, c02, c10, c11, c12, c20, c21, c22 = _cofactors(m00, m01, m02, m01, m11, m12,
+                                                             m02, m12, m22)
+    det = m00 * c00 + m01 * c10 + m02 * c20
+    return np.stack([c00, c10, c20, c01, c11, c21, c02, c12, c22]) / det  # adjugate / det
 
 
 def _linear_part_soa(s, a, spread, mode, rotation, tiny):

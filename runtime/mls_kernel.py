@@ -23,14 +23,14 @@ import numpy as np
 
 from .compiled import inline_helpers, start_background
 from .rotations import (  # the arithmetic shared with the numpy path, inlined by numba
-    _adjugate_column0, _gram_invariants, _horn_entries, _minor_invariants, _quaternion_entries,
-    _two_row_minors)
+    _adjugate_column0, _cofactors, _gram_invariants, _horn_entries, _minor_invariants,
+    _quaternion_entries, _two_row_minors)
 
 numba = None
 
 
-_HELPERS = ("_gram_invariants", "_minor_invariants", "_horn_entries", "_two_row_minors",
-            "_adjugate_column0", "_quaternion_entries")
+_HELPERS = ("_gram_invariants", "_cofactors", "_minor_invariants", "_horn_entries",
+            "_two_row_minors", "_adjugate_column0", "_quaternion_entries")
 
 BLOCK = 128  # points per stage: each stage's loop is free of long dependency chains
 
@@ -153,7 +153,8 @@ def _kernel(x, cp, cq, w, p, q, scaled, extent2, moved, lin, flagged):
             det_b = det_dev / (safe * safe * safe)
             half = min(max(det_b / 2.0, -1.0), 1.0)
             mu1 = max(mean + 2.0 * spread * math.cos(math.acos(half) / 3.0), 1e-300)
-            e2, det_s = _minor_invariants(sxx, sxy, sxz, syx, syy, syz, szx, szy, szz)
+            e2, det_s = _minor_invariants(
+                sxx, sxy, sxz, _cofactors(sxx, sxy, sxz, syx, syy, syz, szx, szy, szz))
             prod23 = det_s * det_s / mu1
             sum_sq23 = max((e2 - prod23) / mu1, 0.0)
             cross = 2.0 * math.sqrt(prod23)

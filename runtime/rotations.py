@@ -57,21 +57,23 @@ def _gram_invariants(sxx, sxy, sxz, syx, syy, syz, szx, szy, szz):
     return mean, dev2, det_dev
 
 
-def _minor_invariants(sxx, sxy, sxz, syx, syy, syz, szx, szy, szz):
-    """(e2, det S): the sum of the squared 2×2 minors of S (= σ1²σ2² + σ1²σ3² + σ2²σ3²,
-    by Cauchy-Binet, with no cancellation) and its determinant."""
-    n0 = sxx * syy - sxy * syx
-    n1 = sxx * syz - sxz * syx
-    n2 = sxy * syz - sxz * syy
-    n3 = sxx * szy - sxy * szx
-    n4 = sxx * szz - sxz * szx
-    n5 = sxy * szz - sxz * szy
-    n6 = syx * szy - syy * szx
-    n7 = syx * szz - syz * szx
-    n8 = syy * szz - syz * szy
-    e2 = (n0 * n0 + n1 * n1 + n2 * n2 + n3 * n3 + n4 * n4 + n5 * n5
-          + n6 * n6 + n7 * n7 + n8 * n8)
-    return e2, sxx * n8 - sxy * n7 + sxz * n6
+def _cofactors(m00, m01, m02, m10, m11, m12, m20, m21, m22):
+    """The cofactors (c00, c01, c02, c10, ..., c22) of the 3×3 matrix with rows (m00, m01,
+    m02), (m10, ...), (m20, ...): c_ij is (-1)^(i+j) times the minor without row i and
+    column j. The adjugate is their transpose, and det = m00·c00 + m01·c01 + m02·c02."""
+    return (m11 * m22 - m12 * m21, m12 * m20 - m10 * m22, m10 * m21 - m11 * m20,
+            m02 * m21 - m01 * m22, m00 * m22 - m02 * m20, m01 * m20 - m00 * m21,
+            m01 * m12 - m02 * m11, m02 * m10 - m00 * m12, m00 * m11 - m01 * m10)
+
+
+def _minor_invariants(sxx, sxy, sxz, cofactors):
+    """(e2, det S) from the first row of S and its :func:`_cofactors`: e2 is the sum of the
+    squared 2×2 minors of S (= σ1²σ2² + σ1²σ3² + σ2²σ3², by Cauchy-Binet, with no
+    cancellation)."""
+    c00, c01, c02, c10, c11, c12, c20, c21, c22 = cofactors
+    e2 = (c22 * c22 + c21 * c21 + c20 * c20 + c12 * c12 + c11 * c11 + c10 * c10
+          + c02 * c02 + c01 * c01 + c00 * c00)
+    return e2, sxx * c00 + sxy * c01 + sxz * c02
 
 
 def _horn_entries(sxx, sxy, sxz, syx, syy, syz, szx, szy, szz):
@@ -212,7 +214,7 @@ def _rotation_soa(f, tiny=0.0):
     nonzero = norm > tiny
     f = f * np.where(nonzero, 1.0 / np.where(nonzero, norm, 1.0), 0.0)
     k00, k01, k02, k03, k11, k12, k13, k22, k23, k33 = _horn_entries(*f)
-    e2, det_s = _minor_invariants(*f)
+    e2, det_s = _minor_invariants(f[0], f[1], f[2], _cofactors(*f))
     lam = _top_eigenvalue(f, e2, det_s, nonzero)
     # The adjugate of K - λI is c·v vᵀ: every column is parallel to the eigenvector v.
     # Column 0 (c·v0·v) needs only the minors of the lower two rows and is well
