@@ -4,7 +4,7 @@ on this machine with the same Python and the same compiled kernels, then compare
 sha256.
 
     .venv/bin/python tools/prove_identical.py --base 361e690 [--head HEAD] [--work DIR]
-        [--data ../shared/data] [--steps 40] [--bench]
+        [--data ../shared/data] [--steps 40] [--bench [ROUNDS]]
 
 Each revision is taken with ``git archive`` (committed code only) and installed with
 ``pip install --no-deps --no-build-isolation --target`` into its own folder, then run with
@@ -16,9 +16,11 @@ teapot as OBJ, ASCII PLY and .xyz of more than 16 MiB each (the compiled readers
 writers' path; there the weight engine is pinned, as "auto" measures which is faster on
 large queries and so is not the same from run to run). USD stages are deformed as
 override layers and flattened, and animated (``--animate``). Exit 0 when every output
-(and every exit code) is the same, 1 otherwise. ``--bench`` also runs a quick
-``neuralmls bench`` of both revisions, one after the other, and prints the ratios of
-their timings (head / base).
+(and every exit code) is the same, 1 otherwise. ``--bench [ROUNDS]`` also runs a quick
+``neuralmls bench`` of both revisions ROUNDS times (default 3), alternating which goes
+first, and prints for each figure the best of its rounds, head against base (> 1: head
+slower). The reference implementations in the bench (numpy + SVD MLS, torch MLS) are the
+same code in both revisions: their ratios show how large the machine's noise is.
 """
 
 import argparse
@@ -26,6 +28,7 @@ import hashlib
 import json
 import os
 import shutil
+import statistics
 import subprocess
 import sys
 import tarfile
@@ -229,16 +232,21 @@ def deform_all(site, jobs, out, work):
 
 def bench(site, work, tag, rig):
     """A quick ``neuralmls bench`` (a 4-times subdivided teapot, the file formats against
-    their bytes, no memory or portable runs) of one revision: its JSON report."""
+    their bytes, no memory, portable, view or shot runs) of one revision: its JSON report."""
     path = work / f"bench-{tag}.json"
-    cli(site, ["bench", "--rig", str(rig), "--subdivisions", "4", "--memory-points", "0",
-               "--portable-points", "0", "--files", "obj,ply,xyz,usd", "--anchor", "bytes",
-               "-o", str(path), "-q"], check=True, stdout=subprocess.DEVNULL)
+    argv = ["bench", "--rig", str(rig), "--subdivisions", "4", "--memory-points", "0",
+            "--portable-points", "0", "--files", "obj,ply,xyz,usd", "--anchor", "bytes",
+            "-o", str(path), "-q"]
+    usage = cli(site, ["bench", "--help"], capture_output=True, text=True).stdout
+    argv += [flag for option in ("--view-points", "--shot-subdivisions") if option in usage
+             for flag in (option, "0")]  # sections a revision may not have: left out
+    cli(site, argv, check=True, stdout=subprocess.DEVNULL)
     return json.loads(path.read_text())
 
 
 def timings(report, prefix=""):
-    """{dotted key: seconds} of every number under a key ending in _s."""
+    """{dotted key: number} of every number under a key ending in _s (seconds, or a rate
+    where the key ends in per_s)."""
     out = {}
     if isinstance(report, dict):
         for k, v in report.items():
@@ -250,6 +258,28 @@ def timings(report, prefix=""):
     return out
 
 
+REFERENCES = ("mls.numpy_svd_points_per_s", "mls.torch_reference_points_per_s")
+
+
+def compare_bench(sites, work, rig, rounds):
+    """Quick benches of base and head, ``rounds`` times, alternating which runs first:
+    {figure: head / base of the best of its rounds} (> 1: head slower)."""
+    runs = {"base": [], "head": []}
+    for i in range(rounds):
+        order = ("base", "head") if i % 2 == 0 else ("head", "base")
+        for tag in order:
+            runs[tag].append(timings(bench(sites[tag], work, f"{tag}-{i}", rig)))
+            print(f"bench round {i + 1}/{rounds}: {tag} done", flush=True)
+    shared = set.intersection(*(set(r) for r in runs["base"] + runs["head"]))
+    ratios = {}
+    for k in sorted(shared):
+        rate = k.endswith("per_s")
+        best = {t: (max if rate else min)(r[k] for r in runs[t]) for t in runs}
+        if best["base"] > 0 and best["head"] > 0:
+            ratios[k] = best["base"] / best["head"] if rate else best["head"] / best["base"]
+    return ratios
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--base", default="361e690")
@@ -257,7 +287,8 @@ def main(argv=None):
     ap.add_argument("--work", default=None, help="work folder (kept; default: a temp one)")
     ap.add_argument("--data", default=str(ROOT.parent / "shared/data"))
     ap.add_argument("--steps", type=int, default=40, help="training steps of the rigs")
-    ap.add_argument("--bench", action="store_true", help="also compare a quick bench")
+    ap.add_argument("--bench", type=int, nargs="?", const=3, default=0, metavar="ROUNDS",
+                    help="also compare quick benches, ROUNDS of each revision (default 3)")
     args = ap.parse_args(argv)
     data = Path(args.data)
     if not (data / "shapes").is_dir():
@@ -295,12 +326,15 @@ def main(argv=None):
           f"{len(files['head'])} by head: {len(differ)} difference(s)"
           + (f"; {len(failed)} job(s) refused by both" if failed else ""))
     if args.bench:
-        rig = rigs["teapot"][0]
-        tb, th = (timings(bench(s, work, t, rig)) for t, s in (("base", base_site),
-                                                               ("head", head_site)))
-        for k in sorted(set(tb) & set(th)):
-            if tb[k] > 0:
-                print(f"bench {k:60} head/base {th[k] / tb[k]:.3f}")
+        ratios = compare_bench({"base": base_site, "head": head_site}, work,
+                               rigs["teapot"][0], args.bench)
+        for k, r in ratios.items():
+            mark = "  (reference: the same code in both)" if k in REFERENCES else ""
+            print(f"bench {k:60} head slower by x{r:.3f}{mark}")
+        own = [r for k, r in ratios.items() if k not in REFERENCES]
+        print(f"bench: median x{statistics.median(own):.3f} over {len(own)} figures; the "
+              f"references x{', x'.join(f'{ratios[k]:.3f}' for k in REFERENCES if k in ratios)}"
+              f"; load {os.getloadavg()[0]:.1f}")
     return 1 if differ else 0
 
 
