@@ -40,9 +40,12 @@ _TMP_NAME = re.compile(r"^\..*\.~(?P<host>[0-9a-f]{8})-(?P<pid>\d+)-[0-9a-f]{8}\
 
 # --------------------------------------------------------------------------- paths
 def shown(path):
-    """``path`` as text for a one-line message (long paths are shortened)."""
+    """``path`` as text for a one-line message: control characters (CR, LF, tab, ...) and
+    bytes that are not UTF-8 are written as escapes, and long paths are shortened."""
     text = os.fsdecode(path) if isinstance(path, bytes) else str(path)
-    text = text.replace("\n", "\\n")
+    if not text.isprintable():
+        text = "".join(c if c.isprintable() else c.encode("unicode_escape").decode("ascii")
+                       for c in text)
     return text if len(text) <= _SHOWN else text[:_SHOWN // 2] + "..." + text[-_SHOWN // 2:]
 
 

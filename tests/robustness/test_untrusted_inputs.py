@@ -572,3 +572,20 @@ def test_case_count(capsys):
     with capsys.disabled():
         print(f"\nrobustness: {earlier} + {here} = {earlier + here} hostile inputs")
     assert here >= 90
+
+
+@pytest.mark.parametrize("name", [b"a\rb", b"tab\there", b"bad\xffbyte", b"bell\x07"])
+def test_a_path_with_control_characters_is_named_in_one_line(tmp_path, capsys, name):
+    """A path holding a CR, a tab, a byte that is not UTF-8 or another control character is
+    named with escapes: the message stays one printable line (a CR would have overwritten
+    the start of it in a terminal)."""
+    from neuralmls.cli import main
+    missing = os.fsdecode(os.path.join(os.fsencode(tmp_path), name + b".rig"))
+    code = main(["deform", missing, str(tmp_path / "a.obj"), "-o", str(tmp_path / "out.obj"),
+                 "--deformation", str(tmp_path / "d.json")])
+    err = capsys.readouterr().err
+    assert code != 0
+    line = err.strip()
+    assert err.count("\n") == 1 and line.isprintable(), err
+    assert ascii(name)[2:-1].replace("\\xff", "\\udcff") in line, line  # named, escaped
+    assert not (tmp_path / "out.obj").exists()
