@@ -58,9 +58,15 @@ def split_rigid(x, w, v, p, q):
     return np.einsum("ni,nij->nj", x - ps, r) + qs
 
 
-def shape_rig(name, shapes, work):
+def shape_case(name, shapes, work):
+    """One shape with its rig at the shipped defaults: a namespace of rig, t (its
+    temperature), v0 (rest vertices), tris, cp (control points) and deformations."""
+    from types import SimpleNamespace
+
+    from neuralmls.evaluation import check_triangles
     from neuralmls.runtime import Rig
-    from neuralmls.service import train_rig
+    from neuralmls.runtime.control_points import load_control_points
+    from neuralmls.service import load_surface, train_rig
     from neuralmls.training import TrainConfig
     obj, cps = sd.shape_paths(name, shapes, work)
     path = Path(work) / f"{name}_s{SOFTENING}.rig"
@@ -68,7 +74,11 @@ def shape_rig(name, shapes, work):
         train_rig(obj, cps, path, TrainConfig(softening=SOFTENING))
     base = Rig.load(path, cache=False)
     t = sd.rule_temperature(base.anchor_logits, CONFIDENCE)
-    return obj, cps, sd.candidate_rig(base, t, LOCK), t
+    surface = load_surface(obj)
+    rig = sd.candidate_rig(base, t, LOCK)
+    return SimpleNamespace(rig=rig, t=t, v0=surface.points, cp=rig.control_points,
+                           tris=check_triangles(surface.triangles(), len(surface.points), obj),
+                           deformations=load_control_points(cps).deformations)
 
 
 def deformed(variant, v0, rig, t, cp, q, w_rig, w_mls, diag):
@@ -89,24 +99,19 @@ def deformed(variant, v0, rig, t, cp, q, w_rig, w_mls, diag):
 
 
 def owners_report(name, shapes, work):
-    from neuralmls.evaluation import check_triangles, euclidean_weights
+    from neuralmls.evaluation import euclidean_weights
     from neuralmls.measures import surface_owners
     from neuralmls.runtime import mls
-    from neuralmls.runtime.control_points import load_control_points
-    from neuralmls.service import load_surface
-    obj, cps, rig, t = shape_rig(name, shapes, work)
-    surface = load_surface(obj)
-    v0 = surface.points
-    tris = check_triangles(surface.triangles(), len(v0), obj)
-    cp = rig.control_points
-    owners = surface_owners(v0, tris, cp)
+    c = shape_case(name, shapes, work)
+    rig, t, v0, cp = c.rig, c.t, c.v0, c.cp
+    owners = surface_owners(v0, c.tris, cp)
     lines = [f"**{name}** (T = {t:.2f}): per unmoved owner, its points' mean movement / the "
              "largest offset, and their mean weight on the moved control points "
              "(rig | plain MLS)", "",
              "| deformation | owner | points | moves: rig | MLS | weight on moved: rig | MLS |",
              "|---|---|---:|---:|---:|---:|---:|"]
     fields = {"rig": rig.weights(v0, t).astype(np.float64), "MLS": euclidean_weights(v0, cp)}
-    for d in load_control_points(cps).deformations:
+    for d in c.deformations:
         q = d.resolve(rig.names, cp)
         offsets = np.linalg.norm(q - cp, axis=1)
         moves, on_moved = {}, {}
@@ -124,25 +129,23 @@ def owners_report(name, shapes, work):
     return lines
 
 
-def variant_rows(name, shapes, work):
-    from neuralmls.evaluation import (check_triangles, curvature_and_laplacian, distortion,
-                                      euclidean_weights)
+def measure_shape(name, shapes, work):
+    """(rows of every variant on every deformation, rows of every temperature choice's
+    folds on every deformation)."""
+    from neuralmls.evaluation import curvature_and_laplacian, distortion, euclidean_weights
     from neuralmls.measures import bleed, folds, surface_owners
     from neuralmls.runtime import mls
-    from neuralmls.runtime.control_points import load_control_points
-    from neuralmls.service import load_surface
-    obj, cps, rig, t = shape_rig(name, shapes, work)
-    surface = load_surface(obj)
-    v0 = surface.points
-    tris = check_triangles(surface.triangles(), len(v0), obj)
+    c = shape_case(name, shapes, work)
+    rig, t, v0, cp, tris = c.rig, c.t, c.v0, c.cp, c.tris
     m0 = curvature_and_laplacian(v0, tris)
-    cp = rig.control_points
     owners = surface_owners(v0, tris, cp)
     w_mls = euclidean_weights(v0, cp)
     w_rig = rig.weights(v0, t).astype(np.float64)
     diag = float(np.linalg.norm(v0.max(0) - v0.min(0)))
-    rows = []
-    for d in load_control_points(cps).deformations:
+    choices = [(f"rule c = {conf}", sd.rule_temperature(rig.anchor_logits, conf))
+               for conf in FOLD_CONFIDENCES] + [(f"T = {tf:g}", tf) for tf in FOLD_TEMPERATURES]
+    rows, fold = [], []
+    for d in c.deformations:
         q = d.resolve(rig.names, cp)
         v_mls = mls.rigid(v0, w_mls, cp, q)
         h0, l0, _ = distortion(v0, v_mls, tris, m0)
@@ -154,7 +157,11 @@ def variant_rows(name, shapes, work):
                          "dH": h / h0, "dL": lap / l0, "bleed": bleed(v0, v1, owners, cp, q)[0],
                          "bleed MLS": base["bleed"], "fold": folds(v0, v1, tris)[0],
                          "fold MLS": base["fold"]})
-    return rows
+        for label, tf in choices:
+            mine = folds(v0, sd.candidate_rig(rig, tf, LOCK).deform(v0, q), tris)[0]
+            fold.append({"choice": label, "case": f"{name} / {d.name}", "fold": mine,
+                         "fold MLS": base["fold"]})
+    return rows, fold
 
 
 def summary_lines(rows):
@@ -180,31 +187,6 @@ def summary_lines(rows):
             f"{sum(r['fold'] > r['fold MLS'] for r in shared)} | "
             f"{float(np.exp(np.mean(np.log(bl)))):.3f} |")
     return lines
-
-
-def fold_rows(name, shapes, work):
-    from neuralmls.evaluation import check_triangles, euclidean_weights
-    from neuralmls.measures import folds
-    from neuralmls.runtime import mls
-    from neuralmls.runtime.control_points import load_control_points
-    from neuralmls.service import load_surface
-    obj, cps, rig, _ = shape_rig(name, shapes, work)
-    surface = load_surface(obj)
-    v0 = surface.points
-    tris = check_triangles(surface.triangles(), len(v0), obj)
-    cp = rig.control_points
-    w_mls = euclidean_weights(v0, cp)
-    choices = [(f"rule c = {c}", sd.rule_temperature(rig.anchor_logits, c))
-               for c in FOLD_CONFIDENCES] + [(f"T = {t:g}", t) for t in FOLD_TEMPERATURES]
-    rows = []
-    for d in load_control_points(cps).deformations:
-        q = d.resolve(rig.names, cp)
-        base = folds(v0, mls.rigid(v0, w_mls, cp, q), tris)[0]
-        for label, t in choices:
-            mine = folds(v0, sd.candidate_rig(rig, t, LOCK).deform(v0, q), tris)[0]
-            rows.append({"choice": label, "case": f"{name} / {d.name}", "fold": mine,
-                         "fold MLS": base})
-    return rows
 
 
 def fold_lines(rows):
@@ -233,9 +215,9 @@ def main():
     for category, names in sd.CATEGORIES.items():
         for name in names:
             print(f"measuring {name} ...", file=sys.stderr, flush=True)
-            rows += variant_rows(name, args.shapes, args.work)
-            if category != "generated":
-                fold += fold_rows(name, args.shapes, args.work)
+            mine, folded = measure_shape(name, args.shapes, args.work)
+            rows += mine
+            fold += folded if category != "generated" else []
     print("\n".join(lines + summary_lines(rows) + [""] + fold_lines(fold)))
 
 

@@ -284,13 +284,17 @@ class _QuietHandler(SimpleHTTPRequestHandler):
         pass
 
 
-def test_view_command_prints_url_and_serves(teapot_rig, teapot_paths):
-    """`neuralmls view --no-browser` serves until stopped, on the URL it prints."""
+def test_view_command_prints_url_and_serves(teapot_rig, teapot_paths, tmp_path):
+    """`neuralmls view --no-browser` serves until stopped, on the URL it prints, and Ctrl-C
+    stops it (exit 0). Its stderr goes to a file (a pipe nobody reads could fill), and if it
+    does not stop, SIGABRT makes faulthandler write every thread's stack into the failure."""
     import signal
     import urllib.request
-    proc = subprocess.Popen([sys.executable, "-m", "neuralmls.cli", "view", str(teapot_rig),
-                             str(teapot_paths[0]), "--no-browser", "--json"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    log = tmp_path / "stderr.txt"
+    with open(log, "w") as err:
+        proc = subprocess.Popen([sys.executable, "-X", "faulthandler", "-m", "neuralmls.cli",
+                                 "view", str(teapot_rig), str(teapot_paths[0]), "--no-browser",
+                                 "--json"], stdout=subprocess.PIPE, stderr=err, text=True)
     try:
         lines = []
         for line in proc.stdout:
@@ -304,4 +308,12 @@ def test_view_command_prints_url_and_serves(teapot_rig, teapot_paths):
             assert res.headers["Cross-Origin-Embedder-Policy"] == "require-corp"
     finally:
         proc.send_signal(signal.SIGINT)
-        proc.wait(timeout=30)
+        try:
+            code = proc.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            proc.send_signal(signal.SIGABRT)
+            proc.wait(timeout=30)
+            code = None
+        proc.stdout.close()
+    stderr = log.read_text()
+    assert code == 0, f"view did not stop within 30 s of Ctrl-C (exit {code}):\n{stderr[-6000:]}"
