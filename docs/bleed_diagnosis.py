@@ -98,44 +98,47 @@ def deformed(variant, v0, rig, t, cp, q, w_rig, w_mls, diag):
     return split_rigid(v0, w_rig, rig.weights(v0, k * t).astype(np.float64), cp, q)
 
 
-def owners_report(name, shapes, work):
+def owners_report(name, c):
+    """Markdown lines: per unmoved owner of shape ``name`` (case ``c``, :func:`shape_case`),
+    how far its points move and where their weight is, with the rig and plain MLS."""
     from neuralmls.evaluation import euclidean_weights
     from neuralmls.measures import surface_owners
     from neuralmls.runtime import mls
-    c = shape_case(name, shapes, work)
     rig, t, v0, cp = c.rig, c.t, c.v0, c.cp
     owners = surface_owners(v0, c.tris, cp)
     lines = [f"**{name}** (T = {t:.2f}): per unmoved owner, its points' mean movement / the "
-             "largest offset, and their mean weight on the moved control points "
-             "(rig | plain MLS)", "",
-             "| deformation | owner | points | moves: rig | MLS | weight on moved: rig | MLS |",
-             "|---|---|---:|---:|---:|---:|---:|"]
+             "largest offset, their mean weight on the moved control points, and their median "
+             "weight on each control point (rig | plain MLS)", "",
+             "| deformation | owner | points | moves: rig | MLS | weight on moved: rig | MLS | "
+             f"median weights ({', '.join(rig.names)}): rig | MLS |",
+             "|---|---|---:|---:|---:|---:|---:|---|---|"]
     fields = {"rig": rig.weights(v0, t).astype(np.float64), "MLS": euclidean_weights(v0, cp)}
     for d in c.deformations:
         q = d.resolve(rig.names, cp)
         offsets = np.linalg.norm(q - cp, axis=1)
-        moves, on_moved = {}, {}
+        moves, on_moved, normed = {}, {}, {}
         for label, w in fields.items():
-            w = w / w.sum(1, keepdims=True)
+            w = normed[label] = w / w.sum(1, keepdims=True)
             moves[label] = np.linalg.norm(mls.rigid(v0, w, cp, q) - v0, axis=1) / offsets.max()
             on_moved[label] = w[:, offsets > 0].sum(1)
         for i in np.flatnonzero(offsets == 0):
             sel = owners == i
             if sel.any():
+                medians = [" ".join(f"{m:.3f}" for m in np.median(normed[f][sel], axis=0))
+                           for f in ("rig", "MLS")]
                 lines.append(f"| {d.name} | {rig.names[i]} | {int(sel.sum())} | "
                              f"{moves['rig'][sel].mean():.3f} | {moves['MLS'][sel].mean():.3f} | "
                              f"{on_moved['rig'][sel].mean():.3f} | "
-                             f"{on_moved['MLS'][sel].mean():.3f} |")
+                             f"{on_moved['MLS'][sel].mean():.3f} | {medians[0]} | {medians[1]} |")
     return lines
 
 
-def measure_shape(name, shapes, work):
+def measure_shape(name, c):
     """(rows of every variant on every deformation, rows of every temperature choice's
-    folds on every deformation)."""
+    folds on every deformation) of shape ``name`` (case ``c``, :func:`shape_case`)."""
     from neuralmls.evaluation import curvature_and_laplacian, distortion, euclidean_weights
     from neuralmls.measures import bleed, folds, surface_owners
     from neuralmls.runtime import mls
-    c = shape_case(name, shapes, work)
     rig, t, v0, cp, tris = c.rig, c.t, c.v0, c.cp, c.tris
     m0 = curvature_and_laplacian(v0, tris)
     owners = surface_owners(v0, tris, cp)
@@ -165,25 +168,36 @@ def measure_shape(name, shapes, work):
 
 
 def summary_lines(rows):
-    lines = ["| variant | generated: dH / MLS (fork, hand ×2) | dL / MLS | bleed (MLS: "
-             "fork 0.019, hand 0.093 / 0.026) | shared (18): median dH | median dL | worst "
-             "dH / dL | folds above MLS | bleed / MLS (geometric mean) |",
-             "|---|---|---|---|---:|---:|---|---:|---:|"]
     generated = set(sd.CATEGORIES["generated"])
+
+    def order(r):
+        return (r["shape"] != "fork", r["shape"], r["deformation"])
+    cases = sorted((r for r in rows if r["variant"] == "rig" and r["shape"] in generated),
+                   key=order)
+    names = ", ".join(f"{r['shape']} {r['deformation']}" for r in cases)
+    mls_bleed = " / ".join(f"{r['bleed MLS']:.3f}" for r in cases)
+    mls_fold = " / ".join(f"{100 * r['fold MLS']:.2f}" for r in cases)
+    shared_n = sum(r["variant"] == "rig" and r["shape"] not in generated for r in rows)
+    lines = [f"Generated cases, in this order: {names}. Plain MLS on them: bleed {mls_bleed}, "
+             f"folded {mls_fold} %.", "",
+             "| variant | generated: dH / MLS | dL / MLS | bleed | folded % | shared "
+             f"({shared_n}): median dH | median dL | worst dH / dL | folds above MLS | "
+             "bleed / MLS (geometric mean) |",
+             "|---|---|---|---|---|---:|---:|---|---:|---:|"]
     for variant in VARIANTS:
         mine = [r for r in rows if r["variant"] == variant]
-        gen = sorted((r for r in mine if r["shape"] in generated),
-                     key=lambda r: (r["shape"] != "fork", r["deformation"]))
+        gen = sorted((r for r in mine if r["shape"] in generated), key=order)
         shared = [r for r in mine if r["shape"] not in generated]
         dh = np.array([r["dH"] for r in shared])
         dl = np.array([r["dL"] for r in shared])
         bl = [r["bleed"] / r["bleed MLS"] for r in shared if r["bleed"] and r["bleed MLS"]]
-        def each(key, fmt, gen=gen):
-            return " / ".join(format(r[key], fmt) for r in gen)
+
+        def each(key, fmt, gen=gen, scale=1.0):
+            return " / ".join(format(scale * r[key], fmt) for r in gen)
         lines.append(
             f"| {variant} | {each('dH', '.2f')} | {each('dL', '.2f')} | "
-            f"{each('bleed', '.3f')} | {np.median(dh):.3f} | "
-            f"{np.median(dl):.3f} | {dh.max():.2f} / {dl.max():.2f} | "
+            f"{each('bleed', '.3f')} | {each('fold', '.2f', scale=100.0)} | "
+            f"{np.median(dh):.3f} | {np.median(dl):.3f} | {dh.max():.2f} / {dl.max():.2f} | "
             f"{sum(r['fold'] > r['fold MLS'] for r in shared)} | "
             f"{float(np.exp(np.mean(np.log(bl)))):.3f} |")
     return lines
@@ -208,14 +222,14 @@ def main():
     ap.add_argument("--work", default="select_defaults_work")
     args = ap.parse_args()
     Path(args.work).mkdir(parents=True, exist_ok=True)
-    lines = []
-    for name in sd.CATEGORIES["generated"]:
-        lines += owners_report(name, args.shapes, args.work) + [""]
-    rows, fold = [], []
+    lines, rows, fold = [], [], []
     for category, names in sd.CATEGORIES.items():
         for name in names:
             print(f"measuring {name} ...", file=sys.stderr, flush=True)
-            mine, folded = measure_shape(name, args.shapes, args.work)
+            case = shape_case(name, args.shapes, args.work)
+            if category == "generated":
+                lines += owners_report(name, case) + [""]
+            mine, folded = measure_shape(name, case)
             rows += mine
             fold += folded if category != "generated" else []
     print("\n".join(lines + summary_lines(rows) + [""] + fold_lines(fold)))

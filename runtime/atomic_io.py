@@ -43,10 +43,12 @@ def shown(path):
     """``path`` as text for a one-line message: control characters (CR, LF, tab, ...) and
     bytes that are not UTF-8 are written as escapes, and long paths are shortened."""
     text = os.fsdecode(path) if isinstance(path, bytes) else str(path)
-    if not text.isprintable():
-        text = "".join(c if c.isprintable() else c.encode("unicode_escape").decode("ascii")
-                       for c in text)
-    return text if len(text) <= _SHOWN else text[:_SHOWN // 2] + "..." + text[-_SHOWN // 2:]
+    if len(text) > _SHOWN:  # shortened first, so that no escape is cut in two
+        text = text[:_SHOWN // 2] + "..." + text[-_SHOWN // 2:]
+    if text.isprintable():
+        return text
+    return "".join(c if c.isprintable() else c.encode("unicode_escape").decode("ascii")
+                   for c in text)
 
 
 def check_path(path, error=UsageError, what="path"):

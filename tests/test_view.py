@@ -301,6 +301,8 @@ def test_view_command_prints_url_and_serves(teapot_rig, teapot_paths, tmp_path):
             lines.append(line)
             if line.startswith("}"):
                 break
+        assert lines and lines[-1].startswith("}"), \
+            f"no JSON from view: {''.join(lines)!r}\n{log.read_text()[-6000:]}"
         doc = json.loads("".join(lines))
         assert doc["url"].startswith("http://127.0.0.1:")
         with urllib.request.urlopen(doc["url"] + "view.json", timeout=30) as res:
@@ -312,7 +314,11 @@ def test_view_command_prints_url_and_serves(teapot_rig, teapot_paths, tmp_path):
             code = proc.wait(timeout=30)
         except subprocess.TimeoutExpired:
             proc.send_signal(signal.SIGABRT)
-            proc.wait(timeout=30)
+            try:
+                proc.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
             code = None
         proc.stdout.close()
     stderr = log.read_text()

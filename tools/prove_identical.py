@@ -258,7 +258,8 @@ def timings(report, prefix=""):
     return out
 
 
-REFERENCES = ("mls.numpy_svd_points_per_s", "mls.torch_reference_points_per_s")
+REFERENCES = ("end_to_end.reference_s", "mls.numpy_svd_points_per_s",
+              "mls.torch_reference_points_per_s")
 
 
 def compare_bench(sites, work, rig, rounds):
@@ -280,6 +281,13 @@ def compare_bench(sites, work, rig, rounds):
     return ratios
 
 
+def _rounds(text):
+    rounds = int(text)
+    if rounds < 1:
+        raise argparse.ArgumentTypeError("ROUNDS must be at least 1")
+    return rounds
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--base", default="361e690")
@@ -287,7 +295,7 @@ def main(argv=None):
     ap.add_argument("--work", default=None, help="work folder (kept; default: a temp one)")
     ap.add_argument("--data", default=str(ROOT.parent / "shared/data"))
     ap.add_argument("--steps", type=int, default=40, help="training steps of the rigs")
-    ap.add_argument("--bench", type=int, nargs="?", const=3, default=0, metavar="ROUNDS",
+    ap.add_argument("--bench", type=_rounds, nargs="?", const=3, default=0, metavar="ROUNDS",
                     help="also compare quick benches, ROUNDS of each revision (default 3)")
     args = ap.parse_args(argv)
     data = Path(args.data)
@@ -330,9 +338,10 @@ def main(argv=None):
                                rigs["teapot"][0], args.bench)
         for k, r in ratios.items():
             mark = "  (reference: the same code in both)" if k in REFERENCES else ""
-            print(f"bench {k:60} head slower by x{r:.3f}{mark}")
+            print(f"bench {k:60} x{r:.3f}{mark}")
         own = [r for k, r in ratios.items() if k not in REFERENCES]
-        print(f"bench: median x{statistics.median(own):.3f} over {len(own)} figures; the "
+        print(f"bench (> 1: head slower): median x{statistics.median(own):.3f} over {len(own)} "
+              "figures; the "
               f"references x{', x'.join(f'{ratios[k]:.3f}' for k in REFERENCES if k in ratios)}"
               f"; load {os.getloadavg()[0]:.1f}")
     return 1 if differ else 0
