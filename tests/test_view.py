@@ -287,12 +287,19 @@ class _QuietHandler(SimpleHTTPRequestHandler):
 def test_view_command_prints_url_and_serves(teapot_rig, teapot_paths, tmp_path):
     """`neuralmls view --no-browser` serves until stopped, on the URL it prints, and Ctrl-C
     stops it (exit 0). Its stderr goes to a file (a pipe nobody reads could fill), and if it
-    does not stop, SIGABRT makes faulthandler write every thread's stack into the failure."""
+    does not stop, SIGABRT makes faulthandler write every thread's stack into the failure.
+
+    The child gets Ctrl-C's default handling, as at a terminal: a test run started in the
+    background by a shell (``make test &``) ignores SIGINT, its children inherit that, and
+    Python then leaves SIGINT ignored (as ``nohup`` users expect)."""
     import signal
     import urllib.request
     log = tmp_path / "stderr.txt"
+    as_at_a_terminal = ("import signal, sys; signal.signal(signal.SIGINT, "
+                        "signal.default_int_handler); from neuralmls.cli import main; "
+                        "sys.exit(main(sys.argv[1:]))")
     with open(log, "w") as err:
-        proc = subprocess.Popen([sys.executable, "-X", "faulthandler", "-m", "neuralmls.cli",
+        proc = subprocess.Popen([sys.executable, "-X", "faulthandler", "-c", as_at_a_terminal,
                                  "view", str(teapot_rig), str(teapot_paths[0]), "--no-browser",
                                  "--json"], stdout=subprocess.PIPE, stderr=err, text=True)
     try:
