@@ -40,8 +40,9 @@ _TMP_NAME = re.compile(r"^\..*\.~(?P<host>[0-9a-f]{8})-(?P<pid>\d+)-[0-9a-f]{8}\
 
 # --------------------------------------------------------------------------- paths
 def shown(path):
-    """``path`` as text for a one-line message: control characters (CR, LF, tab, ...) and
-    bytes that are not UTF-8 are written as escapes, and long paths are shortened."""
+    """``path`` as text for a one-line message: long paths are shortened, and every
+    character that is not printable (CR, LF, tab, other controls, a byte that is not UTF-8)
+    is written as its escape (``\\r``, ``\\x07``, ``\\udcff``)."""
     text = os.fsdecode(path) if isinstance(path, bytes) else str(path)
     if len(text) > _SHOWN:  # shortened first, so that no escape is cut in two
         text = text[:_SHOWN // 2] + "..." + text[-_SHOWN // 2:]
